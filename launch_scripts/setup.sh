@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Idempotent setup: project venv with torch==2.11.0 (PyPI), Python test deps, and the release binary.
+# Honours LIBTORCH (your own libtorch) instead of the venv's torch. Re-running skips what is already done.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+TORCH_VERSION=2.11.0
+
+if [ ! -x .venv/bin/python ]; then
+  echo "[setup] creating .venv"
+  python3 -m venv .venv
+fi
+if ! .venv/bin/python -c "import torch,sys; sys.exit(0 if torch.__version__.split('+')[0]=='$TORCH_VERSION' else 1)" 2>/dev/null; then
+  echo "[setup] installing torch==$TORCH_VERSION from PyPI (several GB with its CUDA libraries)"
+  .venv/bin/pip install --quiet "torch==$TORCH_VERSION"
+fi
+# Test-only Python deps: the independent implementations the tests compare against.
+if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest" 2>/dev/null; then
+  echo "[setup] installing Python test deps"
+  .venv/bin/pip install --quiet -r tests/python/requirements.txt
+fi
+
+source launch_scripts/env.sh
+echo "[setup] cargo build --release"
+cargo build --release --locked 2>&1 | grep -v "^\s*Compiling\|^\s*Fresh" || true
+test -x target/release/endfuser
+echo "[setup] ok: target/release/endfuser"

@@ -1,0 +1,367 @@
+//! `endfuser` command line: infer, bench, features, scene.
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use endfuser::frames::{yaw_carla_to_ros, XyRos};
+use endfuser::model::{Config, DdimSampler, Model};
+use endfuser::pipeline::{Pipeline, SamplingConfig, SensorFrame, StageTimes};
+use endfuser::planning::{PlanningConfig, Selection, Trajectory};
+use endfuser::preprocess::lidar::xyz_f32_fields;
+use endfuser::preprocess::{files, CloudView, Encoding, ImageView, LidarConfig};
+use endfuser::scene;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use tch::{Device, Tensor};
+
+/// The weights the tools use when none are given.
+const DEFAULT_WEIGHTS: &str = "weights/lite.safetensors";
+
+#[derive(Parser)]
+#[command(name = "endfuser", version, about = "EnDfuser diffusion-ensemble planner (TransFuser++ backbone) on libtorch")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Plan one frame from an image file and a point-cloud file; prints JSON.
+    Infer(InferArgs),
+    /// The paper's runtime table (steps × N) with a per-stage split.
+    Bench(BenchArgs),
+    /// Parity tool: dump backbone stages, memory and one DDIM run to safetensors.
+    Features(FeaturesArgs),
+    /// Write the generated static test scene (camera PNG + KITTI .bin point cloud).
+    Scene {
+        #[arg(long, default_value = "results/scene")]
+        out_dir: PathBuf,
+    },
+}
+
+#[derive(Args, Clone)]
+struct ModelArgs {
+    /// safetensors weights with a YAML sidecar (same stem, .yaml).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Use freshly initialised (untrained) weights of this preset instead of a weights file.
+    #[arg(long, value_name = "PRESET")]
+    init_random: Option<String>,
+    /// cpu, cuda or cuda:N
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Intra-op CPU threads (default: libtorch's choice, all cores).
+    #[arg(long)]
+    threads: Option<i32>,
+}
+
+#[derive(Args)]
+struct InferArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Camera image (png or jpg), any size; resized to the model input.
+    #[arg(long)]
+    image: PathBuf,
+    /// Point cloud in the LiDAR frame: KITTI .bin (4 × f32), .npy (N × ≥3) or .pcd (ascii/binary).
+    #[arg(long)]
+    points: PathBuf,
+    /// LiDAR → base_link mount pose "x,y,z,roll,pitch,yaw" (m, rad; REP-103).
+    #[arg(long, default_value = "0,0,2.5,0,0,0")]
+    lidar_extrinsics: String,
+    /// Target point "x,y" in base_link (REP-103: x forward, y left), metres.
+    #[arg(long, allow_hyphen_values = true)]
+    target: String,
+    /// Ego speed, m/s.
+    #[arg(long, default_value_t = 0.0)]
+    speed: f64,
+    #[command(flatten)]
+    sampling: SamplingArgs,
+    #[arg(long, short)]
+    output: Option<PathBuf>,
+}
+
+#[derive(Args, Clone)]
+struct SamplingArgs {
+    /// Number of candidates N (default: the model config's).
+    #[arg(long)]
+    candidates: Option<i64>,
+    /// DDIM steps S (default: the model config's).
+    #[arg(long)]
+    steps: Option<i64>,
+    #[arg(long)]
+    eta: Option<f64>,
+    #[arg(long, default_value_t = 0)]
+    seed: i64,
+    /// Safety threshold λ on σ²_s, or "none".
+    #[arg(long, default_value = "0.4")]
+    lambda: String,
+    /// random, medoid or mean
+    #[arg(long, default_value = "random")]
+    selection: String,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    #[arg(long, default_value_t = 20)]
+    runs: usize,
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    /// Write the table as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Points in the synthetic sweep.
+    #[arg(long, default_value_t = 30000)]
+    points: usize,
+}
+
+#[derive(Args)]
+struct FeaturesArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// A TF++ backbone checkpoint (TF++ keys) to load into `backbone.*` after building the model.
+    #[arg(long)]
+    backbone: Option<PathBuf>,
+    /// safetensors with `image` (1,3,H,W; RGB 0..255), `lidar` (1,1,256,256), `target_point` (1,2; CARLA ego, m),
+    /// `speed` (1,1; m/s) and optionally `noise` (N,8,2) for the DDIM run.
+    #[arg(long)]
+    inputs: PathBuf,
+    #[arg(long)]
+    output: PathBuf,
+    #[command(flatten)]
+    sampling: SamplingArgs,
+}
+
+fn parse_device(s: &str) -> Result<Device> {
+    Ok(match s {
+        "cpu" => Device::Cpu,
+        "cuda" => Device::Cuda(0),
+        s if s.starts_with("cuda:") => Device::Cuda(s[5..].parse().context("cuda:N")?),
+        s => bail!("unknown device `{s}` (cpu, cuda, cuda:N)"),
+    })
+}
+
+fn parse_floats<const N: usize>(s: &str, what: &str) -> Result<[f64; N]> {
+    let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().with_context(|| format!("{what}: `{s}`"))?;
+    v.try_into().map_err(|_| anyhow::anyhow!("{what}: expected {N} comma-separated numbers, got `{s}`"))
+}
+
+/// Returns the model and a description of where its weights came from.
+fn load_model(a: &ModelArgs) -> Result<(Model, String)> {
+    if let Some(t) = a.threads {
+        tch::set_num_threads(t);
+    }
+    let device = parse_device(&a.device)?;
+    if device.is_cuda() && !tch::Cuda::is_available() {
+        bail!("--device {} requested but CUDA is not available to libtorch", a.device);
+    }
+    let (mut model, origin) = match (&a.weights, &a.init_random) {
+        (Some(_), Some(_)) => bail!("give either --weights or --init-random, not both"),
+        (None, Some(preset)) => {
+            let cfg = Config::preset(preset).with_context(|| format!("unknown preset `{preset}` (have {:?})", Config::PRESETS))?;
+            (Model::new_init(&cfg, device, 0)?, format!("UNTRAINED seeded init of preset `{preset}`"))
+        }
+        (w, None) => {
+            let path = w.clone().unwrap_or_else(|| PathBuf::from(DEFAULT_WEIGHTS));
+            if !path.exists() {
+                bail!("weights file {} not found; train one (launch_scripts/train_lite.sh) or pass --init-random <preset> for untrained weights", path.display());
+            }
+            (Model::load(&path, device)?, path.display().to_string())
+        }
+    };
+    model.apply_runtime();
+    Ok((model, origin))
+}
+
+fn sampling_config(model: &Model, s: &SamplingArgs) -> SamplingConfig {
+    let d = &model.net.config().diffusion;
+    SamplingConfig { num_candidates: s.candidates.unwrap_or(d.num_candidates), ddim_steps: s.steps.unwrap_or(d.ddim_steps), eta: s.eta.unwrap_or(d.eta), seed: Some(s.seed) }
+}
+
+fn planning_config(s: &SamplingArgs) -> Result<PlanningConfig> {
+    let lambda = match s.lambda.as_str() {
+        "none" | "off" => None,
+        v => Some(v.parse::<f64>().with_context(|| format!("--lambda `{v}`"))?),
+    };
+    let selection: Selection = s.selection.parse().map_err(anyhow::Error::msg)?;
+    Ok(PlanningConfig { lambda, selection, seed: s.seed as u64, ..Default::default() })
+}
+
+fn to_ros(t: &Trajectory) -> Vec<[f32; 2]> {
+    t.iter().map(|p| [p[0], -p[1]]).collect()
+}
+
+fn infer(a: InferArgs) -> Result<()> {
+    let (model, origin) = load_model(&a.model)?;
+    if origin.starts_with("UNTRAINED") {
+        log::warn!("running with {origin}: the candidates are not a driving policy");
+    }
+    let img = image::open(&a.image).with_context(|| format!("reading image {}", a.image.display()))?.to_rgb8();
+    let points = files::load_points(&a.points)?;
+    let e = parse_floats::<6>(&a.lidar_extrinsics, "--lidar-extrinsics")?;
+    let lidar = LidarConfig { extrinsics: endfuser::preprocess::lidar::Extrinsics { translation: [e[0], e[1], e[2]], rpy: [e[3], e[4], e[5]] }, ..Default::default() };
+    let tp = parse_floats::<2>(&a.target, "--target")?;
+    let sampling = sampling_config(&model, &a.sampling);
+    let preset = model.net.config().name.clone();
+    let mut pipe = Pipeline::new(model, sampling.clone(), lidar, planning_config(&a.sampling)?)?;
+    let fields = xyz_f32_fields();
+    let n = (points.len() / 12) as u32;
+    let frame = SensorFrame {
+        image: ImageView { width: img.width(), height: img.height(), step: img.width() * 3, encoding: Encoding::Rgb8, data: img.as_raw() },
+        cloud: CloudView { width: n, height: 1, point_step: 12, row_step: 12 * n, fields: &fields, is_bigendian: false, data: &points },
+        pose: None,
+        target: XyRos { x: tp[0] as f32, y: tp[1] as f32 },
+        speed: a.speed,
+    };
+    let r = pipe.run(&frame)?;
+    let p = &r.plan;
+    let out = json!({
+        "frame": "base_link (REP-103: x forward, y left, metres); yaws in degrees, positive = left",
+        "weights": origin,
+        "preset": preset,
+        "num_candidates": sampling.num_candidates,
+        "ddim_steps": sampling.ddim_steps,
+        "eta": sampling.eta,
+        "seed": sampling.seed,
+        "waypoint_dt_s": 0.25,
+        "candidates": r.candidates.iter().map(to_ros).collect::<Vec<_>>(),
+        "speeds": p.speeds,
+        "yaws_deg": p.yaws_deg.iter().map(|y| yaw_carla_to_ros(*y)).collect::<Vec<_>>(),
+        "uncertainty": p.uncertainty,
+        "lambda": pipe.planner.cfg.lambda,
+        "safety_brake": p.safety_brake,
+        "selection": a.sampling.selection,
+        "selected_index": p.selected,
+        "chosen": to_ros(&p.chosen),
+        "planned_speed": p.planned_speed,
+        "desired_speed": p.desired_speed,
+        "control": {"steer": p.control.steer, "throttle": p.control.throttle, "brake": p.control.brake,
+                    "convention": "carla_msgs/CarlaEgoVehicleControl: steer positive = right"},
+        "twist": {"linear_x": p.twist.linear_x, "angular_z": p.twist.angular_z},
+        "lidar": r.cloud,
+        "timing_ms": r.times,
+    });
+    let text = serde_json::to_string_pretty(&out)?;
+    match a.output {
+        Some(path) => std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?,
+        None => println!("{text}"),
+    }
+    Ok(())
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+fn median_of(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    percentile(v, 0.5)
+}
+
+fn bench(a: BenchArgs) -> Result<()> {
+    let (model, origin) = load_model(&a.model)?;
+    let cfg = model.net.config().clone();
+    let device = a.model.device.clone();
+    let image = scene::camera_bgra();
+    let pts = scene::lidar_xyzi(a.points.saturating_sub(4000).max(1000));
+    let cloud = scene::pack(&pts);
+    let fields = scene::xyzi_fields();
+    let frame = SensorFrame {
+        image: ImageView { width: scene::WIDTH, height: scene::HEIGHT, step: scene::WIDTH * 4, encoding: Encoding::Bgra8, data: &image },
+        cloud: CloudView { width: pts.len() as u32, height: 1, point_step: 16, row_step: 16 * pts.len() as u32, fields: &fields, is_bigendian: false, data: &cloud },
+        pose: None,
+        target: XyRos { x: 20.0, y: 1.0 },
+        speed: 4.0,
+    };
+    let configs: [(i64, i64); 6] = [(2, 128), (4, 128), (8, 128), (16, 128), (2, 1), (2, 256)];
+    let mut pipe = Pipeline::new(model, SamplingConfig { num_candidates: 128, ddim_steps: 2, eta: 0.0, seed: Some(0) }, LidarConfig::default(), PlanningConfig::default())?;
+    println!("endfuser bench: preset `{}`, device {device}, weights: {origin}", cfg.name);
+    println!("input: {}x{} bgra8 image, {}-point cloud; {} warm-up + {} timed runs per row; times in ms", scene::WIDTH, scene::HEIGHT, pts.len(), a.warmup, a.runs);
+    println!("{:>5} {:>5} | {:>9} {:>9} {:>8} | {:>10} {:>9} {:>8} {:>8}", "steps", "N", "median", "p90", "FPS", "preprocess", "backbone", "decoder", "post");
+    let mut rows = vec![];
+    for (steps, n) in configs {
+        pipe.set_sampling(SamplingConfig { num_candidates: n, ddim_steps: steps, eta: 0.0, seed: Some(0) })?;
+        for _ in 0..a.warmup {
+            pipe.run(&frame)?;
+        }
+        let times: Vec<StageTimes> = (0..a.runs).map(|_| pipe.run(&frame).map(|r| r.times)).collect::<Result<_, _>>()?;
+        let mut total: Vec<f64> = times.iter().map(|t| t.total_ms()).collect();
+        total.sort_by(f64::total_cmp);
+        let med = percentile(&total, 0.5);
+        let p90 = percentile(&total, 0.9);
+        let stage = |f: fn(&StageTimes) -> f64| median_of(&mut times.iter().map(f).collect::<Vec<_>>());
+        let (pre, bb, dec, post) = (stage(|t| t.preprocess_ms), stage(|t| t.backbone_ms), stage(|t| t.decoder_ms), stage(|t| t.postprocess_ms));
+        println!("{steps:>5} {n:>5} | {med:>9.2} {p90:>9.2} {:>8.2} | {pre:>10.2} {bb:>9.2} {dec:>8.2} {post:>8.2}", 1000.0 / med);
+        rows.push(json!({"steps": steps, "n": n, "median_ms": med, "p90_ms": p90, "fps": 1000.0 / med,
+            "stage_median_ms": {"preprocess": pre, "backbone": bb, "decoder": dec, "postprocess": post}}));
+    }
+    let med = |s: i64, n: i64| rows.iter().find(|r| r["steps"] == s && r["n"] == n).map(|r| r["median_ms"].as_f64().unwrap()).unwrap();
+    let ratio = med(2, 128) / med(2, 1);
+    println!("N=128 vs N=1 at S=2: {ratio:.3}x");
+    if let Some(path) = a.json {
+        let out = json!({"preset": cfg.name, "device": device, "weights": origin, "threads": tch::get_num_threads(),
+            "runs": a.runs, "warmup": a.warmup, "points": pts.len(), "rows": rows, "n128_vs_n1": ratio});
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        std::fs::write(&path, serde_json::to_string_pretty(&out)?)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn features(a: FeaturesArgs) -> Result<()> {
+    let (model, _) = load_model(&a.model)?;
+    if let Some(b) = &a.backbone {
+        model.load_backbone(b)?;
+    }
+    let inputs: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&a.inputs).with_context(|| format!("reading {}", a.inputs.display()))?.into_iter().collect();
+    let get = |k: &str| inputs.get(k).map(|t| t.to_device(model.device)).with_context(|| format!("{}: no tensor `{k}`", a.inputs.display()));
+    let (image, lidar, tp, speed) = (get("image")?, get("lidar")?, get("target_point")?, get("speed")?);
+    let s = sampling_config(&model, &a.sampling);
+    let d = &model.net.config().diffusion;
+    let sampler = DdimSampler::new(&model.net.schedule, s.ddim_steps, s.eta, d.clip_sample)?;
+    let mut out: Vec<(String, Tensor)> = vec![];
+    tch::no_grad(|| -> Result<()> {
+        let enc = model.net.encode(&image, &lidar, &tp, &speed);
+        for (i, (im, li)) in enc.backbone.stage_image.iter().zip(&enc.backbone.stage_lidar).enumerate() {
+            out.push((format!("stage{i}.image"), im.shallow_clone()));
+            out.push((format!("stage{i}.lidar"), li.shallow_clone()));
+        }
+        out.push(("lidar_features".into(), enc.backbone.lidar_features.shallow_clone()));
+        out.push(("image_grid".into(), enc.backbone.image_grid.shallow_clone()));
+        if let Some(bev) = model.net.backbone.bev_features(&enc.backbone.lidar_features) {
+            out.push(("bev_features".into(), bev));
+        }
+        out.push(("memory".into(), enc.memory.tokens.shallow_clone()));
+        tch::manual_seed(s.seed.unwrap_or(0));
+        let noise = inputs.get("noise");
+        let n = noise.map(|z| z.size()[0]).unwrap_or(s.num_candidates);
+        out.push(("candidates".into(), model.net.sample(&enc.memory, n, &sampler, noise)));
+        Ok(())
+    })?;
+    let out: Vec<(String, Tensor)> = out.into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu).to_kind(tch::Kind::Float).contiguous())).collect();
+    Tensor::write_safetensors(&out, &a.output).with_context(|| format!("writing {}", a.output.display()))?;
+    eprintln!("wrote {} tensors to {}", out.len(), a.output.display());
+    Ok(())
+}
+
+fn write_scene(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let bgra = scene::camera_bgra();
+    let rgb: Vec<u8> = bgra.chunks_exact(4).flat_map(|p| [p[2], p[1], p[0]]).collect();
+    image::RgbImage::from_raw(scene::WIDTH, scene::HEIGHT, rgb).context("scene image")?.save(dir.join("camera.png"))?;
+    std::fs::write(dir.join("lidar.bin"), scene::pack(&scene::lidar_xyzi(26000)))?;
+    println!("wrote {}/camera.png and {}/lidar.bin (KITTI x,y,z,intensity; LiDAR frame, sensor 2.5 m up)", dir.display(), dir.display());
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
+    match Cli::parse().cmd {
+        Cmd::Infer(a) => infer(a),
+        Cmd::Bench(a) => bench(a),
+        Cmd::Features(a) => features(a),
+        Cmd::Scene { out_dir } => write_scene(&out_dir),
+    }
+}

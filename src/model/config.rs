@@ -1,0 +1,250 @@
+//! Model configuration: a small serde struct with named presets (`tfpp`, `lite`).
+//!
+//! Every size that shapes a weight tensor lives here, so a YAML sidecar next to a safetensors file fully describes
+//! the network that file belongs to.
+use serde::{Deserialize, Serialize};
+
+/// A RegNet encoder (timm `regnet` layout: stem + 4 stages of SE bottleneck blocks).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegNetConfig {
+    pub stem_width: i64,
+    pub widths: [i64; 4],
+    pub depths: [i64; 4],
+    pub group_width: i64,
+    /// SE reduction width = round(se_ratio · block input channels).
+    pub se_ratio: f64,
+}
+
+impl RegNetConfig {
+    /// timm `regnety_032` (RegNetY-3.2GF), as used twice by TF++.
+    pub fn regnety_032() -> Self {
+        Self { stem_width: 32, widths: [72, 216, 576, 1512], depths: [2, 5, 13, 1], group_width: 24, se_ratio: 0.25 }
+    }
+}
+
+/// The TransFuser++ backbone: image and LiDAR encoders fused by a GPT after each stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BackboneConfig {
+    pub image_encoder: RegNetConfig,
+    pub lidar_encoder: RegNetConfig,
+    /// Model input image size [H, W]; the preprocessor resizes the camera image to this.
+    pub image_size: [i64; 2],
+    /// LiDAR BEV input size [H, W]. 256 × 256 is the TF++ histogram (±32 m at 4 px/m).
+    pub lidar_size: [i64; 2],
+    /// Image tokens per fusion block [rows, cols] (TF++: image size / 32).
+    pub img_anchors: [i64; 2],
+    /// LiDAR tokens per fusion block [rows, cols] (TF++: 8 × 8).
+    pub lidar_anchors: [i64; 2],
+    pub fusion_layers: i64,
+    pub fusion_heads: i64,
+    /// MLP expansion inside the fusion GPT.
+    pub fusion_block_exp: i64,
+    /// ImageNet normalisation inside the model (TF++ `normalize_imagenet`); the input is RGB 0..255.
+    pub normalize_imagenet: bool,
+    /// Build the BEV FPN (`c5_conv`, `up_conv5`, `up_conv4`). Planning never uses it; it exists so a TF++
+    /// checkpoint's backbone loads strictly.
+    pub bev_fpn: bool,
+}
+
+/// The diffusion-transformer denoiser (after Chi et al.'s `TransformerForDiffusion`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DenoiserConfig {
+    /// Token width; also the memory width produced by `change_channel`.
+    pub d_model: i64,
+    pub n_layers: i64,
+    pub n_heads: i64,
+    /// Feed-forward width = ff_mult · d_model.
+    pub ff_mult: i64,
+    pub n_waypoints: i64,
+    /// Target point enters the embedding as metres · tp_scale (a fixed scale, not learned statistics).
+    pub tp_scale: f64,
+    /// Ego speed enters the embedding as (m/s) · speed_scale.
+    pub speed_scale: f64,
+}
+
+/// Diffusion process and sampler defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiffusionConfig {
+    /// DDPM training steps K (squared-cosine schedule).
+    pub train_steps: i64,
+    /// Default DDIM steps S at inference.
+    pub ddim_steps: i64,
+    /// DDIM η: 0 is deterministic given the initial noise.
+    pub eta: f64,
+    /// Default number of candidates N.
+    pub num_candidates: i64,
+    /// Clip the predicted clean trajectory to the normalised range [-1, 1].
+    pub clip_sample: bool,
+    /// Metric range of waypoint x (forward, m) mapped linearly to [-1, 1]. CARLA ego frame.
+    pub x_range: [f64; 2],
+    /// Metric range of waypoint y (right, m) mapped linearly to [-1, 1]. CARLA ego frame.
+    pub y_range: [f64; 2],
+}
+
+/// Runtime switches that do not change any weight.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// Run the network in fp16 on CUDA (ignored on CPU).
+    pub half_on_cuda: bool,
+    /// cudnn benchmark mode on CUDA.
+    pub cudnn_benchmark: bool,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self { half_on_cuda: false, cudnn_benchmark: false }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Preset name this config came from (informational).
+    pub name: String,
+    pub backbone: BackboneConfig,
+    pub denoiser: DenoiserConfig,
+    pub diffusion: DiffusionConfig,
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
+}
+
+impl Config {
+    /// The paper's model: TF++ backbone exactly (`tfpp.md` §4), 8-layer 4-head 256-wide denoiser.
+    pub fn tfpp() -> Self {
+        Self {
+            name: "tfpp".into(),
+            backbone: BackboneConfig {
+                image_encoder: RegNetConfig::regnety_032(),
+                lidar_encoder: RegNetConfig::regnety_032(),
+                image_size: [256, 1024],
+                lidar_size: [256, 256],
+                img_anchors: [8, 32],
+                lidar_anchors: [8, 8],
+                fusion_layers: 2,
+                fusion_heads: 4,
+                fusion_block_exp: 4,
+                normalize_imagenet: true,
+                bev_fpn: true,
+            },
+            denoiser: DenoiserConfig {
+                d_model: 256,
+                n_layers: 8,
+                n_heads: 4,
+                ff_mult: 4,
+                n_waypoints: 8,
+                tp_scale: 1.0 / 32.0,
+                speed_scale: 1.0 / 10.0,
+            },
+            diffusion: DiffusionConfig::default_paper(),
+            runtime: RuntimeConfig::default(),
+        }
+    }
+
+    /// Same structure, sized for a 2-core CPU: ≥ 10 Hz at N=128 and about an hour of training.
+    ///
+    /// - image input 3 × 128 × 512 (the 1024 × 256 camera downsampled 2×), LiDAR BEV unchanged at 256 × 256;
+    /// - RegNet widths [24, 48, 96, 192], depths [1, 1, 2, 1], stem 16, group width 8;
+    /// - fusion tokens 4 × 16 image + 8 × 8 LiDAR = 128;
+    /// - denoiser 128 wide, 2 layers, 4 heads, FF 4×.
+    pub fn lite() -> Self {
+        let enc = RegNetConfig { stem_width: 16, widths: [24, 48, 96, 192], depths: [1, 1, 2, 1], group_width: 8, se_ratio: 0.25 };
+        Self {
+            name: "lite".into(),
+            backbone: BackboneConfig {
+                image_encoder: enc.clone(),
+                lidar_encoder: enc,
+                image_size: [128, 512],
+                lidar_size: [256, 256],
+                img_anchors: [4, 16],
+                lidar_anchors: [8, 8],
+                fusion_layers: 1,
+                fusion_heads: 4,
+                fusion_block_exp: 4,
+                normalize_imagenet: true,
+                bev_fpn: false,
+            },
+            denoiser: DenoiserConfig {
+                d_model: 128,
+                n_layers: 2,
+                n_heads: 4,
+                ff_mult: 4,
+                n_waypoints: 8,
+                tp_scale: 1.0 / 32.0,
+                speed_scale: 1.0 / 10.0,
+            },
+            diffusion: DiffusionConfig::default_paper(),
+            runtime: RuntimeConfig::default(),
+        }
+    }
+
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "tfpp" => Some(Self::tfpp()),
+            "lite" => Some(Self::lite()),
+            _ => None,
+        }
+    }
+
+    pub const PRESETS: [&'static str; 2] = ["tfpp", "lite"];
+
+    /// Structural checks that would otherwise surface as an obscure libtorch shape error.
+    pub fn validate(&self) -> Result<(), String> {
+        let b = &self.backbone;
+        for (name, enc) in [("image_encoder", &b.image_encoder), ("lidar_encoder", &b.lidar_encoder)] {
+            for (i, w) in enc.widths.iter().enumerate() {
+                if w % enc.group_width != 0 {
+                    return Err(format!("backbone.{name}.widths[{i}]={w} is not a multiple of group_width {}", enc.group_width));
+                }
+            }
+        }
+        for (i, w) in b.image_encoder.widths.iter().enumerate() {
+            if w % b.fusion_heads != 0 {
+                return Err(format!("backbone.image_encoder.widths[{i}]={w} is not divisible by fusion_heads {}", b.fusion_heads));
+            }
+        }
+        let d = &self.denoiser;
+        if d.n_waypoints != 8 {
+            return Err(format!("denoiser.n_waypoints={} but the planner and messages use 8 waypoints", d.n_waypoints));
+        }
+        if d.d_model % d.n_heads != 0 || d.d_model % 4 != 0 {
+            return Err(format!("denoiser.d_model={} must be divisible by n_heads={} and by 4", d.d_model, d.n_heads));
+        }
+        let df = &self.diffusion;
+        if !(1..=df.train_steps).contains(&df.ddim_steps) {
+            return Err(format!("diffusion.ddim_steps={} must be in 1..={}", df.ddim_steps, df.train_steps));
+        }
+        if df.num_candidates < 1 {
+            return Err("diffusion.num_candidates must be ≥ 1".into());
+        }
+        if !(df.eta >= 0.0) {
+            return Err(format!("diffusion.eta={} must be ≥ 0", df.eta));
+        }
+        if df.x_range[1] <= df.x_range[0] || df.y_range[1] <= df.y_range[0] {
+            return Err("diffusion.x_range / y_range must be [min, max] with min < max".into());
+        }
+        Ok(())
+    }
+}
+
+impl DiffusionConfig {
+    /// K=100 squared-cosine DDPM, 2 DDIM steps, η=0, N=128.
+    ///
+    /// Trajectory normalisation: x ∈ [−4, 28] m and y ∈ [−16, 16] m (CARLA ego frame) map linearly to [−1, 1].
+    /// 28 m covers 2 s at 14 m/s, beyond any speed in the TF++ data (expert target ≤ 8 m/s).
+    pub fn default_paper() -> Self {
+        Self {
+            train_steps: 100,
+            ddim_steps: 2,
+            eta: 0.0,
+            num_candidates: 128,
+            clip_sample: true,
+            x_range: [-4.0, 28.0],
+            y_range: [-16.0, 16.0],
+        }
+    }
+}

@@ -1,0 +1,214 @@
+//! EnDfuser in tch: TF++ backbone → BEV memory + conditioning → DDIM-sampled diffusion transformer.
+//!
+//! Everything here works in the model's frame, the CARLA ego frame (x forward, y right, metres). Conversion from
+//! and to REP-103 happens in [`crate::frames`], never in here.
+pub mod backbone;
+pub mod config;
+pub mod denoiser;
+pub mod diffusion;
+pub mod fusion;
+pub mod layers;
+pub mod regnet;
+pub mod weights;
+
+pub use config::Config;
+pub use diffusion::{DdimSampler, NoiseSchedule};
+pub use weights::WeightsError;
+
+use backbone::{BackboneOutput, TransfuserBackbone};
+use denoiser::{Conditioning, Denoiser, FrameMemory};
+use std::path::Path;
+use tch::{nn, nn::Module, Device, Kind, Tensor};
+
+/// DETR / TF++ `PositionEmbeddingSine` (normalize=True, scale 2π, temperature 10⁴) for an H × W grid:
+/// (1, 2·npf, H, W), channels [0, npf) encode the row, [npf, 2·npf) the column, sin/cos interleaved.
+pub fn sine_position_encoding(h: i64, w: i64, num_pos_feats: i64) -> Tensor {
+    let eps = 1e-6;
+    let scale = 2.0 * std::f64::consts::PI;
+    let npf = num_pos_feats as usize;
+    let dim_t: Vec<f64> = (0..npf).map(|j| 10000f64.powf(2.0 * (j / 2) as f64 / npf as f64)).collect();
+    let (hu, wu) = (h as usize, w as usize);
+    let mut out = vec![0f32; 2 * npf * hu * wu];
+    for i in 0..hu {
+        for j in 0..wu {
+            let y = (i + 1) as f64 / (h as f64 + eps) * scale;
+            let x = (j + 1) as f64 / (w as f64 + eps) * scale;
+            for c in 0..npf {
+                let f = |v: f64| if c % 2 == 0 { (v / dim_t[c]).sin() } else { (v / dim_t[c]).cos() };
+                out[(c * hu + i) * wu + j] = f(y) as f32;
+                out[((npf + c) * hu + i) * wu + j] = f(x) as f32;
+            }
+        }
+    }
+    Tensor::from_slice(&out).view([1, 2 * num_pos_feats, h, w])
+}
+
+/// Everything computed once per frame.
+pub struct FrameEncoding {
+    pub backbone: BackboneOutput,
+    pub memory: FrameMemory,
+}
+
+/// The network. Parameter paths: `backbone.*` (TF++ names), `change_channel.*` (TF++ name), `cond.*`, `denoiser.*`.
+#[derive(Debug)]
+pub struct EnDfuser {
+    pub backbone: TransfuserBackbone,
+    change_channel: nn::Conv2D,
+    bev_pos: Tensor,
+    pub cond: Conditioning,
+    pub denoiser: Denoiser,
+    pub schedule: NoiseSchedule,
+    cfg: Config,
+}
+
+impl EnDfuser {
+    pub fn new(p: &nn::Path, cfg: &Config) -> Self {
+        let d = cfg.denoiser.d_model;
+        let [h, w] = cfg.backbone.lidar_anchors;
+        Self {
+            backbone: TransfuserBackbone::new(p / "backbone", &cfg.backbone),
+            change_channel: layers::conv1x1(p / "change_channel", cfg.backbone.lidar_encoder.widths[3], d),
+            bev_pos: sine_position_encoding(h, w, d / 2).to_device(p.device()),
+            cond: Conditioning::new(p / "cond", &cfg.denoiser),
+            denoiser: Denoiser::new(p / "denoiser", &cfg.denoiser),
+            schedule: NoiseSchedule::squared_cosine(cfg.diffusion.train_steps as usize),
+            cfg: cfg.clone(),
+        }
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// BEV memory tokens from the final LiDAR-branch features: 1×1 conv to d, + sine position, flattened
+    /// row-major (token = row·W + col), then the TP and speed tokens. (B, 64 + 2, d).
+    pub fn memory_tokens(&self, lidar_features: &Tensor, target_point: &Tensor, speed: &Tensor) -> Tensor {
+        let kind = self.backbone.dtype();
+        let bev = self.change_channel.forward(lidar_features) + self.bev_pos.to_kind(kind);
+        let bev = bev.flatten(2, 3).transpose(1, 2);
+        let cond = self.cond.frame_tokens(&target_point.to_kind(kind), &speed.to_kind(kind));
+        Tensor::cat(&[bev, cond], 1)
+    }
+
+    /// image (B, 3, H, W) RGB 0..255, lidar (B, 1, 256, 256), target_point (B, 2) m CARLA ego, speed (B, 1) m/s.
+    pub fn encode(&self, image: &Tensor, lidar: &Tensor, target_point: &Tensor, speed: &Tensor) -> FrameEncoding {
+        let backbone = self.backbone.forward(image, lidar);
+        let tokens = self.memory_tokens(&backbone.lidar_features, target_point, speed);
+        FrameEncoding { memory: self.denoiser.frame_memory(tokens), backbone }
+    }
+
+    /// τ̂⁰ for normalised noisy trajectories x_t (Bm·N, 8, 2) at steps k (Bm,), one k per frame.
+    pub fn predict_x0(&self, memory: &FrameMemory, x_t: &Tensor, k: &Tensor) -> Tensor {
+        self.denoiser.forward(memory, x_t, &self.cond.step_token(k)).to_kind(Kind::Float)
+    }
+
+    /// Draw N candidates per frame with DDIM. `noise` (Bm·N, 8, 2) overrides the N(0, I) start.
+    /// Returns metres in the CARLA ego frame, (Bm·N, 8, 2) fp32.
+    pub fn sample(&self, memory: &FrameMemory, n: i64, sampler: &DdimSampler, noise: Option<&Tensor>) -> Tensor {
+        let bm = memory.batch();
+        let dev = memory.tokens.device();
+        let w = self.cfg.denoiser.n_waypoints;
+        let x_t = match noise {
+            Some(z) => z.to_device(dev).to_kind(Kind::Float),
+            None => Tensor::randn([bm * n, w, 2], (Kind::Float, dev)),
+        };
+        let x0 = sampler.sample(x_t, |x, k| self.predict_x0(memory, x, &Tensor::full([bm], k, (Kind::Int64, dev))));
+        self.denormalize(&x0)
+    }
+
+    fn range_tensors(&self, dev: Device) -> (Tensor, Tensor) {
+        let d = &self.cfg.diffusion;
+        let center = [(d.x_range[0] + d.x_range[1]) / 2.0, (d.y_range[0] + d.y_range[1]) / 2.0];
+        let half = [(d.x_range[1] - d.x_range[0]) / 2.0, (d.y_range[1] - d.y_range[0]) / 2.0];
+        let t = |v: [f64; 2]| Tensor::from_slice(&[v[0] as f32, v[1] as f32]).to_device(dev);
+        (t(center), t(half))
+    }
+
+    /// Metres (…, 2) → the normalised range [−1, 1] of `diffusion.x_range` / `y_range`.
+    pub fn normalize(&self, traj_m: &Tensor) -> Tensor {
+        let (c, h) = self.range_tensors(traj_m.device());
+        (traj_m - c) / h
+    }
+
+    pub fn denormalize(&self, traj_n: &Tensor) -> Tensor {
+        let (c, h) = self.range_tensors(traj_n.device());
+        traj_n * h + c
+    }
+
+    /// Eq. (3): ‖τ⁰ − τ_θ(√ᾱ_k τ⁰ + √(1−ᾱ_k) ε, O, k)‖², in normalised units, averaged. One k per sample.
+    pub fn diffusion_loss(&self, memory: &FrameMemory, traj_m: &Tensor, k: &Tensor, eps: &Tensor) -> Tensor {
+        let x0 = self.normalize(traj_m);
+        let x_t = self.schedule.add_noise(&x0, eps, k);
+        let pred = self.predict_x0(memory, &x_t, k);
+        (pred - x0).square().mean(Kind::Float)
+    }
+}
+
+/// The network together with the variable store that owns its weights.
+pub struct Model {
+    pub vs: nn::VarStore,
+    pub net: EnDfuser,
+    pub device: Device,
+}
+
+impl Model {
+    /// Freshly initialised weights (seeded). Untrained: for benchmarks, tests and as a training start only.
+    pub fn new_init(cfg: &Config, device: Device, seed: i64) -> Result<Self, WeightsError> {
+        cfg.validate().map_err(|msg| WeightsError::Config { path: "<preset>".into(), msg })?;
+        tch::manual_seed(seed);
+        let vs = nn::VarStore::new(device);
+        let net = EnDfuser::new(&vs.root(), cfg);
+        Ok(Self { vs, net, device })
+    }
+
+    /// Load `weights` (safetensors) with its YAML sidecar config.
+    pub fn load(weights: &Path, device: Device) -> Result<Self, WeightsError> {
+        let cfg = load_config(&weights::sidecar_path(weights))?;
+        Self::load_with_config(weights, &cfg, device)
+    }
+
+    pub fn load_with_config(weights: &Path, cfg: &Config, device: Device) -> Result<Self, WeightsError> {
+        let model = Self::new_init(cfg, device, 0)?;
+        weights::load_strict(&model.vs, weights, "")?;
+        Ok(model)
+    }
+
+    /// Load a TF++ backbone checkpoint (bare TF++ keys, as in `tfpp_backbone_state_dict.tsv`) into `backbone.*`.
+    pub fn load_backbone(&self, path: &Path) -> Result<(), WeightsError> {
+        weights::load_strict(&self.vs, path, "backbone.")
+    }
+
+    /// Write `weights` and its YAML sidecar.
+    pub fn save(&self, weights_path: &Path) -> Result<(), WeightsError> {
+        weights::save(&self.vs, weights_path, "")?;
+        let side = weights::sidecar_path(weights_path);
+        let yaml = serde_yaml::to_string(self.net.config()).map_err(|e| WeightsError::Config { path: side.clone(), msg: e.to_string() })?;
+        std::fs::write(&side, yaml).map_err(|e| WeightsError::Config { path: side, msg: e.to_string() })
+    }
+
+    /// Switch to fp16 on CUDA when the config asks for it.
+    pub fn apply_runtime(&mut self) {
+        let rt = &self.net.config().runtime;
+        if self.device.is_cuda() {
+            if rt.half_on_cuda {
+                self.vs.half();
+            }
+            if rt.cudnn_benchmark {
+                tch::Cuda::cudnn_set_benchmark(true);
+            }
+        }
+    }
+
+    /// Trainable parameter count under `prefix` (buffers excluded).
+    pub fn num_params(&self, prefix: &str) -> i64 {
+        self.vs.variables().iter().filter(|(k, v)| k.starts_with(prefix) && v.requires_grad()).map(|(_, v)| v.numel() as i64).sum()
+    }
+}
+
+/// Read a model config YAML; errors name the file.
+pub fn load_config(path: &Path) -> Result<Config, WeightsError> {
+    let text = std::fs::read_to_string(path).map_err(|e| WeightsError::Config { path: path.into(), msg: e.to_string() })?;
+    let cfg: Config = serde_yaml::from_str(&text).map_err(|e| WeightsError::Config { path: path.into(), msg: e.to_string() })?;
+    cfg.validate().map_err(|msg| WeightsError::Config { path: path.into(), msg })?;
+    Ok(cfg)
+}

@@ -1,0 +1,149 @@
+//! One frame end to end: sensor buffers → preprocessing → backbone + memory (once) → DDIM over N candidates →
+//! Algorithm 1 / safety rule / PID. Owns the model, the reusable buffers and the planner state.
+use crate::frames::{XyCarla, XyRos};
+use crate::model::{DdimSampler, Model};
+use crate::planning::{Plan, Planner, PlanningConfig, Trajectory};
+use crate::preprocess::{CloudStats, CloudView, ImagePreprocessor, ImageView, LidarConfig, LidarPreprocessor, Pose2, PreprocessError};
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("camera image: {0}")]
+    Image(PreprocessError),
+    #[error("point cloud: {0}")]
+    Cloud(PreprocessError),
+    #[error("{0} is not finite")]
+    NonFinite(&'static str),
+    #[error("the model produced non-finite candidates")]
+    ModelOutput,
+    #[error(transparent)]
+    Steps(#[from] crate::model::diffusion::StepsOutOfRange),
+    #[error("model failure: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+/// One frame of sensor data, borrowed from wherever it arrived.
+#[derive(Debug, Clone, Copy)]
+pub struct SensorFrame<'a> {
+    pub image: ImageView<'a>,
+    pub cloud: CloudView<'a>,
+    /// Ego pose in the odometry frame (only used to merge the previous LiDAR sweep).
+    pub pose: Option<Pose2>,
+    /// Target point in REP-103 `base_link`, metres.
+    pub target: XyRos,
+    /// Ego speed, m/s.
+    pub speed: f64,
+}
+
+/// Wall time per stage, milliseconds.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct StageTimes {
+    pub preprocess_ms: f64,
+    pub backbone_ms: f64,
+    pub decoder_ms: f64,
+    pub postprocess_ms: f64,
+}
+
+impl StageTimes {
+    pub fn total_ms(&self) -> f64 {
+        self.preprocess_ms + self.backbone_ms + self.decoder_ms + self.postprocess_ms
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct FrameResult {
+    /// All candidates, CARLA ego frame, metres.
+    pub candidates: Vec<Trajectory>,
+    pub plan: Plan,
+    pub cloud: CloudStats,
+    pub times: StageTimes,
+}
+
+#[derive(Debug, Clone)]
+pub struct SamplingConfig {
+    pub num_candidates: i64,
+    pub ddim_steps: i64,
+    pub eta: f64,
+    /// Seed for the initial noise; frame i uses seed + i. `None` leaves libtorch's generator alone.
+    pub seed: Option<i64>,
+}
+
+pub struct Pipeline {
+    pub model: Model,
+    sampler: DdimSampler,
+    sampling: SamplingConfig,
+    image_pre: ImagePreprocessor,
+    lidar_pre: LidarPreprocessor,
+    pub planner: Planner,
+    frame_index: i64,
+}
+
+impl Pipeline {
+    pub fn new(model: Model, sampling: SamplingConfig, lidar: LidarConfig, planning: PlanningConfig) -> Result<Self, PipelineError> {
+        let d = &model.net.config().diffusion;
+        let sampler = DdimSampler::new(&model.net.schedule, sampling.ddim_steps, sampling.eta, d.clip_sample)?;
+        Ok(Self { model, sampler, sampling, image_pre: ImagePreprocessor::default(), lidar_pre: LidarPreprocessor::new(lidar), planner: Planner::new(planning), frame_index: 0 })
+    }
+
+    pub fn sampling(&self) -> &SamplingConfig {
+        &self.sampling
+    }
+
+    /// Change N, S or η between frames (the node's dynamic parameters).
+    pub fn set_sampling(&mut self, sampling: SamplingConfig) -> Result<(), PipelineError> {
+        let clip = self.model.net.config().diffusion.clip_sample;
+        self.sampler = DdimSampler::new(&self.model.net.schedule, sampling.ddim_steps, sampling.eta, clip)?;
+        self.sampling = sampling;
+        Ok(())
+    }
+
+    fn sync(&self) {
+        if let Device::Cuda(i) = self.model.device {
+            tch::Cuda::synchronize(i as i64);
+        }
+    }
+
+    pub fn run(&mut self, frame: &SensorFrame) -> Result<FrameResult, PipelineError> {
+        if !frame.speed.is_finite() {
+            return Err(PipelineError::NonFinite("ego speed"));
+        }
+        if !(frame.target.x.is_finite() && frame.target.y.is_finite()) {
+            return Err(PipelineError::NonFinite("target point"));
+        }
+        let dev = self.model.device;
+        let cfg = self.model.net.config().backbone.clone();
+        let t0 = Instant::now();
+        let image = self.image_pre.to_tensor(&frame.image, cfg.image_size).map_err(PipelineError::Image)?.to_device(dev);
+        let side = self.lidar_pre.config().bev.side() as i64;
+        let (bev, cloud) = self.lidar_pre.process(&frame.cloud, frame.pose).map_err(PipelineError::Cloud)?;
+        let lidar = Tensor::from_slice(bev).view([1, 1, side, side]).to_device(dev);
+        let tp: XyCarla = frame.target.into();
+        let tp = Tensor::from_slice(&tp.as_array()).view([1, 2]).to_device(dev);
+        let speed = Tensor::from_slice(&[frame.speed as f32]).view([1, 1]).to_device(dev);
+        self.sync();
+        let t1 = Instant::now();
+
+        let (candidates, t2, t3) = tch::no_grad(|| -> Result<_, PipelineError> {
+            let enc = self.model.net.encode(&image, &lidar, &tp, &speed);
+            self.sync();
+            let t2 = Instant::now();
+            if let Some(s) = self.sampling.seed {
+                tch::manual_seed(s.wrapping_add(self.frame_index));
+            }
+            let c = self.model.net.sample(&enc.memory, self.sampling.num_candidates, &self.sampler, None);
+            let flat = Vec::<f32>::try_from(c.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1))?;
+            let t3 = Instant::now();
+            Ok((flat, t2, t3))
+        })?;
+        self.frame_index += 1;
+        if candidates.iter().any(|v| !v.is_finite()) {
+            return Err(PipelineError::ModelOutput);
+        }
+        let candidates: Vec<Trajectory> = candidates.chunks_exact(16).map(|c| std::array::from_fn(|w| [c[2 * w], c[2 * w + 1]])).collect();
+        let plan = self.planner.plan(&candidates, frame.speed);
+        let t4 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(FrameResult { candidates, plan, cloud, times: StageTimes { preprocess_ms: ms(t0, t1), backbone_ms: ms(t1, t2), decoder_ms: ms(t2, t3), postprocess_ms: ms(t3, t4) } })
+    }
+}

@@ -1,0 +1,318 @@
+//! From N candidate trajectories to one plan: Algorithm 1 (speed, yaw, σ²_s, σ²_y), the measures beyond the paper,
+//! the safety rule, candidate selection, the TF++ PID controller and a Twist.
+//!
+//! Plain arrays only (no tch, no ROS). Trajectories are in the CARLA ego frame (x forward, y right), as the model
+//! produces them; the Twist is converted to REP-103 here because it is a ROS-facing quantity.
+pub mod pid;
+pub mod uncertainty;
+
+pub use pid::{ControlOutput, Controller, ControllerConfig, VehicleControl};
+pub use uncertainty::Uncertainty;
+
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+/// 8 waypoints (x, y), 0.25 s apart, metres, CARLA ego frame; wp[0] is at t + 0.25 s.
+pub type Trajectory = [[f32; 2]; 8];
+
+/// Which waypoint a yaw / steering angle aims at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AimRule {
+    /// EnDfuser Algorithm 1: the farthest waypoint whose distance from the origin is ≤ maxdist
+    /// (the nearest waypoint if none is that close).
+    FarthestWithin,
+    /// TF++ `control_pid`: the first waypoint in time order whose distance is ≥ the aim distance
+    /// (the last waypoint if none is that far).
+    FirstBeyond,
+}
+
+pub fn aim_index(t: &Trajectory, rule: AimRule, dist: f64) -> usize {
+    let d = |i: usize| (t[i][0] as f64).hypot(t[i][1] as f64);
+    match rule {
+        AimRule::FarthestWithin => {
+            let within = (0..t.len()).filter(|&i| d(i) <= dist).max_by(|&a, &b| d(a).total_cmp(&d(b)));
+            within.unwrap_or_else(|| (0..t.len()).min_by(|&a, &b| d(a).total_cmp(&d(b))).unwrap())
+        }
+        AimRule::FirstBeyond => (0..t.len()).find(|&i| d(i) >= dist).unwrap_or(t.len() - 1),
+    }
+}
+
+/// Algorithm 1, line 4: κ_spd = ‖wp₁ − wp₃‖ · 2 (m/s): the distance covered between t = 0.5 s and t = 1.0 s, × 2.
+/// (The paper typesets ‖·‖²; TF++'s controller, which the paper says it adopts, uses the plain L2 norm.)
+pub fn candidate_speed(t: &Trajectory) -> f64 {
+    ((t[1][0] - t[3][0]) as f64).hypot((t[1][1] - t[3][1]) as f64) * 2.0
+}
+
+/// Algorithm 1, lines 5–7: yaw (degrees, CARLA sign: positive = right) towards the aim waypoint, with maxdist the
+/// TF++ aim distance for this candidate's own speed.
+pub fn candidate_yaw_deg(t: &Trajectory, rule: AimRule, ctl: &ControllerConfig) -> f64 {
+    let aim = t[aim_index(t, rule, ctl.aim_distance(candidate_speed(t)))];
+    (aim[1] as f64).atan2(aim[0] as f64).to_degrees()
+}
+
+/// Unbiased sample variance (ddof = 1); 0 for fewer than two values.
+pub fn sample_variance(v: &[f64]) -> f64 {
+    if v.len() < 2 {
+        return 0.0;
+    }
+    let m = v.iter().sum::<f64>() / v.len() as f64;
+    v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// Pick a candidate uniformly at random (the paper's choice).
+    Random,
+    /// The candidate with the smallest summed L2 distance to all others.
+    Medoid,
+    /// The element-wise mean trajectory (no single candidate is selected).
+    Mean,
+}
+
+impl std::str::FromStr for Selection {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "random" => Ok(Self::Random),
+            "medoid" => Ok(Self::Medoid),
+            "mean" => Ok(Self::Mean),
+            o => Err(format!("unknown selection `{o}` (random, medoid, mean)")),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlanningConfig {
+    /// Safety-rule threshold λ on σ²_s ((m/s)²); `None` disables the rule.
+    pub lambda: Option<f64>,
+    pub selection: Selection,
+    /// Aim rule for Algorithm 1's yaw. The paper's rule by default.
+    pub yaw_aim_rule: AimRule,
+    /// Histogram bin width (m/s) for the speed entropy.
+    pub entropy_bin_width: f64,
+    /// Arc length (m) at which the speed-independent lateral heading is read.
+    pub lateral_arc_length: f64,
+    /// Seed of the random selection.
+    pub seed: u64,
+    pub controller: ControllerConfig,
+}
+
+impl Default for PlanningConfig {
+    fn default() -> Self {
+        Self {
+            lambda: Some(0.4),
+            selection: Selection::Random,
+            yaw_aim_rule: AimRule::FarthestWithin,
+            entropy_bin_width: 0.5,
+            lateral_arc_length: 3.0,
+            seed: 0,
+            controller: ControllerConfig::default(),
+        }
+    }
+}
+
+/// geometry_msgs/Twist in REP-103 `base_link`: linear.x m/s, angular.z rad/s (positive = left).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct Twist {
+    pub linear_x: f64,
+    pub angular_z: f64,
+}
+
+/// Everything one frame's planning produced (trajectories still in the CARLA frame).
+#[derive(Debug, Clone, Serialize)]
+pub struct Plan {
+    pub speeds: Vec<f64>,
+    /// Per-candidate yaw, degrees, CARLA sign (positive right).
+    pub yaws_deg: Vec<f64>,
+    pub uncertainty: Uncertainty,
+    /// The selected candidate; `None` for the `mean` policy.
+    pub selected: Option<usize>,
+    pub chosen: Trajectory,
+    /// Algorithm 1 speed of the chosen trajectory, before the safety rule.
+    pub planned_speed: f64,
+    /// After the safety rule.
+    pub desired_speed: f64,
+    pub safety_brake: bool,
+    pub control: VehicleControl,
+    pub twist: Twist,
+    pub aim_point: [f32; 2],
+}
+
+/// Stateful planner: owns the PID windows and the selection RNG.
+#[derive(Debug)]
+pub struct Planner {
+    pub cfg: PlanningConfig,
+    controller: Controller,
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+impl Planner {
+    pub fn new(cfg: PlanningConfig) -> Self {
+        Self { controller: Controller::new(cfg.controller.clone()), rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed), cfg }
+    }
+
+    pub fn select(&mut self, cands: &[Trajectory]) -> (Option<usize>, Trajectory) {
+        match self.cfg.selection {
+            Selection::Random => {
+                let i = self.rng.gen_range(0..cands.len());
+                (Some(i), cands[i])
+            }
+            Selection::Medoid => {
+                let i = medoid(cands);
+                (Some(i), cands[i])
+            }
+            Selection::Mean => (None, mean_trajectory(cands)),
+        }
+    }
+
+    /// Plan one frame. `cands` must be non-empty; `ego_speed` in m/s.
+    pub fn plan(&mut self, cands: &[Trajectory], ego_speed: f64) -> Plan {
+        assert!(!cands.is_empty(), "planning needs at least one candidate");
+        let speeds: Vec<f64> = cands.iter().map(candidate_speed).collect();
+        let yaws_deg: Vec<f64> = cands.iter().map(|t| candidate_yaw_deg(t, self.cfg.yaw_aim_rule, &self.cfg.controller)).collect();
+        let uncertainty = Uncertainty::compute(cands, &speeds, &yaws_deg, &self.cfg);
+        let (selected, chosen) = self.select(cands);
+        let planned_speed = candidate_speed(&chosen);
+        let safety_brake = self.cfg.lambda.is_some_and(|l| uncertainty.speed_var > l);
+        let desired_speed = if safety_brake { 0.0 } else { planned_speed };
+        let out = self.controller.step(&chosen, ego_speed, desired_speed);
+        let twist = twist_from_aim(out.aim_point, if out.brake { 0.0 } else { desired_speed });
+        Plan {
+            speeds,
+            yaws_deg,
+            uncertainty,
+            selected,
+            chosen,
+            planned_speed,
+            desired_speed,
+            safety_brake,
+            control: out.control,
+            twist,
+            aim_point: out.aim_point,
+        }
+    }
+
+    /// Full brake, for missing or invalid inputs (the PID windows still advance, as on a braking tick).
+    pub fn brake(&mut self, ego_speed: f64) -> VehicleControl {
+        let still: Trajectory = [[0.0; 2]; 8];
+        self.controller.step(&still, ego_speed, 0.0).control
+    }
+}
+
+/// Pure-pursuit yaw rate towards the aim point (CARLA frame) at speed v: ω = v · 2·y / L², returned in REP-103
+/// (positive = left, so the CARLA y flips sign).
+pub fn twist_from_aim(aim_carla: [f32; 2], v: f64) -> Twist {
+    let (x, y_left) = (aim_carla[0] as f64, -(aim_carla[1] as f64));
+    let l2 = x * x + y_left * y_left;
+    let angular_z = if l2 > 1e-6 { v * 2.0 * y_left / l2 } else { 0.0 };
+    Twist { linear_x: v, angular_z }
+}
+
+pub fn mean_trajectory(cands: &[Trajectory]) -> Trajectory {
+    let n = cands.len() as f32;
+    std::array::from_fn(|w| std::array::from_fn(|a| cands.iter().map(|t| t[w][a]).sum::<f32>() / n))
+}
+
+/// argmin_i Σ_j ‖τ_i − τ_j‖ over the flattened 16-vectors.
+pub fn medoid(cands: &[Trajectory]) -> usize {
+    let dist = |a: &Trajectory, b: &Trajectory| -> f64 {
+        a.iter().zip(b).map(|(p, q)| ((p[0] - q[0]) as f64).powi(2) + ((p[1] - q[1]) as f64).powi(2)).sum::<f64>().sqrt()
+    };
+    (0..cands.len())
+        .map(|i| (i, cands.iter().map(|c| dist(&cands[i], c)).sum::<f64>()))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(i, _)| i)
+        .unwrap()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn traj(v: f32, lat: f32) -> Trajectory {
+        std::array::from_fn(|i| [v * 0.25 * (i + 1) as f32, lat * (i + 1) as f32])
+    }
+
+    #[test]
+    fn algorithm1_speed_and_yaw_by_hand() {
+        // wp1 = (1, 0.2), wp3 = (2, 0.4) for v=2, lat=0.1 per step... use explicit points instead:
+        let mut t: Trajectory = [[0.0; 2]; 8];
+        let pts = [[0.5, 0.1], [1.0, 0.3], [1.6, 0.6], [2.2, 1.0], [2.8, 1.5], [3.3, 2.1], [3.8, 2.8], [4.2, 3.5]];
+        for (i, p) in pts.iter().enumerate() {
+            t[i] = *p;
+        }
+        // speed = ‖(1.0, 0.3) − (2.2, 1.0)‖·2 = √(1.44 + 0.49)·2 = √1.93·2 = 2.778488…
+        let s = candidate_speed(&t);
+        assert!((s - 1.93f64.sqrt() * 2.0).abs() < 1e-6);
+        // speed < 5.5 → maxdist 2.25. Distances: 0.51, 1.044, 1.709, 2.419, … → farthest within is wp2 (1.6, 0.6).
+        assert_eq!(aim_index(&t, AimRule::FarthestWithin, 2.25), 2);
+        let yaw = candidate_yaw_deg(&t, AimRule::FarthestWithin, &ControllerConfig::default());
+        assert!((yaw - 0.6f64.atan2(1.6).to_degrees()).abs() < 1e-4, "{yaw}");
+        // TF++'s rule takes the first at ≥ 2.25: wp3.
+        assert_eq!(aim_index(&t, AimRule::FirstBeyond, 2.25), 3);
+        // Fallbacks: nothing within → nearest; nothing beyond → last.
+        let far = traj(40.0, 0.0); // wp0 at 10 m
+        assert_eq!(aim_index(&far, AimRule::FarthestWithin, 3.0), 0);
+        assert_eq!(aim_index(&traj(0.1, 0.0), AimRule::FirstBeyond, 3.0), 7);
+    }
+
+    #[test]
+    fn sample_variances_by_hand() {
+        // Speeds 2, 4, 6 → mean 4, Σ(x−m)² = 8, ddof=1 → 4.
+        assert!((sample_variance(&[2.0, 4.0, 6.0]) - 4.0).abs() < 1e-12);
+        assert_eq!(sample_variance(&[3.0]), 0.0);
+        let cands = [traj(2.0, 0.0), traj(4.0, 0.0), traj(6.0, 0.0)];
+        let mut p = Planner::new(PlanningConfig { lambda: None, ..Default::default() });
+        let plan = p.plan(&cands, 3.0);
+        // candidate speed of traj(v) = ‖wp1 − wp3‖·2 = (0.5 v)·2 = v
+        for (s, v) in plan.speeds.iter().zip([2.0, 4.0, 6.0]) {
+            assert!((s - v).abs() < 1e-5);
+        }
+        assert!((plan.uncertainty.speed_var - 4.0).abs() < 1e-4);
+        assert!(plan.uncertainty.yaw_var.abs() < 1e-9, "straight candidates have zero yaw variance");
+    }
+
+    #[test]
+    fn safety_rule_brakes_above_lambda_only() {
+        let cands = [traj(2.0, 0.0), traj(4.0, 0.0), traj(6.0, 0.0)]; // σ²_s = 4
+        let mut p = Planner::new(PlanningConfig { lambda: Some(3.9), selection: Selection::Medoid, ..Default::default() });
+        let plan = p.plan(&cands, 3.0);
+        assert!(plan.safety_brake);
+        assert_eq!(plan.desired_speed, 0.0);
+        assert_eq!(plan.control.brake, 1.0);
+        assert_eq!(plan.twist.linear_x, 0.0);
+        let mut p = Planner::new(PlanningConfig { lambda: Some(4.1), selection: Selection::Medoid, ..Default::default() });
+        let plan = p.plan(&cands, 3.0);
+        assert!(!plan.safety_brake);
+        assert_eq!(plan.selected, Some(1), "the middle candidate is the medoid");
+        assert!((plan.desired_speed - 4.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn selection_policies() {
+        let cands = [traj(2.0, 0.0), traj(4.0, 0.2), traj(9.0, 0.0)];
+        let m = mean_trajectory(&cands);
+        assert!((m[7][0] - 2.0 * 5.0).abs() < 1e-5 && (m[7][1] - 1.6 / 3.0).abs() < 1e-5);
+        let mut p = Planner::new(PlanningConfig { selection: Selection::Mean, lambda: None, ..Default::default() });
+        assert_eq!(p.plan(&cands, 0.0).selected, None);
+        // Random is seeded: two planners with one seed agree, and over many draws every index shows up.
+        let mut a = Planner::new(PlanningConfig::default());
+        let mut b = Planner::new(PlanningConfig::default());
+        let da: Vec<_> = (0..50).map(|_| a.select(&cands).0.unwrap()).collect();
+        let db: Vec<_> = (0..50).map(|_| b.select(&cands).0.unwrap()).collect();
+        assert_eq!(da, db);
+        for i in 0..3 {
+            assert!(da.contains(&i));
+        }
+    }
+
+    #[test]
+    fn twist_turns_left_for_a_left_target() {
+        // Aim 3 m ahead, 1 m LEFT = CARLA y −1. ω = v·2·y/L² = 2·2·1/10 = 0.4 rad/s, positive (left) in REP-103.
+        let t = twist_from_aim([3.0, -1.0], 2.0);
+        assert!((t.angular_z - 0.4).abs() < 1e-9 && t.linear_x == 2.0);
+    }
+}
