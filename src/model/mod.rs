@@ -145,6 +145,7 @@ impl EnDfuser {
 }
 
 /// The network together with the variable store that owns its weights.
+#[derive(Debug)]
 pub struct Model {
     pub vs: nn::VarStore,
     pub net: EnDfuser,
