@@ -30,6 +30,11 @@ enum Cmd {
     Bench(BenchArgs),
     /// Parity tool: dump backbone stages, memory and one DDIM run to safetensors.
     Features(FeaturesArgs),
+    /// Print a preset's model config as YAML (the format of the weights sidecar).
+    Config {
+        #[arg(default_value = "lite")]
+        preset: String,
+    },
     /// Write the generated static test scene (camera PNG + KITTI .bin point cloud).
     Scene {
         #[arg(long, default_value = "results/scene")]
@@ -363,5 +368,10 @@ fn main() -> Result<()> {
         Cmd::Bench(a) => bench(a),
         Cmd::Features(a) => features(a),
         Cmd::Scene { out_dir } => write_scene(&out_dir),
+        Cmd::Config { preset } => {
+            let cfg = Config::preset(&preset).with_context(|| format!("unknown preset `{preset}` (have {:?})", Config::PRESETS))?;
+            print!("{}", serde_yaml::to_string(&cfg)?);
+            Ok(())
+        }
     }
 }

@@ -126,19 +126,19 @@ fn sample_mixture(steps: i64, mus: &[[f64; 2]], ws: &[f64], s: f64) -> (Vec<f64>
 /// Tolerances (M = 20 000 samples, so the Monte-Carlo std of a weight is √(0.21/M) ≈ 0.003):
 /// - S = 100 (the DDIM ODE at full resolution): weights ±0.01, means ±0.015.
 /// - S = 16: weights ±0.02, means ±0.04. The residual is ODE discretisation; an independent numpy run of the same
-///   maths gives 0.295 / 0.705 and a mean error of 0.016.
-/// - S = 2: weights ±0.15, means ±0.45. With trailing steps {99, 49}, the first evaluation is at ᾱ₉₉ ≈ 1e−5, where
+///   maths gives 0.295 / 0.705 and a mean error of about 0.02.
+/// - S = 2: weights ±0.15, means ±0.5 (Euclidean). With trailing steps {99, 49}, the first evaluation is at ᾱ₉₉ ≈ 1e−5, where
 ///   the posterior mean is the global mean for every sample; all mode separation then happens in one jump from
 ///   k = 49 (ᾱ ≈ 0.5), where the components overlap (1.2 noise σ apart), so the posterior mean is pulled towards
 ///   the global mean. That is an O(1) bias of the 2-step discretisation, not of the implementation (numpy, same
-///   maths: weights 0.174 / 0.826, mean error 0.35). The bound still demands that both modes are found and that
+///   maths: weights 0.174 / 0.826, largest mean error 0.43). The bound still demands that both modes are found and that
 ///   each recovered mean is closer to its own component than half the separation (0.61).
 #[test]
 fn ddim_reproduces_a_gaussian_mixture() {
     let _rng = rng_lock();
     let mus = [[-0.5, 0.4], [0.5, -0.3]];
     let ws = [0.3, 0.7];
-    for (steps, tol_w, tol_m) in [(100, 0.01, 0.015), (16, 0.02, 0.04), (2, 0.15, 0.45)] {
+    for (steps, tol_w, tol_m) in [(100, 0.01, 0.015), (16, 0.02, 0.04), (2, 0.15, 0.5)] {
         let (w, err) = sample_mixture(steps, &mus, &ws, 0.1);
         eprintln!("S={steps}: weights {w:?}, max mean error {err:.4}");
         for (got, want) in w.iter().zip(ws) {

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Every test: setup (idempotent), Rust unit + integration tests in the release profile (one build), then the
+# Python parity tests against an independent PyTorch implementation.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+./launch_scripts/setup.sh
+source launch_scripts/env.sh
+echo "[test] cargo test --release"
+cargo test --release --locked
+echo "[test] python parity tests"
+(cd tests/python && "$ROOT/.venv/bin/python" -m pytest -q -s)
+echo "[test] all passed"

@@ -1,0 +1,116 @@
+"""Parity of the Rust/tch model with an independent PyTorch implementation (endfuser_ref.py), tensor by tensor,
+through the `endfuser features` tool."""
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file, save_file
+
+import endfuser_ref as ref
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = ROOT / "target" / "release" / "endfuser"
+TSV = ROOT / "tests" / "data" / "tfpp_backbone_state_dict.tsv"
+torch.set_num_threads(2)
+
+
+def endfuser(*args):
+    r = subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True, env={**os.environ, "RUST_LOG": "warn"})
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def preset(name):
+    return yaml.safe_load(endfuser("config", name))
+
+
+def close(name, got, want, rtol=1e-3):
+    """max |got − want| within rtol of the tensor's scale (plus a small absolute floor)."""
+    assert got.shape == want.shape, f"{name}: {tuple(got.shape)} vs {tuple(want.shape)}"
+    err = (got - want).abs().max().item()
+    scale = want.abs().max().item()
+    assert err <= rtol * scale + 1e-4, f"{name}: max error {err:.3g} at scale {scale:.3g}"
+    return err / max(scale, 1e-12)
+
+
+def inputs(cfg, seed, noise_n=None):
+    g = torch.Generator().manual_seed(seed)
+    h, w = cfg["backbone"]["image_size"]
+    t = {
+        "image": torch.rand(1, 3, h, w, generator=g) * 255.0,
+        "lidar": torch.randint(0, 6, (1, 1, 256, 256), generator=g).float() / 5.0,
+        "target_point": torch.tensor([[18.0, -3.5]]),
+        "speed": torch.tensor([[4.2]]),
+    }
+    if noise_n:
+        t["noise"] = torch.randn(noise_n, 8, 2, generator=g)
+    return t
+
+
+def test_simple_regnet_matches_timm():
+    """The plain RegNet used for non-timm widths is timm's regnety_032 when given its config."""
+    import timm
+
+    enc = preset("tfpp")["backbone"]["image_encoder"]
+    a = ref.SimpleRegNet(3, enc).eval()
+    b = timm.create_model("regnety_032", features_only=True, pretrained=False).eval()
+    assert set(a.state_dict()) == set(b.state_dict())
+    ref.randomize_(b, 1)
+    a.load_state_dict(b.state_dict())
+    x = torch.randn(1, 3, 64, 128)
+    with torch.no_grad():
+        ya, yb = a.stem(x), b.stem(x)
+        for s in ["s1", "s2", "s3", "s4"]:
+            ya, yb = getattr(a, s)(ya), getattr(b, s)(yb)
+    close("regnet s4", ya, yb, 1e-5)
+
+
+def test_tfpp_backbone_matches_timm_reference(tmp_path):
+    cfg = preset("tfpp")
+    model = ref.EnDfuserRef(cfg, use_timm=True).eval()
+    ref.randomize_(model.backbone, 2)
+    sd = {k: v.contiguous() for k, v in model.backbone.state_dict().items()}
+    tsv_keys = [line.split("\t")[0] for line in TSV.read_text().splitlines()[1:]]
+    assert sorted(sd) == sorted(tsv_keys), "the reference has exactly the TF++ state-dict names"
+    save_file(sd, tmp_path / "tfpp_backbone.safetensors")
+    x = inputs(cfg, 3)
+    save_file(x, tmp_path / "in.safetensors")
+    endfuser("features", "--init-random", "tfpp", "--backbone", tmp_path / "tfpp_backbone.safetensors",
+             "--inputs", tmp_path / "in.safetensors", "--output", tmp_path / "out.safetensors", "--candidates", "2")
+    got = load_file(tmp_path / "out.safetensors")
+    with torch.no_grad():
+        want = model.backbone(x["image"], x["lidar"])
+    errs = {}
+    for i, (im, li) in enumerate(want["stages"]):
+        errs[f"stage{i}.image"] = close(f"stage{i}.image", got[f"stage{i}.image"], im)
+        errs[f"stage{i}.lidar"] = close(f"stage{i}.lidar", got[f"stage{i}.lidar"], li)
+    for k in ["lidar_features", "image_grid", "bev_features"]:
+        errs[k] = close(k, got[k], want[k])
+    print("relative max errors:", {k: f"{v:.1e}" for k, v in errs.items()})
+
+
+@pytest.mark.parametrize("steps", [2, 4])
+def test_lite_memory_and_ddim_candidates_match(tmp_path, steps):
+    cfg = preset("lite")
+    model = ref.EnDfuserRef(cfg).eval()
+    ref.randomize_(model, 4)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, tmp_path / "m.safetensors")
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(cfg))
+    x = inputs(cfg, 5, noise_n=16)
+    save_file(x, tmp_path / "in.safetensors")
+    # Strict loading: this only succeeds if every PyTorch name matches a Rust parameter and vice versa.
+    endfuser("features", "--weights", tmp_path / "m.safetensors", "--inputs", tmp_path / "in.safetensors",
+             "--output", tmp_path / "out.safetensors", "--steps", steps)
+    got = load_file(tmp_path / "out.safetensors")
+    with torch.no_grad():
+        bb = model.backbone(x["image"], x["lidar"])
+        mem = model.memory(bb["lidar_features"], x["target_point"], x["speed"])
+        cands = ref.ddim(model, mem, x["noise"], steps)
+    close("memory", got["memory"], mem)
+    close("candidates", got["candidates"], cands)
+    # The candidates are not all the same: the test would catch a sampler that ignores the noise.
+    assert cands.std(0).mean() > 1e-3
