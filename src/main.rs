@@ -268,7 +268,7 @@ fn bench(a: BenchArgs) -> Result<()> {
     let cfg = model.net.config().clone();
     let device = a.model.device.clone();
     let image = scene::camera_bgra();
-    let pts = scene::lidar_xyzi(a.points.saturating_sub(4000).max(1000));
+    let pts = scene::lidar_xyzi(a.points.saturating_sub(scene::OBJECT_POINTS));
     let cloud = scene::pack(&pts);
     let fields = scene::xyzi_fields();
     let frame = SensorFrame {
@@ -356,7 +356,7 @@ fn write_scene(dir: &Path) -> Result<()> {
     let bgra = scene::camera_bgra();
     let rgb: Vec<u8> = bgra.chunks_exact(4).flat_map(|p| [p[2], p[1], p[0]]).collect();
     image::RgbImage::from_raw(scene::WIDTH, scene::HEIGHT, rgb).context("scene image")?.save(dir.join("camera.png"))?;
-    std::fs::write(dir.join("lidar.bin"), scene::pack(&scene::lidar_xyzi(26000)))?;
+    std::fs::write(dir.join("lidar.bin"), scene::pack(&scene::lidar_xyzi(30_000 - scene::OBJECT_POINTS)))?;
     println!("wrote {}/camera.png and {}/lidar.bin (KITTI x,y,z,intensity; LiDAR frame, sensor 2.5 m up)", dir.display(), dir.display());
     Ok(())
 }

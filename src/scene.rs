@@ -49,19 +49,19 @@ pub fn camera_bgra() -> Vec<u8> {
     img
 }
 
+/// Points on the car and the poles (the rest of a sweep is ground).
+pub const OBJECT_POINTS: usize = 40 * 20 * 2 + 6 * 30;
+
 /// One LiDAR sweep in the sensor frame (REP-103 axes, sensor 2.5 m above base_link): x, y, z, intensity float32.
 pub fn lidar_xyzi(n_ground: usize) -> Vec<[f32; 4]> {
     let z0 = -2.5; // ground, seen from the sensor
-    let mut pts = Vec::with_capacity(n_ground + 4000);
+    let mut pts = Vec::with_capacity(n_ground + OBJECT_POINTS);
     // Ground rings out to 40 m (all below the 0.2 m split: they must not appear in the BEV).
     let rings = 32;
-    let per = n_ground / rings;
-    for r in 0..rings {
-        let rad = 3.0 + 37.0 * r as f32 / rings as f32;
-        for k in 0..per {
-            let a = k as f32 / per as f32 * std::f32::consts::TAU;
-            pts.push([rad * a.cos(), rad * a.sin(), z0, 0.3]);
-        }
+    for i in 0..n_ground {
+        let rad = 3.0 + 37.0 * (i % rings) as f32 / rings as f32;
+        let a = i as f32 * 2.399_963; // golden angle: an even spread for any count
+        pts.push([rad * a.cos(), rad * a.sin(), z0, 0.3]);
     }
     // The car's surfaces facing the sensor (rear and right side).
     let [cx, cy, cz] = CAR_CENTER;
@@ -78,7 +78,7 @@ pub fn lidar_xyzi(n_ground: usize) -> Vec<[f32; 4]> {
     for p in 0..6 {
         let x = 4.0 + 8.0 * p as f32;
         for k in 0..30 {
-            pts.push([x, -4.0, z0 + 0.1 * k as f32, 0.5]);
+            pts.push([x, -4.0, z0 + 0.05 + 0.1 * k as f32, 0.5]);
         }
     }
     pts

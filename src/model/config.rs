@@ -150,7 +150,7 @@ impl Config {
     /// - image input 3 × 128 × 512 (the 1024 × 256 camera downsampled 2×), LiDAR BEV unchanged at 256 × 256;
     /// - RegNet widths [24, 48, 96, 192], depths [1, 1, 2, 1], stem 16, group width 8;
     /// - fusion tokens 4 × 16 image + 8 × 8 LiDAR = 128;
-    /// - denoiser 128 wide, 2 layers, 4 heads, FF 4×.
+    /// - denoiser 128 wide, 2 layers, 4 heads, FF 2× (the FF is half the decoder's FLOPs at 4×).
     pub fn lite() -> Self {
         let enc = RegNetConfig { stem_width: 16, widths: [24, 48, 96, 192], depths: [1, 1, 2, 1], group_width: 8, se_ratio: 0.25 };
         Self {
@@ -172,7 +172,7 @@ impl Config {
                 d_model: 128,
                 n_layers: 2,
                 n_heads: 4,
-                ff_mult: 4,
+                ff_mult: 2,
                 n_waypoints: 8,
                 tp_scale: 1.0 / 32.0,
                 speed_scale: 1.0 / 10.0,

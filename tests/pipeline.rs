@@ -1,0 +1,84 @@
+//! End to end through the pipeline and the CLI: a frame of the generated scene in, a plan out; bad input is an
+//! error, never a panic, and the pipeline keeps working after it.
+use endfuser::frames::XyRos;
+use endfuser::model::{Config, Model};
+use endfuser::pipeline::{Pipeline, PipelineError, SamplingConfig, SensorFrame};
+use endfuser::planning::PlanningConfig;
+use endfuser::preprocess::{CloudView, Encoding, ImageView, LidarConfig, PreprocessError};
+use endfuser::scene;
+use std::process::Command;
+
+fn pipeline() -> Pipeline {
+    let model = Model::new_init(&Config::lite(), tch::Device::Cpu, 0).unwrap();
+    Pipeline::new(model, SamplingConfig { num_candidates: 128, ddim_steps: 2, eta: 0.0, seed: Some(0) }, LidarConfig::default(), PlanningConfig::default()).unwrap()
+}
+
+#[test]
+fn scene_frame_plans_and_bad_input_is_an_error() {
+    let image = scene::camera_bgra();
+    let pts = scene::lidar_xyzi(20_000);
+    let cloud = scene::pack(&pts);
+    let fields = scene::xyzi_fields();
+    let n = pts.len() as u32;
+    let good = SensorFrame {
+        image: ImageView { width: scene::WIDTH, height: scene::HEIGHT, step: scene::WIDTH * 4, encoding: Encoding::Bgra8, data: &image },
+        cloud: CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &fields, is_bigendian: false, data: &cloud },
+        pose: None,
+        target: XyRos { x: 25.0, y: 0.0 },
+        speed: 3.0,
+    };
+    let mut p = pipeline();
+    let r = p.run(&good).unwrap();
+    assert_eq!(r.candidates.len(), 128);
+    assert_eq!(r.plan.speeds.len(), 128);
+    // Ground rings are below the split height; only the car and the poles inside ±32 m are binned.
+    assert_eq!(r.cloud.points_in, pts.len());
+    let expect = pts.iter().filter(|p| p[2] + 2.5 > 0.2 && p[0].abs() <= 32.0 && p[1].abs() <= 32.0).count();
+    assert_eq!(r.cloud.binned, expect);
+
+    let short = &image[..image.len() - 1];
+    let e = p.run(&SensorFrame { image: ImageView { data: short, ..good.image }, ..good }).unwrap_err();
+    assert!(matches!(e, PipelineError::Image(PreprocessError::DataTooShort { .. })), "{e}");
+    let e = p.run(&SensorFrame { speed: f64::NAN, ..good }).unwrap_err();
+    assert!(matches!(e, PipelineError::NonFinite("ego speed")), "{e}");
+    let e = p.run(&SensorFrame { target: XyRos { x: f32::INFINITY, y: 0.0 }, ..good }).unwrap_err();
+    assert!(matches!(e, PipelineError::NonFinite("target point")), "{e}");
+    let e = p.run(&SensorFrame { cloud: CloudView { fields: &fields[..2], ..good.cloud }, ..good }).unwrap_err();
+    assert!(matches!(e, PipelineError::Cloud(PreprocessError::MissingField("z"))), "{e}");
+    // ... and the next good frame still plans.
+    assert_eq!(p.run(&good).unwrap().candidates.len(), 128);
+}
+
+#[test]
+fn cli_infer_writes_rep103_json_and_runs_in_a_clean_shell() {
+    let bin = env!("CARGO_BIN_EXE_endfuser");
+    // No LD_LIBRARY_PATH, no venv on PATH: the rpath must find libtorch.
+    let help = Command::new(bin).arg("--help").env_clear().output().unwrap();
+    assert!(help.status.success(), "{}", String::from_utf8_lossy(&help.stderr));
+    let dir = tempfile::tempdir().unwrap();
+    let st = Command::new(bin).args(["scene", "--out-dir"]).arg(dir.path()).env_clear().status().unwrap();
+    assert!(st.success());
+    let out = dir.path().join("plan.json");
+    let st = Command::new(bin)
+        .args(["infer", "--init-random", "lite", "--target", "20,-3", "--speed", "2", "--candidates", "16", "--selection", "medoid", "--lambda", "none"])
+        .arg("--image")
+        .arg(dir.path().join("camera.png"))
+        .arg("--points")
+        .arg(dir.path().join("lidar.bin"))
+        .arg("-o")
+        .arg(&out)
+        .env_clear()
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let cands = j["candidates"].as_array().unwrap();
+    assert_eq!(cands.len(), 16);
+    assert_eq!(cands[0].as_array().unwrap().len(), 8);
+    let sel = j["selected_index"].as_u64().unwrap() as usize;
+    assert_eq!(j["chosen"], cands[sel], "the chosen trajectory is the selected candidate");
+    assert_eq!(j["safety_brake"], false);
+    // Yaws are reported in REP-103: positive = left, i.e. the same sign as atan2(y_ros, x) of the aim point.
+    assert!(j["frame"].as_str().unwrap().contains("REP-103"));
+    assert_eq!(j["speeds"].as_array().unwrap().len(), 16);
+}
