@@ -9,4 +9,19 @@ pub mod model;
 pub mod pipeline;
 pub mod planning;
 pub mod preprocess;
+pub mod ros;
 pub mod scene;
+
+/// `cpu`, `cuda` or `cuda:N`.
+pub fn cli_device(s: &str) -> anyhow::Result<tch::Device> {
+    let d = match s {
+        "cpu" => tch::Device::Cpu,
+        "cuda" => tch::Device::Cuda(0),
+        s if s.starts_with("cuda:") => tch::Device::Cuda(s[5..].parse().map_err(|_| anyhow::anyhow!("device `{s}`: expected cuda:N"))?),
+        s => anyhow::bail!("unknown device `{s}` (cpu, cuda, cuda:N)"),
+    };
+    if d.is_cuda() && !tch::Cuda::is_available() {
+        anyhow::bail!("device `{s}` requested but CUDA is not available to libtorch");
+    }
+    Ok(d)
+}

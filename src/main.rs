@@ -30,6 +30,11 @@ enum Cmd {
     Bench(BenchArgs),
     /// Parity tool: dump backbone stages, memory and one DDIM run to safetensors.
     Features(FeaturesArgs),
+    /// The ROS 2 node (also installed as `endfuser_node`): `endfuser node --ros-args --params-file f.yaml ...`
+    Node {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Print a preset's model config as YAML (the format of the weights sidecar).
     Config {
         #[arg(default_value = "lite")]
@@ -136,15 +141,6 @@ struct FeaturesArgs {
     sampling: SamplingArgs,
 }
 
-fn parse_device(s: &str) -> Result<Device> {
-    Ok(match s {
-        "cpu" => Device::Cpu,
-        "cuda" => Device::Cuda(0),
-        s if s.starts_with("cuda:") => Device::Cuda(s[5..].parse().context("cuda:N")?),
-        s => bail!("unknown device `{s}` (cpu, cuda, cuda:N)"),
-    })
-}
-
 fn parse_floats<const N: usize>(s: &str, what: &str) -> Result<[f64; N]> {
     let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().with_context(|| format!("{what}: `{s}`"))?;
     v.try_into().map_err(|_| anyhow::anyhow!("{what}: expected {N} comma-separated numbers, got `{s}`"))
@@ -155,7 +151,7 @@ fn load_model(a: &ModelArgs) -> Result<(Model, String)> {
     if let Some(t) = a.threads {
         tch::set_num_threads(t);
     }
-    let device = parse_device(&a.device)?;
+    let device = endfuser::cli_device(&a.device)?;
     if device.is_cuda() && !tch::Cuda::is_available() {
         bail!("--device {} requested but CUDA is not available to libtorch", a.device);
     }
@@ -368,6 +364,7 @@ fn main() -> Result<()> {
         Cmd::Bench(a) => bench(a),
         Cmd::Features(a) => features(a),
         Cmd::Scene { out_dir } => write_scene(&out_dir),
+        Cmd::Node { args } => endfuser::ros::node::run(args),
         Cmd::Config { preset } => {
             let cfg = Config::preset(&preset).with_context(|| format!("unknown preset `{preset}` (have {:?})", Config::PRESETS))?;
             print!("{}", serde_yaml::to_string(&cfg)?);

@@ -55,7 +55,12 @@ impl CloudView<'_> {
         Ok(Axis { offset: f.offset as usize, f64: is64 })
     }
 
-    fn validate(&self) -> Result<[Axis; 3], PreprocessError> {
+    /// Check the layout (fields, steps, sizes) without decoding any point.
+    pub fn validate(&self) -> Result<(), PreprocessError> {
+        self.axes().map(|_| ())
+    }
+
+    fn axes(&self) -> Result<[Axis; 3], PreprocessError> {
         let n = self.width as u64 * self.height as u64;
         if n == 0 {
             return Err(PreprocessError::ZeroSize);
@@ -218,7 +223,7 @@ impl LidarPreprocessor {
 
     /// Decode a cloud into `base_link` points (REP-103), dropping and counting non-finite ones.
     fn decode(&mut self, cloud: &CloudView) -> Result<CloudStats, PreprocessError> {
-        let axes = cloud.validate()?;
+        let axes = cloud.axes()?;
         let mut stats = CloudStats::default();
         self.current.clear();
         self.current.reserve(cloud.width as usize * cloud.height as usize);

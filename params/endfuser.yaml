@@ -1,0 +1,39 @@
+# endfuser node parameters (ROS 2 format). Pass with:
+#   endfuser_node --ros-args --params-file params/endfuser.yaml [-p name:=value ...]
+# These are the defaults; dynamic at run time: safety_rule, safety_lambda, selection, num_candidates,
+# ddim_steps, eta, input_timeout_s.
+/**:
+  ros__parameters:
+    weights: weights/lite.safetensors
+    init_random_preset: ""          # e.g. lite: UNTRAINED seeded weights, for tests only
+    device: cpu                     # cpu | cuda | cuda:N
+    num_candidates: 128
+    ddim_steps: 2
+    eta: 0.0
+    seed: 0
+    safety_rule: true
+    safety_lambda: 0.4              # brake when the speed variance exceeds this, (m/s)^2
+    selection: random               # random | medoid | mean
+    input_timeout_s: 0.5            # older inputs -> brake + ERROR
+    sync_slop_s: 0.03               # camera/LiDAR approximate-time window
+    sync_queue_size: 10
+    expected_rate_hz: 20.0
+    control_rate_hz: 20.0
+    base_frame: base_link
+    vehicle_frames: [base_link, ego_vehicle]
+    world_frames: [map, odom]
+    hardware_id: endfuser
+    use_sim_time: false
+    lidar:
+      extrinsics: [0.0, 0.0, 2.5, 0.0, 0.0, 0.0]   # LiDAR -> base_link x, y, z, roll, pitch, yaw
+      merge_previous_sweep: false
+    route:
+      min_distance: 7.5
+      max_distance: 50.0
+    topics:
+      camera: /carla/ego_vehicle/rgb_front/image
+      lidar: /carla/ego_vehicle/lidar
+      target_point: ~/target_point
+      route: /carla/ego_vehicle/waypoints
+      speed: /carla/ego_vehicle/speedometer
+      odometry: /carla/ego_vehicle/odometry

@@ -1,0 +1,7 @@
+//! ROS 2 I/O: message structs matching `msg/` and the ROS interfaces, `--ros-args` and params files, node state
+//! (sync, latest-wins slot, counters) and the node itself.
+pub mod args;
+pub mod msgs;
+pub mod node;
+pub mod params;
+pub mod state;

@@ -1,0 +1,505 @@
+//! Node state shared by the subscription tasks, the inference thread, the watchdog and diagnostics:
+//! latest inputs with their arrival times, the camera/LiDAR approximate-time pairing, the latest-wins frame slot,
+//! and the counters diagnostics report.
+use super::msgs::*;
+use super::params::NodeParams;
+use crate::frames::XyRos;
+use crate::preprocess::{CloudView, Encoding, ImageView, PointField as PF, Pose2};
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::{Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+/// Latest guidance inputs and their wall-clock arrival.
+#[derive(Debug, Default)]
+pub struct Inputs {
+    pub camera_at: Option<Instant>,
+    pub lidar_at: Option<Instant>,
+    pub speed: Option<(f64, Instant)>,
+    /// Target point already in the vehicle frame (REP-103).
+    pub target_vehicle: Option<(XyRos, Instant)>,
+    /// Target point in the world frame (map/odom), needs odometry.
+    pub target_world: Option<([f64; 2], Instant)>,
+    pub route: VecDeque<[f64; 2]>,
+    pub route_at: Option<Instant>,
+    pub pose: Option<(Pose2, Instant)>,
+    camera_q: VecDeque<Image>,
+    lidar_q: VecDeque<PointCloud2>,
+}
+
+#[derive(Debug, Default)]
+pub struct Stats {
+    pub camera_msgs: u64,
+    pub lidar_msgs: u64,
+    /// Sensor messages that never found a partner within the slop.
+    pub sync_drops: u64,
+    /// Paired frames replaced in the slot before inference took them (latest wins).
+    pub stale_frame_drops: u64,
+    pub malformed: BTreeMap<String, u64>,
+    pub frames_done: u64,
+    pub frames_failed: u64,
+    pub last_error: Option<String>,
+    pub last_latency_ms: f64,
+    pub done_times: VecDeque<Instant>,
+    pub last_speed_var: Option<f64>,
+    pub brake_active: bool,
+    pub brake_fired: u64,
+    pub failsafe_ticks: u64,
+    last_log: BTreeMap<String, Instant>,
+}
+
+pub struct Shared {
+    pub inputs: Mutex<Inputs>,
+    pub stats: Mutex<Stats>,
+    slot: Mutex<(Option<(Image, PointCloud2)>, bool)>,
+    ready: Condvar,
+    slop: f64,
+    queue: usize,
+    vehicle_frames: Vec<String>,
+    world_frames: Vec<String>,
+    route_min: f64,
+    route_max: f64,
+}
+
+fn stamp(h: &Header) -> f64 {
+    h.stamp.as_secs_f64()
+}
+
+fn fields(msg: &PointCloud2) -> Vec<PF> {
+    msg.fields.iter().map(|f| PF { name: f.name.clone(), offset: f.offset, datatype: f.datatype, count: f.count }).collect()
+}
+
+impl Shared {
+    pub fn new(p: &NodeParams) -> Self {
+        Self {
+            inputs: Mutex::default(),
+            stats: Mutex::default(),
+            slot: Mutex::new((None, false)),
+            ready: Condvar::new(),
+            slop: p.sync_slop_s,
+            queue: p.sync_queue_size as usize,
+            vehicle_frames: p.vehicle_frames.clone(),
+            world_frames: p.world_frames.clone(),
+            route_min: p.route_min_distance,
+            route_max: p.route_max_distance,
+        }
+    }
+
+    /// Count a malformed message; log it at most once per second per topic.
+    pub fn malformed(&self, topic: &str, why: &str) {
+        let mut s = self.stats.lock().unwrap();
+        let n = {
+            let c = s.malformed.entry(topic.to_string()).or_default();
+            *c += 1;
+            *c
+        };
+        let now = Instant::now();
+        let due = s.last_log.get(topic).is_none_or(|t| now - *t >= Duration::from_secs(1));
+        if due {
+            s.last_log.insert(topic.to_string(), now);
+            log::warn!("malformed {topic} message ({n} so far): {why}");
+        }
+    }
+
+    pub fn on_camera(&self, m: Image) {
+        let enc: Result<Encoding, _> = m.encoding.parse();
+        let check = enc.map_err(|e| e.to_string()).and_then(|encoding| {
+            ImageView { width: m.width, height: m.height, step: m.step, encoding, data: &m.data }.validate().map_err(|e| e.to_string())
+        });
+        if let Err(e) = check {
+            return self.malformed("camera", &e);
+        }
+        self.stats.lock().unwrap().camera_msgs += 1;
+        let mut i = self.inputs.lock().unwrap();
+        i.camera_at = Some(Instant::now());
+        i.camera_q.push_back(m);
+        self.try_pair(&mut i);
+    }
+
+    pub fn on_lidar(&self, m: PointCloud2) {
+        let f = fields(&m);
+        let view = CloudView { width: m.width, height: m.height, point_step: m.point_step, row_step: m.row_step, fields: &f, is_bigendian: m.is_bigendian, data: &m.data };
+        if let Err(e) = view.validate() {
+            return self.malformed("lidar", &e.to_string());
+        }
+        self.stats.lock().unwrap().lidar_msgs += 1;
+        let mut i = self.inputs.lock().unwrap();
+        i.lidar_at = Some(Instant::now());
+        i.lidar_q.push_back(m);
+        self.try_pair(&mut i);
+    }
+
+    /// Approximate-time pairing: the camera/LiDAR pair with the smallest stamp difference within `slop`;
+    /// everything older than the pair is dropped (and counted), and queues are bounded.
+    fn try_pair(&self, i: &mut Inputs) {
+        let mut best: Option<(usize, usize, f64)> = None;
+        for (a, c) in i.camera_q.iter().enumerate() {
+            for (b, l) in i.lidar_q.iter().enumerate() {
+                let d = (stamp(&c.header) - stamp(&l.header)).abs();
+                if d <= self.slop && best.is_none_or(|(_, _, bd)| d < bd || (d == bd)) {
+                    best = Some((a, b, d));
+                }
+            }
+        }
+        let mut drops = 0;
+        if let Some((a, b, _)) = best {
+            drops += a + b;
+            i.camera_q.drain(..a);
+            i.lidar_q.drain(..b);
+            let cam = i.camera_q.pop_front().unwrap();
+            let lid = i.lidar_q.pop_front().unwrap();
+            self.put_frame(cam, lid);
+        }
+        while i.camera_q.len() > self.queue {
+            i.camera_q.pop_front();
+            drops += 1;
+        }
+        while i.lidar_q.len() > self.queue {
+            i.lidar_q.pop_front();
+            drops += 1;
+        }
+        if drops > 0 {
+            self.stats.lock().unwrap().sync_drops += drops as u64;
+        }
+    }
+
+    /// Latest wins: a frame not yet taken is replaced.
+    fn put_frame(&self, cam: Image, lid: PointCloud2) {
+        let mut s = self.slot.lock().unwrap();
+        if s.0.is_some() {
+            self.stats.lock().unwrap().stale_frame_drops += 1;
+        }
+        s.0 = Some((cam, lid));
+        self.ready.notify_one();
+    }
+
+    /// Block until a frame is ready; `None` after shutdown.
+    pub fn wait_frame(&self) -> Option<(Image, PointCloud2)> {
+        let mut s = self.slot.lock().unwrap();
+        loop {
+            if s.1 {
+                return None;
+            }
+            if let Some(f) = s.0.take() {
+                return Some(f);
+            }
+            s = self.ready.wait(s).unwrap();
+        }
+    }
+
+    pub fn shutdown(&self) {
+        self.slot.lock().unwrap().1 = true;
+        self.ready.notify_all();
+    }
+
+    pub fn on_target(&self, m: PointStamped) {
+        let (x, y) = (m.point.x, m.point.y);
+        if !(x.is_finite() && y.is_finite()) {
+            return self.malformed("target_point", "non-finite coordinates");
+        }
+        let f = m.header.frame_id.trim_start_matches('/');
+        let now = Instant::now();
+        let mut i = self.inputs.lock().unwrap();
+        if self.vehicle_frames.iter().any(|v| v == f) {
+            i.target_vehicle = Some((XyRos { x: x as f32, y: y as f32 }, now));
+        } else if self.world_frames.iter().any(|v| v == f) {
+            i.target_world = Some(([x, y], now));
+        } else {
+            drop(i);
+            self.malformed("target_point", &format!("frame `{f}` is neither a vehicle frame {:?} nor a world frame {:?}", self.vehicle_frames, self.world_frames));
+        }
+    }
+
+    pub fn on_route(&self, m: Path) {
+        let f = m.header.frame_id.trim_start_matches('/');
+        if !self.world_frames.iter().any(|v| v == f) {
+            return self.malformed("route", &format!("frame `{f}` is not a world frame {:?}", self.world_frames));
+        }
+        let pts: VecDeque<[f64; 2]> = m.poses.iter().map(|p| [p.pose.position.x, p.pose.position.y]).collect();
+        if pts.is_empty() || pts.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
+            return self.malformed("route", "empty or non-finite route");
+        }
+        let mut i = self.inputs.lock().unwrap();
+        i.route = pts;
+        i.route_at = Some(Instant::now());
+    }
+
+    pub fn on_speed(&self, m: Float32) {
+        if !m.data.is_finite() {
+            return self.malformed("speed", "non-finite speed");
+        }
+        self.inputs.lock().unwrap().speed = Some((m.data as f64, Instant::now()));
+    }
+
+    pub fn on_odometry(&self, m: Odometry) {
+        let p = &m.pose.pose;
+        let v = m.twist.twist.linear.x;
+        if ![p.position.x, p.position.y, v, p.orientation.z, p.orientation.w].iter().all(|x| x.is_finite()) {
+            return self.malformed("odometry", "non-finite pose or twist");
+        }
+        let now = Instant::now();
+        let mut i = self.inputs.lock().unwrap();
+        i.pose = Some((Pose2 { x: p.position.x, y: p.position.y, yaw: p.orientation.yaw() }, now));
+        i.speed = Some((v, now));
+    }
+
+    /// The target point in the vehicle frame, the speed, and the pose, for planning now.
+    pub fn guidance(&self) -> (Option<XyRos>, Option<f64>, Option<Pose2>) {
+        let mut i = self.inputs.lock().unwrap();
+        let pose = i.pose.map(|p| p.0);
+        let to_vehicle = |w: [f64; 2], p: Pose2| {
+            let (dx, dy) = (w[0] - p.x, w[1] - p.y);
+            let (s, c) = p.yaw.sin_cos();
+            XyRos { x: (c * dx + s * dy) as f32, y: (-s * dx + c * dy) as f32 }
+        };
+        let newest_direct = match (i.target_vehicle, i.target_world) {
+            (Some((v, tv)), Some((_, tw))) if tv >= tw => Some(v),
+            (_, Some((w, _))) => pose.map(|p| to_vehicle(w, p)),
+            (Some((v, _)), None) => Some(v),
+            (None, None) => None,
+        };
+        let target = newest_direct.or_else(|| {
+            let p = pose?;
+            let w = route_target(&mut i.route, [p.x, p.y], self.route_min, self.route_max)?;
+            Some(to_vehicle(w, p))
+        });
+        (target, i.speed.map(|s| s.0), pose)
+    }
+
+    /// Names of required inputs that are missing or older than `timeout` seconds.
+    pub fn stale_inputs(&self, timeout: f64) -> Vec<&'static str> {
+        let i = self.inputs.lock().unwrap();
+        let now = Instant::now();
+        let old = |t: Option<Instant>| t.is_none_or(|t| (now - t).as_secs_f64() > timeout);
+        let mut v = vec![];
+        if old(i.camera_at) {
+            v.push("camera");
+        }
+        if old(i.lidar_at) {
+            v.push("lidar");
+        }
+        if old(i.speed.map(|s| s.1)) {
+            v.push("speed");
+        }
+        // Guidance: a fresh target point, or a (latched) route with fresh odometry.
+        let tp_fresh = !old(i.target_vehicle.map(|t| t.1)) || (!old(i.target_world.map(|t| t.1)) && !old(i.pose.map(|p| p.1)));
+        let route_ok = !i.route.is_empty() && !old(i.pose.map(|p| p.1));
+        if !tp_fresh && !route_ok {
+            v.push("target_point");
+        }
+        v
+    }
+
+    pub fn frame_done(&self, ms: f64, speed_var: f64, brake: bool) {
+        let mut s = self.stats.lock().unwrap();
+        s.frames_done += 1;
+        s.last_latency_ms = ms;
+        let now = Instant::now();
+        s.done_times.push_back(now);
+        while s.done_times.front().is_some_and(|t| now - *t > Duration::from_secs(2)) {
+            s.done_times.pop_front();
+        }
+        s.last_speed_var = Some(speed_var);
+        if brake && !s.brake_active {
+            s.brake_fired += 1;
+        }
+        s.brake_active = brake;
+        s.last_error = None;
+    }
+
+    pub fn frame_failed(&self, e: String) {
+        let mut s = self.stats.lock().unwrap();
+        s.frames_failed += 1;
+        let now = Instant::now();
+        let due = s.last_log.get("__frame").is_none_or(|t| now - *t >= Duration::from_secs(1));
+        if due {
+            s.last_log.insert("__frame".into(), now);
+            log::error!("frame failed ({} so far): {e}", s.frames_failed);
+        }
+        s.last_error = Some(e);
+    }
+
+    /// The three diagnostic_updater-style statuses: inference, inputs, uncertainty.
+    pub fn diagnostics(&self, node: &str, hw: &str, device: &str, expected_hz: f64, timeout: f64, lambda: Option<f64>) -> Vec<DiagnosticStatus> {
+        let stale = self.stale_inputs(timeout);
+        let ages: Vec<(String, String)> = {
+            let i = self.inputs.lock().unwrap();
+            let now = Instant::now();
+            let age = |t: Option<Instant>| t.map(|t| format!("{:.3}", (now - t).as_secs_f64())).unwrap_or_else(|| "never".into());
+            vec![
+                ("camera_age_s".into(), age(i.camera_at)),
+                ("lidar_age_s".into(), age(i.lidar_at)),
+                ("speed_age_s".into(), age(i.speed.map(|s| s.1))),
+                ("target_point_age_s".into(), age(i.target_vehicle.map(|t| t.1).max(i.target_world.map(|t| t.1)))),
+                ("odometry_age_s".into(), age(i.pose.map(|p| p.1))),
+                ("route_points".into(), i.route.len().to_string()),
+            ]
+        };
+        let s = self.stats.lock().unwrap();
+        let kv = |k: &str, v: String| KeyValue { key: k.into(), value: v };
+        let now = Instant::now();
+        let rate = s.done_times.iter().filter(|t| now - **t <= Duration::from_secs(1)).count() as f64;
+        let (lvl, msg) = if s.last_error.is_some() {
+            (DiagnosticStatus::ERROR, format!("model failure: {}", s.last_error.as_deref().unwrap_or("")))
+        } else if s.frames_done == 0 {
+            (DiagnosticStatus::STALE, "no frame processed yet".to_string())
+        } else if rate < 0.8 * expected_hz && stale.is_empty() {
+            (DiagnosticStatus::WARN, format!("{rate:.0} Hz, below the expected {expected_hz:.0} Hz"))
+        } else {
+            (DiagnosticStatus::OK, format!("{rate:.0} Hz"))
+        };
+        let inference = DiagnosticStatus {
+            level: lvl,
+            name: format!("{node}: inference"),
+            message: msg,
+            hardware_id: hw.into(),
+            values: vec![
+                kv("device", device.into()),
+                kv("latency_ms", format!("{:.2}", s.last_latency_ms)),
+                kv("rate_hz", format!("{rate:.1}")),
+                kv("expected_rate_hz", format!("{expected_hz:.1}")),
+                kv("frames_done", s.frames_done.to_string()),
+                kv("frames_failed", s.frames_failed.to_string()),
+            ],
+        };
+        let malformed_total: u64 = s.malformed.values().sum();
+        let mut values: Vec<KeyValue> = ages.into_iter().map(|(k, v)| KeyValue { key: k, value: v }).collect();
+        values.push(kv("camera_msgs", s.camera_msgs.to_string()));
+        values.push(kv("lidar_msgs", s.lidar_msgs.to_string()));
+        values.push(kv("sync_drops", s.sync_drops.to_string()));
+        values.push(kv("stale_frame_drops", s.stale_frame_drops.to_string()));
+        values.push(kv("malformed_total", malformed_total.to_string()));
+        for (t, n) in &s.malformed {
+            values.push(kv(&format!("malformed_{t}"), n.to_string()));
+        }
+        values.push(kv("failsafe_brake_ticks", s.failsafe_ticks.to_string()));
+        let (lvl, msg) = if !stale.is_empty() {
+            (DiagnosticStatus::ERROR, format!("stale or missing: {} (braking)", stale.join(", ")))
+        } else if malformed_total > 0 {
+            (DiagnosticStatus::WARN, format!("{malformed_total} malformed messages"))
+        } else {
+            (DiagnosticStatus::OK, "all inputs fresh".into())
+        };
+        let inputs = DiagnosticStatus { level: lvl, name: format!("{node}: inputs"), message: msg, hardware_id: hw.into(), values };
+        let sv = s.last_speed_var.map(|v| format!("{v:.4}")).unwrap_or_else(|| "n/a".into());
+        let uncertainty = DiagnosticStatus {
+            level: if s.last_speed_var.is_none() { DiagnosticStatus::STALE } else if s.brake_active { DiagnosticStatus::WARN } else { DiagnosticStatus::OK },
+            name: format!("{node}: uncertainty"),
+            message: if s.brake_active { "safety brake active".into() } else { format!("speed variance {sv}") },
+            hardware_id: hw.into(),
+            values: vec![
+                kv("speed_variance", sv),
+                kv("lambda", lambda.map(|l| l.to_string()).unwrap_or_else(|| "disabled".into())),
+                kv("brake_active", s.brake_active.to_string()),
+                kv("brake_fired", s.brake_fired.to_string()),
+            ],
+        };
+        vec![inference, inputs, uncertainty]
+    }
+}
+
+/// TF++ `RoutePlanner.run_step`: pop the waypoints already passed (the farthest one within `min_d`, looking no
+/// further than `max_d` along the route), then target the next one.
+pub fn route_target(route: &mut VecDeque<[f64; 2]>, ego: [f64; 2], min_d: f64, max_d: f64) -> Option<[f64; 2]> {
+    match route.len() {
+        0 => return None,
+        1 => return Some(route[0]),
+        _ => {}
+    }
+    let d = |p: [f64; 2]| (p[0] - ego[0]).hypot(p[1] - ego[1]);
+    let (mut to_pop, mut farthest, mut cum) = (0, f64::NEG_INFINITY, 0.0);
+    for i in 1..route.len() {
+        if cum > max_d {
+            break;
+        }
+        cum += (route[i][0] - route[i - 1][0]).hypot(route[i][1] - route[i - 1][1]);
+        let di = d(route[i]);
+        if di <= min_d && di > farthest {
+            farthest = di;
+            to_pop = i;
+        }
+    }
+    for _ in 0..to_pop {
+        if route.len() > 2 {
+            route.pop_front();
+        }
+    }
+    Some(route[1])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn route_planner_pops_passed_points() {
+        let mut r: VecDeque<[f64; 2]> = [[0.0, 0.0], [5.0, 0.0], [10.0, 0.0], [40.0, 0.0], [70.0, 0.0]].into();
+        // At x=0: 5 m is within 7.5 → pop up to it; target is the one after: 10 m.
+        assert_eq!(route_target(&mut r, [0.0, 0.0], 7.5, 50.0), Some([10.0, 0.0]));
+        assert_eq!(r.len(), 4);
+        // At x=9: 10 m point is 1 m away → popped; target 40.
+        assert_eq!(route_target(&mut r, [9.0, 0.0], 7.5, 50.0), Some([40.0, 0.0]));
+        // Never pops below two points.
+        assert_eq!(route_target(&mut r, [69.0, 0.0], 7.5, 50.0), Some([70.0, 0.0]));
+        assert_eq!(r.len(), 2);
+    }
+
+    fn img(t: f64) -> Image {
+        Image { header: Header { stamp: Time::from_secs_f64(t), frame_id: "cam".into() }, height: 1, width: 1, encoding: "rgb8".into(), step: 3, data: vec![1, 2, 3], ..Default::default() }
+    }
+
+    fn cloud(t: f64) -> PointCloud2 {
+        let fields = ["x", "y", "z"].iter().enumerate().map(|(i, n)| PointField { name: n.to_string(), offset: 4 * i as u32, datatype: 7, count: 1 }).collect();
+        PointCloud2 { header: Header { stamp: Time::from_secs_f64(t), frame_id: "lidar".into() }, height: 1, width: 1, fields, point_step: 12, row_step: 12, data: vec![0; 12], ..Default::default() }
+    }
+
+    #[test]
+    fn approximate_time_pairing_latest_wins_and_malformed_counting() {
+        let p = NodeParams { sync_slop_s: 0.02, sync_queue_size: 3, ..Default::default() };
+        let sh = Shared::new(&p);
+        sh.on_camera(img(1.00));
+        sh.on_lidar(cloud(1.05)); // 50 ms apart: no pair
+        assert!(sh.slot.lock().unwrap().0.is_none());
+        sh.on_camera(img(1.06)); // pairs with lidar 1.05; camera 1.00 dropped
+        let (c, l) = sh.slot.lock().unwrap().0.take().unwrap();
+        assert_eq!((c.header.stamp.as_secs_f64(), l.header.stamp.as_secs_f64()), (1.06, 1.05));
+        assert_eq!(sh.stats.lock().unwrap().sync_drops, 1);
+        // Two pairs before inference takes one: the newer wins, the older is counted.
+        sh.on_camera(img(2.0));
+        sh.on_lidar(cloud(2.0));
+        sh.on_camera(img(2.1));
+        sh.on_lidar(cloud(2.1));
+        assert_eq!(sh.stats.lock().unwrap().stale_frame_drops, 1);
+        assert_eq!(sh.wait_frame().unwrap().0.header.stamp.as_secs_f64(), 2.1);
+        // Malformed: short data, unknown encoding, missing z, big-endian is fine.
+        sh.on_camera(Image { data: vec![1, 2], ..img(3.0) });
+        sh.on_camera(Image { encoding: "yuv422".into(), ..img(3.0) });
+        let mut c = cloud(3.0);
+        c.fields.pop();
+        sh.on_lidar(c);
+        let s = sh.stats.lock().unwrap();
+        assert_eq!(s.malformed.get("camera"), Some(&2));
+        assert_eq!(s.malformed.get("lidar"), Some(&1));
+    }
+
+    #[test]
+    fn guidance_transforms_world_targets_with_odometry() {
+        let sh = Shared::new(&NodeParams::default());
+        // Ego at (10, 5) facing +y (yaw 90°); a map target at (10, 15) is 10 m straight ahead.
+        sh.on_odometry(Odometry {
+            header: Header::default(),
+            child_frame_id: "base_link".into(),
+            pose: PoseWithCovariance { pose: Pose { position: Point { x: 10.0, y: 5.0, z: 0.0 }, orientation: Quaternion::from_yaw(std::f64::consts::FRAC_PI_2) }, covariance: [0.0; 36] },
+            twist: TwistWithCovariance { twist: Twist { linear: Vector3 { x: 3.0, ..Default::default() }, ..Default::default() }, covariance: [0.0; 36] },
+        });
+        sh.on_target(PointStamped { header: Header { frame_id: "map".into(), ..Default::default() }, point: Point { x: 10.0, y: 15.0, z: 0.0 } });
+        let (t, v, _) = sh.guidance();
+        let t = t.unwrap();
+        assert!((t.x - 10.0).abs() < 1e-5 && t.y.abs() < 1e-5, "{t:?}");
+        assert_eq!(v, Some(3.0));
+        // A point in the vehicle frame, 4 m ahead and 2 m LEFT, is taken as is (REP-103).
+        sh.on_target(PointStamped { header: Header { frame_id: "base_link".into(), ..Default::default() }, point: Point { x: 4.0, y: 2.0, z: 0.0 } });
+        assert_eq!(sh.guidance().0, Some(XyRos { x: 4.0, y: 2.0 }));
+        sh.on_target(PointStamped { header: Header { frame_id: "camera".into(), ..Default::default() }, point: Point::default() });
+        assert_eq!(sh.stats.lock().unwrap().malformed.get("target_point"), Some(&1));
+    }
+}
