@@ -15,9 +15,15 @@ if ! .venv/bin/python -c "import torch,sys; sys.exit(0 if torch.__version__.spli
   .venv/bin/pip install --quiet "torch==$TORCH_VERSION"
 fi
 # Test-only Python deps: the independent implementations the tests compare against.
-if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest" 2>/dev/null; then
+if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest, cyclonedds, rosbags" 2>/dev/null; then
   echo "[setup] installing Python test deps"
   .venv/bin/pip install --quiet -r tests/python/requirements.txt
+fi
+
+# System tools the DDS tests need to make their own network namespace (unshare: util-linux, ip: iproute2).
+if ! command -v unshare >/dev/null || ! command -v ip >/dev/null; then
+  echo "[setup] installing iproute2 util-linux"
+  apt-get update -qq && apt-get install -y -qq iproute2 util-linux >/dev/null
 fi
 
 source launch_scripts/env.sh

@@ -10,4 +10,6 @@ echo "[test] cargo test --release"
 cargo test --release --locked
 echo "[test] python parity tests"
 (cd tests/python && "$ROOT/.venv/bin/python" -m pytest -q -s)
+echo "[test] ROS 2 interop tests (Cyclone DDS + rosbags) in their own network namespace"
+unshare -n bash -c 'ip link set lo up && cd tests/interop && "$0" -m pytest -q -s' "$ROOT/.venv/bin/python"
 echo "[test] all passed"

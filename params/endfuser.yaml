@@ -7,6 +7,7 @@
     weights: weights/lite.safetensors
     init_random_preset: ""          # e.g. lite: UNTRAINED seeded weights, for tests only
     device: cpu                     # cpu | cuda | cuda:N
+    torch_threads: 0                # libtorch intra-op threads; 0 = all cores
     num_candidates: 128
     ddim_steps: 2
     eta: 0.0

@@ -230,7 +230,13 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         {
             let (sh, out, dy) = (shared.clone(), outputs.clone(), dyn_shared.clone());
             let base = params.base_frame.clone();
-            std::thread::Builder::new().name("inference".into()).spawn(move || inference_loop(pipeline, sh, out, dy, base))?;
+            let threads = params.torch_threads;
+            std::thread::Builder::new().name("inference".into()).spawn(move || {
+                if threads > 0 {
+                    tch::set_num_threads(threads as i32); // OpenMP settings are per calling thread
+                }
+                inference_loop(pipeline, sh, out, dy, base)
+            })?;
         }
         // Watchdog: brake within one control period of an input going stale.
         {

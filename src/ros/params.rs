@@ -11,6 +11,9 @@ pub struct NodeParams {
     /// Non-empty: run this preset with UNTRAINED seeded weights instead of `weights` (tests, demos).
     pub init_random_preset: String,
     pub device: String,
+    /// libtorch intra-op threads for inference (0 = libtorch's default, all cores). Set it lower when the node
+    /// shares the machine with other busy processes.
+    pub torch_threads: i64,
     pub num_candidates: i64,
     pub ddim_steps: i64,
     pub eta: f64,
@@ -66,6 +69,7 @@ impl Default for NodeParams {
             weights: "weights/lite.safetensors".into(),
             init_random_preset: String::new(),
             device: "cpu".into(),
+            torch_threads: 0,
             num_candidates: 128,
             ddim_steps: 2,
             eta: 0.0,
