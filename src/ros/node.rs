@@ -111,6 +111,7 @@ struct Outputs {
     cmd_vel: Publisher<Twist>,
     vehicle_control: Publisher<VehicleControl>,
     speed_variance: Publisher<Float32>,
+    markers: Publisher<MarkerArray>,
     diagnostics: Publisher<DiagnosticArray>,
 }
 
@@ -189,6 +190,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         cmd_vel: node.create_publisher(&topic(&node, "~/cmd_vel", "geometry_msgs", "Twist", &out_qos)?, None)?,
         vehicle_control: node.create_publisher(&topic(&node, "~/vehicle_control", "endfuser_msgs", "VehicleControl", &out_qos)?, None)?,
         speed_variance: node.create_publisher(&topic(&node, "~/speed_variance", "std_msgs", "Float32", &out_qos)?, None)?,
+        markers: node.create_publisher(&topic(&node, "~/markers", "visualization_msgs", "MarkerArray", &out_qos)?, None)?,
         diagnostics: node.create_publisher(&topic(&node, "/diagnostics", "diagnostic_msgs", "DiagnosticArray", &out_qos)?, None)?,
     });
     let cam_sub = node.create_subscription::<Image>(&topic(&node, &params.topic_camera, "sensor_msgs", "Image", &SENSOR_QOS)?, None)?;
@@ -360,6 +362,7 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
                     .collect();
                 let _ = out.trajectory.publish(Path { header: header.clone(), poses });
                 let _ = out.speed_variance.publish(Float32 { data: u.speed_var as f32 });
+                let _ = out.markers.publish(candidate_markers(&header, &r.candidates, &p.speeds, p.selected, &p.chosen));
                 if stale.is_empty() {
                     let _ = out.vehicle_control.publish(VehicleControl {
                         header: header.clone(),
@@ -382,3 +385,44 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
     }
 }
 
+
+/// Speed → colour, blue (0 m/s) to red (≥ 10 m/s).
+fn speed_color(v: f64) -> ColorRGBA {
+    let t = (v / 10.0).clamp(0.0, 1.0) as f32;
+    ColorRGBA { r: t, g: 0.2, b: 1.0 - t, a: 0.5 }
+}
+
+/// One line strip per candidate coloured by its speed, the followed trajectory wide and green on top.
+/// A leading DELETEALL clears the previous frame's set (N may change at run time).
+fn candidate_markers(header: &Header, cands: &[crate::planning::Trajectory], speeds: &[f64], selected: Option<usize>, chosen: &crate::planning::Trajectory) -> MarkerArray {
+    let strip = |t: &crate::planning::Trajectory| -> Vec<Point> {
+        std::iter::once(Point::default()).chain(t.iter().map(|w| Point { x: w[0] as f64, y: -w[1] as f64, z: 0.0 })).collect()
+    };
+    let mut markers = Vec::with_capacity(cands.len() + 2);
+    markers.push(Marker { header: header.clone(), action: Marker::DELETEALL, ..Default::default() });
+    for (i, (t, v)) in cands.iter().zip(speeds).enumerate() {
+        markers.push(Marker {
+            header: header.clone(),
+            ns: "candidates".into(),
+            id: i as i32,
+            type_: Marker::LINE_STRIP,
+            action: Marker::ADD,
+            scale: Vector3 { x: 0.05, ..Default::default() },
+            color: speed_color(*v),
+            points: strip(t),
+            ..Default::default()
+        });
+    }
+    markers.push(Marker {
+        header: header.clone(),
+        ns: "selected".into(),
+        id: selected.map(|i| i as i32).unwrap_or(-1),
+        type_: Marker::LINE_STRIP,
+        action: Marker::ADD,
+        scale: Vector3 { x: 0.25, ..Default::default() },
+        color: ColorRGBA { r: 0.1, g: 0.9, b: 0.2, a: 1.0 },
+        points: strip(chosen),
+        ..Default::default()
+    });
+    MarkerArray { markers }
+}

@@ -45,6 +45,7 @@ OUTPUTS = {
     "cmd_vel": ("/endfuser/cmd_vel", "geometry_msgs/msg/Twist"),
     "control": ("/endfuser/vehicle_control", "endfuser_msgs/msg/VehicleControl"),
     "speed_variance": ("/endfuser/speed_variance", "std_msgs/msg/Float32"),
+    "markers": ("/endfuser/markers", "visualization_msgs/msg/MarkerArray"),
     "diagnostics": ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
 }
 
@@ -253,6 +254,12 @@ def test_candidates_rate_stamps_and_speed_variance(world):
         sel = np.asarray(c.waypoints).reshape(128, 8, 2)[c.selected_index]
         got = np.array([[q.pose.position.x, q.pose.position.y] for q in p.poses])
         np.testing.assert_allclose(got, sel, atol=1e-5)
+    mk = peer.take("markers", t0)
+    assert mk, "no MarkerArray"
+    m = mk[-1].markers
+    assert m[0].action == 3 and len(m) == 128 + 2
+    assert all(x.header.frame_id == "base_link" and x.type == 4 and len(x.points) == 9 for x in m[1:])
+    assert m[-1].ns == "selected"
     sv = [m.data for m in peer.take("speed_variance", t0)]
     assert len(sv) >= 0.8 * n_in
     # The candidates wire format is exactly what rosbags (from msg/*.msg) decodes.
