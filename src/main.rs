@@ -61,6 +61,9 @@ struct ModelArgs {
     /// Intra-op CPU threads (default: libtorch's choice, all cores).
     #[arg(long)]
     threads: Option<i32>,
+    /// Override the config's runtime.bf16_on_cpu.
+    #[arg(long)]
+    bf16: bool,
 }
 
 #[derive(Args)]
@@ -169,6 +172,9 @@ fn load_model(a: &ModelArgs) -> Result<(Model, String)> {
             (Model::load(&path, device)?, path.display().to_string())
         }
     };
+    if a.bf16 {
+        model.net.set_runtime(|r| r.bf16_on_cpu = true);
+    }
     model.apply_runtime();
     Ok((model, origin))
 }

@@ -93,11 +93,13 @@ pub struct RuntimeConfig {
     pub half_on_cuda: bool,
     /// cudnn benchmark mode on CUDA.
     pub cudnn_benchmark: bool,
+    /// Run the network in bfloat16 on CPU (fast where oneDNN has AMX / AVX-512-BF16; slower elsewhere).
+    pub bf16_on_cpu: bool,
 }
 
 impl Default for RuntimeConfig {
     fn default() -> Self {
-        Self { half_on_cuda: false, cudnn_benchmark: false }
+        Self { half_on_cuda: false, cudnn_benchmark: false, bf16_on_cpu: false }
     }
 }
 
@@ -150,7 +152,8 @@ impl Config {
     /// - image input 3 × 128 × 512 (the 1024 × 256 camera downsampled 2×), LiDAR BEV unchanged at 256 × 256;
     /// - RegNet widths [24, 48, 96, 192], depths [1, 1, 2, 1], stem 16, group width 8;
     /// - fusion tokens 4 × 16 image + 8 × 8 LiDAR = 128;
-    /// - denoiser 128 wide, 2 layers, 4 heads, FF 2× (the FF is half the decoder's FLOPs at 4×).
+    /// - denoiser 96 wide, 2 layers, 4 heads, FF 2×: the decoder runs N·8 = 1024 tokens per DDIM step, and at this
+    ///   size a frame (S=2, N=128) fits a 20 Hz budget on one core.
     pub fn lite() -> Self {
         let enc = RegNetConfig { stem_width: 16, widths: [24, 48, 96, 192], depths: [1, 1, 2, 1], group_width: 8, se_ratio: 0.25 };
         Self {
@@ -169,7 +172,7 @@ impl Config {
                 bev_fpn: false,
             },
             denoiser: DenoiserConfig {
-                d_model: 128,
+                d_model: 96,
                 n_layers: 2,
                 n_heads: 4,
                 ff_mult: 2,

@@ -80,6 +80,11 @@ impl EnDfuser {
         &self.cfg
     }
 
+    /// Change runtime switches (they shape no weight).
+    pub fn set_runtime(&mut self, f: impl FnOnce(&mut config::RuntimeConfig)) {
+        f(&mut self.cfg.runtime);
+    }
+
     /// BEV memory tokens from the final LiDAR-branch features: 1×1 conv to d, + sine position, flattened
     /// row-major (token = row·W + col), then the TP and speed tokens. (B, 64 + 2, d).
     pub fn memory_tokens(&self, lidar_features: &Tensor, target_point: &Tensor, speed: &Tensor) -> Tensor {
@@ -187,9 +192,12 @@ impl Model {
         std::fs::write(&side, yaml).map_err(|e| WeightsError::Config { path: side, msg: e.to_string() })
     }
 
-    /// Switch to fp16 on CUDA when the config asks for it.
+    /// Switch to fp16 on CUDA / bf16 on CPU when the config asks for it.
     pub fn apply_runtime(&mut self) {
         let rt = &self.net.config().runtime;
+        if !self.device.is_cuda() && rt.bf16_on_cpu {
+            self.vs.bfloat16();
+        }
         if self.device.is_cuda() {
             if rt.half_on_cuda {
                 self.vs.half();

@@ -283,7 +283,9 @@ pub fn run(argv: Vec<String>) -> Result<()> {
 
 fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Arc<Mutex<Dynamic>>, base: String) {
     let mut applied: Option<Dynamic> = None;
-    while let Some((img, cloud)) = sh.wait_frame() {
+    while let Some(pf) = sh.wait_frame() {
+        let taken = std::time::Instant::now();
+        let (img, cloud) = (&pf.image, &pf.cloud);
         let d = dy.lock().unwrap().clone();
         if applied.as_ref() != Some(&d) {
             let s = pipe.sampling().clone();
@@ -375,7 +377,10 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
                 } else {
                     out.brake(stamp, &base);
                 }
-                sh.frame_done(ms as f64, u.speed_var, p.safety_brake);
+                let done = std::time::Instant::now();
+                let total = (done - pf.ready_at).as_secs_f64() * 1e3;
+                let wait = (taken - pf.ready_at).as_secs_f64() * 1e3;
+                sh.frame_done(ms as f64, u.speed_var, p.safety_brake, (total, wait, ms as f64));
             }
             Err(e) => {
                 sh.frame_failed(e.to_string());

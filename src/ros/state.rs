@@ -22,8 +22,15 @@ pub struct Inputs {
     pub route: VecDeque<[f64; 2]>,
     pub route_at: Option<Instant>,
     pub pose: Option<(Pose2, Instant)>,
-    camera_q: VecDeque<Image>,
-    lidar_q: VecDeque<PointCloud2>,
+    camera_q: VecDeque<(Image, Instant)>,
+    lidar_q: VecDeque<(PointCloud2, Instant)>,
+}
+
+/// A paired camera/LiDAR frame and when its later half arrived.
+pub struct PairedFrame {
+    pub image: Image,
+    pub cloud: PointCloud2,
+    pub ready_at: Instant,
 }
 
 #[derive(Debug, Default)]
@@ -44,13 +51,15 @@ pub struct Stats {
     pub brake_active: bool,
     pub brake_fired: u64,
     pub failsafe_ticks: u64,
+    /// Last 200 frames: (sensor-in → candidates-out, of which waiting for the inference thread, pipeline) in ms.
+    pub timing: VecDeque<(f64, f64, f64)>,
     last_log: BTreeMap<String, Instant>,
 }
 
 pub struct Shared {
     pub inputs: Mutex<Inputs>,
     pub stats: Mutex<Stats>,
-    slot: Mutex<(Option<(Image, PointCloud2)>, bool)>,
+    slot: Mutex<(Option<PairedFrame>, bool)>,
     ready: Condvar,
     slop: f64,
     queue: usize,
@@ -110,8 +119,9 @@ impl Shared {
         }
         self.stats.lock().unwrap().camera_msgs += 1;
         let mut i = self.inputs.lock().unwrap();
-        i.camera_at = Some(Instant::now());
-        i.camera_q.push_back(m);
+        let now = Instant::now();
+        i.camera_at = Some(now);
+        i.camera_q.push_back((m, now));
         self.try_pair(&mut i);
     }
 
@@ -123,8 +133,9 @@ impl Shared {
         }
         self.stats.lock().unwrap().lidar_msgs += 1;
         let mut i = self.inputs.lock().unwrap();
-        i.lidar_at = Some(Instant::now());
-        i.lidar_q.push_back(m);
+        let now = Instant::now();
+        i.lidar_at = Some(now);
+        i.lidar_q.push_back((m, now));
         self.try_pair(&mut i);
     }
 
@@ -132,8 +143,8 @@ impl Shared {
     /// everything older than the pair is dropped (and counted), and queues are bounded.
     fn try_pair(&self, i: &mut Inputs) {
         let mut best: Option<(usize, usize, f64)> = None;
-        for (a, c) in i.camera_q.iter().enumerate() {
-            for (b, l) in i.lidar_q.iter().enumerate() {
+        for (a, (c, _)) in i.camera_q.iter().enumerate() {
+            for (b, (l, _)) in i.lidar_q.iter().enumerate() {
                 let d = (stamp(&c.header) - stamp(&l.header)).abs();
                 if d <= self.slop && best.is_none_or(|(_, _, bd)| d < bd || (d == bd)) {
                     best = Some((a, b, d));
@@ -145,9 +156,9 @@ impl Shared {
             drops += a + b;
             i.camera_q.drain(..a);
             i.lidar_q.drain(..b);
-            let cam = i.camera_q.pop_front().unwrap();
-            let lid = i.lidar_q.pop_front().unwrap();
-            self.put_frame(cam, lid);
+            let (image, tc) = i.camera_q.pop_front().unwrap();
+            let (cloud, tl) = i.lidar_q.pop_front().unwrap();
+            self.put_frame(PairedFrame { image, cloud, ready_at: tc.max(tl) });
         }
         while i.camera_q.len() > self.queue {
             i.camera_q.pop_front();
@@ -163,17 +174,17 @@ impl Shared {
     }
 
     /// Latest wins: a frame not yet taken is replaced.
-    fn put_frame(&self, cam: Image, lid: PointCloud2) {
+    fn put_frame(&self, f: PairedFrame) {
         let mut s = self.slot.lock().unwrap();
         if s.0.is_some() {
             self.stats.lock().unwrap().stale_frame_drops += 1;
         }
-        s.0 = Some((cam, lid));
+        s.0 = Some(f);
         self.ready.notify_one();
     }
 
     /// Block until a frame is ready; `None` after shutdown.
-    pub fn wait_frame(&self) -> Option<(Image, PointCloud2)> {
+    pub fn wait_frame(&self) -> Option<PairedFrame> {
         let mut s = self.slot.lock().unwrap();
         loop {
             if s.1 {
@@ -289,8 +300,13 @@ impl Shared {
         v
     }
 
-    pub fn frame_done(&self, ms: f64, speed_var: f64, brake: bool) {
+    /// `timing`: (sensor-in → out, waiting, pipeline) in ms.
+    pub fn frame_done(&self, ms: f64, speed_var: f64, brake: bool, timing: (f64, f64, f64)) {
         let mut s = self.stats.lock().unwrap();
+        s.timing.push_back(timing);
+        if s.timing.len() > 200 {
+            s.timing.pop_front();
+        }
         s.frames_done += 1;
         s.last_latency_ms = ms;
         let now = Instant::now();
@@ -358,6 +374,12 @@ impl Shared {
                 kv("rate_hz", format!("{rate:.1}")),
                 kv("expected_rate_hz", format!("{expected_hz:.1}")),
                 kv("frames_done", s.frames_done.to_string()),
+                kv("sensor_to_output_ms_p50", pct(&s.timing, |t| t.0, 0.5)),
+                kv("sensor_to_output_ms_p95", pct(&s.timing, |t| t.0, 0.95)),
+                kv("overhead_ms_p50", pct(&s.timing, |t| t.0 - t.2, 0.5)),
+                kv("overhead_ms_p95", pct(&s.timing, |t| t.0 - t.2, 0.95)),
+                kv("queue_wait_ms_p50", pct(&s.timing, |t| t.1, 0.5)),
+                kv("queue_wait_ms_p95", pct(&s.timing, |t| t.1, 0.95)),
                 kv("frames_failed", s.frames_failed.to_string()),
             ],
         };
@@ -395,6 +417,16 @@ impl Shared {
         };
         vec![inference, inputs, uncertainty]
     }
+}
+
+/// Percentile of a derived quantity over the timing window, as a string ("n/a" when empty).
+fn pct(v: &VecDeque<(f64, f64, f64)>, f: impl Fn(&(f64, f64, f64)) -> f64, q: f64) -> String {
+    if v.is_empty() {
+        return "n/a".into();
+    }
+    let mut x: Vec<f64> = v.iter().map(f).collect();
+    x.sort_by(f64::total_cmp);
+    format!("{:.2}", x[((x.len() - 1) as f64 * q).round() as usize])
 }
 
 /// TF++ `RoutePlanner.run_step`: pop the waypoints already passed (the farthest one within `min_d`, looking no
@@ -460,8 +492,8 @@ mod tests {
         sh.on_lidar(cloud(1.05)); // 50 ms apart: no pair
         assert!(sh.slot.lock().unwrap().0.is_none());
         sh.on_camera(img(1.06)); // pairs with lidar 1.05; camera 1.00 dropped
-        let (c, l) = sh.slot.lock().unwrap().0.take().unwrap();
-        assert_eq!((c.header.stamp.as_secs_f64(), l.header.stamp.as_secs_f64()), (1.06, 1.05));
+        let f = sh.slot.lock().unwrap().0.take().unwrap();
+        assert_eq!((f.image.header.stamp.as_secs_f64(), f.cloud.header.stamp.as_secs_f64()), (1.06, 1.05));
         assert_eq!(sh.stats.lock().unwrap().sync_drops, 1);
         // Two pairs before inference takes one: the newer wins, the older is counted.
         sh.on_camera(img(2.0));
@@ -469,7 +501,7 @@ mod tests {
         sh.on_camera(img(2.1));
         sh.on_lidar(cloud(2.1));
         assert_eq!(sh.stats.lock().unwrap().stale_frame_drops, 1);
-        assert_eq!(sh.wait_frame().unwrap().0.header.stamp.as_secs_f64(), 2.1);
+        assert_eq!(sh.wait_frame().unwrap().image.header.stamp.as_secs_f64(), 2.1);
         // Malformed: short data, unknown encoding, missing z, big-endian is fine.
         sh.on_camera(Image { data: vec![1, 2], ..img(3.0) });
         sh.on_camera(Image { encoding: "yuv422".into(), ..img(3.0) });

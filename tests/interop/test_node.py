@@ -29,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[2]
 NODE = ROOT / "target" / "release" / "endfuser_node"
 RATE_HZ = 10.0
 CYCLONE_XML = """<CycloneDDS xmlns="https://cdds.io/config"><Domain Id="any"><General>
-  <Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast></General>
+  <Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast>
+  <MaxMessageSize>{max_msg}</MaxMessageSize><FragmentSize>{frag}</FragmentSize></General>
   <Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>32</MaxAutoParticipantIndex>
   <Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"""
 
@@ -64,7 +65,9 @@ class Peer:
     """A Cyclone DDS participant with writers for the node's inputs and readers collecting every output."""
 
     def __init__(self, tmp):
-        (tmp / "cyclone.xml").write_text(CYCLONE_XML)
+        # Cyclone's defaults (1344-byte fragments) for the tests; the benchmark can raise them.
+        frag = int(os.environ.get("ENDFUSER_BENCH_FRAGMENT", "1344"))
+        (tmp / "cyclone.xml").write_text(CYCLONE_XML.format(frag=frag, max_msg=max(14720, frag + 256)))
         os.environ["CYCLONEDDS_URI"] = f"file://{tmp / 'cyclone.xml'}"
         self.ts = rt.typestore()
         self.T = rt.IdlTypes(self.ts)
