@@ -125,6 +125,9 @@ struct BenchArgs {
     /// Points in the synthetic sweep.
     #[arg(long, default_value_t = 30000)]
     points: usize,
+    /// Run only this row, "STEPS,N" (e.g. 2,1 to time the backbone with a negligible decoder).
+    #[arg(long)]
+    only: Option<String>,
 }
 
 #[derive(Args)]
@@ -280,7 +283,11 @@ fn bench(a: BenchArgs) -> Result<()> {
         target: XyRos { x: 20.0, y: 1.0 },
         speed: 4.0,
     };
-    let configs: [(i64, i64); 6] = [(2, 128), (4, 128), (8, 128), (16, 128), (2, 1), (2, 256)];
+    let mut configs: Vec<(i64, i64)> = vec![(2, 128), (4, 128), (8, 128), (16, 128), (2, 1), (2, 256)];
+    if let Some(only) = &a.only {
+        let v = parse_floats::<2>(only, "--only")?;
+        configs = vec![(v[0] as i64, v[1] as i64)];
+    }
     let mut pipe = Pipeline::new(model, SamplingConfig { num_candidates: 128, ddim_steps: 2, eta: 0.0, seed: Some(0) }, LidarConfig::default(), PlanningConfig::default())?;
     println!("endfuser bench: preset `{}`, device {device}, weights: {origin}", cfg.name);
     println!("input: {}x{} bgra8 image, {}-point cloud; {} warm-up + {} timed runs per row; times in ms", scene::WIDTH, scene::HEIGHT, pts.len(), a.warmup, a.runs);
@@ -302,9 +309,11 @@ fn bench(a: BenchArgs) -> Result<()> {
         rows.push(json!({"steps": steps, "n": n, "median_ms": med, "p90_ms": p90, "fps": 1000.0 / med,
             "stage_median_ms": {"preprocess": pre, "backbone": bb, "decoder": dec, "postprocess": post}}));
     }
-    let med = |s: i64, n: i64| rows.iter().find(|r| r["steps"] == s && r["n"] == n).map(|r| r["median_ms"].as_f64().unwrap()).unwrap();
-    let ratio = med(2, 128) / med(2, 1);
-    println!("N=128 vs N=1 at S=2: {ratio:.3}x");
+    let med = |s: i64, n: i64| rows.iter().find(|r| r["steps"] == s && r["n"] == n).map(|r| r["median_ms"].as_f64().unwrap());
+    let ratio = med(2, 128).zip(med(2, 1)).map(|(a, b)| a / b);
+    if let Some(r) = ratio {
+        println!("N=128 vs N=1 at S=2: {r:.3}x");
+    }
     if let Some(path) = a.json {
         let out = json!({"preset": cfg.name, "device": device, "weights": origin, "threads": tch::get_num_threads(),
             "runs": a.runs, "warmup": a.warmup, "points": pts.len(), "rows": rows, "n128_vs_n1": ratio});
