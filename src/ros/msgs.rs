@@ -21,6 +21,12 @@ impl Time {
     }
 }
 
+/// rosgraph_msgs/Clock
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Clock {
+    pub clock: Time,
+}
+
 /// std_msgs/Header
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Header {

@@ -45,9 +45,27 @@ pub fn ros_context() -> Result<Context> {
     Ok(Context::from_domain_participant(b.build()?)?)
 }
 
-fn now_time(node: &Node) -> Time {
-    let ns = node.time_now().to_nanos();
-    Time { sec: ns.div_euclid(1_000_000_000) as i32, nanosec: ns.rem_euclid(1_000_000_000) as u32 }
+/// The node's clock: wall time, or the latest `/clock` (rosgraph_msgs/Clock) under `use_sim_time`.
+/// (ros2-client's own sim time listens to `/clock` typed builtin_interfaces/Time, which a ROS 2 publisher of
+/// rosgraph_msgs/Clock does not match, so the node keeps its own.)
+struct NodeClock {
+    sim: bool,
+    sim_ns: std::sync::atomic::AtomicI64,
+}
+
+impl NodeClock {
+    fn nanos(&self) -> i64 {
+        if self.sim {
+            self.sim_ns.load(std::sync::atomic::Ordering::Relaxed)
+        } else {
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+        }
+    }
+
+    fn now(&self) -> Time {
+        let ns = self.nanos();
+        Time { sec: ns.div_euclid(1_000_000_000) as i32, nanosec: ns.rem_euclid(1_000_000_000) as u32 }
+    }
 }
 
 /// Parameters that can change at run time; the inference thread applies them between frames.
@@ -198,13 +216,26 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let tp_sub = node.create_subscription::<PointStamped>(&topic(&node, &params.topic_target_point, "geometry_msgs", "PointStamped", &reliable(5))?, None)?;
     let route_sub = node.create_subscription::<Path>(&topic(&node, &params.topic_route, "nav_msgs", "Path", &latched)?, None)?;
     let speed_sub = node.create_subscription::<Float32>(&topic(&node, &params.topic_speed, "std_msgs", "Float32", &SENSOR_QOS)?, None)?;
+    let clock_sub = node.create_subscription::<Clock>(&topic(&node, "/clock", "rosgraph_msgs", "Clock", &SENSOR_QOS)?, None)?;
+    let clock = Arc::new(NodeClock { sim: params.use_sim_time, sim_ns: Default::default() });
     let odom_sub = node.create_subscription::<Odometry>(&topic(&node, &params.topic_odometry, "nav_msgs", "Odometry", &SENSOR_QOS)?, None)?;
 
     let shared = Arc::new(Shared::new(&params));
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async move {
         tokio::spawn(node.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?.spin());
-        let node = Arc::new(node);
+        {
+            // Input ages on the node's clock: with use_sim_time they follow /clock.
+            let c = clock.clone();
+            shared.set_clock(Box::new(move || c.nanos() as f64 * 1e-9));
+            let c = clock.clone();
+            tokio::spawn(async move {
+                let mut stream = std::pin::pin!(clock_sub.async_stream());
+                while let Some(Ok((m, _))) = stream.next().await {
+                    c.sim_ns.store(m.clock.sec as i64 * 1_000_000_000 + m.clock.nanosec as i64, std::sync::atomic::Ordering::Relaxed);
+                }
+            });
+        }
 
         macro_rules! subscribe {
             ($sub:expr, $topic:expr, |$msg:ident, $sh:ident| $body:expr) => {{
@@ -242,7 +273,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         }
         // Watchdog: brake within one control period of an input going stale.
         {
-            let (sh, out, dy, node) = (shared.clone(), outputs.clone(), dyn_shared.clone(), node.clone());
+            let (sh, out, dy, clock) = (shared.clone(), outputs.clone(), dyn_shared.clone(), clock.clone());
             let base = params.base_frame.clone();
             let period = Duration::from_secs_f64(1.0 / params.control_rate_hz);
             tokio::spawn(async move {
@@ -251,7 +282,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
                     tick.tick().await;
                     let timeout = dy.lock().unwrap().input_timeout_s;
                     if !sh.stale_inputs(timeout).is_empty() {
-                        out.brake(now_time(&node), &base);
+                        out.brake(clock.now(), &base);
                         sh.stats.lock().unwrap().failsafe_ticks += 1;
                     }
                 }
@@ -259,7 +290,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         }
         // Diagnostics at 1 Hz, named the diagnostic_updater way.
         {
-            let (sh, out, dy, node) = (shared.clone(), outputs.clone(), dyn_shared.clone(), node.clone());
+            let (sh, out, dy, clock) = (shared.clone(), outputs.clone(), dyn_shared.clone(), clock.clone());
             let hw = params.hardware_id.clone();
             let fq = fq.trim_start_matches('/').to_string();
             let expected = params.expected_rate_hz;
@@ -269,7 +300,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
                     tick.tick().await;
                     let d = dy.lock().unwrap().clone();
                     let status = sh.diagnostics(&fq, &hw, &device_name, expected, d.input_timeout_s, d.safety_rule.then_some(d.safety_lambda));
-                    let _ = out.diagnostics.publish(DiagnosticArray { header: Header { stamp: now_time(&node), frame_id: String::new() }, status });
+                    let _ = out.diagnostics.publish(DiagnosticArray { header: Header { stamp: clock.now(), frame_id: String::new() }, status });
                 }
             });
         }

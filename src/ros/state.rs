@@ -9,19 +9,22 @@ use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-/// Latest guidance inputs and their wall-clock arrival.
+/// Arrival time in seconds on the node's clock: ROS time (sim time under `use_sim_time`) when set, else monotonic.
+pub type Arrival = f64;
+
+/// Latest guidance inputs and when they arrived.
 #[derive(Debug, Default)]
 pub struct Inputs {
-    pub camera_at: Option<Instant>,
-    pub lidar_at: Option<Instant>,
-    pub speed: Option<(f64, Instant)>,
+    pub camera_at: Option<Arrival>,
+    pub lidar_at: Option<Arrival>,
+    pub speed: Option<(f64, Arrival)>,
     /// Target point already in the vehicle frame (REP-103).
-    pub target_vehicle: Option<(XyRos, Instant)>,
+    pub target_vehicle: Option<(XyRos, Arrival)>,
     /// Target point in the world frame (map/odom), needs odometry.
-    pub target_world: Option<([f64; 2], Instant)>,
+    pub target_world: Option<([f64; 2], Arrival)>,
     pub route: VecDeque<[f64; 2]>,
-    pub route_at: Option<Instant>,
-    pub pose: Option<(Pose2, Instant)>,
+    pub route_at: Option<Arrival>,
+    pub pose: Option<(Pose2, Arrival)>,
     camera_q: VecDeque<(Image, Instant)>,
     lidar_q: VecDeque<(PointCloud2, Instant)>,
 }
@@ -67,6 +70,8 @@ pub struct Shared {
     world_frames: Vec<String>,
     route_min: f64,
     route_max: f64,
+    clock: std::sync::OnceLock<Box<dyn Fn() -> f64 + Send + Sync>>,
+    epoch: Instant,
 }
 
 fn stamp(h: &Header) -> f64 {
@@ -90,6 +95,20 @@ impl Shared {
             world_frames: p.world_frames.clone(),
             route_min: p.route_min_distance,
             route_max: p.route_max_distance,
+            clock: std::sync::OnceLock::new(),
+            epoch: Instant::now(),
+        }
+    }
+
+    /// Use this clock (seconds) for input ages, e.g. the node's ROS time so that `use_sim_time` follows `/clock`.
+    pub fn set_clock(&self, f: Box<dyn Fn() -> f64 + Send + Sync>) {
+        let _ = self.clock.set(f);
+    }
+
+    pub fn now(&self) -> Arrival {
+        match self.clock.get() {
+            Some(f) => f(),
+            None => self.epoch.elapsed().as_secs_f64(),
         }
     }
 
@@ -119,9 +138,8 @@ impl Shared {
         }
         self.stats.lock().unwrap().camera_msgs += 1;
         let mut i = self.inputs.lock().unwrap();
-        let now = Instant::now();
-        i.camera_at = Some(now);
-        i.camera_q.push_back((m, now));
+        i.camera_at = Some(self.now());
+        i.camera_q.push_back((m, Instant::now()));
         self.try_pair(&mut i);
     }
 
@@ -133,9 +151,8 @@ impl Shared {
         }
         self.stats.lock().unwrap().lidar_msgs += 1;
         let mut i = self.inputs.lock().unwrap();
-        let now = Instant::now();
-        i.lidar_at = Some(now);
-        i.lidar_q.push_back((m, now));
+        i.lidar_at = Some(self.now());
+        i.lidar_q.push_back((m, Instant::now()));
         self.try_pair(&mut i);
     }
 
@@ -208,7 +225,7 @@ impl Shared {
             return self.malformed("target_point", "non-finite coordinates");
         }
         let f = m.header.frame_id.trim_start_matches('/');
-        let now = Instant::now();
+        let now = self.now();
         let mut i = self.inputs.lock().unwrap();
         if self.vehicle_frames.iter().any(|v| v == f) {
             i.target_vehicle = Some((XyRos { x: x as f32, y: y as f32 }, now));
@@ -231,14 +248,15 @@ impl Shared {
         }
         let mut i = self.inputs.lock().unwrap();
         i.route = pts;
-        i.route_at = Some(Instant::now());
+        i.route_at = Some(self.now());
     }
 
     pub fn on_speed(&self, m: Float32) {
         if !m.data.is_finite() {
             return self.malformed("speed", "non-finite speed");
         }
-        self.inputs.lock().unwrap().speed = Some((m.data as f64, Instant::now()));
+        let now = self.now();
+        self.inputs.lock().unwrap().speed = Some((m.data as f64, now));
     }
 
     pub fn on_odometry(&self, m: Odometry) {
@@ -247,7 +265,7 @@ impl Shared {
         if ![p.position.x, p.position.y, v, p.orientation.z, p.orientation.w].iter().all(|x| x.is_finite()) {
             return self.malformed("odometry", "non-finite pose or twist");
         }
-        let now = Instant::now();
+        let now = self.now();
         let mut i = self.inputs.lock().unwrap();
         i.pose = Some((Pose2 { x: p.position.x, y: p.position.y, yaw: p.orientation.yaw() }, now));
         i.speed = Some((v, now));
@@ -278,9 +296,9 @@ impl Shared {
 
     /// Names of required inputs that are missing or older than `timeout` seconds.
     pub fn stale_inputs(&self, timeout: f64) -> Vec<&'static str> {
+        let now = self.now();
         let i = self.inputs.lock().unwrap();
-        let now = Instant::now();
-        let old = |t: Option<Instant>| t.is_none_or(|t| (now - t).as_secs_f64() > timeout);
+        let old = |t: Option<Arrival>| t.is_none_or(|t| now - t > timeout);
         let mut v = vec![];
         if old(i.camera_at) {
             v.push("camera");
@@ -338,14 +356,14 @@ impl Shared {
     pub fn diagnostics(&self, node: &str, hw: &str, device: &str, expected_hz: f64, timeout: f64, lambda: Option<f64>) -> Vec<DiagnosticStatus> {
         let stale = self.stale_inputs(timeout);
         let ages: Vec<(String, String)> = {
+            let now = self.now();
             let i = self.inputs.lock().unwrap();
-            let now = Instant::now();
-            let age = |t: Option<Instant>| t.map(|t| format!("{:.3}", (now - t).as_secs_f64())).unwrap_or_else(|| "never".into());
+            let age = |t: Option<Arrival>| t.map(|t| format!("{:.3}", now - t)).unwrap_or_else(|| "never".into());
             vec![
                 ("camera_age_s".into(), age(i.camera_at)),
                 ("lidar_age_s".into(), age(i.lidar_at)),
                 ("speed_age_s".into(), age(i.speed.map(|s| s.1))),
-                ("target_point_age_s".into(), age(i.target_vehicle.map(|t| t.1).max(i.target_world.map(|t| t.1)))),
+                ("target_point_age_s".into(), age(i.target_vehicle.map(|t| t.1).into_iter().chain(i.target_world.map(|t| t.1)).reduce(f64::max))),
                 ("odometry_age_s".into(), age(i.pose.map(|p| p.1))),
                 ("route_points".into(), i.route.len().to_string()),
             ]

@@ -11,8 +11,6 @@ Must run in its own network namespace:
 import argparse
 import json
 import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -41,9 +39,8 @@ tmp.mkdir(parents=True, exist_ok=True)
 peer = tn.Peer(tmp)
 peer.running = False  # this script reads candidates through a listener instead of the polling thread
 P = peer.msg
-env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "RUST_LOG": "warn,rustdds=error", "ROS_DISTRO": "jazzy"}
-node = subprocess.Popen([str(tn.NODE), "--ros-args", "--params-file", str(tn.ROOT / "params" / "endfuser.yaml"),
-                         "-p", "init_random_preset:=lite", "-p", f"expected_rate_hz:={a.rate}", "-p", f"torch_threads:={a.torch_threads}"], env=env)
+node, _log = tn.start_node("--params-file", str(tn.ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite",
+                           "-p", f"expected_rate_hz:={a.rate}", "-p", f"torch_threads:={a.torch_threads}")
 
 sent = {}  # camera stamp → publish monotonic time
 rows = []
@@ -113,8 +110,7 @@ while True:
     i += 1
 time.sleep(1.0)
 inference = {kv.key: kv.value for st in last_diag[0].status if st.name.endswith(": inference") for kv in st.values}
-node.send_signal(signal.SIGINT)
-node.wait(10)
+tn.stop_node(node)
 
 warm = t_start + a.warmup
 r = np.array([x[1:] for x in rows if x[0] >= warm])

@@ -30,7 +30,7 @@ NODE = ROOT / "target" / "release" / "endfuser_node"
 RATE_HZ = 10.0
 CYCLONE_XML = """<CycloneDDS xmlns="https://cdds.io/config"><Domain Id="any"><General>
   <Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast>
-  <MaxMessageSize>{max_msg}</MaxMessageSize><FragmentSize>{frag}</FragmentSize></General>
+  <MaxMessageSize>{max_msg}B</MaxMessageSize><FragmentSize>{frag}B</FragmentSize></General>
   <Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>32</MaxAutoParticipantIndex>
   <Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"""
 
@@ -200,17 +200,32 @@ def diag_values(arr, suffix):
     raise AssertionError(f"no status *{suffix}")
 
 
+NODE_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "RUST_LOG": "warn,rustdds=error", "ROS_DISTRO": "jazzy"}
+
+
+def start_node(*ros_args):
+    """The node binary with loopback-only discovery; returns the process and its (growing) log lines."""
+    proc = subprocess.Popen([str(NODE), "--ros-args", *ros_args], env={**os.environ, **NODE_ENV},
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = []
+    threading.Thread(target=lambda: [log.append(line) for line in proc.stdout], daemon=True).start()
+    return proc, log
+
+
+def stop_node(proc):
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("interop")
     peer = Peer(tmp)
-    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "RUST_LOG": "warn,rustdds=error", "ROS_DISTRO": "jazzy"}
-    node = subprocess.Popen(
-        [str(NODE), "--ros-args", "--params-file", str(ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite", "-p", "safety_rule:=false", "-p", "expected_rate_hz:=10.0", "-p", "torch_threads:=1"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
-    log = []
-    threading.Thread(target=lambda: [log.append(line) for line in node.stdout], daemon=True).start()
+    node, log = start_node("--params-file", str(ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite",
+                           "-p", "safety_rule:=false", "-p", "expected_rate_hz:=10.0", "-p", "torch_threads:=1")
     deadline = time.monotonic() + 30
     while not peer.take("diagnostics") and time.monotonic() < deadline:
         assert node.poll() is None, "node exited:\n" + "".join(log)
@@ -219,11 +234,7 @@ def world(tmp_path_factory):
     bag = tmp / "sensors"
     make_bag(peer.ts, bag, 6.0, time.time_ns())
     yield peer, node, bag, log
-    node.send_signal(signal.SIGINT)
-    try:
-        node.wait(5)
-    except subprocess.TimeoutExpired:
-        node.kill()
+    stop_node(node)
     peer.running = False
 
 
@@ -389,3 +400,27 @@ def test_malformed_messages_are_counted_and_survived(world):
         n_before = int(before.get(f"malformed_{key[k]}", 0))
         n_after = int(after.get(f"malformed_{key[k]}", 0))
         assert n_after - n_before == len(ms), f"{k}: {n_after - n_before} counted of {len(ms)} sent ({after})"
+
+
+def set_param(name, value):
+    exe = ROOT / "target" / "release" / "examples" / "set_param"
+    return subprocess.run([str(exe), "/endfuser", name, str(value)], env={**os.environ, **NODE_ENV}, capture_output=True, text=True, timeout=30)
+
+
+def test_dynamic_parameters_through_parameter_services(world):
+    """rcl_interfaces/SetParameters (as `ros2 param set` sends it) changes N, λ and the rule while running."""
+    peer, node, bag, log = world
+    for name, value in [("num_candidates", 64), ("safety_rule", "true"), ("safety_lambda", 0.25)]:
+        r = set_param(name, value)
+        assert r.returncode == 0, r.stdout + r.stderr
+    r = set_param("ddim_steps", 0)
+    assert r.returncode != 0 and "ddim_steps" in (r.stdout + r.stderr), "invalid values are rejected with a reason"
+    t0 = time.monotonic()
+    replay(peer, bag)
+    cands = peer.take("candidates", t0)[5:]
+    assert cands and all(c.num_candidates == 64 and len(c.waypoints) == 64 * 16 for c in cands)
+    assert all(c.safety_rule_enabled and math.isclose(c.safety_lambda, 0.25, rel_tol=1e-6) for c in cands)
+    assert all(c.safety_brake == (c.speed_variance > 0.25) for c in cands), "the rule fires exactly above λ"
+    assert all(c.ddim_steps == 2 for c in cands)
+    for name, value in [("num_candidates", 128), ("safety_rule", "false")]:
+        assert set_param(name, value).returncode == 0
