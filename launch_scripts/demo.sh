@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# Demo: plan one frame of the generated test scene with `endfuser infer` and summarise the result.
+# Demo: 1. plan one frame of the generated test scene with `endfuser infer` and summarise the result;
+#       2. run the ROS 2 node against a Cyclone DDS peer that replays a rosbag2 of sensor streams.
 # Uses weights/lite.safetensors when it exists; until trained weights ship, it runs the lite preset with
 # UNTRAINED (seeded) weights and says so: the numbers then show the machinery, not a driving policy.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
-[ -x target/release/endfuser ] || ./launch_scripts/setup.sh
+[ -x target/release/endfuser ] && [ -x target/release/endfuser_node ] && .venv/bin/python -c "import cyclonedds, rosbags" 2>/dev/null \
+  || ./launch_scripts/setup.sh
 BIN=target/release/endfuser
 OUT=results/demo
 mkdir -p "$OUT"
@@ -29,3 +31,12 @@ print(f"control: steer {c['steer']:+.3f} throttle {c['throttle']:.3f} brake {c['
 print("timing ms:", {k: round(v, 1) for k, v in p["timing_ms"].items()})
 print(f"full JSON: {sys.argv[1]}")
 PY
+
+# 2. The node as a ROS 2 graph sees it, in its own network namespace (DDS never touches the host network).
+echo
+echo "== endfuser_node with a Cyclone DDS peer replaying a rosbag2 (own network namespace)"
+if unshare -n true 2>/dev/null; then
+  unshare -n bash -c 'ip link set lo up && "$0" tests/interop/demo_node.py' "$ROOT/.venv/bin/python"
+else
+  echo "(skipped: creating a network namespace needs root; see tests/interop/demo_node.py)"
+fi
