@@ -11,6 +11,7 @@ pub mod planning;
 pub mod preprocess;
 pub mod ros;
 pub mod scene;
+pub mod sim;
 
 /// `cpu`, `cuda` or `cuda:N`.
 pub fn cli_device(s: &str) -> anyhow::Result<tch::Device> {

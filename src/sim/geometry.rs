@@ -1,0 +1,172 @@
+//! World geometry for the simulator: yaw-oriented boxes on a ground plane, and ray casting against them.
+//!
+//! The world frame is REP-103-like (x east, y north, z up, yaw counter-clockwise); ego-frame sensor data is
+//! produced in REP-103 `base_link` and only converted to the CARLA frame by `preprocess`, like real data.
+use nalgebra::{Point3, Vector3};
+
+/// What a surface is, for colours, LiDAR intensity and (later) labels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Class {
+    Vehicle,
+    Pedestrian,
+    Building,
+    Pole,
+    TrafficLight,
+}
+
+/// A box of half extents `half`, centred at `center`, rotated by `yaw` about z.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Box3 {
+    pub center: [f64; 3],
+    pub half: [f64; 3],
+    pub yaw: f64,
+    pub color: [u8; 3],
+    pub class: Class,
+}
+
+/// A ray hit: distance along the (unit) ray, surface normal (world), and what was hit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hit {
+    pub t: f64,
+    pub normal: Vector3<f64>,
+    pub color: [u8; 3],
+    /// `None` for the ground.
+    pub object: Option<usize>,
+}
+
+/// Ground appearance at a world (x, y): road, lane marking, sidewalk, grass.
+pub type GroundPaint = dyn Fn(f64, f64) -> [u8; 3] + Send + Sync;
+
+pub struct Scene {
+    pub boxes: Vec<Box3>,
+    pub ground: Box<GroundPaint>,
+}
+
+impl Scene {
+    pub fn new(ground: Box<GroundPaint>) -> Self {
+        Self { boxes: Vec::new(), ground }
+    }
+
+    /// Nearest hit of the ray `o + t·d` (d unit length) with t in (0, max].
+    pub fn raycast(&self, o: &Point3<f64>, d: &Vector3<f64>, max: f64) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        if d.z < -1e-9 {
+            let t = -o.z / d.z;
+            if t > 0.0 && t <= max {
+                let p = o + d * t;
+                best = Some(Hit { t, normal: Vector3::z(), color: (self.ground)(p.x, p.y), object: None });
+            }
+        }
+        for (i, b) in self.boxes.iter().enumerate() {
+            let lim = best.map_or(max, |h| h.t);
+            if let Some((t, n)) = ray_box(o, d, b, lim) {
+                best = Some(Hit { t, normal: n, color: b.color, object: Some(i) });
+            }
+        }
+        best
+    }
+}
+
+/// Slab test in the box's frame. Returns the entry distance (≤ `max`) and the world normal of the entry face.
+pub fn ray_box(o: &Point3<f64>, d: &Vector3<f64>, b: &Box3, max: f64) -> Option<(f64, Vector3<f64>)> {
+    let (s, c) = b.yaw.sin_cos();
+    // World → box frame: rotate by −yaw about z around the centre.
+    let rel = [o.x - b.center[0], o.y - b.center[1], o.z - b.center[2]];
+    let lo = [c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], rel[2]];
+    let ld = [c * d.x + s * d.y, -s * d.x + c * d.y, d.z];
+    let (mut t0, mut t1, mut axis, mut sign) = (f64::NEG_INFINITY, f64::INFINITY, 0usize, 0.0);
+    for k in 0..3 {
+        if ld[k].abs() < 1e-12 {
+            if lo[k].abs() > b.half[k] {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / ld[k];
+        let (mut a, mut bb) = ((-b.half[k] - lo[k]) * inv, (b.half[k] - lo[k]) * inv);
+        let mut sg = -1.0;
+        if a > bb {
+            std::mem::swap(&mut a, &mut bb);
+            sg = 1.0;
+        }
+        if a > t0 {
+            t0 = a;
+            axis = k;
+            sign = sg;
+        }
+        t1 = t1.min(bb);
+        if t0 > t1 {
+            return None;
+        }
+    }
+    if t0 <= 1e-9 || t0 > max {
+        return None; // starting inside a box, or beyond range
+    }
+    let mut n_local = [0.0; 3];
+    n_local[axis] = sign;
+    let n = Vector3::new(c * n_local[0] - s * n_local[1], s * n_local[0] + c * n_local[1], n_local[2]);
+    Some((t0, n))
+}
+
+/// Ego pose in the world: position of `base_link` on the ground and heading.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EgoPose {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+}
+
+impl EgoPose {
+    /// base_link (REP-103) → world.
+    pub fn to_world(&self, p: [f64; 3]) -> Point3<f64> {
+        let (s, c) = self.yaw.sin_cos();
+        Point3::new(self.x + c * p[0] - s * p[1], self.y + s * p[0] + c * p[1], p[2])
+    }
+
+    pub fn dir_to_world(&self, v: [f64; 3]) -> Vector3<f64> {
+        let (s, c) = self.yaw.sin_cos();
+        Vector3::new(c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
+    }
+
+    /// world → base_link (REP-103).
+    pub fn to_ego(&self, p: &Point3<f64>) -> [f64; 3] {
+        let (s, c) = self.yaw.sin_cos();
+        let (dx, dy) = (p.x - self.x, p.y - self.y);
+        [c * dx + s * dy, -s * dx + c * dy, p.z]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unit_box(yaw: f64) -> Box3 {
+        Box3 { center: [10.0, 0.0, 1.0], half: [1.0, 2.0, 1.0], yaw, color: [1, 2, 3], class: Class::Vehicle }
+    }
+
+    #[test]
+    fn ray_hits_box_faces_and_ground() {
+        let s = Scene { boxes: vec![unit_box(0.0)], ground: Box::new(|_, _| [9, 9, 9]) };
+        let o = Point3::new(0.0, 0.0, 1.0);
+        let h = s.raycast(&o, &Vector3::x(), 100.0).unwrap();
+        assert!((h.t - 9.0).abs() < 1e-9 && h.normal == -Vector3::x() && h.object == Some(0));
+        // Rotated 90°: the 2 m half extent now lies along x → face at x = 8.
+        let s90 = Scene { boxes: vec![unit_box(std::f64::consts::FRAC_PI_2)], ground: Box::new(|_, _| [9, 9, 9]) };
+        let h = s90.raycast(&o, &Vector3::x(), 100.0).unwrap();
+        assert!((h.t - 8.0).abs() < 1e-9, "{}", h.t);
+        // Looking down 45° to the side: ground at distance √2.
+        let d = Vector3::new(0.0, 1.0, -1.0).normalize();
+        let h = s.raycast(&o, &d, 100.0).unwrap();
+        assert!((h.t - 2f64.sqrt()).abs() < 1e-9 && h.object.is_none() && h.color == [9, 9, 9]);
+        assert!(s.raycast(&o, &Vector3::y(), 100.0).is_none());
+        assert!(s.raycast(&o, &Vector3::x(), 5.0).is_none(), "beyond max range");
+    }
+
+    #[test]
+    fn ego_frame_roundtrip() {
+        let e = EgoPose { x: 5.0, y: -2.0, yaw: 0.7 };
+        let w = e.to_world([3.0, 1.0, 0.5]);
+        let back = e.to_ego(&w);
+        assert!((back[0] - 3.0).abs() < 1e-12 && (back[1] - 1.0).abs() < 1e-12);
+    }
+}
