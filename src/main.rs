@@ -35,6 +35,11 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// The synthetic world (work in progress: towns, sensors and pictures so far).
+    Sim {
+        #[command(subcommand)]
+        cmd: SimCmd,
+    },
     /// Print a preset's model config as YAML (the format of the weights sidecar).
     Config {
         #[arg(default_value = "lite")]
@@ -44,6 +49,26 @@ enum Cmd {
     Scene {
         #[arg(long, default_value = "results/scene")]
         out_dir: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum SimCmd {
+    /// PNG of a seeded town with a few routes (lane lines, target points ~30 m apart, light poles in red).
+    Town {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 4)]
+        routes: usize,
+        #[arg(long, default_value = "results/town.png")]
+        out: PathBuf,
+    },
+    /// PNG of a rendered sample at a route start: the camera image above the LiDAR BEV.
+    Sample {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "results/sample.png")]
+        out: PathBuf,
     },
 }
 
@@ -372,6 +397,32 @@ fn write_scene(dir: &Path) -> Result<()> {
     Ok(())
 }
 
+fn sim(cmd: SimCmd) -> Result<()> {
+    use endfuser::sim::{geometry::EgoPose, pictures, town::{Town, TownConfig}};
+    let save = |img: image::RgbImage, out: &Path| -> Result<()> {
+        if let Some(d) = out.parent() {
+            std::fs::create_dir_all(d)?;
+        }
+        img.save(out).with_context(|| format!("writing {}", out.display()))?;
+        println!("wrote {}", out.display());
+        Ok(())
+    };
+    match cmd {
+        SimCmd::Town { seed, routes, out } => {
+            let town = Town::generate(TownConfig { seed, ..Default::default() });
+            let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
+            save(pictures::town_map(&town, &rs, 0.5), &out)
+        }
+        SimCmd::Sample { seed, out } => {
+            let town = Town::generate(TownConfig { seed, ..Default::default() });
+            let r = town.lane_route(&town.random_route(seed * 1000, 3));
+            let (a, b) = (r[10], r[11]);
+            let pose = EgoPose { x: a[0], y: a[1], yaw: (b[1] - a[1]).atan2(b[0] - a[0]) };
+            save(pictures::sensor_sample(&town, &pose), &out)
+        }
+    }
+}
+
 fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
     match Cli::parse().cmd {
@@ -379,6 +430,7 @@ fn main() -> Result<()> {
         Cmd::Bench(a) => bench(a),
         Cmd::Features(a) => features(a),
         Cmd::Scene { out_dir } => write_scene(&out_dir),
+        Cmd::Sim { cmd } => sim(cmd),
         Cmd::Node { args } => endfuser::ros::node::run(args),
         Cmd::Config { preset } => {
             let cfg = Config::preset(&preset).with_context(|| format!("unknown preset `{preset}` (have {:?})", Config::PRESETS))?;

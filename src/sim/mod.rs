@@ -2,3 +2,5 @@
 //! camera and LiDAR in the TF++ rig. Towns, traffic, the expert, datasets and closed-loop scoring build on this.
 pub mod geometry;
 pub mod sensors;
+pub mod town;
+pub mod pictures;
