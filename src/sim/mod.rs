@@ -4,3 +4,4 @@ pub mod geometry;
 pub mod sensors;
 pub mod town;
 pub mod pictures;
+pub mod dynamics;

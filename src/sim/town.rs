@@ -239,20 +239,58 @@ impl Town {
         None
     }
 
-    /// A route through the junction sequence as dense points on the right-hand lane centre (1 m apart).
+    /// A route through the junction sequence as dense points on the right-hand lane centre (about 1 m apart).
+    /// Inside junctions the lane centres are joined by quadratic Bézier turns whose control point is where the two
+    /// lane lines cross, so the path is smooth enough to follow.
     pub fn lane_route(&self, junctions: &[usize]) -> Vec<[f64; 2]> {
         let off = self.cfg.lane_width / 2.0;
+        let trim = self.road_half_width() + 2.0;
+        // Per link: start, end (trimmed inside interior junctions), direction.
+        let n = junctions.len().saturating_sub(1);
+        let lanes: Vec<([f64; 2], [f64; 2], [f64; 2])> = (0..n)
+            .map(|i| {
+                let (a, b) = (self.nodes[junctions[i]], self.nodes[junctions[i + 1]]);
+                let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+                let d = [(b[0] - a[0]) / len, (b[1] - a[1]) / len];
+                let r = [d[1], -d[0]];
+                let t0 = if i == 0 { 0.0 } else { trim };
+                let t1 = if i + 1 == n { 0.0 } else { trim };
+                let p = |t: f64| [a[0] + d[0] * t + r[0] * off, a[1] + d[1] * t + r[1] * off];
+                (p(t0), p(len - t1), d)
+            })
+            .collect();
         let mut pts: Vec<[f64; 2]> = vec![];
-        for w in junctions.windows(2) {
-            let (a, b) = (self.nodes[w[0]], self.nodes[w[1]]);
-            let len = (b[0] - a[0]).hypot(b[1] - a[1]);
-            let dir = [(b[0] - a[0]) / len, (b[1] - a[1]) / len];
-            let right = [dir[1], -dir[0]];
-            let mut s = 0.0;
-            while s < len {
-                pts.push([a[0] + dir[0] * s + right[0] * off, a[1] + dir[1] * s + right[1] * off]);
-                s += 1.0;
+        let line = |p: [f64; 2], q: [f64; 2], pts: &mut Vec<[f64; 2]>| {
+            let len = (q[0] - p[0]).hypot(q[1] - p[1]);
+            let k = len.ceil().max(1.0) as usize;
+            for i in 0..k {
+                let t = i as f64 / k as f64;
+                pts.push([p[0] + (q[0] - p[0]) * t, p[1] + (q[1] - p[1]) * t]);
             }
+        };
+        for i in 0..n {
+            let (s0, e0, d0) = lanes[i];
+            line(s0, e0, &mut pts);
+            if i + 1 < n {
+                let (s1, _, d1) = lanes[i + 1];
+                // Control point: intersection of the two lane lines (midpoint when they are nearly parallel).
+                let den = d0[0] * d1[1] - d0[1] * d1[0];
+                let ctrl = if den.abs() < 0.2 {
+                    [(e0[0] + s1[0]) / 2.0, (e0[1] + s1[1]) / 2.0]
+                } else {
+                    let t = ((s1[0] - e0[0]) * d1[1] - (s1[1] - e0[1]) * d1[0]) / den;
+                    [e0[0] + d0[0] * t, e0[1] + d0[1] * t]
+                };
+                let k = 12;
+                for j in 0..k {
+                    let t = j as f64 / k as f64;
+                    let u = 1.0 - t;
+                    pts.push([u * u * e0[0] + 2.0 * u * t * ctrl[0] + t * t * s1[0], u * u * e0[1] + 2.0 * u * t * ctrl[1] + t * t * s1[1]]);
+                }
+            }
+        }
+        if let Some(last) = lanes.last() {
+            pts.push(last.1);
         }
         pts
     }
