@@ -15,7 +15,7 @@ if ! .venv/bin/python -c "import torch,sys; sys.exit(0 if torch.__version__.spli
   .venv/bin/pip install --quiet "torch==$TORCH_VERSION"
 fi
 # Test-only Python deps: the independent implementations the tests compare against.
-if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest, cyclonedds, rosbags" 2>/dev/null; then
+if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest, cyclonedds, rosbags, laspy, lazrs" 2>/dev/null; then
   echo "[setup] installing Python test deps"
   .venv/bin/pip install --quiet -r tests/python/requirements.txt
 fi

@@ -63,6 +63,26 @@ enum SimCmd {
         #[arg(long, default_value = "results/town.png")]
         out: PathBuf,
     },
+    /// Drive routes with the expert and write them in the TF++ dataset layout (parallel across routes).
+    Collect {
+        #[arg(long, default_value = "data")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 4)]
+        routes: usize,
+        /// Town seeds are taken round-robin from 0..towns.
+        #[arg(long, default_value_t = 2)]
+        towns: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 90.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 12)]
+        vehicles: usize,
+        #[arg(long, default_value_t = 6)]
+        walkers: usize,
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+    },
     /// PNG of a rendered sample at a route start: the camera image above the LiDAR BEV.
     Sample {
         #[arg(long, default_value_t = 0)]
@@ -412,6 +432,48 @@ fn sim(cmd: SimCmd) -> Result<()> {
             let town = Town::generate(TownConfig { seed, ..Default::default() });
             let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
             save(pictures::town_map(&town, &rs, 0.5), &out)
+        }
+        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, jobs } => {
+            use endfuser::sim::dataset::{collect_route, CollectConfig};
+            let bar = indicatif::ProgressBar::new(routes as u64);
+            bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} routes {elapsed_precise} eta {eta} {msg}").unwrap());
+            let next = std::sync::atomic::AtomicUsize::new(0);
+            let results = std::sync::Mutex::new(vec![]);
+            let t0 = std::time::Instant::now();
+            std::thread::scope(|sc| {
+                for _ in 0..jobs.max(1) {
+                    sc.spawn(|| loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        if i >= routes {
+                            break;
+                        }
+                        let cfg = CollectConfig {
+                            out: out.clone(),
+                            town: TownConfig { seed: i as u64 % towns.max(1), ..Default::default() },
+                            route_seed: seed * 100_000 + i as u64,
+                            vehicles,
+                            walkers,
+                            max_seconds: seconds,
+                            save_every: 5,
+                        };
+                        let r = collect_route(&cfg, i);
+                        if let Ok(s) = &r {
+                            bar.set_message(format!("last: {} frames, DS {:.0}", s.frames, s.driving_score));
+                        }
+                        bar.inc(1);
+                        results.lock().unwrap().push(r);
+                    });
+                }
+            });
+            bar.finish();
+            let results: Vec<_> = results.into_inner().unwrap().into_iter().collect::<Result<Vec<_>>>()?;
+            let frames: usize = results.iter().map(|r| r.frames).sum();
+            let ds = results.iter().map(|r| r.driving_score).sum::<f64>() / results.len().max(1) as f64;
+            let secs = t0.elapsed().as_secs_f64();
+            println!("{} routes, {frames} saved frames in {secs:.1} s ({:.2} saved frames/s, {:.1} simulated ticks/s); expert mean DS {ds:.1}",
+                results.len(), frames as f64 / secs, results.iter().map(|r| r.seconds / 0.05).sum::<f64>() / secs);
+            std::fs::write(out.join("collect_summary.json"), serde_json::to_string_pretty(&results)?)?;
+            Ok(())
         }
         SimCmd::Sample { seed, out } => {
             let town = Town::generate(TownConfig { seed, ..Default::default() });

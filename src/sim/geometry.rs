@@ -40,11 +40,54 @@ pub type GroundPaint = dyn Fn(f64, f64) -> [u8; 3] + Send + Sync;
 pub struct Scene {
     pub boxes: Vec<Box3>,
     pub ground: Box<GroundPaint>,
+    grid: Option<Grid>,
+}
+
+/// A uniform 2-D grid over the boxes' footprints, walked cell by cell along a ray (2-D DDA), so a ray tests only
+/// the boxes near its path instead of all of them.
+struct Grid {
+    x0: f64,
+    y0: f64,
+    cell: f64,
+    nx: usize,
+    ny: usize,
+    cells: Vec<Vec<u32>>,
+}
+
+impl Grid {
+    fn build(boxes: &[Box3], cell: f64) -> Option<Self> {
+        if boxes.is_empty() {
+            return None;
+        }
+        let r = |b: &Box3| b.half[0].hypot(b.half[1]);
+        let x0 = boxes.iter().map(|b| b.center[0] - r(b)).fold(f64::MAX, f64::min) - cell;
+        let y0 = boxes.iter().map(|b| b.center[1] - r(b)).fold(f64::MAX, f64::min) - cell;
+        let x1 = boxes.iter().map(|b| b.center[0] + r(b)).fold(f64::MIN, f64::max) + cell;
+        let y1 = boxes.iter().map(|b| b.center[1] + r(b)).fold(f64::MIN, f64::max) + cell;
+        let (nx, ny) = (((x1 - x0) / cell).ceil() as usize, ((y1 - y0) / cell).ceil() as usize);
+        let mut cells = vec![Vec::new(); nx * ny];
+        for (i, b) in boxes.iter().enumerate() {
+            let rr = r(b);
+            let (ia, ib) = (((b.center[0] - rr - x0) / cell) as usize, ((b.center[0] + rr - x0) / cell) as usize);
+            let (ja, jb) = (((b.center[1] - rr - y0) / cell) as usize, ((b.center[1] + rr - y0) / cell) as usize);
+            for j in ja..=jb.min(ny - 1) {
+                for ii in ia..=ib.min(nx - 1) {
+                    cells[j * nx + ii].push(i as u32);
+                }
+            }
+        }
+        Some(Self { x0, y0, cell, nx, ny, cells })
+    }
 }
 
 impl Scene {
     pub fn new(ground: Box<GroundPaint>) -> Self {
-        Self { boxes: Vec::new(), ground }
+        Self { boxes: Vec::new(), ground, grid: None }
+    }
+
+    /// Index the boxes for fast ray casting; call after the boxes are final (and again if they change).
+    pub fn build_index(&mut self) {
+        self.grid = Grid::build(&self.boxes, 8.0);
     }
 
     /// Nearest hit of the ray `o + t·d` (d unit length) with t in (0, max].
@@ -57,10 +100,49 @@ impl Scene {
                 best = Some(Hit { t, normal: Vector3::z(), color: (self.ground)(p.x, p.y), object: None });
             }
         }
-        for (i, b) in self.boxes.iter().enumerate() {
+        let test = |i: usize, best: &mut Option<Hit>| {
             let lim = best.map_or(max, |h| h.t);
-            if let Some((t, n)) = ray_box(o, d, b, lim) {
-                best = Some(Hit { t, normal: n, color: b.color, object: Some(i) });
+            if let Some((t, n)) = ray_box(o, d, &self.boxes[i], lim) {
+                *best = Some(Hit { t, normal: n, color: self.boxes[i].color, object: Some(i) });
+            }
+        };
+        let Some(g) = &self.grid else {
+            for i in 0..self.boxes.len() {
+                test(i, &mut best);
+            }
+            return best;
+        };
+        // 2-D DDA over the grid, in units of the 3-D ray parameter t.
+        let lim = best.map_or(max, |h| h.t);
+        let (fx, fy) = ((o.x - g.x0) / g.cell, (o.y - g.y0) / g.cell);
+        let (mut ci, mut cj) = (fx.floor() as i64, fy.floor() as i64);
+        let step = |dv: f64| if dv > 0.0 { 1i64 } else { -1 };
+        let (si, sj) = (step(d.x), step(d.y));
+        let inf = f64::INFINITY;
+        let next = |f: f64, c: i64, s: i64, dv: f64| if dv.abs() < 1e-12 { inf } else { ((c + i64::from(s > 0)) as f64 - f) * g.cell / dv };
+        let (mut tx, mut ty) = (next(fx, ci, si, d.x), next(fy, cj, sj, d.y));
+        let (dtx, dty) = (if d.x.abs() < 1e-12 { inf } else { g.cell / d.x.abs() }, if d.y.abs() < 1e-12 { inf } else { g.cell / d.y.abs() });
+        let mut t_enter = 0.0;
+        while t_enter <= lim.min(best.map_or(max, |h| h.t)) {
+            let inside = ci >= 0 && cj >= 0 && (ci as usize) < g.nx && (cj as usize) < g.ny;
+            if inside {
+                for &i in &g.cells[cj as usize * g.nx + ci as usize] {
+                    test(i as usize, &mut best);
+                }
+            } else if (ci < 0 && si < 0) || (cj < 0 && sj < 0) || (ci >= g.nx as i64 && si > 0) || (cj >= g.ny as i64 && sj > 0) {
+                break; // outside and moving away
+            }
+            let t_exit = tx.min(ty);
+            if best.is_some_and(|h| h.object.is_some() && h.t <= t_exit) || t_exit == inf {
+                break;
+            }
+            t_enter = t_exit;
+            if tx < ty {
+                ci += si;
+                tx += dtx;
+            } else {
+                cj += sj;
+                ty += dty;
             }
         }
         best
@@ -146,12 +228,15 @@ mod tests {
 
     #[test]
     fn ray_hits_box_faces_and_ground() {
-        let s = Scene { boxes: vec![unit_box(0.0)], ground: Box::new(|_, _| [9, 9, 9]) };
+        let mut s = Scene::new(Box::new(|_, _| [9, 9, 9]));
+        s.boxes.push(unit_box(0.0));
         let o = Point3::new(0.0, 0.0, 1.0);
         let h = s.raycast(&o, &Vector3::x(), 100.0).unwrap();
         assert!((h.t - 9.0).abs() < 1e-9 && h.normal == -Vector3::x() && h.object == Some(0));
         // Rotated 90°: the 2 m half extent now lies along x → face at x = 8.
-        let s90 = Scene { boxes: vec![unit_box(std::f64::consts::FRAC_PI_2)], ground: Box::new(|_, _| [9, 9, 9]) };
+        let mut s90 = Scene::new(Box::new(|_, _| [9, 9, 9]));
+        s90.boxes.push(unit_box(std::f64::consts::FRAC_PI_2));
+        s90.build_index();
         let h = s90.raycast(&o, &Vector3::x(), 100.0).unwrap();
         assert!((h.t - 8.0).abs() < 1e-9, "{}", h.t);
         // Looking down 45° to the side: ground at distance √2.
@@ -160,6 +245,35 @@ mod tests {
         assert!((h.t - 2f64.sqrt()).abs() < 1e-9 && h.object.is_none() && h.color == [9, 9, 9]);
         assert!(s.raycast(&o, &Vector3::y(), 100.0).is_none());
         assert!(s.raycast(&o, &Vector3::x(), 5.0).is_none(), "beyond max range");
+    }
+
+    #[test]
+    fn grid_index_finds_the_same_hits_as_brute_force() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut s = Scene::new(Box::new(|_, _| [1, 1, 1]));
+        for _ in 0..200 {
+            s.boxes.push(Box3 {
+                center: [rng.gen_range(-100.0..100.0), rng.gen_range(-100.0..100.0), 1.0],
+                half: [rng.gen_range(0.3..6.0), rng.gen_range(0.3..6.0), rng.gen_range(0.5..8.0)],
+                yaw: rng.gen_range(-3.0..3.0),
+                color: [0, 0, 0],
+                class: Class::Building,
+            });
+        }
+        let rays: Vec<(Point3<f64>, Vector3<f64>)> = (0..3000)
+            .map(|_| (Point3::new(rng.gen_range(-120.0..120.0), rng.gen_range(-120.0..120.0), rng.gen_range(0.5..3.0)),
+                      Vector3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-0.3..0.2)).normalize()))
+            .collect();
+        let brute: Vec<Option<Hit>> = rays.iter().map(|(o, d)| s.raycast(o, d, 150.0)).collect();
+        s.build_index();
+        for ((o, d), b) in rays.iter().zip(&brute) {
+            let g = s.raycast(o, d, 150.0);
+            assert_eq!(g.map(|h| h.object), b.map(|h| h.object), "ray {o:?} {d:?}");
+            if let (Some(g), Some(b)) = (g, b) {
+                assert!((g.t - b.t).abs() < 1e-9);
+            }
+        }
     }
 
     #[test]

@@ -8,3 +8,4 @@ pub mod town;
 pub mod pictures;
 pub mod dynamics;
 pub mod world;
+pub mod dataset;

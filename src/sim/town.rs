@@ -211,6 +211,7 @@ impl Town {
         let paint = self.ground_paint();
         let mut s = Scene::new(Box::new(move |x, y| paint(x, y)));
         s.boxes = self.boxes.clone();
+        s.build_index();
         s
     }
 

@@ -259,6 +259,7 @@ impl World {
             let p = w.position();
             s.boxes.push(Box3 { center: [p[0], p[1], WALKER_HALF[2]], half: WALKER_HALF, yaw: 0.0, color: [230, 120, 40], class: Class::Pedestrian });
         }
+        s.build_index();
         s
     }
 }
