@@ -83,6 +83,18 @@ enum SimCmd {
         #[arg(long, default_value_t = 2)]
         jobs: usize,
     },
+    /// Drive the standard evaluation routes (held-out towns) and write the results JSON + Markdown table.
+    Eval {
+        /// Only `expert` so far.
+        #[arg(long, default_value = "expert")]
+        agent: String,
+        #[arg(long, default_value = "results/eval_expert.json")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 12)]
+        vehicles: usize,
+        #[arg(long, default_value_t = 6)]
+        walkers: usize,
+    },
     /// PNG of a rendered sample at a route start: the camera image above the LiDAR BEV.
     Sample {
         #[arg(long, default_value_t = 0)]
@@ -455,6 +467,7 @@ fn sim(cmd: SimCmd) -> Result<()> {
                             walkers,
                             max_seconds: seconds,
                             save_every: 5,
+                            write: true,
                         };
                         let r = collect_route(&cfg, i);
                         if let Ok(s) = &r {
@@ -473,6 +486,44 @@ fn sim(cmd: SimCmd) -> Result<()> {
             println!("{} routes, {frames} saved frames in {secs:.1} s ({:.2} saved frames/s, {:.1} simulated ticks/s); expert mean DS {ds:.1}",
                 results.len(), frames as f64 / secs, results.iter().map(|r| r.seconds / 0.05).sum::<f64>() / secs);
             std::fs::write(out.join("collect_summary.json"), serde_json::to_string_pretty(&results)?)?;
+            Ok(())
+        }
+        SimCmd::Eval { agent, out, vehicles, walkers } => {
+            use endfuser::sim::dataset::{aggregate, collect_route, eval_set, CollectConfig};
+            if agent != "expert" {
+                bail!("agent `{agent}`: only the expert can drive the evaluation yet");
+            }
+            let t0 = std::time::Instant::now();
+            let jobs: Vec<(usize, (u64, u64))> = eval_set().into_iter().enumerate().collect();
+            let rows = std::sync::Mutex::new(vec![]);
+            std::thread::scope(|sc| {
+                for chunk in jobs.chunks(jobs.len().div_ceil(2)) {
+                    let rows = &rows;
+                    sc.spawn(move || {
+                        for &(i, (town, route)) in chunk {
+                            let cfg = CollectConfig { out: PathBuf::new(), town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles, walkers, max_seconds: 300.0, save_every: 5, write: false };
+                            let r = collect_route(&cfg, i);
+                            rows.lock().unwrap().push((i, r));
+                        }
+                    });
+                }
+            });
+            let mut rows = rows.into_inner().unwrap();
+            rows.sort_by_key(|r| r.0);
+            let rows: Vec<_> = rows.into_iter().map(|(_, r)| r).collect::<Result<Vec<_>>>()?;
+            let res = aggregate(&rows);
+            if let Some(d) = out.parent() {
+                std::fs::create_dir_all(d)?;
+            }
+            std::fs::write(&out, serde_json::to_string_pretty(&res)?)?;
+            let mut md = String::from("| route | town | RC | IS | DS | km | ped | veh | static | red | timeout | blocked |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+            for (i, (r, (town, _))) in rows.iter().zip(eval_set()).enumerate() {
+                md += &format!("| {i} | {town} | {:.1} | {:.3} | {:.1} | {:.2} | {} | {} | {} | {} | {} | {} |\n", r.route_completion, r.infraction_score, r.driving_score, r.km, r.collisions_pedestrian, r.collisions_vehicle, r.collisions_static, r.red_lights, r.timeout, r.blocked);
+            }
+            md += &format!("\n**{agent}: DS {:.1}, RC {:.1}, IS {:.3}** over {} routes, {:.2} km\n", res["driving_score"].as_f64().unwrap(), res["route_completion"].as_f64().unwrap(), res["infraction_score"].as_f64().unwrap(), rows.len(), res["km_driven"].as_f64().unwrap());
+            std::fs::write(out.with_extension("md"), &md)?;
+            print!("{md}");
+            println!("evaluation took {:.1} s; wrote {} and {}", t0.elapsed().as_secs_f64(), out.display(), out.with_extension("md").display());
             Ok(())
         }
         SimCmd::Sample { seed, out } => {

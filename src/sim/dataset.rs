@@ -25,6 +25,8 @@ pub struct CollectConfig {
     pub max_seconds: f64,
     /// Simulation ticks per saved frame (5 → 4 Hz at 20 Hz).
     pub save_every: usize,
+    /// Write sensors and labels (false: drive and score only, as the evaluation does).
+    pub write: bool,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -36,6 +38,15 @@ pub struct RouteSummary {
     pub driving_score: f64,
     pub infractions: Vec<String>,
     pub seconds: f64,
+    /// Distance the ego drove, km.
+    pub km: f64,
+    pub route_km: f64,
+    pub timeout: bool,
+    pub blocked: bool,
+    pub collisions_pedestrian: usize,
+    pub collisions_vehicle: usize,
+    pub collisions_static: usize,
+    pub red_lights: usize,
 }
 
 const DT: f64 = 0.05;
@@ -88,8 +99,10 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     let ego0 = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0 };
     let stem = format!("town{:02}_route{:03}", cfg.town.seed, route_index);
     let dir = cfg.out.join("synth").join(format!("Routes_town{:02}_Repetition0", cfg.town.seed)).join(&stem);
-    for sub in ["rgb", "lidar", "measurements", "boxes"] {
-        std::fs::create_dir_all(dir.join(sub))?;
+    if cfg.write {
+        for sub in ["rgb", "lidar", "measurements", "boxes"] {
+            std::fs::create_dir_all(dir.join(sub))?;
+        }
     }
     let mut world = World::new(town, cfg.vehicles, cfg.walkers, ego0, cfg.route_seed ^ 0x5eed);
     let stops = world.stops_on(&route, &j);
@@ -102,10 +115,26 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     let mut prev_half: Vec<nalgebra::Point3<f64>> = vec![];
     let mut frame = 0usize;
     let ticks = (cfg.max_seconds / DT) as usize;
+    let (mut km, mut still_since, mut blocked) = (0.0, 0.0, false);
     for tick in 0..ticks {
         let sit = world.ego_situation(&route, expert.progress, &stops);
         let ctl = expert.step(&world.ego, &sit);
         let pose = EgoPose { x: world.ego.x, y: world.ego.y, yaw: world.ego.yaw };
+        km += world.ego.v * DT / 1000.0;
+        // CARLA's "agent blocked": no motion for 90 s.
+        if world.ego.v > 0.1 {
+            still_since = world.time;
+        } else if world.time - still_since > 90.0 {
+            blocked = true;
+            break;
+        }
+        if !cfg.write {
+            world.step(ctl.throttle, ctl.brake, ctl.steer, DT, &stops, &route, expert.progress);
+            if expert.done() {
+                break;
+            }
+            continue;
+        }
         // Half a LiDAR turn per 20 Hz tick.
         let scene = world.scene();
         let az0 = (tick % 2) as f64 * std::f64::consts::PI;
@@ -199,7 +228,16 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     };
     let is: f64 = world.infractions.iter().map(|(_, k)| penalty(k)).product();
     let rc = 100.0 * (expert.progress + 2).min(route.len()) as f64 / route.len() as f64;
+    let count = |k: super::world::Infraction| world.infractions.iter().filter(|(_, x)| *x == k).count();
     let summary = RouteSummary {
+        km,
+        route_km: route.windows(2).map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1])).sum::<f64>() / 1000.0,
+        timeout: !expert.done() && !blocked,
+        blocked,
+        collisions_pedestrian: count(super::world::Infraction::CollisionPedestrian),
+        collisions_vehicle: count(super::world::Infraction::CollisionVehicle),
+        collisions_static: count(super::world::Infraction::CollisionStatic),
+        red_lights: count(super::world::Infraction::RedLight),
         dir: dir.clone(),
         frames: frame,
         route_completion: rc,
@@ -208,9 +246,64 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
         infractions: world.infractions.iter().map(|(t, k)| format!("{k:?} at {t:.1} s")).collect(),
         seconds: world.time,
     };
-    write_gz(&dir.join("results.json.gz"), &json!({
-        "scores": {"score_composed": summary.driving_score, "score_route": rc, "score_penalty": is},
-        "infractions": summary.infractions, "meta": {"duration_game": world.time, "town_seed": cfg.town.seed, "route_seed": cfg.route_seed},
-    }))?;
+    if cfg.write {
+        write_gz(&dir.join("results.json.gz"), &json!({
+            "scores": {"score_composed": summary.driving_score, "score_route": rc, "score_penalty": is},
+            "infractions": summary.infractions, "meta": {"duration_game": world.time, "town_seed": cfg.town.seed, "route_seed": cfg.route_seed},
+        }))?;
+    }
     Ok(summary)
+}
+
+/// The standard evaluation set: towns never used for training data (seeds 100–103), five fixed routes each.
+pub fn eval_set() -> Vec<(u64, u64)> {
+    (100..104u64).flat_map(|t| (1..=5).map(move |r| (t, t * 1000 + r))).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_expert_drives_the_evaluation_set_with_ds_at_least_90() {
+        let rows: Vec<RouteSummary> = eval_set()
+            .into_iter()
+            .enumerate()
+            .map(|(i, (town, route))| {
+                let cfg = CollectConfig { out: PathBuf::new(), town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 300.0, save_every: 5, write: false };
+                collect_route(&cfg, i).unwrap()
+            })
+            .collect();
+        let agg = aggregate(&rows);
+        let ds = agg["driving_score"].as_f64().unwrap();
+        assert!(ds >= 90.0, "expert DS {ds:.1}: {agg}");
+        // The LB 1.0 arithmetic: DS per route = RC · IS, IS = product of penalties.
+        for r in &rows {
+            let is = 0.5f64.powi(r.collisions_pedestrian as i32) * 0.6f64.powi(r.collisions_vehicle as i32) * 0.65f64.powi(r.collisions_static as i32) * 0.7f64.powi(r.red_lights as i32);
+            assert!((r.infraction_score - is).abs() < 1e-12 && (r.driving_score - r.route_completion * is).abs() < 1e-9);
+        }
+    }
+}
+
+/// Aggregate route summaries the CARLA leaderboard way: DS, RC and IS are means over routes; infractions per km.
+pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
+    let n = rows.len().max(1) as f64;
+    let mean = |f: fn(&RouteSummary) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    let km: f64 = rows.iter().map(|r| r.km).sum::<f64>().max(1e-9);
+    let per_km = |f: fn(&RouteSummary) -> usize| rows.iter().map(f).sum::<usize>() as f64 / km;
+    json!({
+        "driving_score": mean(|r| r.driving_score),
+        "route_completion": mean(|r| r.route_completion),
+        "infraction_score": mean(|r| r.infraction_score),
+        "km_driven": km,
+        "per_km": {
+            "collisions_pedestrian": per_km(|r| r.collisions_pedestrian),
+            "collisions_vehicle": per_km(|r| r.collisions_vehicle),
+            "collisions_static": per_km(|r| r.collisions_static),
+            "red_light": per_km(|r| r.red_lights),
+            "timeouts": per_km(|r| usize::from(r.timeout)),
+            "blocked": per_km(|r| usize::from(r.blocked)),
+        },
+        "per_route": rows,
+    })
 }
