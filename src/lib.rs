@@ -5,6 +5,7 @@
 //! (backbone once per frame, DDIM over N candidates) → [`planning`] (Algorithm 1, safety rule, PID).
 //! [`pipeline`] runs the three in order with per-stage timings.
 pub mod frames;
+pub mod bag;
 pub mod model;
 pub mod pipeline;
 pub mod planning;

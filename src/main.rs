@@ -82,6 +82,9 @@ enum SimCmd {
         walkers: usize,
         #[arg(long, default_value_t = 2)]
         jobs: usize,
+        /// Also write each drive as a rosbag2 (MCAP) with carla-ros-bridge topics.
+        #[arg(long)]
+        bag: bool,
     },
     /// Drive the standard evaluation routes (held-out towns) and write the results JSON + Markdown table.
     Eval {
@@ -445,7 +448,7 @@ fn sim(cmd: SimCmd) -> Result<()> {
             let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
             save(pictures::town_map(&town, &rs, 0.5), &out)
         }
-        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, jobs } => {
+        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, jobs, bag } => {
             use endfuser::sim::dataset::{collect_route, CollectConfig};
             let bar = indicatif::ProgressBar::new(routes as u64);
             bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} routes {elapsed_precise} eta {eta} {msg}").unwrap());
@@ -468,6 +471,7 @@ fn sim(cmd: SimCmd) -> Result<()> {
                             max_seconds: seconds,
                             save_every: 5,
                             write: true,
+                            bag,
                         };
                         let r = collect_route(&cfg, i);
                         if let Ok(s) = &r {
@@ -501,7 +505,7 @@ fn sim(cmd: SimCmd) -> Result<()> {
                     let rows = &rows;
                     sc.spawn(move || {
                         for &(i, (town, route)) in chunk {
-                            let cfg = CollectConfig { out: PathBuf::new(), town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles, walkers, max_seconds: 300.0, save_every: 5, write: false };
+                            let cfg = CollectConfig { out: PathBuf::new(), town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles, walkers, max_seconds: 300.0, save_every: 5, write: false, bag: false };
                             let r = collect_route(&cfg, i);
                             rows.lock().unwrap().push((i, r));
                         }

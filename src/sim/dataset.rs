@@ -27,6 +27,8 @@ pub struct CollectConfig {
     pub save_every: usize,
     /// Write sensors and labels (false: drive and score only, as the evaluation does).
     pub write: bool,
+    /// Also export the drive as a rosbag2 (MCAP) with carla-ros-bridge topics, in `<route>/bag/`.
+    pub bag: bool,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -50,6 +52,14 @@ pub struct RouteSummary {
 }
 
 const DT: f64 = 0.05;
+/// Bag time of sim time 0 (1 s, so no stamp is zero).
+const BAG_T0: u64 = 1_000_000_000;
+
+use crate::ros::msgs as M;
+
+fn stamp(t: f64) -> M::Time {
+    M::Time::from_secs_f64(1.0 + t)
+}
 
 fn write_gz(path: &Path, v: &serde_json::Value) -> Result<()> {
     let f = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
@@ -113,6 +123,11 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     let mut planner: VecDeque<[f64; 2]> = tps.iter().copied().collect();
     // The previous half sweep, in world coordinates (so it can be moved into any later ego frame).
     let mut prev_half: Vec<nalgebra::Point3<f64>> = vec![];
+    let mut bag = if cfg.write && cfg.bag { Some(crate::bag::BagWriter::create(&dir.join("bag"))?) } else { None };
+    if let Some(b) = bag.as_mut() {
+        let poses = tps.iter().map(|p| M::PoseStamped { header: M::Header { stamp: M::Time::default(), frame_id: "map".into() }, pose: M::Pose { position: M::Point { x: p[0], y: p[1], z: 0.0 }, ..Default::default() } }).collect();
+        b.write("/carla/ego_vehicle/waypoints", "nav_msgs/msg/Path", BAG_T0, &M::Path { header: M::Header { stamp: stamp(0.0), frame_id: "map".into() }, poses })?;
+    }
     let mut frame = 0usize;
     let ticks = (cfg.max_seconds / DT) as usize;
     let (mut km, mut still_since, mut blocked) = (0.0, 0.0, false);
@@ -135,6 +150,20 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             }
             continue;
         }
+        if let Some(b) = bag.as_mut() {
+            let t_ns = BAG_T0 + (world.time * 1e9) as u64;
+            let h = |f: &str| M::Header { stamp: stamp(world.time), frame_id: f.into() };
+            b.write("/clock", "rosgraph_msgs/msg/Clock", t_ns, &M::Clock { clock: stamp(world.time) })?;
+            b.write("/carla/ego_vehicle/speedometer", "std_msgs/msg/Float32", t_ns, &M::Float32 { data: world.ego.v as f32 })?;
+            let pose_msg = M::Pose { position: M::Point { x: pose.x, y: pose.y, z: 0.0 }, orientation: M::Quaternion::from_yaw(pose.yaw) };
+            let twist = M::Twist { linear: M::Vector3 { x: world.ego.v, ..Default::default() }, ..Default::default() };
+            b.write("/carla/ego_vehicle/odometry", "nav_msgs/msg/Odometry", t_ns, &M::Odometry {
+                header: h("map"),
+                child_frame_id: "ego_vehicle".into(),
+                pose: M::PoseWithCovariance { pose: pose_msg, covariance: [0.0; 36] },
+                twist: M::TwistWithCovariance { twist, covariance: [0.0; 36] },
+            })?;
+        }
         // Half a LiDAR turn per 20 Hz tick.
         let scene = world.scene();
         let az0 = (tick % 2) as f64 * std::f64::consts::PI;
@@ -147,6 +176,20 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             }).collect();
             write_laz(&dir.join(format!("lidar/{frame:04}.laz")), &pts)?;
             let rgb = camera.render(&scene, &pose);
+            if let Some(b) = bag.as_mut() {
+                // carla-ros-bridge: bgra8 camera; LiDAR x, y, z, intensity float32 in its own (REP-103) frame.
+                let t_ns = BAG_T0 + (world.time * 1e9) as u64;
+                let h = |f: &str| M::Header { stamp: stamp(world.time), frame_id: f.into() };
+                let bgra: Vec<u8> = rgb.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0], 255]).collect();
+                b.write("/carla/ego_vehicle/rgb_front/image", "sensor_msgs/msg/Image", t_ns, &M::Image { header: h("ego_vehicle/rgb_front"), height: camera.height, width: camera.width, encoding: "bgra8".into(), is_bigendian: 0, step: camera.width * 4, data: bgra })?;
+                let sensor_pts: Vec<u8> = half_world.iter().chain(prev_half.iter()).flat_map(|w| {
+                    let q = pose.to_ego(w);
+                    [q[0] - lidar.pos[0], q[1] - lidar.pos[1], q[2] - lidar.pos[2], 1.0].map(|v| v as f32).into_iter().flat_map(|v| v.to_le_bytes())
+                }).collect();
+                let n = (sensor_pts.len() / 16) as u32;
+                let fields = ["x", "y", "z", "intensity"].iter().enumerate().map(|(i, f)| M::PointField { name: f.to_string(), offset: 4 * i as u32, datatype: 7, count: 1 }).collect();
+                b.write("/carla/ego_vehicle/lidar", "sensor_msgs/msg/PointCloud2", t_ns, &M::PointCloud2 { header: h("ego_vehicle/lidar"), height: 1, width: n, fields, is_bigendian: false, point_step: 16, row_step: 16 * n, data: sensor_pts, is_dense: true })?;
+            }
             image::RgbImage::from_raw(camera.width, camera.height, rgb).context("camera buffer")?.save_with_format(dir.join(format!("rgb/{frame:04}.jpg")), image::ImageFormat::Jpeg)?;
             let tp = route_target(&mut planner, [pose.x, pose.y], 7.5, 50.0).unwrap_or(*route.last().unwrap());
             let tp_next = planner.get(2).copied().unwrap_or(tp);
@@ -219,6 +262,9 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             break;
         }
     }
+    if let Some(b) = bag {
+        b.finish()?;
+    }
     // CARLA leaderboard 1.0 penalties.
     let penalty = |k: &super::world::Infraction| match k {
         super::world::Infraction::CollisionPedestrian => 0.5,
@@ -270,7 +316,7 @@ mod tests {
             .into_iter()
             .enumerate()
             .map(|(i, (town, route))| {
-                let cfg = CollectConfig { out: PathBuf::new(), town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 300.0, save_every: 5, write: false };
+                let cfg = CollectConfig { out: PathBuf::new(), town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 300.0, save_every: 5, write: false, bag: false };
                 collect_route(&cfg, i).unwrap()
             })
             .collect();

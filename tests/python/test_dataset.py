@@ -23,7 +23,7 @@ def load(p):
 
 
 def test_tfpp_layout_roundtrip(tmp_path):
-    subprocess.run([str(BIN), "sim", "collect", "--out", str(tmp_path), "--routes", "1", "--towns", "1", "--seconds", "12", "--jobs", "1"],
+    subprocess.run([str(BIN), "sim", "collect", "--out", str(tmp_path), "--routes", "1", "--towns", "1", "--seconds", "12", "--jobs", "1", "--bag"],
                    check=True, capture_output=True)
     routes = list((tmp_path / "synth").glob("Routes_*_Repetition0/*"))
     assert len(routes) == 1
@@ -69,3 +69,27 @@ def test_tfpp_layout_roundtrip(tmp_path):
         for b in bx[1:]:
             assert b["class"] in {"car", "walker", "traffic_light"} and b["distance"] < 40.0
             assert abs(np.hypot(*b["position"][:2]) - b["distance"]) < 1e-6
+
+
+def test_rosbag2_export_reads_with_rosbags(tmp_path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    subprocess.run([str(BIN), "sim", "collect", "--out", str(tmp_path), "--routes", "1", "--towns", "1", "--seconds", "4", "--jobs", "1", "--bag"],
+                   check=True, capture_output=True)
+    bag = next((tmp_path / "synth").glob("Routes_*/*/bag"))
+    counts = {}
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as r:
+        for conn, t, raw in r.messages():
+            m = r.deserialize(raw, conn.msgtype)
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic == "/carla/ego_vehicle/rgb_front/image":
+                assert m.encoding == "bgra8" and len(m.data) == 1024 * 256 * 4
+            if conn.topic == "/carla/ego_vehicle/lidar":
+                assert [f.name for f in m.fields] == ["x", "y", "z", "intensity"] and m.point_step == 16
+                xyz = np.frombuffer(m.data, np.float32).reshape(-1, 4)[:, :3]
+                assert np.abs(xyz[:, 2] + 2.5).min() < 0.05, "ground 2.5 m below the sensor"
+            if conn.topic == "/clock":
+                assert abs(m.clock.sec + m.clock.nanosec * 1e-9 - t * 1e-9) < 1e-6, "/clock equals the bag time"
+    assert counts == {"/clock": 80, "/carla/ego_vehicle/speedometer": 80, "/carla/ego_vehicle/odometry": 80,
+                      "/carla/ego_vehicle/rgb_front/image": 16, "/carla/ego_vehicle/lidar": 16, "/carla/ego_vehicle/waypoints": 1}
