@@ -9,7 +9,7 @@ use crate::model::Model;
 use crate::pipeline::{Pipeline, SamplingConfig, SensorFrame};
 use crate::planning::{PlanningConfig, Selection};
 use crate::preprocess::lidar::Extrinsics;
-use crate::preprocess::{CloudView, ImageView, LidarConfig, PointField as PF};
+use crate::preprocess::{CloudView, ImageView, LidarConfig};
 use anyhow::{bail, Context as _, Result};
 use futures::StreamExt;
 use ros2_client::dds::{Context, Node, Publisher};
@@ -335,7 +335,7 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
             out.brake(stamp, &base);
             continue;
         };
-        let fields: Vec<PF> = cloud.fields.iter().map(|f| PF { name: f.name.clone(), offset: f.offset, datatype: f.datatype, count: f.count }).collect();
+        let fields = super::state::fields(cloud);
         let Ok(encoding) = img.encoding.parse() else {
             continue; // rejected at receive time already
         };

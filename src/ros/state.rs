@@ -79,7 +79,8 @@ fn stamp(h: &Header) -> f64 {
     h.stamp.as_secs_f64()
 }
 
-fn fields(msg: &PointCloud2) -> Vec<PF> {
+/// PointCloud2 field descriptions in the preprocessor's terms.
+pub fn fields(msg: &PointCloud2) -> Vec<PF> {
     msg.fields.iter().map(|f| PF { name: f.name.clone(), offset: f.offset, datatype: f.datatype, count: f.count }).collect()
 }
 

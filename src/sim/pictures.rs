@@ -1,9 +1,7 @@
 //! PNG pictures of the world: a town with its routes, and a rendered sensor sample (camera + LiDAR BEV).
 use super::geometry::{Box3, Class, EgoPose};
-use super::sensors::{Camera, Lidar};
+use super::sensors::{bev_of_sweep, Camera, Lidar};
 use super::town::Town;
-use crate::preprocess::lidar::{LidarConfig, LidarPreprocessor, PointField, FLOAT32};
-use crate::preprocess::CloudView;
 use rand::SeedableRng;
 
 fn in_box(b: &Box3, x: f64, y: f64) -> bool {
@@ -73,12 +71,7 @@ pub fn sensor_sample(town: &Town, pose: &EgoPose) -> image::RgbImage {
     let rgb = cam.render(&scene, pose);
     let lidar = Lidar::default();
     let pts = lidar.scan(&scene, pose, 0.0, std::f64::consts::TAU, &mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
-    let data: Vec<u8> = pts.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
-    let fields: Vec<PointField> = ["x", "y", "z", "intensity"].iter().enumerate().map(|(i, n)| PointField { name: n.to_string(), offset: 4 * i as u32, datatype: FLOAT32, count: 1 }).collect();
-    let n = pts.len() as u32;
-    let view = CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &fields, is_bigendian: false, data: &data };
-    let mut pre = LidarPreprocessor::new(LidarConfig::default());
-    let (bev, _) = pre.process(&view, None).expect("a ray-cast sweep is well formed");
+    let bev = bev_of_sweep(&pts);
     let mut img = image::RgbImage::from_pixel(1024, 256 + 512, image::Rgb([20, 20, 20]));
     for v in 0..256u32 {
         for u in 0..1024u32 {

@@ -125,11 +125,19 @@ impl Lidar {
     }
 }
 
+/// The TF++ BEV histogram of a sweep from [`Lidar::scan`], through the same preprocessing as real PointCloud2s.
+pub fn bev_of_sweep(pts: &[[f32; 4]]) -> Vec<f32> {
+    let data = crate::scene::pack(pts);
+    let fields = crate::scene::xyzi_fields();
+    let n = pts.len() as u32;
+    let view = crate::preprocess::CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &fields, is_bigendian: false, data: &data };
+    let mut pre = crate::preprocess::LidarPreprocessor::new(crate::preprocess::LidarConfig::default());
+    pre.process(&view, None).expect("a ray-cast sweep is well formed").0.to_vec()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::preprocess::lidar::{LidarConfig, LidarPreprocessor, PointField, FLOAT32};
-    use crate::preprocess::CloudView;
     use crate::sim::geometry::{Box3, Class};
     use rand::SeedableRng;
 
@@ -178,12 +186,7 @@ mod tests {
         let b = Box3 { center: [w.x, w.y, w.z], half: [1.0, 0.9, 0.8], yaw: -1.1, color: [200, 30, 30], class: Class::Vehicle };
         let lidar = Lidar::default();
         let pts = lidar.scan(&scene_with(b), &ego, 0.0, std::f64::consts::TAU, &mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
-        let data: Vec<u8> = pts.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
-        let fields: Vec<PointField> = ["x", "y", "z", "intensity"].iter().enumerate().map(|(i, n)| PointField { name: n.to_string(), offset: 4 * i as u32, datatype: FLOAT32, count: 1 }).collect();
-        let n = pts.len() as u32;
-        let view = CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &fields, is_bigendian: false, data: &data };
-        let mut pre = LidarPreprocessor::new(LidarConfig::default());
-        let (bev, _) = pre.process(&view, None).unwrap();
+        let bev = bev_of_sweep(&pts);
         let cells: Vec<(usize, usize)> = bev.iter().enumerate().filter(|(_, v)| **v > 0.0).map(|(i, _)| (i / 256, i % 256)).collect();
         assert!(!cells.is_empty(), "the ground is filtered out, the box is not");
         for (r, c) in &cells {
