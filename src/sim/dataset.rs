@@ -116,6 +116,10 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     }
     let mut world = World::new(town, cfg.vehicles, cfg.walkers, ego0, cfg.route_seed ^ 0x5eed);
     let stops = world.stops_on(&route, &j);
+    // Gap acceptance sampled per decision (each unprotected left turn): 2–7 s, so the same kind of situation is
+    // resolved both ways across the data.
+    let mut gap_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.route_seed ^ 0x9a9);
+    let lefts: Vec<_> = world.left_turns_on(&route, &j).into_iter().map(|(i, n, d)| (i, n, d, rand::Rng::gen_range(&mut gap_rng, 2.0..7.0))).collect();
     let mut expert = Expert::new(ExpertConfig::default(), route.clone(), junctions.clone());
     let camera = Camera::default();
     let lidar = Lidar::default();
@@ -132,7 +136,7 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     let ticks = (cfg.max_seconds / DT) as usize;
     let (mut km, mut still_since, mut blocked) = (0.0, 0.0, false);
     for tick in 0..ticks {
-        let sit = world.ego_situation(&route, expert.progress, &stops);
+        let sit = world.ego_situation(&route, expert.progress, &stops, &lefts);
         let ctl = expert.step(&world.ego, &sit);
         let pose = EgoPose { x: world.ego.x, y: world.ego.y, yaw: world.ego.yaw };
         km += world.ego.v * DT / 1000.0;

@@ -123,6 +123,8 @@ pub struct Situation {
     pub leader: Option<(f64, f64)>,
     /// A pedestrian within a few metres of the route ahead.
     pub pedestrian_close: bool,
+    /// Distance to the stop line of an unprotected left turn where oncoming traffic is inside the accepted gap.
+    pub yield_in: Option<f64>,
 }
 
 /// Output of one expert step: CARLA-style control plus what it targeted.
@@ -170,7 +172,7 @@ impl Expert {
         let mut target = if sit.pedestrian_close { c.pedestrian_speed } else if in_junction { c.junction_speed } else { c.cruise_speed };
         // IDM towards the target with the nearest obstacle: the leader, or a red light treated as a standing car.
         let mut obstacle = sit.leader;
-        if let Some(d) = sit.red_light_in {
+        for d in [sit.red_light_in, sit.yield_in].into_iter().flatten() {
             if obstacle.is_none_or(|(g, _)| d < g) {
                 obstacle = Some((d, 0.0));
             }

@@ -148,6 +148,26 @@ impl World {
         out
     }
 
+    /// Unprotected left turns on a route: (route index of the stop line, junction, unit approach direction).
+    /// Left = the exit turns counter-clockwise from the approach by more than 30°.
+    pub fn left_turns_on(&self, route: &[[f64; 2]], junctions: &[usize]) -> Vec<(usize, usize, [f64; 2])> {
+        let stops = self.stops_on(route, junctions);
+        let unit = |a: [f64; 2], b: [f64; 2]| {
+            let l = (b[0] - a[0]).hypot(b[1] - a[1]);
+            [(b[0] - a[0]) / l, (b[1] - a[1]) / l]
+        };
+        junctions
+            .windows(3)
+            .filter_map(|w| {
+                let (a, n, b) = (self.town.nodes[w[0]], self.town.nodes[w[1]], self.town.nodes[w[2]]);
+                let (din, dout) = (unit(a, n), unit(n, b));
+                let cross = din[0] * dout[1] - din[1] * dout[0];
+                let stop = stops.iter().find(|s| s.1 == w[1])?;
+                (cross > 0.5).then_some((stop.0, w[1], din))
+            })
+            .collect()
+    }
+
     pub fn light(&self, node: usize, link: usize) -> LightState {
         self.lights.state(self.time, phase_group(&self.town, link), self.light_offset[node])
     }
@@ -179,7 +199,9 @@ impl World {
     }
 
     /// What the ego's expert sees along its own route (privileged information).
-    pub fn ego_situation(&self, route: &[[f64; 2]], progress: usize, stops: &[(usize, usize, usize)]) -> Situation {
+    /// `left_turns`: from [`World::left_turns_on`], each with the gap (s) the expert accepts there (sampled per
+    /// decision by the caller, so the same situation can go either way in the data).
+    pub fn ego_situation(&self, route: &[[f64; 2]], progress: usize, stops: &[(usize, usize, usize)], left_turns: &[(usize, usize, [f64; 2], f64)]) -> Situation {
         let red_light_in = stops.iter().filter(|(i, _, _)| *i + 1 >= progress).find(|(_, n, k)| self.light(*n, *k) != LightState::Green).map(|(i, _, _)| *i as f64 - progress as f64 - EGO_HALF[0]);
         let end = (progress + 40).min(route.len());
         let on_route = |p: [f64; 2], w: f64| (progress..end).find(|&i| (route[i][0] - p[0]).hypot(route[i][1] - p[1]) < w).map(|i| (i - progress) as f64);
@@ -194,7 +216,24 @@ impl World {
             (Some(a), Some(b)) => Some(if a.0 < b.0 { a } else { b }),
             (a, b) => a.or(b),
         };
-        Situation { red_light_in, leader, pedestrian_close }
+        // Unprotected left turn: before entering the junction, wait while an oncoming car would arrive within the
+        // accepted gap.
+        let yield_in = left_turns
+            .iter()
+            .filter(|(i, _, _, _)| progress <= *i && *i < progress + 30)
+            .find(|(_, n, din, gap)| {
+                let node = self.town.nodes[*n];
+                self.vehicles.iter().any(|v| {
+                    let (p, yaw) = v.pose();
+                    let (rx, ry) = (p[0] - node[0], p[1] - node[1]);
+                    let beyond = rx * din[0] + ry * din[1]; // > 0: on the far side, i.e. oncoming
+                    let heading_back = yaw.cos() * din[0] + yaw.sin() * din[1] < -0.7;
+                    let dist = rx.hypot(ry);
+                    heading_back && beyond > -2.0 && dist < 45.0 && dist / v.v.max(0.5) < *gap
+                })
+            })
+            .map(|(i, _, _, _)| (*i as f64 - progress as f64 - EGO_HALF[0]).max(0.1));
+        Situation { red_light_in, leader, pedestrian_close, yield_in }
     }
 
     /// Advance by `dt` with the ego's control; records infractions.
@@ -270,6 +309,59 @@ mod tests {
     use crate::sim::dynamics::{Expert, ExpertConfig};
     use crate::sim::town::TownConfig;
 
+    /// A `+` junction: centre 0, arms W 1, E 2, S 3, N 4, all signalised.
+    fn plus_town() -> Town {
+        let cfg = TownConfig { seed: 0, ..Default::default() };
+        let nodes = vec![[0.0, 0.0], [-120.0, 0.0], [120.0, 0.0], [0.0, -120.0], [0.0, 120.0]];
+        let links = vec![(0, 1), (0, 2), (0, 3), (0, 4)];
+        let lights = (0..4).map(|k| (0, [0.0, 0.0], k)).collect();
+        Town { cfg, nodes, links, boxes: vec![], lights }
+    }
+
+    /// Ego W → centre → N (a left turn) against oncoming cars E → centre → W; returns (min ego speed in the
+    /// 15 m before the stop line, collided).
+    fn unprotected_left(gap_s: f64) -> (f64, bool) {
+        let town = plus_town();
+        let j = vec![1, 0, 4];
+        let route = town.lane_route(&j);
+        let ego = Bicycle { x: route[0][0], y: route[0][1], yaw: 0.0, v: 8.0 };
+        let mut w = World::new(town, 0, 0, ego, 1);
+        w.lights = LightCycle { green_s: 1000.0, yellow_s: 1.0, all_red_s: 1.0 }; // E–W green throughout
+        w.light_offset = vec![0.0; 5];
+        let oncoming = w.town.lane_route(&[2, 0, 1]);
+        let stops_o = w.stops_on(&oncoming, &[2, 0, 1]);
+        // A platoon 2.5 s apart, timed to reach the junction with the ego: no gap of 6 s until it has passed.
+        for s0 in [5.0, 25.0, 45.0] {
+            w.vehicles.push(Vehicle { route: oncoming.clone(), s: s0, v: 8.0, v0: 8.0, color: [0, 0, 0], stops: stops_o.clone() });
+        }
+        let stops = w.stops_on(&route, &j);
+        let lefts: Vec<_> = w.left_turns_on(&route, &j).into_iter().map(|(i, n, d)| (i, n, d, gap_s)).collect();
+        assert_eq!(lefts.len(), 1, "W → N is a left turn");
+        let mut ex = Expert::new(ExpertConfig::default(), route.clone(), vec![[0.0, 0.0]]);
+        let mut vmin = f64::MAX;
+        for _ in 0..20 * 60 {
+            let sit = w.ego_situation(&route, ex.progress, &stops, &lefts);
+            let c = ex.step(&w.ego, &sit);
+            w.step(c.throttle, c.brake, c.steer, 0.05, &stops, &route, ex.progress);
+            if (lefts[0].0 as f64 - ex.progress as f64) < 15.0 && ex.progress <= lefts[0].0 {
+                vmin = vmin.min(w.ego.v);
+            }
+            if ex.done() {
+                break;
+            }
+        }
+        assert!(ex.done());
+        (vmin, w.infractions.iter().any(|(_, k)| *k == Infraction::CollisionVehicle))
+    }
+
+    #[test]
+    fn unprotected_left_turn_gap_acceptance_changes_the_behaviour() {
+        let (v_cautious, hit_cautious) = unprotected_left(6.0);
+        assert!(v_cautious < 1.0 && !hit_cautious, "a 6 s gap: waits for the oncoming car ({v_cautious:.2} m/s)");
+        let (v_bold, _) = unprotected_left(0.0);
+        assert!(v_bold > 3.0, "no gap required: turns without stopping ({v_bold:.2} m/s)");
+    }
+
     #[test]
     fn overlap_by_hand() {
         let a = ([0.0, 0.0], 0.0, [2.0, 1.0]);
@@ -291,11 +383,12 @@ mod tests {
         // Short greens, so that a red light on the way is all but certain (the run is seeded, so it is certain).
         world.lights = LightCycle { green_s: 6.0, yellow_s: 2.0, all_red_s: 1.0 };
         let stops = world.stops_on(&route, &j);
+        let lefts: Vec<_> = world.left_turns_on(&route, &j).into_iter().map(|(i, n, d)| (i, n, d, 4.0)).collect();
         let junctions: Vec<[f64; 2]> = j.iter().map(|&n| world.town.nodes[n]).collect();
         let mut ex = Expert::new(ExpertConfig::default(), route.clone(), junctions);
         let mut stopped_at_red = false;
         for _ in 0..20 * 240 {
-            let sit = world.ego_situation(&route, ex.progress, &stops);
+            let sit = world.ego_situation(&route, ex.progress, &stops, &lefts);
             let c = ex.step(&world.ego, &sit);
             if sit.red_light_in.is_some_and(|d| d < 5.0) && world.ego.v < 0.1 {
                 stopped_at_red = true;
