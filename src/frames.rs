@@ -39,6 +39,12 @@ impl XyCarla {
     }
 }
 
+/// A CARLA-frame (x, y) pair as REP-103 (x, y): for waypoint arrays that leave the model.
+#[inline]
+pub fn carla_xy_to_ros(p: [f32; 2]) -> [f32; 2] {
+    [p[0], -p[1]]
+}
+
 /// Yaw / heading angles flip sign between the frames (degrees or radians alike).
 pub fn yaw_carla_to_ros(yaw: f64) -> f64 {
     -yaw
@@ -71,5 +77,6 @@ mod tests {
         assert_eq!(back, XyRos { x: 10.0, y: 5.0 });
         assert_eq!(ros_to_carla_point(1.0, 2.0, 3.0), PointCarla { x: 1.0, y: -2.0, z: 3.0 });
         assert_eq!(yaw_carla_to_ros(30.0), -30.0);
+        assert_eq!(carla_xy_to_ros([10.0, -5.0]), [10.0, 5.0]);
     }
 }

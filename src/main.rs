@@ -257,7 +257,7 @@ fn planning_config(s: &SamplingArgs) -> Result<PlanningConfig> {
 }
 
 fn to_ros(t: &Trajectory) -> Vec<[f32; 2]> {
-    t.iter().map(|p| [p[0], -p[1]]).collect()
+    t.iter().map(|p| endfuser::frames::carla_xy_to_ros(*p)).collect()
 }
 
 fn infer(a: InferArgs) -> Result<()> {

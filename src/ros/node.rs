@@ -5,6 +5,7 @@ use super::args::{resolve_topic, RosArgs};
 use super::msgs::*;
 use super::params::NodeParams;
 use super::state::Shared;
+use crate::frames::carla_xy_to_ros;
 use crate::model::Model;
 use crate::pipeline::{Pipeline, SamplingConfig, SensorFrame};
 use crate::planning::{PlanningConfig, Selection};
@@ -354,8 +355,7 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
                 let mut wps = Vec::with_capacity(n * 16);
                 for c in &r.candidates {
                     for w in c {
-                        wps.push(w[0]);
-                        wps.push(-w[1]); // CARLA → REP-103
+                        wps.extend(carla_xy_to_ros(*w));
                     }
                 }
                 let u = &p.uncertainty;
@@ -383,14 +383,14 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
                     ddim_steps: pipe.sampling().ddim_steps as u32,
                     inference_time_ms: ms,
                 });
-                let poses = p
-                    .chosen
+                let chosen_ros = p.chosen.map(carla_xy_to_ros);
+                let poses = chosen_ros
                     .iter()
                     .enumerate()
                     .map(|(i, w)| {
-                        let prev = if i == 0 { [0.0, 0.0] } else { p.chosen[i - 1] };
-                        let yaw = ((-(w[1] - prev[1])) as f64).atan2((w[0] - prev[0]) as f64);
-                        PoseStamped { header: header.clone(), pose: Pose { position: Point { x: w[0] as f64, y: -w[1] as f64, z: 0.0 }, orientation: Quaternion::from_yaw(yaw) } }
+                        let prev = if i == 0 { [0.0, 0.0] } else { chosen_ros[i - 1] };
+                        let yaw = ((w[1] - prev[1]) as f64).atan2((w[0] - prev[0]) as f64);
+                        PoseStamped { header: header.clone(), pose: Pose { position: Point { x: w[0] as f64, y: w[1] as f64, z: 0.0 }, orientation: Quaternion::from_yaw(yaw) } }
                     })
                     .collect();
                 let _ = out.trajectory.publish(Path { header: header.clone(), poses });
@@ -432,7 +432,7 @@ fn speed_color(v: f64) -> ColorRGBA {
 /// A leading DELETEALL clears the previous frame's set (N may change at run time).
 fn candidate_markers(header: &Header, cands: &[crate::planning::Trajectory], speeds: &[f64], selected: Option<usize>, chosen: &crate::planning::Trajectory) -> MarkerArray {
     let strip = |t: &crate::planning::Trajectory| -> Vec<Point> {
-        std::iter::once(Point::default()).chain(t.iter().map(|w| Point { x: w[0] as f64, y: -w[1] as f64, z: 0.0 })).collect()
+        std::iter::once(Point::default()).chain(t.iter().map(|w| carla_xy_to_ros(*w)).map(|w| Point { x: w[0] as f64, y: w[1] as f64, z: 0.0 })).collect()
     };
     let mut markers = Vec::with_capacity(cands.len() + 2);
     markers.push(Marker { header: header.clone(), action: Marker::DELETEALL, ..Default::default() });

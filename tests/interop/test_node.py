@@ -156,19 +156,21 @@ def make_bag(ts, path, seconds, t0_ns):
                 wr.write(conns[k], t, ts.serialize_cdr(m, TOPICS[k][1]))
 
 
-def replay(peer, bag, skip=(), inject=None):
-    """Publish the bag at its recorded rate, the way an rclpy replay harness would. Returns camera stamps sent."""
+def replay(peer, bag, inject=None, drop=None):
+    """Publish the bag at its recorded rate, the way an rclpy replay harness would. Returns camera stamps sent.
+    `inject(n)` runs after the n-th camera frame; `drop(topic_key, seconds_into_bag)` returning True withholds a message."""
     sent = []
     with AnyReader([bag], default_typestore=peer.ts) as r:
         start_wall, start_bag = time.monotonic(), None
         topic_key = {v[0]: k for k, v in TOPICS.items()}
         for conn, t, raw in r.messages():
             start_bag = start_bag or t
-            delay = (t - start_bag) / 1e9 - (time.monotonic() - start_wall)
+            rel = (t - start_bag) / 1e9
+            delay = rel - (time.monotonic() - start_wall)
             if delay > 0:
                 time.sleep(delay)
             k = topic_key[conn.topic]
-            if k in skip:
+            if drop and drop(k, rel):
                 continue
             m = to_idl(peer.T, conn.msgtype, r.deserialize(raw, conn.msgtype))
             peer.writers[k].write(m)
@@ -301,7 +303,14 @@ def test_brakes_when_lidar_goes_silent_and_recovers(world):
     peer, node, bag, log = world
     stop = []
     # LiDAR for the first second of the bag, then silent while everything else keeps coming.
-    replay_partial(peer, bag, lidar_until=1.0, on_stop=lambda: stop.append(time.monotonic()))
+    def lidar_off_after_1s(k, rel):
+        if k == "lidar" and rel >= 1.0:
+            if not stop:
+                stop.append(time.monotonic())
+            return True
+        return False
+
+    replay(peer, bag, drop=lidar_off_after_1s)
     t_stop = stop[0]
     controls = [(t, s) for t, s in peer_items(peer, "control") if t > t_stop]
     brakes = [t for t, s in controls if s.brake == 1.0 and s.throttle == 0.0]
@@ -326,26 +335,6 @@ def test_brakes_when_lidar_goes_silent_and_recovers(world):
 def peer_items(peer, key):
     with peer.lock:
         return list(peer.got[key])
-
-
-def replay_partial(peer, bag, lidar_until, on_stop):
-    """Replay with LiDAR dropped after `lidar_until` seconds of bag time."""
-    with AnyReader([bag], default_typestore=peer.ts) as r:
-        start_wall, start_bag, stopped = time.monotonic(), None, False
-        topic_key = {v[0]: k for k, v in TOPICS.items()}
-        for conn, t, raw in r.messages():
-            start_bag = start_bag or t
-            rel = (t - start_bag) / 1e9
-            delay = rel - (time.monotonic() - start_wall)
-            if delay > 0:
-                time.sleep(delay)
-            k = topic_key[conn.topic]
-            if k == "lidar" and rel >= lidar_until:
-                if not stopped:
-                    stopped = True
-                    on_stop()
-                continue
-            peer.writers[k].write(to_idl(peer.T, conn.msgtype, r.deserialize(raw, conn.msgtype)))
 
 
 def test_malformed_messages_are_counted_and_survived(world):
