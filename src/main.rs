@@ -12,6 +12,9 @@ use serde_json::json;
 use std::path::{Path, PathBuf};
 use tch::{Device, Tensor};
 
+#[path = "cli/sim.rs"]
+mod sim_cli;
+
 /// The weights the tools use when none are given.
 const DEFAULT_WEIGHTS: &str = "weights/lite.safetensors";
 
@@ -35,10 +38,10 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
-    /// The synthetic world (work in progress: towns, sensors and pictures so far).
+    /// The synthetic world: towns, pictures, TF++-layout data, closed-loop evaluation, the ROS 2 world node.
     Sim {
         #[command(subcommand)]
-        cmd: SimCmd,
+        cmd: sim_cli::SimCmd,
     },
     /// Print a preset's model config as YAML (the format of the weights sidecar).
     Config {
@@ -49,61 +52,6 @@ enum Cmd {
     Scene {
         #[arg(long, default_value = "results/scene")]
         out_dir: PathBuf,
-    },
-}
-
-#[derive(Subcommand)]
-enum SimCmd {
-    /// PNG of a seeded town with a few routes (lane lines, target points ~30 m apart, light poles in red).
-    Town {
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value_t = 4)]
-        routes: usize,
-        #[arg(long, default_value = "results/town.png")]
-        out: PathBuf,
-    },
-    /// Drive routes with the expert and write them in the TF++ dataset layout (parallel across routes).
-    Collect {
-        #[arg(long, default_value = "data")]
-        out: PathBuf,
-        #[arg(long, default_value_t = 4)]
-        routes: usize,
-        /// Town seeds are taken round-robin from 0..towns.
-        #[arg(long, default_value_t = 2)]
-        towns: u64,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value_t = 90.0)]
-        seconds: f64,
-        #[arg(long, default_value_t = 12)]
-        vehicles: usize,
-        #[arg(long, default_value_t = 6)]
-        walkers: usize,
-        #[arg(long, default_value_t = 2)]
-        jobs: usize,
-        /// Also write each drive as a rosbag2 (MCAP) with carla-ros-bridge topics.
-        #[arg(long)]
-        bag: bool,
-    },
-    /// Drive the standard evaluation routes (held-out towns) and write the results JSON + Markdown table.
-    Eval {
-        /// Only `expert` so far.
-        #[arg(long, default_value = "expert")]
-        agent: String,
-        #[arg(long, default_value = "results/eval_expert.json")]
-        out: PathBuf,
-        #[arg(long, default_value_t = 12)]
-        vehicles: usize,
-        #[arg(long, default_value_t = 6)]
-        walkers: usize,
-    },
-    /// PNG of a rendered sample at a route start: the camera image above the LiDAR BEV.
-    Sample {
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value = "results/sample.png")]
-        out: PathBuf,
     },
 }
 
@@ -432,114 +380,6 @@ fn write_scene(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-fn sim(cmd: SimCmd) -> Result<()> {
-    use endfuser::sim::{geometry::EgoPose, pictures, town::{Town, TownConfig}};
-    let save = |img: image::RgbImage, out: &Path| -> Result<()> {
-        if let Some(d) = out.parent() {
-            std::fs::create_dir_all(d)?;
-        }
-        img.save(out).with_context(|| format!("writing {}", out.display()))?;
-        println!("wrote {}", out.display());
-        Ok(())
-    };
-    match cmd {
-        SimCmd::Town { seed, routes, out } => {
-            let town = Town::generate(TownConfig { seed, ..Default::default() });
-            let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
-            save(pictures::town_map(&town, &rs, 0.5), &out)
-        }
-        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, jobs, bag } => {
-            use endfuser::sim::dataset::{collect_route, CollectConfig};
-            let bar = indicatif::ProgressBar::new(routes as u64);
-            bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} routes {elapsed_precise} eta {eta} {msg}").unwrap());
-            let next = std::sync::atomic::AtomicUsize::new(0);
-            let results = std::sync::Mutex::new(vec![]);
-            let t0 = std::time::Instant::now();
-            std::thread::scope(|sc| {
-                for _ in 0..jobs.max(1) {
-                    sc.spawn(|| loop {
-                        let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                        if i >= routes {
-                            break;
-                        }
-                        let cfg = CollectConfig {
-                            out: out.clone(),
-                            town: TownConfig { seed: i as u64 % towns.max(1), ..Default::default() },
-                            route_seed: seed * 100_000 + i as u64,
-                            vehicles,
-                            walkers,
-                            max_seconds: seconds,
-                            save_every: 5,
-                            write: true,
-                            bag,
-                        };
-                        let r = collect_route(&cfg, i);
-                        if let Ok(s) = &r {
-                            bar.set_message(format!("last: {} frames, DS {:.0}", s.frames, s.driving_score));
-                        }
-                        bar.inc(1);
-                        results.lock().unwrap().push(r);
-                    });
-                }
-            });
-            bar.finish();
-            let results: Vec<_> = results.into_inner().unwrap().into_iter().collect::<Result<Vec<_>>>()?;
-            let frames: usize = results.iter().map(|r| r.frames).sum();
-            let ds = results.iter().map(|r| r.driving_score).sum::<f64>() / results.len().max(1) as f64;
-            let secs = t0.elapsed().as_secs_f64();
-            println!("{} routes, {frames} saved frames in {secs:.1} s ({:.2} saved frames/s, {:.1} simulated ticks/s); expert mean DS {ds:.1}",
-                results.len(), frames as f64 / secs, results.iter().map(|r| r.seconds / 0.05).sum::<f64>() / secs);
-            std::fs::write(out.join("collect_summary.json"), serde_json::to_string_pretty(&results)?)?;
-            Ok(())
-        }
-        SimCmd::Eval { agent, out, vehicles, walkers } => {
-            use endfuser::sim::dataset::{aggregate, collect_route, eval_set, CollectConfig};
-            if agent != "expert" {
-                bail!("agent `{agent}`: only the expert can drive the evaluation yet");
-            }
-            let t0 = std::time::Instant::now();
-            let jobs: Vec<(usize, (u64, u64))> = eval_set().into_iter().enumerate().collect();
-            let rows = std::sync::Mutex::new(vec![]);
-            std::thread::scope(|sc| {
-                for chunk in jobs.chunks(jobs.len().div_ceil(2)) {
-                    let rows = &rows;
-                    sc.spawn(move || {
-                        for &(i, (town, route)) in chunk {
-                            let cfg = CollectConfig { out: PathBuf::new(), town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles, walkers, max_seconds: 300.0, save_every: 5, write: false, bag: false };
-                            let r = collect_route(&cfg, i);
-                            rows.lock().unwrap().push((i, r));
-                        }
-                    });
-                }
-            });
-            let mut rows = rows.into_inner().unwrap();
-            rows.sort_by_key(|r| r.0);
-            let rows: Vec<_> = rows.into_iter().map(|(_, r)| r).collect::<Result<Vec<_>>>()?;
-            let res = aggregate(&rows);
-            if let Some(d) = out.parent() {
-                std::fs::create_dir_all(d)?;
-            }
-            std::fs::write(&out, serde_json::to_string_pretty(&res)?)?;
-            let mut md = String::from("| route | town | RC | IS | DS | km | ped | veh | static | red | timeout | blocked |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
-            for (i, (r, (town, _))) in rows.iter().zip(eval_set()).enumerate() {
-                md += &format!("| {i} | {town} | {:.1} | {:.3} | {:.1} | {:.2} | {} | {} | {} | {} | {} | {} |\n", r.route_completion, r.infraction_score, r.driving_score, r.km, r.collisions_pedestrian, r.collisions_vehicle, r.collisions_static, r.red_lights, r.timeout, r.blocked);
-            }
-            md += &format!("\n**{agent}: DS {:.1}, RC {:.1}, IS {:.3}** over {} routes, {:.2} km\n", res["driving_score"].as_f64().unwrap(), res["route_completion"].as_f64().unwrap(), res["infraction_score"].as_f64().unwrap(), rows.len(), res["km_driven"].as_f64().unwrap());
-            std::fs::write(out.with_extension("md"), &md)?;
-            print!("{md}");
-            println!("evaluation took {:.1} s; wrote {} and {}", t0.elapsed().as_secs_f64(), out.display(), out.with_extension("md").display());
-            Ok(())
-        }
-        SimCmd::Sample { seed, out } => {
-            let town = Town::generate(TownConfig { seed, ..Default::default() });
-            let r = town.lane_route(&town.random_route(seed * 1000, 3));
-            let (a, b) = (r[10], r[11]);
-            let pose = EgoPose { x: a[0], y: a[1], yaw: (b[1] - a[1]).atan2(b[0] - a[0]) };
-            save(pictures::sensor_sample(&town, &pose), &out)
-        }
-    }
-}
-
 fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
     match Cli::parse().cmd {
@@ -547,7 +387,7 @@ fn main() -> Result<()> {
         Cmd::Bench(a) => bench(a),
         Cmd::Features(a) => features(a),
         Cmd::Scene { out_dir } => write_scene(&out_dir),
-        Cmd::Sim { cmd } => sim(cmd),
+        Cmd::Sim { cmd } => sim_cli::run(cmd),
         Cmd::Node { args } => endfuser::ros::node::run(args),
         Cmd::Config { preset } => {
             let cfg = Config::preset(&preset).with_context(|| format!("unknown preset `{preset}` (have {:?})", Config::PRESETS))?;

@@ -2,15 +2,16 @@
 //! ros::msgs structs.
 use endfuser::bag::from_cdr;
 use endfuser::ros::msgs::{Clock, Float32, Image, Odometry, Path, PointCloud2};
-use endfuser::sim::dataset::{collect_route, CollectConfig};
+use endfuser::sim::dataset::{collect_route, route_dir, CollectConfig};
+use endfuser::sim::episode::EpisodeConfig;
 use endfuser::sim::town::TownConfig;
 
 #[test]
 fn every_message_of_an_exported_drive_decodes() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = CollectConfig { out: dir.path().into(), town: TownConfig { seed: 0, ..Default::default() }, route_seed: 3, vehicles: 4, walkers: 2, max_seconds: 2.0, save_every: 5, write: true, bag: true };
-    let s = collect_route(&cfg, 0).unwrap();
-    let bytes = std::fs::read(s.dir.join("bag").join("bag.mcap")).unwrap();
+    let episode = EpisodeConfig { town: TownConfig { seed: 0, ..Default::default() }, route_seed: 3, vehicles: 4, walkers: 2, max_seconds: 2.0, scenarios: vec![], noise: Default::default() };
+    collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: true }, 0).unwrap();
+    let bytes = std::fs::read(route_dir(dir.path(), 0, 0).join("bag").join("bag.mcap")).unwrap();
     let mut n = 0;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();

@@ -98,6 +98,9 @@ pub struct PlanningConfig {
     /// Seed of the random selection.
     pub seed: u64,
     pub controller: ControllerConfig,
+    /// The paper's naïve baseline (Fig. 4): subtract this much (m/s) from every desired speed, floored at 0.
+    #[serde(default)]
+    pub naive_speed_reduction: f64,
 }
 
 impl Default for PlanningConfig {
@@ -110,6 +113,7 @@ impl Default for PlanningConfig {
             lateral_arc_length: 3.0,
             seed: 0,
             controller: ControllerConfig::default(),
+            naive_speed_reduction: 0.0,
         }
     }
 }
@@ -177,7 +181,7 @@ impl Planner {
         let (selected, chosen) = self.select(cands);
         let planned_speed = candidate_speed(&chosen);
         let safety_brake = self.cfg.lambda.is_some_and(|l| uncertainty.speed_var > l);
-        let desired_speed = if safety_brake { 0.0 } else { planned_speed };
+        let desired_speed = if safety_brake { 0.0 } else { (planned_speed - self.cfg.naive_speed_reduction).max(0.0) };
         let out = self.controller.step(&chosen, ego_speed, desired_speed);
         let twist = twist_from_aim(out.aim_point, if out.brake { 0.0 } else { desired_speed });
         Plan {

@@ -4,4 +4,5 @@ pub mod args;
 pub mod msgs;
 pub mod node;
 pub mod params;
+pub mod sim_node;
 pub mod state;

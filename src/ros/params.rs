@@ -124,40 +124,46 @@ fn flatten(prefix: &str, v: &serde_yaml::Value, out: &mut serde_yaml::Mapping) {
     }
 }
 
+/// Resolve parameters of type `T` for node `node_name` (fully qualified `fq_name`): `T::default()`, then the
+/// params files in order (`/**`, the node name or its fully qualified name), then `-p` overrides; `validate` runs on
+/// every stage so an error names the file it came from.
+pub fn load_params<T: Serialize + serde::de::DeserializeOwned + Default>(args: &RosArgs, node_name: &str, fq_name: &str, validate: fn(&T) -> Result<(), ParamsError>) -> Result<T, ParamsError> {
+    let from_flat = |flat: &serde_yaml::Mapping| -> Result<T, ParamsError> {
+        let p: T = serde_yaml::from_value(serde_yaml::Value::Mapping(flat.clone())).map_err(|e| ParamsError::Invalid(e.to_string()))?;
+        validate(&p)?;
+        Ok(p)
+    };
+    let mut flat = serde_yaml::Mapping::new();
+    flatten("", &serde_yaml::to_value(T::default()).unwrap(), &mut flat);
+    for path in &args.params_files {
+        let err = |msg: String| ParamsError::File { path: path.display().to_string(), msg };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let doc: serde_yaml::Value = serde_yaml::from_str(&text).map_err(|e| err(e.to_string()))?;
+        let map = doc.as_mapping().ok_or_else(|| err("top level must be a map of node names".into()))?;
+        let mut matched = false;
+        for (k, v) in map {
+            let key = k.as_str().unwrap_or("");
+            if key == "/**" || key == node_name || key == fq_name || key.trim_start_matches('/') == fq_name.trim_start_matches('/') {
+                let p = v.get("ros__parameters").ok_or_else(|| err(format!("`{key}` has no ros__parameters")))?;
+                flatten("", p, &mut flat);
+                matched = true;
+            }
+        }
+        if !matched {
+            log::warn!("params file {} has no section for `{fq_name}` or `/**`", path.display());
+        }
+        from_flat(&flat).map_err(|e| err(e.to_string()))?;
+    }
+    for (name, value) in &args.params {
+        flat.insert(serde_yaml::Value::String(name.clone()), value.clone());
+    }
+    from_flat(&flat)
+}
+
 impl NodeParams {
     /// Resolve the parameters for node `node_name` (fully qualified `fq_name`) from files and overrides.
     pub fn load(args: &RosArgs, node_name: &str, fq_name: &str) -> Result<Self, ParamsError> {
-        let mut flat = serde_yaml::Mapping::new();
-        flatten("", &serde_yaml::to_value(Self::default()).unwrap(), &mut flat);
-        for path in &args.params_files {
-            let err = |msg: String| ParamsError::File { path: path.display().to_string(), msg };
-            let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-            let doc: serde_yaml::Value = serde_yaml::from_str(&text).map_err(|e| err(e.to_string()))?;
-            let map = doc.as_mapping().ok_or_else(|| err("top level must be a map of node names".into()))?;
-            let mut matched = false;
-            for (k, v) in map {
-                let key = k.as_str().unwrap_or("");
-                if key == "/**" || key == node_name || key == fq_name || key.trim_start_matches('/') == fq_name.trim_start_matches('/') {
-                    let p = v.get("ros__parameters").ok_or_else(|| err(format!("`{key}` has no ros__parameters")))?;
-                    flatten("", p, &mut flat);
-                    matched = true;
-                }
-            }
-            if !matched {
-                log::warn!("params file {} has no section for `{fq_name}` or `/**`", path.display());
-            }
-            Self::from_flat(&flat).map_err(|e| err(e.to_string()))?;
-        }
-        for (name, value) in &args.params {
-            flat.insert(serde_yaml::Value::String(name.clone()), value.clone());
-        }
-        Self::from_flat(&flat)
-    }
-
-    fn from_flat(flat: &serde_yaml::Mapping) -> Result<Self, ParamsError> {
-        let p: Self = serde_yaml::from_value(serde_yaml::Value::Mapping(flat.clone())).map_err(|e| ParamsError::Invalid(e.to_string()))?;
-        p.validate()?;
-        Ok(p)
+        load_params(args, node_name, fq_name, Self::validate)
     }
 
     pub fn validate(&self) -> Result<(), ParamsError> {

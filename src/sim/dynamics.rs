@@ -1,5 +1,6 @@
 //! World dynamics: a kinematic bicycle for the ego, traffic-light cycles, IDM car following, and the privileged
-//! rule-based expert (route following with TF++'s target speeds, red-light stops, IDM distance keeping).
+//! rule-based expert (route following with TF++'s target speeds, red-light and stop-sign stops, IDM distance
+//! keeping, gap acceptance at unprotected left turns, and a privileged collision forecast).
 use super::town::Town;
 use serde::Serialize;
 
@@ -125,6 +126,17 @@ pub struct Situation {
     pub pedestrian_close: bool,
     /// Distance to the stop line of an unprotected left turn where oncoming traffic is inside the accepted gap.
     pub yield_in: Option<f64>,
+    /// Distance to a stop sign's line the ego has not yet halted at (or where the junction is still busy).
+    pub stop_in: Option<f64>,
+    /// Route distance to the first contact the collision forecast predicts.
+    pub hazard_in: Option<f64>,
+}
+
+/// The route point nearest to `pos` among the next 30 from `progress` (the route is followed forwards only).
+pub fn advance_progress(route: &[[f64; 2]], progress: usize, pos: [f64; 2]) -> usize {
+    let d = |p: [f64; 2]| (p[0] - pos[0]).hypot(p[1] - pos[1]);
+    let end = (progress + 30).min(route.len());
+    (progress..end).map(|i| (i, d(route[i]))).min_by(|a, b| a.1.total_cmp(&b.1)).map_or(progress, |(i, _)| i)
 }
 
 /// Output of one expert step: CARLA-style control plus what it targeted.
@@ -158,11 +170,7 @@ impl Expert {
     }
 
     fn advance(&mut self, ego: &Bicycle) {
-        let d = |p: [f64; 2]| (p[0] - ego.x).hypot(p[1] - ego.y);
-        let end = (self.progress + 30).min(self.route.len());
-        if let Some((i, _)) = (self.progress..end).map(|i| (i, d(self.route[i]))).min_by(|a, b| a.1.total_cmp(&b.1)) {
-            self.progress = i;
-        }
+        self.progress = advance_progress(&self.route, self.progress, [ego.x, ego.y]);
     }
 
     pub fn step(&mut self, ego: &Bicycle, sit: &Situation) -> ExpertControl {
@@ -170,9 +178,10 @@ impl Expert {
         let c = &self.cfg;
         let in_junction = self.junctions.iter().any(|j| (j[0] - ego.x).hypot(j[1] - ego.y) < c.junction_radius);
         let mut target = if sit.pedestrian_close { c.pedestrian_speed } else if in_junction { c.junction_speed } else { c.cruise_speed };
-        // IDM towards the target with the nearest obstacle: the leader, or a red light treated as a standing car.
+        // IDM towards the target with the nearest obstacle: the leader, or a red light, a stop sign, a gap not
+        // accepted or a forecast contact, each treated as a standing car.
         let mut obstacle = sit.leader;
-        for d in [sit.red_light_in, sit.yield_in].into_iter().flatten() {
+        for d in [sit.red_light_in, sit.yield_in, sit.stop_in, sit.hazard_in].into_iter().flatten() {
             if obstacle.is_none_or(|(g, _)| d < g) {
                 obstacle = Some((d, 0.0));
             }

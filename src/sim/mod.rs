@@ -9,3 +9,6 @@ pub mod pictures;
 pub mod dynamics;
 pub mod world;
 pub mod dataset;
+pub mod episode;
+pub mod scenarios;
+pub mod model_agent;

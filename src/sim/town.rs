@@ -1,6 +1,10 @@
 //! Procedural towns (seeded): a jittered grid road graph with some links removed (so both 3- and 4-way junctions
-//! occur), two-way roads with one lane per direction plus a parking strip, sidewalks, buildings on the blocks,
-//! parked cars at the curb and traffic-light poles at junctions. Routes are target points about 30 m apart.
+//! occur), curved two-way roads with one lane per direction plus a parking strip, sidewalks, buildings on the
+//! blocks, parked cars at the curb, traffic-light poles at most junctions and all-way stop signs at some 3-way ones.
+//! Routes are target points about 30 m apart.
+//!
+//! A road's centre line bends sideways by `bend · sin⁴(π t)` along its chord: the bend is zero with zero slope and
+//! curvature at both ends, so junction geometry (stop lines, light poles, turns) stays that of the straight chord.
 use super::geometry::{Box3, Class, Scene};
 use rand::{Rng, SeedableRng};
 use std::collections::VecDeque;
@@ -20,13 +24,25 @@ pub struct TownConfig {
     pub sidewalk_width: f64,
     /// Parked cars per 100 m of curb.
     pub parked_per_100m: f64,
+    /// Largest sideways bend of a road's centre line (m); each road draws its bend from ±this.
+    pub max_bend: f64,
+    /// Share of 3-way junctions controlled by all-way stop signs instead of lights.
+    pub stop_sign_share: f64,
     pub seed: u64,
 }
 
 impl Default for TownConfig {
     fn default() -> Self {
-        Self { nx: 4, ny: 4, spacing: 90.0, jitter: 12.0, drop_link: 0.25, lane_width: 3.5, parking_width: 2.5, sidewalk_width: 2.5, parked_per_100m: 3.0, seed: 0 }
+        Self { nx: 4, ny: 4, spacing: 90.0, jitter: 12.0, drop_link: 0.25, lane_width: 3.5, parking_width: 2.5, sidewalk_width: 2.5, parked_per_100m: 3.0, max_bend: 8.0, stop_sign_share: 0.5, seed: 0 }
     }
+}
+
+/// What controls an approach into a junction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub enum JunctionControl {
+    Light,
+    Stop,
+    None,
 }
 
 /// The static part of a town.
@@ -39,14 +55,158 @@ pub struct Town {
     pub boxes: Vec<Box3>,
     /// Traffic-light heads: (junction node, position, the link the approach comes from).
     pub lights: Vec<(usize, [f64; 2], usize)>,
+    /// Stop signs, one per approach of an all-way-stop junction: (junction node, position, approach link).
+    pub stop_signs: Vec<(usize, [f64; 2], usize)>,
+    /// Centre line of each link from `links[k].0` to `links[k].1`, vertices about 2 m apart.
+    pub roads: Vec<Polyline>,
+    paint_index: Arc<SegmentGrid>,
 }
 
 fn seg_dist(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> (f64, f64) {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let l2 = dx * dx + dy * dy;
+    let l2 = (dx * dx + dy * dy).max(1e-12);
     let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0);
     let (qx, qy) = (a[0] + t * dx, a[1] + t * dy);
     (((p[0] - qx).powi(2) + (p[1] - qy).powi(2)).sqrt(), t * l2.sqrt())
+}
+
+/// A polyline with its cumulative arc length.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Polyline {
+    pub pts: Vec<[f64; 2]>,
+    /// Arc length at each vertex (`arc[0] = 0`).
+    pub arc: Vec<f64>,
+}
+
+impl Polyline {
+    pub fn new(pts: Vec<[f64; 2]>) -> Self {
+        let mut arc = vec![0.0];
+        for w in pts.windows(2) {
+            arc.push(arc.last().unwrap() + (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]));
+        }
+        Self { pts, arc }
+    }
+
+    pub fn len(&self) -> f64 {
+        *self.arc.last().unwrap()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.pts.len() < 2
+    }
+
+    /// Distance from `p` to segment `i` and the arc position of the closest point.
+    fn seg(&self, p: [f64; 2], i: usize) -> (f64, f64) {
+        let (d, s) = seg_dist(p, self.pts[i], self.pts[i + 1]);
+        (d, self.arc[i] + s)
+    }
+
+    /// Distance to the line and the arc position of the closest point.
+    pub fn nearest(&self, p: [f64; 2]) -> (f64, f64) {
+        (0..self.pts.len() - 1).map(|i| self.seg(p, i)).min_by(|a, b| a.0.total_cmp(&b.0)).unwrap()
+    }
+
+    /// Point and unit direction at arc position `s` (clamped to the line).
+    pub fn at(&self, s: f64) -> ([f64; 2], [f64; 2]) {
+        let s = s.clamp(0.0, self.len());
+        let i = self.arc.partition_point(|&a| a <= s).clamp(1, self.pts.len() - 1) - 1;
+        let (a, b) = (self.pts[i], self.pts[i + 1]);
+        let l = (self.arc[i + 1] - self.arc[i]).max(1e-12);
+        let f = (s - self.arc[i]) / l;
+        ([a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f], [(b[0] - a[0]) / l, (b[1] - a[1]) / l])
+    }
+
+    pub fn reversed(&self) -> Self {
+        Self::new(self.pts.iter().rev().copied().collect())
+    }
+
+    /// Points every `step` metres from arc `s0` to `s1` (exclusive of `s1`), shifted `right` metres to the right
+    /// of the direction of travel.
+    pub fn sample_offset(&self, s0: f64, s1: f64, step: f64, right: f64) -> Vec<[f64; 2]> {
+        let k = ((s1 - s0) / step).ceil().max(1.0) as usize;
+        (0..k)
+            .map(|i| {
+                let (p, d) = self.at(s0 + (s1 - s0) * i as f64 / k as f64);
+                [p[0] + d[1] * right, p[1] - d[0] * right]
+            })
+            .collect()
+    }
+}
+
+/// A uniform grid over the town listing the road segments near each cell, so that the ground paint (evaluated for
+/// every camera ray that hits the ground) looks at a handful of segments instead of all of them.
+#[derive(Debug)]
+struct SegmentGrid {
+    origin: [f64; 2],
+    cell: f64,
+    nx: usize,
+    ny: usize,
+    /// (link, segment) per cell.
+    cells: Vec<Vec<(u32, u32)>>,
+    /// Largest distance the grid answers for (beyond it everything is off-road).
+    reach: f64,
+}
+
+impl SegmentGrid {
+    fn new(roads: &[Polyline], reach: f64) -> Self {
+        let cell = 10.0;
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for p in roads.iter().flat_map(|r| &r.pts) {
+            (x0, y0, x1, y1) = (x0.min(p[0]), y0.min(p[1]), x1.max(p[0]), y1.max(p[1]));
+        }
+        let origin = [x0 - reach - cell, y0 - reach - cell];
+        let nx = ((x1 - origin[0] + reach + cell) / cell).ceil() as usize + 1;
+        let ny = ((y1 - origin[1] + reach + cell) / cell).ceil() as usize + 1;
+        let mut cells = vec![vec![]; nx * ny];
+        for (k, r) in roads.iter().enumerate() {
+            for i in 0..r.pts.len() - 1 {
+                let (a, b) = (r.pts[i], r.pts[i + 1]);
+                let cx0 = ((a[0].min(b[0]) - reach - origin[0]) / cell).floor().max(0.0) as usize;
+                let cx1 = (((a[0].max(b[0]) + reach - origin[0]) / cell).floor() as usize).min(nx - 1);
+                let cy0 = ((a[1].min(b[1]) - reach - origin[1]) / cell).floor().max(0.0) as usize;
+                let cy1 = (((a[1].max(b[1]) + reach - origin[1]) / cell).floor() as usize).min(ny - 1);
+                for cy in cy0..=cy1 {
+                    for cx in cx0..=cx1 {
+                        cells[cy * nx + cx].push((k as u32, i as u32));
+                    }
+                }
+            }
+        }
+        Self { origin, cell, nx, ny, cells, reach }
+    }
+
+    /// (distance, link, arc position) of the nearest road within `reach`.
+    fn nearest(&self, roads: &[Polyline], p: [f64; 2]) -> Option<(f64, usize, f64)> {
+        let cx = ((p[0] - self.origin[0]) / self.cell).floor();
+        let cy = ((p[1] - self.origin[1]) / self.cell).floor();
+        if cx < 0.0 || cy < 0.0 || cx as usize >= self.nx || cy as usize >= self.ny {
+            return None;
+        }
+        self.cells[cy as usize * self.nx + cx as usize]
+            .iter()
+            .map(|&(k, i)| {
+                let (d, s) = roads[k as usize].seg(p, i as usize);
+                (d, k as usize, s)
+            })
+            .filter(|h| h.0 <= self.reach)
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+    }
+}
+
+/// Centre line of a road from `a` to `b` bent sideways by `bend · sin⁴(π t)`, vertices about 2 m apart.
+fn bent_road(a: [f64; 2], b: [f64; 2], bend: f64) -> Polyline {
+    let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+    let left = [-(b[1] - a[1]) / len, (b[0] - a[0]) / len];
+    let k = (len / 2.0).ceil().max(1.0) as usize;
+    Polyline::new(
+        (0..=k)
+            .map(|i| {
+                let t = i as f64 / k as f64;
+                let o = bend * (std::f64::consts::PI * t).sin().powi(4);
+                [a[0] + (b[0] - a[0]) * t + left[0] * o, a[1] + (b[1] - a[1]) * t + left[1] * o]
+            })
+            .collect(),
+    )
 }
 
 impl Town {
@@ -89,25 +249,59 @@ impl Town {
             }
         }
         let links: Vec<(usize, usize)> = links.into_iter().zip(&keep).filter(|(_, &k)| k).map(|(l, _)| l).collect();
-        let mut town = Self { cfg, nodes, links, boxes: vec![], lights: vec![] };
+        // About half the roads are bent; a bend is never so large that the road leaves its block.
+        let bends: Vec<f64> = links.iter().map(|_| if rng.gen_bool(0.5) { rng.gen_range(-cfg.max_bend..=cfg.max_bend) } else { 0.0 }).collect();
+        let mut town = Self::from_graph(cfg, nodes, links, &bends);
         town.furnish(&mut rng);
         town
     }
 
+    /// A bare town (no furniture) on a given road graph; `bends` per link (m, positive to the left of a → b).
+    pub fn from_graph(cfg: TownConfig, nodes: Vec<[f64; 2]>, links: Vec<(usize, usize)>, bends: &[f64]) -> Self {
+        let roads: Vec<Polyline> = links.iter().zip(bends).map(|(&(a, b), &bend)| bent_road(nodes[a], nodes[b], bend)).collect();
+        let reach = cfg.lane_width + cfg.parking_width + cfg.sidewalk_width + 0.5;
+        let paint_index = Arc::new(SegmentGrid::new(&roads, reach));
+        Self { cfg, nodes, links, boxes: vec![], lights: vec![], stop_signs: vec![], roads, paint_index }
+    }
+
+    /// Link `k`'s centre line in the direction of travel away from junction `from`.
+    pub fn road_from(&self, k: usize, from: usize) -> Polyline {
+        if self.links[k].0 == from {
+            self.roads[k].clone()
+        } else {
+            self.roads[k].reversed()
+        }
+    }
+
+    pub fn link_between(&self, a: usize, b: usize) -> Option<usize> {
+        self.links.iter().position(|&(x, y)| (x == a && y == b) || (x == b && y == a))
+    }
+
+    /// Junctions with traffic lights or stop signs: (node, approach link) → which.
+    pub fn control(&self, node: usize, link: usize) -> JunctionControl {
+        if self.lights.iter().any(|&(n, _, k)| n == node && k == link) {
+            JunctionControl::Light
+        } else if self.stop_signs.iter().any(|&(n, _, k)| n == node && k == link) {
+            JunctionControl::Stop
+        } else {
+            JunctionControl::None
+        }
+    }
+
     /// Nearest road link to a point: (distance to its centre line, link index, arc position along it).
     pub fn nearest_link(&self, p: [f64; 2]) -> (f64, usize, f64) {
-        self.links
+        self.roads
             .iter()
             .enumerate()
-            .map(|(k, &(a, b))| {
-                let (d, s) = seg_dist(p, self.nodes[a], self.nodes[b]);
+            .map(|(k, r)| {
+                let (d, s) = r.nearest(p);
                 (d, k, s)
             })
             .min_by(|x, y| x.0.total_cmp(&y.0))
             .unwrap()
     }
 
-    fn degree(&self, n: usize) -> usize {
+    pub fn degree(&self, n: usize) -> usize {
         self.links.iter().filter(|l| l.0 == n || l.1 == n).count()
     }
 
@@ -141,26 +335,26 @@ impl Town {
         }
         // Parked cars in the parking strips (both sides), away from junctions.
         for k in 0..self.links.len() {
-            let (a, b) = self.links[k];
-            let (pa, pb) = (self.nodes[a], self.nodes[b]);
-            let len = (pb[0] - pa[0]).hypot(pb[1] - pa[1]);
-            let dir = [(pb[0] - pa[0]) / len, (pb[1] - pa[1]) / len];
-            let yaw = dir[1].atan2(dir[0]);
+            let len = self.roads[k].len();
             let n_cars = (len / 100.0 * self.cfg.parked_per_100m).round() as usize;
             for _ in 0..n_cars {
                 let s = rng.gen_range(20.0..(len - 20.0).max(21.0));
+                let (p, dir) = self.roads[k].at(s);
+                let yaw = dir[1].atan2(dir[0]);
                 let side = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
                 let off = side * (self.cfg.lane_width + self.cfg.parking_width / 2.0);
-                let c = [pa[0] + dir[0] * s - dir[1] * off, pa[1] + dir[1] * s + dir[0] * off];
+                let c = [p[0] - dir[1] * off, p[1] + dir[0] * off];
                 let color = [[200, 40, 40], [40, 60, 200], [220, 220, 220], [30, 30, 30], [60, 160, 60]][rng.gen_range(0..5)];
                 self.boxes.push(Box3 { center: [c[0], c[1], 0.75], half: [2.2, 0.95, 0.75], yaw, color, class: Class::Vehicle });
             }
         }
-        // Traffic lights: one head per approach at junctions of degree ≥ 3, on the approach's right curb.
+        // Traffic lights (or, at some 3-way junctions, all-way stop signs): one per approach at junctions of degree
+        // ≥ 3, on the approach's right curb.
         for n in 0..self.nodes.len() {
             if self.degree(n) < 3 {
                 continue;
             }
+            let stop = self.degree(n) == 3 && rng.gen_bool(self.cfg.stop_sign_share);
             for (k, &(a, b)) in self.links.iter().enumerate() {
                 let other = if a == n { b } else if b == n { a } else { continue };
                 let (pn, po) = (self.nodes[n], self.nodes[other]);
@@ -169,27 +363,28 @@ impl Town {
                 let back = hw + 3.0;
                 let right = [dir[1], -dir[0]];
                 let p = [pn[0] - dir[0] * back + right[0] * (hw + 0.8), pn[1] - dir[1] * back + right[1] * (hw + 0.8)];
-                self.boxes.push(Box3 { center: [p[0], p[1], 2.5], half: [0.15, 0.15, 2.5], yaw: 0.0, color: [60, 60, 60], class: Class::Pole });
-                self.lights.push((n, p, k));
+                if stop {
+                    // A 2.2 m post with a red sign plate facing the approach.
+                    self.boxes.push(Box3 { center: [p[0], p[1], 1.1], half: [0.05, 0.05, 1.1], yaw: 0.0, color: [150, 150, 150], class: Class::Pole });
+                    let yaw = dir[1].atan2(dir[0]);
+                    self.boxes.push(Box3 { center: [p[0], p[1], 2.5], half: [0.04, 0.38, 0.38], yaw, color: [210, 20, 20], class: Class::Pole });
+                    self.stop_signs.push((n, p, k));
+                } else {
+                    self.boxes.push(Box3 { center: [p[0], p[1], 2.5], half: [0.15, 0.15, 2.5], yaw: 0.0, color: [60, 60, 60], class: Class::Pole });
+                    self.lights.push((n, p, k));
+                }
             }
         }
     }
 
     /// Ground paint: asphalt, a dashed centre line, solid lane edges, parking strips, sidewalks, grass.
     pub fn ground_paint(&self) -> Arc<dyn Fn(f64, f64) -> [u8; 3] + Send + Sync> {
-        let nodes = self.nodes.clone();
-        let links = self.links.clone();
+        let roads = Arc::new(self.roads.clone());
+        let grid = self.paint_index.clone();
         let (lw, hw, sw) = (self.cfg.lane_width, self.road_half_width(), self.cfg.sidewalk_width);
         Arc::new(move |x, y| {
-            let mut best = (f64::MAX, 0.0, 0.0, 0.0);
-            for &(a, b) in &links {
-                let (d, s) = seg_dist([x, y], nodes[a], nodes[b]);
-                if d < best.0 {
-                    let len = (nodes[b][0] - nodes[a][0]).hypot(nodes[b][1] - nodes[a][1]);
-                    best = (d, s, len, 0.0);
-                }
-            }
-            let (d, s, len, _) = best;
+            let Some((d, k, s)) = grid.nearest(&roads, [x, y]) else { return [80, 130, 60] };
+            let len = roads[k].len();
             let near_end = s < hw + 2.0 || s > len - hw - 2.0; // inside or next to a junction: no markings
             if d < hw {
                 if !near_end && d < 0.12 && (s / 3.0).floor() as i64 % 2 == 0 {
@@ -241,40 +436,34 @@ impl Town {
     }
 
     /// A route through the junction sequence as dense points on the right-hand lane centre (about 1 m apart).
-    /// Inside junctions the lane centres are joined by quadratic Bézier turns whose control point is where the two
-    /// lane lines cross, so the path is smooth enough to follow.
+    /// Inside junctions the lane ends are joined by quadratic Bézier turns whose control point is where the two
+    /// lane tangents cross, so the path is smooth enough to follow.
     pub fn lane_route(&self, junctions: &[usize]) -> Vec<[f64; 2]> {
         let off = self.cfg.lane_width / 2.0;
         let trim = self.road_half_width() + 2.0;
-        // Per link: start, end (trimmed inside interior junctions), direction.
         let n = junctions.len().saturating_sub(1);
-        let lanes: Vec<([f64; 2], [f64; 2], [f64; 2])> = (0..n)
+        // Per link: its lane points (trimmed inside interior junctions) and the end directions.
+        let lanes: Vec<(Vec<[f64; 2]>, [f64; 2], [f64; 2])> = (0..n)
             .map(|i| {
-                let (a, b) = (self.nodes[junctions[i]], self.nodes[junctions[i + 1]]);
-                let len = (b[0] - a[0]).hypot(b[1] - a[1]);
-                let d = [(b[0] - a[0]) / len, (b[1] - a[1]) / len];
-                let r = [d[1], -d[0]];
+                let k = self.link_between(junctions[i], junctions[i + 1]).expect("consecutive route junctions are linked");
+                let road = self.road_from(k, junctions[i]);
                 let t0 = if i == 0 { 0.0 } else { trim };
-                let t1 = if i + 1 == n { 0.0 } else { trim };
-                let p = |t: f64| [a[0] + d[0] * t + r[0] * off, a[1] + d[1] * t + r[1] * off];
-                (p(t0), p(len - t1), d)
+                let t1 = road.len() - if i + 1 == n { 0.0 } else { trim };
+                let mut pts = road.sample_offset(t0, t1, 1.0, off);
+                let (p1, d1) = road.at(t1);
+                pts.push([p1[0] + d1[1] * off, p1[1] - d1[0] * off]);
+                (pts, road.at(t0).1, d1)
             })
             .collect();
         let mut pts: Vec<[f64; 2]> = vec![];
-        let line = |p: [f64; 2], q: [f64; 2], pts: &mut Vec<[f64; 2]>| {
-            let len = (q[0] - p[0]).hypot(q[1] - p[1]);
-            let k = len.ceil().max(1.0) as usize;
-            for i in 0..k {
-                let t = i as f64 / k as f64;
-                pts.push([p[0] + (q[0] - p[0]) * t, p[1] + (q[1] - p[1]) * t]);
-            }
-        };
         for i in 0..n {
-            let (s0, e0, d0) = lanes[i];
-            line(s0, e0, &mut pts);
+            let (lane, _, d0) = &lanes[i];
+            pts.extend_from_slice(&lane[..lane.len() - 1]);
+            let e0 = *lane.last().unwrap();
             if i + 1 < n {
-                let (s1, _, d1) = lanes[i + 1];
-                // Control point: intersection of the two lane lines (midpoint when they are nearly parallel).
+                let (next, d1, _) = &lanes[i + 1];
+                let s1 = next[0];
+                // Control point: intersection of the two lane tangents (midpoint when they are nearly parallel).
                 let den = d0[0] * d1[1] - d0[1] * d1[0];
                 let ctrl = if den.abs() < 0.2 {
                     [(e0[0] + s1[0]) / 2.0, (e0[1] + s1[1]) / 2.0]
@@ -288,10 +477,9 @@ impl Town {
                     let u = 1.0 - t;
                     pts.push([u * u * e0[0] + 2.0 * u * t * ctrl[0] + t * t * s1[0], u * u * e0[1] + 2.0 * u * t * ctrl[1] + t * t * s1[1]]);
                 }
+            } else {
+                pts.push(e0);
             }
-        }
-        if let Some(last) = lanes.last() {
-            pts.push(last.1);
         }
         pts
     }
@@ -372,6 +560,43 @@ mod tests {
             assert!(a.nearest_link([bx.center[0], bx.center[1]]).0 > a.road_half_width());
         }
         assert!(!a.lights.is_empty());
+        // Curved roads: some centre lines leave their chord by metres in the middle, yet meet the junctions
+        // head-on (the bend has zero slope at the ends).
+        let towns: Vec<Town> = (0..6).map(|s| Town::generate(TownConfig { seed: s, ..Default::default() })).collect();
+        let bent = towns.iter().flat_map(|t| t.links.iter().zip(&t.roads).map(move |(&(p, q), r)| {
+            let mid = r.at(r.len() / 2.0).0;
+            (seg_dist(mid, t.nodes[p], t.nodes[q]).0, r, t.nodes[p], t.nodes[q])
+        })).filter(|(d, ..)| *d > 2.0).collect::<Vec<_>>();
+        assert!(bent.len() > 10, "{} bent roads", bent.len());
+        for (_, r, p, q) in &bent {
+            let chord = [(q[0] - p[0]) / r.len(), (q[1] - p[1]) / r.len()];
+            let (_, d) = r.at(0.5);
+            let cos = (d[0] * chord[0] + d[1] * chord[1]) / chord[0].hypot(chord[1]);
+            assert!(cos > 0.999, "tangent at the junction along the chord ({cos})");
+        }
+        // All-way stops at some 3-way junctions, lights elsewhere; never both at one junction.
+        assert!(towns.iter().any(|t| !t.stop_signs.is_empty()));
+        for t in &towns {
+            for &(n, _, _) in &t.stop_signs {
+                assert_eq!(t.degree(n), 3);
+                assert!(!t.lights.iter().any(|l| l.0 == n));
+            }
+        }
+    }
+
+    #[test]
+    fn ground_paint_index_agrees_with_brute_force() {
+        let t = Town::generate(TownConfig { seed: 2, ..Default::default() });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let reach = t.road_half_width() + t.cfg.sidewalk_width + 0.5;
+        for _ in 0..3000 {
+            let p = [rng.gen_range(-40.0..310.0), rng.gen_range(-40.0..310.0)];
+            let brute = t.nearest_link(p);
+            match t.paint_index.nearest(&t.roads, p) {
+                Some((d, _, _)) => assert!((d - brute.0).abs() < 1e-9, "{p:?}: {d} vs {}", brute.0),
+                None => assert!(brute.0 > reach, "{p:?}: the grid missed a road {} m away", brute.0),
+            }
+        }
     }
 
     #[test]

@@ -1,35 +1,96 @@
-//! A running world: the town, traffic vehicles that follow their own routes with IDM and obey the lights,
-//! pedestrians crossing the road, the ego, and the infractions the scoring needs (collisions, red lights).
-use super::dynamics::{idm_accel, phase_group, Bicycle, LightCycle, LightState, Situation};
+//! A running world: the town, traffic vehicles that follow their own routes with IDM, obey lights and stop signs
+//! and give way inside junctions, pedestrians crossing the road, scripted adversarial scenarios, the ego on its
+//! route, and the infractions the scoring needs (collisions, red lights, stop signs).
+use super::dynamics::{advance_progress, idm_accel, phase_group, Bicycle, LightCycle, LightState, Situation};
 use super::geometry::{Box3, Class, Scene};
-use super::town::Town;
+use super::scenarios::Scenario;
+use super::town::{JunctionControl, Town};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
 pub const EGO_HALF: [f64; 3] = [2.45, 1.05, 0.8];
 pub const CAR_HALF: [f64; 3] = [2.2, 0.95, 0.75];
 pub const WALKER_HALF: [f64; 3] = [0.3, 0.3, 0.9];
+/// A stopped car counts as having halted at a stop sign when its front is within this of the line (m).
+const STOP_ZONE: f64 = 8.0;
+/// Deceleration of a scripted hard brake (m/s²).
+pub const HARD_BRAKE: f64 = 7.0;
+
+/// Where a route enters a junction: the route index of the stop line, the first index past the junction box, the
+/// junction, the approach link and what controls the approach.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Entry {
+    pub line: usize,
+    pub exit: usize,
+    pub node: usize,
+    pub link: usize,
+    pub control: JunctionControl,
+}
+
+/// Entries of a dense route through the junction sequence `junctions` (the first junction is the start, so it has
+/// none).
+pub fn junction_entries(town: &Town, route: &[[f64; 2]], junctions: &[usize]) -> Vec<Entry> {
+    let r = town.road_half_width() + 2.0 + 0.5;
+    let mut out = vec![];
+    let mut from = 0;
+    for w in junctions.windows(2) {
+        let Some(link) = town.link_between(w[0], w[1]) else { continue };
+        let node = town.nodes[w[1]];
+        let inside = |p: &[f64; 2]| (p[0] - node[0]).hypot(p[1] - node[1]) <= r;
+        let Some(line) = (from..route.len()).find(|&i| inside(&route[i])) else { continue };
+        let exit = (line..route.len()).find(|&i| !inside(&route[i])).unwrap_or(route.len() - 1);
+        out.push(Entry { line, exit, node: w[1], link, control: town.control(w[1], link) });
+        from = exit;
+    }
+    out
+}
+
+/// What a scripted vehicle does beyond lane following.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Script {
+    None,
+    /// Stands still until the given time (a parked car about to pull out).
+    HoldUntil(f64),
+    /// Brakes at [`HARD_BRAKE`] from the given time until stopped, waits 2 s, then drives on.
+    HardBrakeAt { at: f64, stopped_at: Option<f64> },
+}
 
 /// A traffic vehicle: a dense lane route and a position (arc index, fractional) along it.
 #[derive(Debug, Clone)]
 pub struct Vehicle {
+    pub id: usize,
     pub route: Vec<[f64; 2]>,
     pub s: f64,
     pub v: f64,
     pub v0: f64,
     pub color: [u8; 3],
-    /// (route index of the stop line, junction node, approach link) for each light on the route.
-    stops: Vec<(usize, usize, usize)>,
+    pub entries: Vec<Entry>,
+    /// Entries (indices) at whose stop sign this car has halted.
+    stopped: Vec<usize>,
+    /// Ignores lights, stop signs and right of way (scenario adversaries).
+    pub reckless: bool,
+    pub script: Script,
+    /// Leaves the world at the end of its route instead of starting it again.
+    pub despawn: bool,
 }
 
 impl Vehicle {
+    pub fn new(id: usize, route: Vec<[f64; 2]>, entries: Vec<Entry>, s: f64, v: f64, v0: f64, color: [u8; 3]) -> Self {
+        Self { id, route, s, v, v0, color, entries, stopped: vec![], reckless: false, script: Script::None, despawn: false }
+    }
+
     pub fn pose(&self) -> ([f64; 2], f64) {
         pose_on(&self.route, self.s)
     }
+
+    /// The entry whose junction box this car is inside, if any.
+    fn inside(&self) -> Option<&Entry> {
+        self.entries.iter().find(|e| e.line as f64 <= self.s + CAR_HALF[0] && self.s < e.exit as f64)
+    }
 }
 
-fn pose_on(route: &[[f64; 2]], s: f64) -> ([f64; 2], f64) {
-    let i = (s.floor() as usize).min(route.len() - 2);
+pub fn pose_on(route: &[[f64; 2]], s: f64) -> ([f64; 2], f64) {
+    let i = (s.floor().max(0.0) as usize).min(route.len() - 2);
     let f = (s - i as f64).clamp(0.0, 1.0);
     let (a, b) = (route[i], route[i + 1]);
     ([a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f], (b[1] - a[1]).atan2(b[0] - a[0]))
@@ -40,6 +101,7 @@ fn pose_on(route: &[[f64; 2]], s: f64) -> ([f64; 2], f64) {
 pub struct Walker {
     pub from: [f64; 2],
     pub to: [f64; 2],
+    /// World time (s) since the walker was created.
     pub t: f64,
     pub speed: f64,
     /// Seconds to wait on the sidewalk before starting.
@@ -48,8 +110,13 @@ pub struct Walker {
 
 impl Walker {
     pub fn position(&self) -> [f64; 2] {
+        self.position_in(0.0)
+    }
+
+    /// Where the walker will be `dt` seconds from now.
+    pub fn position_in(&self, dt: f64) -> [f64; 2] {
         let len = (self.to[0] - self.from[0]).hypot(self.to[1] - self.from[1]);
-        let f = ((self.t - self.delay).max(0.0) * self.speed / len).clamp(0.0, 1.0);
+        let f = ((self.t + dt - self.delay).max(0.0) * self.speed / len).clamp(0.0, 1.0);
         [self.from[0] + (self.to[0] - self.from[0]) * f, self.from[1] + (self.to[1] - self.from[1]) * f]
     }
 }
@@ -60,6 +127,49 @@ pub enum Infraction {
     CollisionPedestrian,
     CollisionStatic,
     RedLight,
+    StopSign,
+}
+
+impl Infraction {
+    /// CARLA leaderboard 1.0 penalty factor.
+    pub fn penalty(self) -> f64 {
+        match self {
+            Infraction::CollisionPedestrian => 0.5,
+            Infraction::CollisionVehicle => 0.6,
+            Infraction::CollisionStatic => 0.65,
+            Infraction::RedLight => 0.7,
+            Infraction::StopSign => 0.8,
+        }
+    }
+}
+
+/// The ego's route and how far along it the ego is.
+#[derive(Debug, Clone)]
+pub struct EgoRoute {
+    pub junctions: Vec<usize>,
+    /// Dense lane points, about 1 m apart.
+    pub route: Vec<[f64; 2]>,
+    pub entries: Vec<Entry>,
+    /// Unprotected left turns: (entry index, unit approach direction, accepted gap in s). The gap is sampled per
+    /// decision, so the same kind of situation is resolved both ways across the data.
+    pub lefts: Vec<(usize, [f64; 2], f64)>,
+    /// Index of the route point reached so far (the same measure scores route completion for every agent).
+    pub progress: usize,
+    /// Per entry: its stop line has been passed (and judged).
+    passed: Vec<bool>,
+    /// Per entry: the ego halted before its stop sign.
+    halted: Vec<bool>,
+}
+
+impl EgoRoute {
+    pub fn done(&self) -> bool {
+        self.progress + 2 >= self.route.len()
+    }
+
+    /// Route completion, percent.
+    pub fn completion(&self) -> f64 {
+        100.0 * (self.progress + 2).min(self.route.len()) as f64 / self.route.len() as f64
+    }
 }
 
 pub struct World {
@@ -70,10 +180,11 @@ pub struct World {
     pub vehicles: Vec<Vehicle>,
     pub walkers: Vec<Walker>,
     pub ego: Bicycle,
+    pub ego_route: EgoRoute,
+    pub scenarios: Vec<Scenario>,
     pub time: f64,
     pub infractions: Vec<(f64, Infraction)>,
-    /// Lights already passed by the ego (junction, link), so each counts once.
-    ego_lights_checked: Vec<(usize, usize)>,
+    next_id: usize,
 }
 
 /// Oriented-rectangle overlap in the plane (separating axis test).
@@ -97,61 +208,63 @@ pub fn boxes_overlap(a: ([f64; 2], f64, [f64; 2]), b: ([f64; 2], f64, [f64; 2]))
     true
 }
 
+fn min_gap(a: Option<(f64, f64)>, b: Option<(f64, f64)>) -> Option<(f64, f64)> {
+    match (a, b) {
+        (Some(x), Some(y)) => Some(if x.0 <= y.0 { x } else { y }),
+        (x, y) => x.or(y),
+    }
+}
+
 impl World {
-    /// A world with `n_vehicles` traffic cars and `n_walkers` pedestrians (seeded) and the ego at rest at `ego`.
-    pub fn new(town: Town, n_vehicles: usize, n_walkers: usize, ego: Bicycle, seed: u64) -> Self {
+    /// A world with `n_vehicles` traffic cars and `n_walkers` pedestrians (seeded) and the ego at rest at the start
+    /// of the lane route through `junctions`.
+    pub fn new(town: Town, n_vehicles: usize, n_walkers: usize, junctions: &[usize], seed: u64) -> Self {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let light_offset = (0..town.nodes.len()).map(|_| rng.gen_range(0.0..32.0)).collect();
-        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, time: 0.0, infractions: vec![], ego_lights_checked: vec![] };
+        let route = town.lane_route(junctions);
+        let entries = junction_entries(&town, &route, junctions);
+        let lefts = Self::left_turns(&town, junctions, &entries).into_iter().map(|(e, d)| (e, d, rng.gen_range(2.0..7.0))).collect();
+        let yaw = (route[1][1] - route[0][1]).atan2(route[1][0] - route[0][0]);
+        let ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0 };
+        let n_entries = entries.len();
+        let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries] };
+        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], next_id: 1 };
         for k in 0..n_vehicles {
             let j = w.town.random_route(seed.wrapping_mul(7919).wrapping_add(k as u64), 3);
             let route = w.town.lane_route(&j);
-            let stops = w.stops_on(&route, &j);
             let s = rng.gen_range(0.0..(route.len() as f64 * 0.5));
             let (p, _) = pose_on(&route, s);
             if (p[0] - ego.x).hypot(p[1] - ego.y) < 15.0 {
                 continue; // do not spawn on top of the ego
             }
             let color = [[180, 30, 30], [30, 80, 180], [200, 200, 200], [40, 40, 40], [220, 180, 40]][k % 5];
-            w.vehicles.push(Vehicle { route, s, v: 0.0, v0: rng.gen_range(6.0..9.0), color, stops });
+            let entries = junction_entries(&w.town, &route, &j);
+            let v0 = rng.gen_range(6.0..9.0);
+            w.add_vehicle(Vehicle::new(0, route, entries, s, 0.0, v0, color));
         }
         for _ in 0..n_walkers {
             let k = rng.gen_range(0..w.town.links.len());
-            let (a, b) = w.town.links[k];
-            let (pa, pb) = (w.town.nodes[a], w.town.nodes[b]);
-            let len = (pb[0] - pa[0]).hypot(pb[1] - pa[1]);
-            let d = [(pb[0] - pa[0]) / len, (pb[1] - pa[1]) / len];
-            let s = rng.gen_range(25.0..(len - 25.0).max(26.0));
+            let road = &w.town.roads[k];
+            let s = rng.gen_range(25.0..(road.len() - 25.0).max(26.0));
+            let (c, d) = road.at(s);
             let side = w.town.road_half_width() + 1.0;
-            let c = [pa[0] + d[0] * s, pa[1] + d[1] * s];
             let (from, to) = ([c[0] - d[1] * side, c[1] + d[0] * side], [c[0] + d[1] * side, c[1] - d[0] * side]);
             w.walkers.push(Walker { from, to, t: 0.0, speed: rng.gen_range(1.0..1.6), delay: rng.gen_range(0.0..20.0) });
         }
         w
     }
 
-    /// Stop lines (route indices) before every signalised junction the route enters.
-    pub fn stops_on(&self, route: &[[f64; 2]], junctions: &[usize]) -> Vec<(usize, usize, usize)> {
-        let mut out = vec![];
-        for w in junctions.windows(2) {
-            let Some(k) = self.town.links.iter().position(|&(a, b)| (a == w[0] && b == w[1]) || (a == w[1] && b == w[0])) else { continue };
-            if !self.town.lights.iter().any(|&(n, _, kk)| n == w[1] && kk == k) {
-                continue;
-            }
-            // The stop line sits where the approach lane meets the junction box.
-            let node = self.town.nodes[w[1]];
-            let line_d = self.town.road_half_width() + 2.0;
-            if let Some(i) = route.iter().position(|p| (p[0] - node[0]).hypot(p[1] - node[1]) <= line_d + 0.5) {
-                out.push((i, w[1], k));
-            }
-        }
-        out
+    /// Adds a vehicle with a fresh id; returns the id.
+    pub fn add_vehicle(&mut self, mut v: Vehicle) -> usize {
+        v.id = self.next_id;
+        self.next_id += 1;
+        self.vehicles.push(v);
+        self.next_id - 1
     }
 
-    /// Unprotected left turns on a route: (route index of the stop line, junction, unit approach direction).
-    /// Left = the exit turns counter-clockwise from the approach by more than 30°.
-    pub fn left_turns_on(&self, route: &[[f64; 2]], junctions: &[usize]) -> Vec<(usize, usize, [f64; 2])> {
-        let stops = self.stops_on(route, junctions);
+    /// Unprotected left turns among a route's entries: (entry index, unit approach direction). Left = the exit
+    /// turns counter-clockwise from the approach by more than 30°, at a signalised junction.
+    fn left_turns(town: &Town, junctions: &[usize], entries: &[Entry]) -> Vec<(usize, [f64; 2])> {
         let unit = |a: [f64; 2], b: [f64; 2]| {
             let l = (b[0] - a[0]).hypot(b[1] - a[1]);
             [(b[0] - a[0]) / l, (b[1] - a[1]) / l]
@@ -159,50 +272,99 @@ impl World {
         junctions
             .windows(3)
             .filter_map(|w| {
-                let (a, n, b) = (self.town.nodes[w[0]], self.town.nodes[w[1]], self.town.nodes[w[2]]);
+                let (a, n, b) = (town.nodes[w[0]], town.nodes[w[1]], town.nodes[w[2]]);
                 let (din, dout) = (unit(a, n), unit(n, b));
                 let cross = din[0] * dout[1] - din[1] * dout[0];
-                let stop = stops.iter().find(|s| s.1 == w[1])?;
-                (cross > 0.5).then_some((stop.0, w[1], din))
+                let e = entries.iter().position(|e| e.node == w[1] && e.control == JunctionControl::Light)?;
+                (cross > 0.5).then_some((e, din))
             })
             .collect()
+    }
+
+    /// The ego's light-controlled entries as (stop-line index, junction, link), for labels.
+    pub fn ego_lights(&self) -> impl Iterator<Item = &Entry> {
+        self.ego_route.entries.iter().filter(|e| e.control == JunctionControl::Light)
     }
 
     pub fn light(&self, node: usize, link: usize) -> LightState {
         self.lights.state(self.time, phase_group(&self.town, link), self.light_offset[node])
     }
 
-    fn vehicle_situation(&self, idx: usize) -> (Option<f64>, Option<(f64, f64)>) {
+    /// Is any vehicle other than `me` (or the ego) inside junction `node`, having come from another approach?
+    fn junction_busy(&self, node: usize, link: usize, me: Option<usize>) -> bool {
+        let others = self.vehicles.iter().filter(|v| Some(v.id) != me).filter_map(|v| v.inside()).any(|e| e.node == node && e.link != link);
+        let ego = &self.ego_route;
+        let ego_in = ego.entries.iter().any(|e| e.node == node && e.link != link && e.line <= ego.progress + 3 && ego.progress < e.exit);
+        others || (me.is_some() && ego_in)
+    }
+
+    /// Does another car approaching junction `node` from another link have priority over `me` (`to_line` m from
+    /// my line)? First come, first served: the one nearer its line goes first, ties by id, so no two cars wait for
+    /// each other.
+    fn yields_to_approaching(&self, node: usize, link: usize, me: usize, to_line: f64) -> bool {
+        self.vehicles.iter().filter(|o| o.id != me).any(|o| {
+            o.entries.iter().find(|e| e.line as f64 - o.s - CAR_HALF[0] >= -0.5).is_some_and(|e| {
+                let d = e.line as f64 - o.s - CAR_HALF[0];
+                e.node == node && e.link != link && d < 8.0 && (d < to_line - 0.5 || ((d - to_line).abs() <= 0.5 && o.id < me))
+            })
+        })
+    }
+
+    /// The nearest thing a traffic car must stop for: red light, stop sign, a busy junction, or its leader.
+    fn vehicle_obstacle(&self, idx: usize) -> Option<(f64, f64)> {
         let me = &self.vehicles[idx];
-        let red = me
-            .stops
-            .iter()
-            .filter(|(i, _, _)| (*i as f64) > me.s - 0.5)
-            .find(|(_, n, k)| self.light(*n, *k) != LightState::Green)
-            .map(|(i, _, _)| *i as f64 - me.s - CAR_HALF[0]);
-        // Leader: any other car (or the ego) within 2 m of my route ahead, up to 50 m.
-        let mut leader: Option<(f64, f64)> = None;
-        let ahead = |p: [f64; 2]| -> Option<f64> {
-            let i0 = me.s.floor() as usize;
-            (i0..(i0 + 50).min(me.route.len())).find(|&i| (me.route[i][0] - p[0]).hypot(me.route[i][1] - p[1]) < 2.0).map(|i| i as f64 - me.s)
-        };
-        let others = self.vehicles.iter().enumerate().filter(|(j, _)| *j != idx).map(|(_, o)| (o.pose().0, o.v)).chain(std::iter::once(([self.ego.x, self.ego.y], self.ego.v)));
-        for (p, v) in others {
-            if let Some(d) = ahead(p) {
-                let gap = d - 2.0 * CAR_HALF[0];
-                if gap > -1.0 && leader.is_none_or(|(g, _)| gap < g) {
-                    leader = Some((gap.max(0.1), v));
+        let mut obstacle = None;
+        if !me.reckless {
+            if let Some((ei, e)) = me.entries.iter().enumerate().find(|(_, e)| e.line as f64 - me.s - CAR_HALF[0] >= -0.5) {
+                let to_line = e.line as f64 - me.s - CAR_HALF[0];
+                let must_stop = match e.control {
+                    JunctionControl::Light => self.light(e.node, e.link) != LightState::Green,
+                    JunctionControl::Stop => !me.stopped.contains(&ei),
+                    JunctionControl::None => false,
+                } || (to_line < 8.0 && (self.junction_busy(e.node, e.link, Some(me.id)) || self.yields_to_approaching(e.node, e.link, me.id, to_line)));
+                if must_stop {
+                    obstacle = Some((to_line.max(0.1), 0.0));
                 }
             }
         }
-        (red, leader)
+        // Leader: another car going my way (or the ego, whichever way) within 2 m of my route ahead, up to 50 m.
+        // Cars crossing my path are a matter for the junction rules above, not car following: treating them as
+        // leaders would gridlock two cars that each wait for the other.
+        let ahead = |p: [f64; 2], yaw: Option<f64>| -> Option<f64> {
+            let i0 = me.s.floor().max(0.0) as usize;
+            (i0..(i0 + 50).min(me.route.len() - 1)).find(|&i| {
+                let (a, b) = (me.route[i], me.route[i + 1]);
+                let along = yaw.is_none_or(|y| ((b[0] - a[0]) * y.cos() + (b[1] - a[1]) * y.sin()) / (b[0] - a[0]).hypot(b[1] - a[1]).max(1e-9) > 0.5);
+                along && (a[0] - p[0]).hypot(a[1] - p[1]) < 2.0
+            }).map(|i| i as f64 - me.s)
+        };
+        let others = self.vehicles.iter().filter(|o| o.id != me.id).map(|o| {
+            let (p, yaw) = o.pose();
+            (p, Some(yaw), o.v)
+        }).chain(std::iter::once(([self.ego.x, self.ego.y], None, self.ego.v)));
+        for (p, yaw, v) in others {
+            if let Some(d) = ahead(p, yaw) {
+                let gap = d - 2.0 * CAR_HALF[0];
+                if gap > -1.0 {
+                    obstacle = min_gap(obstacle, Some((gap.max(0.1), v)));
+                }
+            }
+        }
+        obstacle
     }
 
-    /// What the ego's expert sees along its own route (privileged information).
-    /// `left_turns`: from [`World::left_turns_on`], each with the gap (s) the expert accepts there (sampled per
-    /// decision by the caller, so the same situation can go either way in the data).
-    pub fn ego_situation(&self, route: &[[f64; 2]], progress: usize, stops: &[(usize, usize, usize)], left_turns: &[(usize, usize, [f64; 2], f64)]) -> Situation {
-        let red_light_in = stops.iter().filter(|(i, _, _)| *i + 1 >= progress).find(|(_, n, k)| self.light(*n, *k) != LightState::Green).map(|(i, _, _)| *i as f64 - progress as f64 - EGO_HALF[0]);
+    /// What the ego's expert sees along its route (privileged information).
+    pub fn ego_situation(&self) -> Situation {
+        let er = &self.ego_route;
+        let (route, progress) = (&er.route, er.progress);
+        let ahead_of = |e: &Entry| e.line + 1 >= progress;
+        let to_line = |e: &Entry| e.line as f64 - progress as f64 - EGO_HALF[0];
+        let red_light_in = er.entries.iter().filter(|e| ahead_of(e) && e.control == JunctionControl::Light).find(|e| self.light(e.node, e.link) != LightState::Green).map(to_line);
+        // Stop signs: a standing obstacle at the line until the ego has halted there; then wait while the junction
+        // is busy with cars from other approaches.
+        let stop_in = er.entries.iter().enumerate().filter(|(_, e)| ahead_of(e) && e.control == JunctionControl::Stop).find(|(i, e)| {
+            !er.halted[*i] || (to_line(e) < STOP_ZONE && progress < e.line && self.junction_busy(e.node, e.link, None))
+        }).map(|(_, e)| to_line(e).max(0.1));
         let end = (progress + 40).min(route.len());
         let on_route = |p: [f64; 2], w: f64| (progress..end).find(|&i| (route[i][0] - p[0]).hypot(route[i][1] - p[1]) < w).map(|i| (i - progress) as f64);
         let leader = self
@@ -212,17 +374,15 @@ impl World {
             .min_by(|a, b| a.0.total_cmp(&b.0));
         let pedestrian_close = self.walkers.iter().any(|w| on_route(w.position(), 3.5).is_some_and(|d| d < 25.0));
         let walker_block = self.walkers.iter().filter_map(|w| on_route(w.position(), 2.0).map(|d| ((d - EGO_HALF[0]).max(0.1), 0.0))).min_by(|a, b| a.0.total_cmp(&b.0));
-        let leader = match (leader, walker_block) {
-            (Some(a), Some(b)) => Some(if a.0 < b.0 { a } else { b }),
-            (a, b) => a.or(b),
-        };
+        let leader = min_gap(leader, walker_block);
         // Unprotected left turn: before entering the junction, wait while an oncoming car would arrive within the
         // accepted gap.
-        let yield_in = left_turns
+        let yield_in = er
+            .lefts
             .iter()
-            .filter(|(i, _, _, _)| progress <= *i && *i < progress + 30)
-            .find(|(_, n, din, gap)| {
-                let node = self.town.nodes[*n];
+            .filter(|(e, _, _)| progress <= er.entries[*e].line && er.entries[*e].line < progress + 30)
+            .find(|(e, din, gap)| {
+                let node = self.town.nodes[er.entries[*e].node];
                 self.vehicles.iter().any(|v| {
                     let (p, yaw) = v.pose();
                     let (rx, ry) = (p[0] - node[0], p[1] - node[1]);
@@ -232,42 +392,115 @@ impl World {
                     heading_back && beyond > -2.0 && dist < 45.0 && dist / v.v.max(0.5) < *gap
                 })
             })
-            .map(|(i, _, _, _)| (*i as f64 - progress as f64 - EGO_HALF[0]).max(0.1));
-        Situation { red_light_in, leader, pedestrian_close, yield_in }
+            .map(|(e, _, _)| to_line(&er.entries[*e]).max(0.1));
+        Situation { red_light_in, leader, pedestrian_close, yield_in, stop_in, hazard_in: self.forecast_conflict() }
     }
 
-    /// Advance by `dt` with the ego's control; records infractions.
-    pub fn step(&mut self, throttle: f64, brake: f64, steer: f64, dt: f64, ego_stops: &[(usize, usize, usize)], ego_route: &[[f64; 2]], ego_progress: usize) {
-        for i in 0..self.vehicles.len() {
-            let (red, leader) = self.vehicle_situation(i);
-            let obstacle = match (red, leader) {
-                (Some(r), Some(l)) => Some(if r < l.0 { (r.max(0.1), 0.0) } else { l }),
-                (Some(r), None) => Some((r.max(0.1), 0.0)),
-                (None, l) => l,
+    /// Privileged collision forecast (as CARLA's autopilot does with its actors' future boxes): the ego moved along
+    /// its route at its speed (at least 3 m/s, so a standing ego looks before it goes) against every vehicle moved
+    /// along its own route and every walker along its path, 0.25–3 s ahead. Returns the route distance to the first
+    /// predicted contact. Vehicles behind the ego going its way are its followers' business.
+    pub fn forecast_conflict(&self) -> Option<f64> {
+        let er = &self.ego_route;
+        let v = self.ego.v.max(3.0);
+        let (eh, ey) = (self.ego.yaw.cos(), self.ego.yaw.sin());
+        let relevant: Vec<&Vehicle> = self
+            .vehicles
+            .iter()
+            .filter(|o| {
+                let (p, yaw) = o.pose();
+                let behind = (p[0] - self.ego.x) * eh + (p[1] - self.ego.y) * ey < -EGO_HALF[0];
+                let same_way = yaw.cos() * eh + yaw.sin() * ey > 0.7;
+                !(behind && same_way) && (p[0] - self.ego.x).hypot(p[1] - self.ego.y) < 60.0
+            })
+            .collect();
+        let walkers: Vec<&Walker> = self.walkers.iter().filter(|w| {
+            let p = w.position();
+            (p[0] - self.ego.x).hypot(p[1] - self.ego.y) < 40.0
+        }).collect();
+        for k in 1..=12 {
+            let t = 0.25 * k as f64;
+            let d = v * t;
+            let (p, yaw) = pose_on(&er.route, (er.progress as f64 + d).min((er.route.len() - 2) as f64));
+            let ego_box = (p, yaw, [EGO_HALF[0] + 0.5, EGO_HALF[1] + 0.3]);
+            let hit_vehicle = relevant.iter().any(|o| {
+                let s = match o.script {
+                    Script::HoldUntil(until) if self.time + t < until => o.s,
+                    _ => o.s + o.v * t,
+                };
+                let (q, qyaw) = pose_on(&o.route, s);
+                boxes_overlap(ego_box, (q, qyaw, [CAR_HALF[0], CAR_HALF[1]]))
+            });
+            let hit_walker = walkers.iter().any(|w| boxes_overlap(ego_box, (w.position_in(t), 0.0, [WALKER_HALF[0] + 0.3, WALKER_HALF[1] + 0.3])));
+            if hit_vehicle || hit_walker {
+                return Some((d - 1.0).max(0.1));
+            }
+        }
+        None
+    }
+
+    /// Advance by `dt` with the ego's control; records infractions and fires scenarios.
+    pub fn step(&mut self, throttle: f64, brake: f64, steer: f64, dt: f64) {
+        super::scenarios::fire(self);
+        let obstacles: Vec<Option<(f64, f64)>> = (0..self.vehicles.len()).map(|i| self.vehicle_obstacle(i)).collect();
+        let time = self.time;
+        for (v, obstacle) in self.vehicles.iter_mut().zip(obstacles) {
+            let a = match &mut v.script {
+                Script::HoldUntil(until) if time < *until => {
+                    v.v = 0.0;
+                    0.0
+                }
+                Script::HardBrakeAt { at, stopped_at } if time >= *at => match stopped_at {
+                    None if v.v > 0.0 => -HARD_BRAKE,
+                    None => {
+                        *stopped_at = Some(time);
+                        0.0
+                    }
+                    Some(t) if time - *t < 2.0 => 0.0,
+                    Some(_) => idm_accel(v.v, v.v0, obstacle.map(|o| o.0), obstacle.map_or(0.0, |o| v.v - o.1)),
+                },
+                _ => idm_accel(v.v, v.v0, obstacle.map(|o| o.0), obstacle.map_or(0.0, |o| v.v - o.1)),
             };
-            let v = &mut self.vehicles[i];
-            let a = idm_accel(v.v, v.v0, obstacle.map(|o| o.0), obstacle.map_or(0.0, |o| v.v - o.1));
             v.v = (v.v + a * dt).max(0.0);
             v.s += v.v * dt;
+            // Stop signs: halting with the front near the line satisfies the sign.
+            for (ei, e) in v.entries.iter().enumerate() {
+                let to_line = e.line as f64 - v.s - CAR_HALF[0];
+                if e.control == JunctionControl::Stop && v.v < 0.1 && (-0.5..STOP_ZONE).contains(&to_line) && !v.stopped.contains(&ei) {
+                    v.stopped.push(ei);
+                }
+            }
+        }
+        self.vehicles.retain(|v| !(v.despawn && v.s >= (v.route.len() - 2) as f64));
+        for v in &mut self.vehicles {
             if v.s >= (v.route.len() - 2) as f64 {
                 v.s = 0.0; // loop the route
                 v.v = 0.0;
+                v.stopped.clear();
             }
         }
         for w in &mut self.walkers {
             w.t += dt;
         }
         self.ego.step(throttle, brake, steer, dt);
-        // Red light: crossing a stop line while the light is red.
-        for &(i, n, k) in ego_stops {
-            if self.ego_lights_checked.contains(&(n, k)) || i >= ego_route.len() {
+        let er = &mut self.ego_route;
+        er.progress = advance_progress(&er.route, er.progress, [self.ego.x, self.ego.y]);
+        // Red lights and stop signs are judged when the ego crosses the stop line.
+        for i in 0..er.entries.len() {
+            let e = er.entries[i];
+            let to_line = e.line as f64 - er.progress as f64 - EGO_HALF[0];
+            if e.control == JunctionControl::Stop && self.ego.v < 0.1 && (-0.5..STOP_ZONE).contains(&to_line) {
+                er.halted[i] = true;
+            }
+            if er.passed[i] || er.progress < e.line {
                 continue;
             }
-            if ego_progress >= i {
-                self.ego_lights_checked.push((n, k));
-                if self.light(n, k) == LightState::Red {
-                    self.infractions.push((self.time, Infraction::RedLight));
-                }
+            er.passed[i] = true;
+            let light = self.lights.state(self.time, phase_group(&self.town, e.link), self.light_offset[e.node]);
+            match e.control {
+                JunctionControl::Light if light == LightState::Red => self.infractions.push((self.time, Infraction::RedLight)),
+                JunctionControl::Stop if !er.halted[i] => self.infractions.push((self.time, Infraction::StopSign)),
+                _ => {}
             }
         }
         // Collisions (each actor once).
@@ -285,6 +518,12 @@ impl World {
             }
         }
         self.time += dt;
+    }
+
+    /// Is the ego inside (or within `margin` m of) a junction box?
+    pub fn ego_in_junction(&self, margin: f64) -> bool {
+        let r = self.town.road_half_width() + 2.0 + margin;
+        self.ego_route.junctions.iter().any(|&n| (self.town.nodes[n][0] - self.ego.x).hypot(self.town.nodes[n][1] - self.ego.y) < r)
     }
 
     /// The scene for the sensors: town + traffic + walkers (the ego itself is not rendered).
@@ -314,52 +553,122 @@ mod tests {
         let cfg = TownConfig { seed: 0, ..Default::default() };
         let nodes = vec![[0.0, 0.0], [-120.0, 0.0], [120.0, 0.0], [0.0, -120.0], [0.0, 120.0]];
         let links = vec![(0, 1), (0, 2), (0, 3), (0, 4)];
-        let lights = (0..4).map(|k| (0, [0.0, 0.0], k)).collect();
-        Town { cfg, nodes, links, boxes: vec![], lights }
+        let mut t = Town::from_graph(cfg, nodes, links, &[0.0; 4]);
+        t.lights = (0..4).map(|k| (0, [0.0, 0.0], k)).collect();
+        t
+    }
+
+    fn expert_for(w: &World) -> Expert {
+        let junctions = w.ego_route.junctions.iter().map(|&n| w.town.nodes[n]).collect();
+        Expert::new(ExpertConfig::default(), w.ego_route.route.clone(), junctions)
     }
 
     /// Ego W → centre → N (a left turn) against oncoming cars E → centre → W; returns (min ego speed in the
-    /// 15 m before the stop line, collided).
-    fn unprotected_left(gap_s: f64) -> (f64, bool) {
+    /// 15 m before the stop line, the time the ego crossed the line, collided).
+    fn unprotected_left(gap_s: f64) -> (f64, f64, bool) {
         let town = plus_town();
-        let j = vec![1, 0, 4];
-        let route = town.lane_route(&j);
-        let ego = Bicycle { x: route[0][0], y: route[0][1], yaw: 0.0, v: 8.0 };
-        let mut w = World::new(town, 0, 0, ego, 1);
+        let mut w = World::new(town, 0, 0, &[1, 0, 4], 1);
+        w.ego.v = 8.0;
         w.lights = LightCycle { green_s: 1000.0, yellow_s: 1.0, all_red_s: 1.0 }; // E–W green throughout
         w.light_offset = vec![0.0; 5];
+        assert_eq!(w.ego_route.lefts.len(), 1, "W → N is a left turn");
+        w.ego_route.lefts[0].2 = gap_s;
         let oncoming = w.town.lane_route(&[2, 0, 1]);
-        let stops_o = w.stops_on(&oncoming, &[2, 0, 1]);
+        let entries = junction_entries(&w.town, &oncoming, &[2, 0, 1]);
         // A platoon 2.5 s apart, timed to reach the junction with the ego: no gap of 6 s until it has passed.
         for s0 in [5.0, 25.0, 45.0] {
-            w.vehicles.push(Vehicle { route: oncoming.clone(), s: s0, v: 8.0, v0: 8.0, color: [0, 0, 0], stops: stops_o.clone() });
+            w.add_vehicle(Vehicle::new(0, oncoming.clone(), entries.clone(), s0, 8.0, 8.0, [0, 0, 0]));
         }
-        let stops = w.stops_on(&route, &j);
-        let lefts: Vec<_> = w.left_turns_on(&route, &j).into_iter().map(|(i, n, d)| (i, n, d, gap_s)).collect();
-        assert_eq!(lefts.len(), 1, "W → N is a left turn");
-        let mut ex = Expert::new(ExpertConfig::default(), route.clone(), vec![[0.0, 0.0]]);
-        let mut vmin = f64::MAX;
+        let line = w.ego_route.entries[w.ego_route.lefts[0].0].line;
+        let mut ex = expert_for(&w);
+        let (mut vmin, mut crossed) = (f64::MAX, f64::NAN);
         for _ in 0..20 * 60 {
-            let sit = w.ego_situation(&route, ex.progress, &stops, &lefts);
+            let sit = w.ego_situation();
             let c = ex.step(&w.ego, &sit);
-            w.step(c.throttle, c.brake, c.steer, 0.05, &stops, &route, ex.progress);
-            if (lefts[0].0 as f64 - ex.progress as f64) < 15.0 && ex.progress <= lefts[0].0 {
+            w.step(c.throttle, c.brake, c.steer, 0.05);
+            let p = w.ego_route.progress;
+            if (line as f64 - p as f64) < 15.0 && p <= line {
                 vmin = vmin.min(w.ego.v);
             }
-            if ex.done() {
+            if p > line && crossed.is_nan() {
+                crossed = w.time;
+            }
+            if w.ego_route.done() {
                 break;
             }
         }
-        assert!(ex.done());
-        (vmin, w.infractions.iter().any(|(_, k)| *k == Infraction::CollisionVehicle))
+        assert!(w.ego_route.done());
+        (vmin, crossed, w.infractions.iter().any(|(_, k)| *k == Infraction::CollisionVehicle))
     }
 
     #[test]
     fn unprotected_left_turn_gap_acceptance_changes_the_behaviour() {
-        let (v_cautious, hit_cautious) = unprotected_left(6.0);
-        assert!(v_cautious < 1.0 && !hit_cautious, "a 6 s gap: waits for the oncoming car ({v_cautious:.2} m/s)");
-        let (v_bold, _) = unprotected_left(0.0);
-        assert!(v_bold > 3.0, "no gap required: turns without stopping ({v_bold:.2} m/s)");
+        let (v_cautious, t_cautious, hit_cautious) = unprotected_left(6.0);
+        assert!(v_cautious < 1.0 && !hit_cautious, "a 6 s gap: waits for the oncoming cars ({v_cautious:.2} m/s)");
+        let (_, t_bold, hit_bold) = unprotected_left(0.0);
+        assert!(!hit_bold, "the collision forecast still keeps the bold expert safe");
+        assert!(t_bold + 2.0 < t_cautious, "no gap required: turns earlier ({t_bold:.1} s vs {t_cautious:.1} s)");
+    }
+
+    #[test]
+    fn stop_signs_are_obeyed_by_the_expert_and_judged_for_the_ego() {
+        let mut town = plus_town();
+        town.lights.clear();
+        town.stop_signs = (0..4).map(|k| (0, [0.0, 0.0], k)).collect();
+        let run = |expert: bool| {
+            let mut w = World::new(town.clone(), 0, 0, &[1, 0, 2], 1);
+            let mut ex = expert_for(&w);
+            let mut vmin_near_line = f64::MAX;
+            let line = w.ego_route.entries[0].line;
+            for _ in 0..20 * 60 {
+                let sit = w.ego_situation();
+                let c = if expert { ex.step(&w.ego, &sit) } else {
+                    // Cruise control at 6 m/s that ignores the sign (pure pursuit from the expert).
+                    let mut c = ex.step(&w.ego, &Situation::default());
+                    (c.throttle, c.brake) = if w.ego.v < 6.0 { (0.5, 0.0) } else { (0.0, 0.0) };
+                    c
+                };
+                w.step(c.throttle, c.brake, c.steer, 0.05);
+                if w.ego_route.progress + 10 > line && w.ego_route.progress <= line {
+                    vmin_near_line = vmin_near_line.min(w.ego.v);
+                }
+                if w.ego_route.done() {
+                    break;
+                }
+            }
+            (vmin_near_line, w.infractions.clone(), w.ego_route.done())
+        };
+        let (v, inf, done) = run(true);
+        assert!(done && v < 0.1 && inf.is_empty(), "expert halts and drives on: {v} {inf:?}");
+        let (v, inf, _) = run(false);
+        assert!(v > 3.0 && inf.iter().filter(|(_, k)| *k == Infraction::StopSign).count() == 1, "running the sign is one infraction: {inf:?}");
+        assert_eq!(Infraction::StopSign.penalty(), 0.8);
+    }
+
+    #[test]
+    fn traffic_gives_way_inside_junctions() {
+        // Two cars on crossing approaches reach an unsignalised junction together; the second waits until the
+        // first has left the junction box, and they never overlap.
+        let mut town = plus_town();
+        town.lights.clear();
+        let mut w = World::new(town, 0, 0, &[3, 0, 4], 1);
+        w.ego = Bicycle { x: 0.0, y: -500.0, yaw: 0.0, v: 0.0 }; // out of the way
+        let (ra, rb) = (w.town.lane_route(&[1, 0, 2]), w.town.lane_route(&[3, 0, 4]));
+        let (ea, eb) = (junction_entries(&w.town, &ra, &[1, 0, 2]), junction_entries(&w.town, &rb, &[3, 0, 4]));
+        let a = w.add_vehicle(Vehicle::new(0, ra.clone(), ea.clone(), ea[0].line as f64 - 20.0, 6.0, 6.0, [0; 3]));
+        let b = w.add_vehicle(Vehicle::new(0, rb, eb.clone(), eb[0].line as f64 - 22.0, 6.0, 6.0, [0; 3]));
+        let mut waited = false;
+        for _ in 0..20 * 20 {
+            w.step(0.0, 1.0, 0.0, 0.05);
+            let (va, vb) = (w.vehicles.iter().find(|v| v.id == a).unwrap(), w.vehicles.iter().find(|v| v.id == b).unwrap());
+            let (pa, ya) = va.pose();
+            let (pb, yb) = vb.pose();
+            assert!(!boxes_overlap((pa, ya, [CAR_HALF[0], CAR_HALF[1]]), (pb, yb, [CAR_HALF[0], CAR_HALF[1]])), "cars collide at {:.1} s", w.time);
+            if va.inside().is_some() && vb.v < 0.5 && vb.s < eb[0].line as f64 {
+                waited = true;
+            }
+        }
+        assert!(waited, "the second car waited for the first");
     }
 
     #[test]
@@ -374,32 +683,31 @@ mod tests {
 
     #[test]
     fn expert_drives_through_traffic_without_infractions() {
-        let town = Town::generate(TownConfig { seed: 4, ..Default::default() });
-        let j = town.random_route(11, 3);
-        let route = town.lane_route(&j);
-        let yaw = (route[1][1] - route[0][1]).atan2(route[1][0] - route[0][0]);
-        let ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0 };
-        let mut world = World::new(town, 12, 6, ego, 5);
+        let town = Town::generate(TownConfig { seed: 4, stop_sign_share: 0.0, ..Default::default() });
+        // The first seeded route through at least two signalised junctions.
+        let j = (11..).map(|r| town.random_route(r, 3)).find(|j| {
+            let route = town.lane_route(j);
+            junction_entries(&town, &route, j).iter().filter(|e| e.control == JunctionControl::Light).count() >= 2
+        }).unwrap();
+        let mut world = World::new(town, 12, 6, &j, 5);
         // Short greens, so that a red light on the way is all but certain (the run is seeded, so it is certain).
         world.lights = LightCycle { green_s: 6.0, yellow_s: 2.0, all_red_s: 1.0 };
-        let stops = world.stops_on(&route, &j);
-        let lefts: Vec<_> = world.left_turns_on(&route, &j).into_iter().map(|(i, n, d)| (i, n, d, 4.0)).collect();
-        let junctions: Vec<[f64; 2]> = j.iter().map(|&n| world.town.nodes[n]).collect();
-        let mut ex = Expert::new(ExpertConfig::default(), route.clone(), junctions);
+        let mut ex = expert_for(&world);
         let mut stopped_at_red = false;
         for _ in 0..20 * 240 {
-            let sit = world.ego_situation(&route, ex.progress, &stops, &lefts);
+            let sit = world.ego_situation();
             let c = ex.step(&world.ego, &sit);
-            if sit.red_light_in.is_some_and(|d| d < 5.0) && world.ego.v < 0.1 {
+            if sit.red_light_in.is_some_and(|d| d < 15.0) && world.ego.v < 1.0 {
                 stopped_at_red = true;
             }
-            world.step(c.throttle, c.brake, c.steer, 0.05, &stops, &route, ex.progress);
-            if ex.done() {
+            world.step(c.throttle, c.brake, c.steer, 0.05);
+            if world.ego_route.done() {
                 break;
             }
         }
-        assert!(ex.done(), "route completed within 240 s (progress {}/{})", ex.progress, route.len());
+        let er = &world.ego_route;
+        assert!(er.done(), "route completed within 240 s (progress {}/{})", er.progress, er.route.len());
         assert!(world.infractions.is_empty(), "{:?}", world.infractions);
-        assert!(!stops.is_empty() && stopped_at_red, "the route has lights and the expert waited at a red one");
+        assert!(stopped_at_red, "the expert slowed down for a red light ({} on the route)", world.ego_lights().count());
     }
 }

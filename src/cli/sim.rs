@@ -1,0 +1,301 @@
+//! `endfuser sim ...`: towns, pictures, data collection, closed-loop evaluation and the ROS 2 world node.
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use endfuser::sim::episode::{aggregate, drive, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
+use endfuser::sim::model_agent::{ModelAgent, UncertaintyRecord};
+use endfuser::sim::scenarios::ScenarioKind;
+use endfuser::sim::{geometry::EgoPose, pictures, town::{Town, TownConfig}};
+use rand::{Rng, SeedableRng};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+#[derive(Args, Clone, Copy)]
+pub struct NoiseArgs {
+    /// Std of Gaussian LiDAR range noise, m (0: noiseless).
+    #[arg(long, default_value_t = 0.0)]
+    lidar_noise: f64,
+    /// Std of Gaussian camera pixel noise, 8-bit levels (0: noiseless).
+    #[arg(long, default_value_t = 0.0)]
+    camera_noise: f64,
+}
+
+impl NoiseArgs {
+    fn noise(&self) -> SensorNoise {
+        SensorNoise { lidar_range_m: self.lidar_noise, camera_levels: self.camera_noise }
+    }
+}
+
+#[derive(Subcommand)]
+pub enum SimCmd {
+    /// PNG of a seeded town with a few routes (lane lines, target points ~30 m apart, lights red, stop signs white).
+    Town {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 4)]
+        routes: usize,
+        #[arg(long, default_value = "results/town.png")]
+        out: PathBuf,
+    },
+    /// Drive routes with the expert and write them in the TF++ dataset layout (parallel across routes).
+    Collect {
+        #[arg(long, default_value = "data")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 4)]
+        routes: usize,
+        /// Town seeds are taken round-robin from 0..towns (the evaluation towns are 100–103).
+        #[arg(long, default_value_t = 2)]
+        towns: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 90.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 12)]
+        vehicles: usize,
+        #[arg(long, default_value_t = 6)]
+        walkers: usize,
+        /// Adversarial scenarios per route, kinds drawn at random (seeded).
+        #[arg(long, default_value_t = 2)]
+        scenarios: usize,
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Also write each drive as a rosbag2 (MCAP) with carla-ros-bridge topics.
+        #[arg(long)]
+        bag: bool,
+        #[command(flatten)]
+        noise: NoiseArgs,
+    },
+    /// Drive the standard evaluation routes (held-out towns) and write the results JSON + Markdown table.
+    Eval(EvalArgs),
+    /// PNG of a rendered sample at a route start: the camera image above the LiDAR BEV.
+    Sample {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "results/sample.png")]
+        out: PathBuf,
+    },
+    /// Run the world as a ROS 2 node: publishes the carla-ros-bridge topics and /clock, consumes VehicleControl,
+    /// and steps synchronously at 20 Hz (`sim drive --ros-args -p town_seed:=100 ...`).
+    Drive {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// `expert`, or `model` (EnDfuser closed loop, in process).
+    #[arg(long, default_value = "expert")]
+    agent: String,
+    #[arg(long, default_value = "results/eval_expert.json")]
+    out: PathBuf,
+    #[arg(long, default_value_t = 12)]
+    vehicles: usize,
+    #[arg(long, default_value_t = 6)]
+    walkers: usize,
+    #[command(flatten)]
+    model: crate::ModelArgs,
+    #[command(flatten)]
+    sampling: crate::SamplingArgs,
+    /// The naïve baseline: subtract this many km/h from every desired speed (the paper's Fig. 4 uses 0.5 and 1).
+    #[arg(long, default_value_t = 0.0)]
+    naive_kmh: f64,
+    /// Repetitions with different sampling seeds (seed, seed + 1, …); the table reports mean ± std.
+    #[arg(long, default_value_t = 1)]
+    reps: usize,
+    /// Routes driven in parallel (each with its own model; torch gets one thread each).
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+    /// Infer every this many 20 Hz ticks, holding the control in between.
+    #[arg(long, default_value_t = 1)]
+    infer_every: usize,
+    /// Only the first N routes of the evaluation set (a quick look; the standard set is all 20).
+    #[arg(long)]
+    routes: Option<usize>,
+    /// Log every inference frame's σ²_s with the ego position here (CSV).
+    #[arg(long)]
+    uncertainty_log: Option<PathBuf>,
+    #[command(flatten)]
+    noise: NoiseArgs,
+}
+
+fn save(img: image::RgbImage, out: &Path) -> Result<()> {
+    if let Some(d) = out.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    img.save(out).with_context(|| format!("writing {}", out.display()))?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// Run `work(i)` for i in 0..n on `jobs` threads with a progress bar; results in index order.
+fn parallel<T: Send>(n: usize, jobs: usize, what: &str, work: impl Fn(usize) -> Result<T> + Sync) -> Result<Vec<T>> {
+    let bar = indicatif::ProgressBar::new(n as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} {{elapsed_precise}} eta {{eta}} {{msg}}")).unwrap());
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(vec![]);
+    std::thread::scope(|sc| {
+        for _ in 0..jobs.max(1) {
+            sc.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                if i >= n {
+                    break;
+                }
+                let r = work(i);
+                bar.inc(1);
+                results.lock().unwrap().push((i, r));
+            });
+        }
+    });
+    bar.finish();
+    let mut rows = results.into_inner().unwrap();
+    rows.sort_by_key(|r| r.0);
+    rows.into_iter().map(|(_, r)| r).collect()
+}
+
+pub fn run(cmd: SimCmd) -> Result<()> {
+    match cmd {
+        SimCmd::Town { seed, routes, out } => {
+            let town = Town::generate(TownConfig { seed, ..Default::default() });
+            let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
+            save(pictures::town_map(&town, &rs, 0.5), &out)
+        }
+        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, noise } => {
+            use endfuser::sim::dataset::{collect_route, CollectConfig};
+            if towns > 100 {
+                bail!("--towns {towns}: town seeds 100 and up are the held-out evaluation towns");
+            }
+            let t0 = std::time::Instant::now();
+            let results = parallel(routes, jobs, "routes", |i| {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed * 100_000 + i as u64);
+                let kinds: Vec<ScenarioKind> = (0..scenarios).map(|_| ScenarioKind::ALL[rng.gen_range(0..5)]).collect();
+                let episode = EpisodeConfig {
+                    town: TownConfig { seed: i as u64 % towns.max(1), ..Default::default() },
+                    route_seed: seed * 100_000 + i as u64,
+                    vehicles,
+                    walkers,
+                    max_seconds: seconds,
+                    scenarios: kinds,
+                    noise: noise.noise(),
+                };
+                collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag }, i)
+            })?;
+            let frames: usize = results.iter().map(|r| r.frames).sum();
+            let ds = results.iter().map(|r| r.driving_score).sum::<f64>() / results.len().max(1) as f64;
+            let secs = t0.elapsed().as_secs_f64();
+            println!("{} routes, {frames} saved frames in {secs:.1} s ({:.2} saved frames/s, {:.1} simulated ticks/s); expert mean DS {ds:.1}",
+                results.len(), frames as f64 / secs, results.iter().map(|r| r.seconds / 0.05).sum::<f64>() / secs);
+            std::fs::create_dir_all(&out)?;
+            std::fs::write(out.join("collect_summary.json"), serde_json::to_string_pretty(&results)?)?;
+            Ok(())
+        }
+        SimCmd::Eval(a) => eval(a),
+        SimCmd::Sample { seed, out } => {
+            let town = Town::generate(TownConfig { seed, ..Default::default() });
+            let r = town.lane_route(&town.random_route(seed * 1000, 3));
+            let (a, b) = (r[10], r[11]);
+            let pose = EgoPose { x: a[0], y: a[1], yaw: (b[1] - a[1]).atan2(b[0] - a[0]) };
+            save(pictures::sensor_sample(&town, &pose), &out)
+        }
+        SimCmd::Drive { args } => endfuser::ros::sim_node::run(args),
+    }
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let set: Vec<_> = eval_set().into_iter().take(a.routes.unwrap_or(usize::MAX)).collect();
+    let model_agent = match a.agent.as_str() {
+        "expert" => false,
+        "model" => true,
+        other => bail!("--agent {other}: expected `expert` or `model`"),
+    };
+    let reps = if model_agent { a.reps.max(1) } else { 1 };
+    let mut planning = crate::planning_config(&a.sampling)?;
+    planning.naive_speed_reduction = a.naive_kmh / 3.6;
+    if model_agent && a.jobs > 1 && a.model.threads.is_none() {
+        tch::set_num_threads(1);
+    }
+    let origin = if model_agent { crate::load_model(&a.model)?.1 } else { "rule-based expert (privileged)".into() };
+    let n = set.len();
+    let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, Vec<UncertaintyRecord>)> {
+        let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
+        let cfg = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: a.vehicles, walkers: a.walkers, max_seconds: 300.0, scenarios: kinds.clone(), noise: a.noise.noise() };
+        let mut ep = Episode::new(cfg);
+        let name = format!("town{town}_route{route}_rep{rep}");
+        let none = |_: usize| Needs::default();
+        if model_agent {
+            let (model, _) = crate::load_model(&a.model)?;
+            let mut sampling = crate::sampling_config(&model, &a.sampling);
+            sampling.seed = Some(a.sampling.seed + rep as i64 * 1_000_003 + i as i64);
+            let mut pl = planning.clone();
+            pl.seed = planning.seed + (rep * 1000 + i) as u64;
+            let pipe = endfuser::pipeline::Pipeline::new(model, sampling, Default::default(), pl)?;
+            let mut agent = ModelAgent::new(pipe, a.infer_every, name.clone());
+            drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
+            Ok((ep.summary(name, agent.log.len()), agent.log))
+        } else {
+            let mut agent = ExpertAgent::new(&ep);
+            drive(&mut ep, &mut agent, &none, &mut |_, _, _| Ok(()))?;
+            Ok((ep.summary(name, 0), vec![]))
+        }
+    })?;
+    let (rows, logs): (Vec<RouteSummary>, Vec<Vec<UncertaintyRecord>>) = results.into_iter().unzip();
+    let per_rep: Vec<serde_json::Value> = rows.chunks(n).map(aggregate).collect();
+    let mut res = if reps == 1 { per_rep[0].clone() } else { mean_std(&per_rep) };
+    res["agent"] = json!(a.agent);
+    res["weights"] = json!(origin);
+    res["lambda"] = json!(planning.lambda);
+    res["naive_kmh"] = json!(a.naive_kmh);
+    res["repetitions"] = json!(reps);
+    res["routes"] = json!(n);
+    res["scenarios_per_route"] = json!(set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>());
+    res["noise"] = json!(a.noise.noise());
+    res["wall_s"] = json!(t0.elapsed().as_secs_f64());
+    if let Some(d) = a.out.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    std::fs::write(&a.out, serde_json::to_string_pretty(&res)?)?;
+    let mut md = String::from("| route | RC | IS | DS | km | ped | veh | static | red | stop | timeout | blocked | scenarios |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in &rows {
+        md += &format!("| {} | {:.1} | {:.3} | {:.1} | {:.2} | {} | {} | {} | {} | {} | {} | {} | {} |\n", r.name, r.route_completion, r.infraction_score, r.driving_score, r.km, r.collisions_pedestrian, r.collisions_vehicle, r.collisions_static, r.red_lights, r.stop_signs, r.timeout, r.blocked, r.scenarios.join(", "));
+    }
+    let f = |k: &str| if reps == 1 { format!("{:.2}", res[k].as_f64().unwrap()) } else { format!("{:.2} ± {:.2}", res[k]["mean"].as_f64().unwrap(), res[k]["std"].as_f64().unwrap()) };
+    md += &format!("\n**{} ({origin}): DS {}, RC {}, IS {}** over {n} routes × {reps} repetitions\n", a.agent, f("driving_score"), f("route_completion"), f("infraction_score"));
+    std::fs::write(a.out.with_extension("md"), &md)?;
+    print!("{md}");
+    if let Some(path) = &a.uncertainty_log {
+        let mut w = String::from("route,t,x,y,speed,sigma2_s,sigma2_yaw,safety_brake,junction,interaction\n");
+        for r in logs.iter().flatten() {
+            w += &format!("{},{:.2},{:.2},{:.2},{:.3},{:.5},{:.4},{},{},{}\n", r.route, r.t, r.x, r.y, r.speed, r.sigma2_s, r.sigma2_yaw, r.safety_brake, r.junction, r.interaction);
+        }
+        std::fs::write(path, w).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {} inference frames to {}", logs.iter().map(Vec::len).sum::<usize>(), path.display());
+    }
+    println!("evaluation took {:.1} s; wrote {} and {}", t0.elapsed().as_secs_f64(), a.out.display(), a.out.with_extension("md").display());
+    Ok(())
+}
+
+/// Mean and (sample) standard deviation across repetitions for every number in the aggregate (per-route detail
+/// is kept per repetition).
+fn mean_std(reps: &[serde_json::Value]) -> serde_json::Value {
+    fn go(vals: &[&serde_json::Value]) -> serde_json::Value {
+        match vals[0] {
+            serde_json::Value::Number(_) => {
+                let x: Vec<f64> = vals.iter().filter_map(|v| v.as_f64()).collect();
+                let m = x.iter().sum::<f64>() / x.len() as f64;
+                let sd = if x.len() > 1 { (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (x.len() - 1) as f64).sqrt() } else { 0.0 };
+                json!({"mean": m, "std": sd})
+            }
+            serde_json::Value::Object(o) => serde_json::Value::Object(o.keys().filter(|k| *k != "per_route").map(|k| (k.clone(), go(&vals.iter().map(|v| &v[k]).collect::<Vec<_>>()))).collect()),
+            other => other.clone(),
+        }
+    }
+    let mut out = go(&reps.iter().collect::<Vec<_>>());
+    // CARLA-style top-level numbers stay plain numbers (the mean), with the spread alongside.
+    for k in ["driving_score", "route_completion", "infraction_score"] {
+        let (m, s) = (out[k]["mean"].clone(), out[k]["std"].clone());
+        out[k] = m;
+        out[format!("{k}_std")] = s;
+    }
+    out["per_repetition"] = json!(reps);
+    out
+}

@@ -1,0 +1,366 @@
+//! One closed-loop drive along a route: the world, the sensor rig, an agent that turns observations into control,
+//! and the CARLA leaderboard 1.0 score of the result. Data collection, evaluation and `sim drive` all run through
+//! [`drive`], so every agent is scored by the same code.
+use super::dynamics::{ExpertControl, Situation};
+use super::geometry::EgoPose;
+use super::scenarios::{self, ScenarioKind};
+use super::sensors::{Camera, Lidar};
+use super::town::{Town, TownConfig};
+use super::world::{Infraction, World};
+use crate::planning::route_target;
+use anyhow::Result;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use std::collections::VecDeque;
+
+pub const DT: f64 = 0.05;
+
+/// Sensor noise (the world is noiseless by default).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct SensorNoise {
+    /// Std of Gaussian LiDAR range noise, m.
+    pub lidar_range_m: f64,
+    /// Std of Gaussian per-channel camera pixel noise, in 8-bit levels.
+    pub camera_levels: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct EpisodeConfig {
+    pub town: TownConfig,
+    pub route_seed: u64,
+    pub vehicles: usize,
+    pub walkers: usize,
+    pub max_seconds: f64,
+    pub scenarios: Vec<ScenarioKind>,
+    pub noise: SensorNoise,
+}
+
+/// What an agent (or a data writer) wants sensed this tick.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Needs {
+    pub lidar: bool,
+    pub camera: bool,
+}
+
+impl std::ops::BitOr for Needs {
+    type Output = Needs;
+    fn bitor(self, o: Needs) -> Needs {
+        Needs { lidar: self.lidar || o.lidar, camera: self.camera || o.camera }
+    }
+}
+
+/// This tick's sensor data. The LiDAR turns at 10 Hz, so a 20 Hz tick casts half a turn; `sweep` is that half plus
+/// the previous one moved into the current sensor frame (REP-103 axes at the mount: x, y, z, intensity).
+#[derive(Debug, Clone, Default)]
+pub struct Observation {
+    /// RGB8, `camera.width × camera.height × 3`.
+    pub rgb: Option<Vec<u8>>,
+    pub sweep: Option<Vec<[f32; 4]>>,
+    pub pose: EgoPose,
+    pub speed: f64,
+    /// Target point (world frame), from the route with TF++'s route planner.
+    pub target_world: [f64; 2],
+    pub target_next_world: [f64; 2],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct Control {
+    pub throttle: f64,
+    pub brake: f64,
+    /// CARLA convention: positive steers right.
+    pub steer: f64,
+}
+
+/// An agent's decision; the expert also says what it saw and aimed at (the dataset's labels).
+#[derive(Debug, Clone, Default)]
+pub struct Decision {
+    pub control: Control,
+    pub expert: Option<(Situation, ExpertControl)>,
+}
+
+pub trait Agent {
+    fn needs(&self, tick: usize) -> Needs;
+    fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision>;
+}
+
+pub struct Episode {
+    pub cfg: EpisodeConfig,
+    pub world: World,
+    pub camera: Camera,
+    pub lidar: Lidar,
+    /// Target points about 30 m apart (the route as a leaderboard agent gets it), world frame.
+    pub targets: Vec<[f64; 2]>,
+    planner: VecDeque<[f64; 2]>,
+    rng: rand_chacha::ChaCha8Rng,
+    /// The previous half sweep, world frame + intensity (so it can be moved into any later ego frame).
+    prev_half: Vec<[f64; 4]>,
+    pub tick: usize,
+    pub km: f64,
+    still_since: f64,
+    pub blocked: bool,
+    /// Scenarios actually placed on the route.
+    pub placed: Vec<ScenarioKind>,
+}
+
+/// CARLA's "agent blocked": no motion for this long.
+const BLOCKED_S: f64 = 90.0;
+
+impl Episode {
+    pub fn new(cfg: EpisodeConfig) -> Self {
+        let town = Town::generate(cfg.town.clone());
+        let j = town.random_route(cfg.route_seed, 3);
+        let mut world = World::new(town, cfg.vehicles, cfg.walkers, &j, cfg.route_seed ^ 0x5eed);
+        let placed = scenarios::plan(&mut world, &cfg.scenarios);
+        let targets = Town::target_points(&world.ego_route.route, 30.0);
+        let lidar = Lidar { range_noise: cfg.noise.lidar_range_m, ..Default::default() };
+        Self {
+            planner: targets.iter().copied().collect(),
+            targets,
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.route_seed),
+            world,
+            camera: Camera::default(),
+            lidar,
+            prev_half: vec![],
+            tick: 0,
+            km: 0.0,
+            still_since: 0.0,
+            blocked: false,
+            placed,
+            cfg,
+        }
+    }
+
+    pub fn pose(&self) -> EgoPose {
+        EgoPose { x: self.world.ego.x, y: self.world.ego.y, yaw: self.world.ego.yaw }
+    }
+
+    pub fn finished(&self) -> bool {
+        self.world.ego_route.done() || self.blocked || self.timed_out()
+    }
+
+    pub fn timed_out(&self) -> bool {
+        !self.world.ego_route.done() && self.tick >= (self.cfg.max_seconds / DT).round() as usize
+    }
+
+    /// Sense what `needs` asks for. The LiDAR half sweep is cast every tick it is asked for; ask every tick for a
+    /// consistent previous half.
+    pub fn observe(&mut self, needs: Needs) -> Observation {
+        let pose = self.pose();
+        let ego = [pose.x, pose.y];
+        let target_world = route_target(&mut self.planner, ego, 7.5, 50.0).unwrap_or(*self.targets.last().unwrap());
+        let target_next_world = self.planner.get(2).copied().unwrap_or(target_world);
+        let mut obs = Observation { pose, speed: self.world.ego.v, target_world, target_next_world, ..Default::default() };
+        if !(needs.lidar || needs.camera) {
+            return obs;
+        }
+        let scene = self.world.scene();
+        if needs.lidar {
+            let az0 = (self.tick % 2) as f64 * std::f64::consts::PI;
+            let half = self.lidar.scan(&scene, &pose, az0, az0 + std::f64::consts::PI, &mut self.rng);
+            let m = self.lidar.pos;
+            let half_world: Vec<[f64; 4]> = half.iter().map(|p| {
+                let w = pose.to_world([p[0] as f64 + m[0], p[1] as f64 + m[1], p[2] as f64 + m[2]]);
+                [w.x, w.y, w.z, p[3] as f64]
+            }).collect();
+            let sweep = half.iter().copied().chain(self.prev_half.iter().map(|w| {
+                let q = pose.to_ego(&nalgebra::Point3::new(w[0], w[1], w[2]));
+                [(q[0] - m[0]) as f32, (q[1] - m[1]) as f32, (q[2] - m[2]) as f32, w[3] as f32]
+            })).collect();
+            obs.sweep = Some(sweep);
+            self.prev_half = half_world;
+        }
+        if needs.camera {
+            let mut rgb = self.camera.render(&scene, &pose);
+            if self.cfg.noise.camera_levels > 0.0 {
+                let n = Normal::new(0.0, self.cfg.noise.camera_levels).unwrap();
+                for px in rgb.iter_mut() {
+                    *px = (*px as f64 + n.sample(&mut self.rng)).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+            obs.rgb = Some(rgb);
+        }
+        obs
+    }
+
+    /// Apply the control for one 20 Hz tick.
+    pub fn step(&mut self, c: Control) {
+        self.km += self.world.ego.v * DT / 1000.0;
+        self.world.step(c.throttle, c.brake, c.steer, DT);
+        if self.world.ego.v > 0.1 {
+            self.still_since = self.world.time;
+        } else if self.world.time - self.still_since > BLOCKED_S {
+            self.blocked = true;
+        }
+        self.tick += 1;
+    }
+
+    /// Junction / interaction labels for the uncertainty analysis (privileged): in or near a junction box; a
+    /// leader within 15 m, a pedestrian near the route, a gap being judged, a forecast contact, or a stop sign.
+    pub fn context(&self) -> FrameContext {
+        let sit = self.world.ego_situation();
+        let interaction = sit.leader.is_some_and(|l| l.0 < 15.0) || sit.pedestrian_close || sit.yield_in.is_some() || sit.hazard_in.is_some();
+        FrameContext { junction: self.world.ego_in_junction(8.0), interaction }
+    }
+
+    pub fn summary(&self, name: String, frames: usize) -> RouteSummary {
+        let w = &self.world;
+        let er = &w.ego_route;
+        let is: f64 = w.infractions.iter().map(|(_, k)| k.penalty()).product();
+        let rc = er.completion();
+        let count = |k: Infraction| w.infractions.iter().filter(|(_, x)| *x == k).count();
+        RouteSummary {
+            name,
+            town_seed: self.cfg.town.seed,
+            route_seed: self.cfg.route_seed,
+            frames,
+            route_completion: rc,
+            infraction_score: is,
+            driving_score: rc * is,
+            infractions: w.infractions.iter().map(|(t, k)| format!("{k:?} at {t:.1} s")).collect(),
+            seconds: w.time,
+            km: self.km,
+            route_km: er.route.windows(2).map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1])).sum::<f64>() / 1000.0,
+            timeout: self.timed_out(),
+            blocked: self.blocked,
+            collisions_pedestrian: count(Infraction::CollisionPedestrian),
+            collisions_vehicle: count(Infraction::CollisionVehicle),
+            collisions_static: count(Infraction::CollisionStatic),
+            red_lights: count(Infraction::RedLight),
+            stop_signs: count(Infraction::StopSign),
+            scenarios: self.placed.iter().map(|k| format!("{k:?}")).collect(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct FrameContext {
+    pub junction: bool,
+    pub interaction: bool,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RouteSummary {
+    pub name: String,
+    pub town_seed: u64,
+    pub route_seed: u64,
+    pub frames: usize,
+    pub route_completion: f64,
+    pub infraction_score: f64,
+    pub driving_score: f64,
+    pub infractions: Vec<String>,
+    pub seconds: f64,
+    /// Distance the ego drove, km.
+    pub km: f64,
+    pub route_km: f64,
+    pub timeout: bool,
+    pub blocked: bool,
+    pub collisions_pedestrian: usize,
+    pub collisions_vehicle: usize,
+    pub collisions_static: usize,
+    pub red_lights: usize,
+    pub stop_signs: usize,
+    pub scenarios: Vec<String>,
+}
+
+/// Drive until the route is done, the agent is blocked or time is up. `on_tick` sees every observation and
+/// decision before the world moves (the dataset writer); `extra` adds what it needs sensed.
+pub fn drive(ep: &mut Episode, agent: &mut dyn Agent, extra: &dyn Fn(usize) -> Needs, on_tick: &mut dyn FnMut(&Episode, &Observation, &Decision) -> Result<()>) -> Result<()> {
+    while !ep.finished() {
+        let obs = ep.observe(agent.needs(ep.tick) | extra(ep.tick));
+        let d = agent.act(ep, &obs)?;
+        on_tick(ep, &obs, &d)?;
+        ep.step(d.control);
+    }
+    Ok(())
+}
+
+/// The privileged rule-based expert as an agent.
+pub struct ExpertAgent {
+    pub expert: super::dynamics::Expert,
+}
+
+impl ExpertAgent {
+    pub fn new(ep: &Episode) -> Self {
+        let er = &ep.world.ego_route;
+        let junctions = er.junctions.iter().map(|&n| ep.world.town.nodes[n]).collect();
+        Self { expert: super::dynamics::Expert::new(Default::default(), er.route.clone(), junctions) }
+    }
+}
+
+impl Agent for ExpertAgent {
+    fn needs(&self, _: usize) -> Needs {
+        Needs::default()
+    }
+
+    fn act(&mut self, ep: &Episode, _: &Observation) -> Result<Decision> {
+        let sit = ep.world.ego_situation();
+        let c = self.expert.step(&ep.world.ego, &sit);
+        Ok(Decision { control: Control { throttle: c.throttle, brake: c.brake, steer: c.steer }, expert: Some((sit, c)) })
+    }
+}
+
+/// The standard evaluation set: towns never used for training data (seeds 100–103), five fixed routes each, each
+/// route with two of the five scenario kinds (every kind on eight routes).
+pub fn eval_set() -> Vec<(u64, u64, Vec<ScenarioKind>)> {
+    let k = ScenarioKind::ALL;
+    (100..104u64).flat_map(|t| (1..=5u64).map(move |r| (t, t * 1000 + r, vec![k[(r as usize - 1) % 5], k[(r as usize + 1) % 5]]))).collect()
+}
+
+/// Aggregate route summaries the CARLA leaderboard way: DS, RC and IS are means over routes; infractions per km.
+pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
+    let n = rows.len().max(1) as f64;
+    let mean = |f: fn(&RouteSummary) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    let km: f64 = rows.iter().map(|r| r.km).sum::<f64>().max(1e-9);
+    let per_km = |f: fn(&RouteSummary) -> usize| rows.iter().map(f).sum::<usize>() as f64 / km;
+    serde_json::json!({
+        "driving_score": mean(|r| r.driving_score),
+        "route_completion": mean(|r| r.route_completion),
+        "infraction_score": mean(|r| r.infraction_score),
+        "km_driven": km,
+        "per_km": {
+            "collisions_pedestrian": per_km(|r| r.collisions_pedestrian),
+            "collisions_vehicle": per_km(|r| r.collisions_vehicle),
+            "collisions_static": per_km(|r| r.collisions_static),
+            "red_light": per_km(|r| r.red_lights),
+            "stop_sign": per_km(|r| r.stop_signs),
+            "timeouts": per_km(|r| usize::from(r.timeout)),
+            "blocked": per_km(|r| usize::from(r.blocked)),
+        },
+        "per_route": rows,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn eval_cfg(town: u64, route: u64, scenarios: Vec<ScenarioKind>) -> EpisodeConfig {
+        EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 300.0, scenarios, noise: SensorNoise::default() }
+    }
+
+    #[test]
+    fn the_expert_drives_the_evaluation_set_with_ds_at_least_90() {
+        let rows: Vec<RouteSummary> = eval_set()
+            .into_iter()
+            .map(|(town, route, sc)| {
+                let mut ep = Episode::new(eval_cfg(town, route, sc));
+                let mut agent = ExpertAgent::new(&ep);
+                drive(&mut ep, &mut agent, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+                ep.summary(format!("{town}/{route}"), 0)
+            })
+            .collect();
+        let agg = aggregate(&rows);
+        let ds = agg["driving_score"].as_f64().unwrap();
+        assert!(ds >= 90.0, "expert DS {ds:.1}: {agg}");
+        // Every scenario kind is on the evaluation set several times.
+        for k in ScenarioKind::ALL {
+            let n = rows.iter().filter(|r| r.scenarios.contains(&format!("{k:?}"))).count();
+            assert!(n >= 4, "{k:?} placed on {n} routes");
+        }
+        // The LB 1.0 arithmetic: DS per route = RC · IS, IS = product of penalties.
+        for r in &rows {
+            let is = 0.5f64.powi(r.collisions_pedestrian as i32) * 0.6f64.powi(r.collisions_vehicle as i32) * 0.65f64.powi(r.collisions_static as i32) * 0.7f64.powi(r.red_lights as i32) * 0.8f64.powi(r.stop_signs as i32);
+            assert!((r.infraction_score - is).abs() < 1e-12 && (r.driving_score - r.route_completion * is).abs() < 1e-9);
+        }
+    }
+}
