@@ -126,7 +126,6 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
         let tp_e = ego_carla(&pose, obs.target_world, 0.0);
         let tpn_e = ego_carla(&pose, obs.target_next_world, 0.0);
         let angle = aim[1].atan2(aim[0]).to_degrees() / 90.0;
-        let ctx = ep.context();
         let meas = json!({
             "pos_global": g, "theta": -pose.yaw, "speed": obs.speed,
             "ego_matrix": [[cy, -sy, 0.0, g[0]], [sy, cy, 0.0, g[1]], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
@@ -139,8 +138,7 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             "junction": in_junction, "vehicle_hazard": sit.leader.is_some_and(|l| l.0 < 8.0) || sit.hazard_in.is_some_and(|d| d < 8.0),
             "light_hazard": sit.red_light_in.is_some_and(|d| d < 10.0), "walker_hazard": sit.pedestrian_close,
             "stop_sign_hazard": sit.stop_in.is_some_and(|d| d < 10.0), "stop_sign_close": sit.stop_in.is_some(), "walker_close": sit.pedestrian_close,
-            "augmentation_translation": 0.0, "augmentation_rotation": 0.0,
-            "interaction": ctx.interaction
+            "augmentation_translation": 0.0, "augmentation_rotation": 0.0
         });
         write_gz(&dir.join(format!("measurements/{frame:04}.json.gz")), &meas)?;
         write_gz(&dir.join(format!("boxes/{frame:04}.json.gz")), &boxes(ep, &pose, &pts, obs.speed))?;
