@@ -216,7 +216,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     }
     let origin = if model_agent { crate::load_model(&a.model)?.1 } else { "rule-based expert (privileged)".into() };
     let n = set.len();
-    let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, Vec<UncertaintyRecord>)> {
+    let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3]))> {
         let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
         let cfg = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: a.vehicles, walkers: a.walkers, max_seconds: 300.0, scenarios: kinds.clone(), noise: a.noise.noise() };
         let mut ep = Episode::new(cfg);
@@ -231,14 +231,18 @@ fn eval(a: EvalArgs) -> Result<()> {
             let pipe = endfuser::pipeline::Pipeline::new(model, sampling, Default::default(), pl)?;
             let mut agent = ModelAgent::new(pipe, a.infer_every, name.clone());
             drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
-            Ok((ep.summary(name, agent.log.len()), agent.log))
+            Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s])))
         } else {
             let mut agent = ExpertAgent::new(&ep);
             drive(&mut ep, &mut agent, &none, &mut |_, _, _| Ok(()))?;
-            Ok((ep.summary(name, 0), vec![]))
+            Ok((ep.summary(name, 0), (vec![], [0.0; 3])))
         }
     })?;
-    let (rows, logs): (Vec<RouteSummary>, Vec<Vec<UncertaintyRecord>>) = results.into_iter().unzip();
+    let (rows, extra): (Vec<RouteSummary>, Vec<(Vec<UncertaintyRecord>, [f64; 3])>) = results.into_iter().unzip();
+    let (logs, times): (Vec<Vec<UncertaintyRecord>>, Vec<[f64; 3]>) = extra.into_iter().unzip();
+    let frames: usize = logs.iter().map(Vec::len).sum();
+    let ticks: f64 = rows.iter().map(|r| r.seconds / 0.05).sum();
+    let total = |k: usize| times.iter().map(|t| t[k]).sum::<f64>();
     let per_rep: Vec<serde_json::Value> = rows.chunks(n).map(aggregate).collect();
     let mut res = if reps == 1 { per_rep[0].clone() } else { mean_std(&per_rep) };
     res["agent"] = json!(a.agent);
@@ -250,6 +254,11 @@ fn eval(a: EvalArgs) -> Result<()> {
     res["scenarios_per_route"] = json!(set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>());
     res["noise"] = json!(a.noise.noise());
     res["wall_s"] = json!(t0.elapsed().as_secs_f64());
+    if model_agent {
+        // Where the time goes, per 20 Hz tick / per inference frame (summed over the parallel jobs).
+        res["timing_ms"] = json!({"lidar_per_tick": 1e3 * total(0) / ticks.max(1.0), "camera_per_frame": 1e3 * total(1) / frames.max(1) as f64, "pipeline_per_frame": 1e3 * total(2) / frames.max(1) as f64, "jobs": a.jobs, "infer_every": a.infer_every});
+        println!("timing: {}", res["timing_ms"]);
+    }
     if let Some(d) = a.out.parent() {
         std::fs::create_dir_all(d)?;
     }

@@ -2,7 +2,8 @@
 //! synchronous mode. Each 20 Hz tick it publishes `/clock`, the speedometer, odometry, the LiDAR sweep and the
 //! camera image (bgra8) on the bridge's topics, all stamped with the tick's sim time, then waits for a
 //! VehicleControl stamped at or after that time (the endfuser node stamps its control with the sensor stamp) and
-//! steps the world with it. The route goes out once, latched, on `/carla/ego_vehicle/waypoints`. At the end the
+//! steps the world with it. A tick not answered within a second is published again (an agent that joined late,
+//! a lost message); one not answered within `control_timeout_s` brakes and counts as missed. The route goes out once, latched, on `/carla/ego_vehicle/waypoints`. At the end the
 //! leaderboard score is written as JSON.
 use super::args::{resolve_topic, RosArgs};
 use super::msgs as M;
@@ -131,28 +132,34 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         // Start once the agent is there: its first control (a watchdog brake while it has no inputs) or a timeout.
         let t_start = Instant::now();
         log::info!("waiting up to {:.0} s for an agent on {}", p.startup_timeout_s, p.topic_control);
-        let (mut received, mut missed, mut undecodable) = (0usize, 0usize, 0usize);
+        let (mut received, mut missed, mut undecodable, mut republished) = (0usize, 0usize, 0usize, 0usize);
         let mut waited = 0.0f64;
         while !ep.finished() {
             let t = ep.world.time;
             let now = stamp(t);
             let h = |f: &str| M::Header { stamp: now, frame_id: f.into() };
             let obs = ep.observe(Needs { lidar: true, camera: true });
-            clock_pub.publish(M::Clock { clock: now })?;
-            speed_pub.publish(M::Float32 { data: obs.speed as f32 })?;
-            odom_pub.publish(odometry(&obs.pose, obs.speed, h("map")))?;
-            if let Some(s) = &obs.sweep {
-                lidar_pub.publish(point_cloud(s, h("ego_vehicle/lidar")))?;
-            }
-            if let Some(rgb) = &obs.rgb {
-                cam_pub.publish(bgra_image(rgb, ep.camera.width, ep.camera.height, h("ego_vehicle/rgb_front")))?;
-            }
-            // Wait for this tick's control (stamped ≥ the tick); older ones are answers to earlier ticks.
+            let publish = || -> Result<()> {
+                clock_pub.publish(M::Clock { clock: now })?;
+                speed_pub.publish(M::Float32 { data: obs.speed as f32 })?;
+                odom_pub.publish(odometry(&obs.pose, obs.speed, h("map")))?;
+                if let Some(s) = &obs.sweep {
+                    lidar_pub.publish(point_cloud(s, h("ego_vehicle/lidar")))?;
+                }
+                if let Some(rgb) = &obs.rgb {
+                    cam_pub.publish(bgra_image(rgb, ep.camera.width, ep.camera.height, h("ego_vehicle/rgb_front")))?;
+                }
+                Ok(())
+            };
+            publish()?;
+            // Wait for this tick's control (stamped ≥ the tick; older ones answer earlier ticks). While waiting,
+            // the tick is published again every second, for an agent that joined late or lost a message.
             let timeout = if ep.tick == 0 { p.startup_timeout_s } else { p.control_timeout_s };
             let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(timeout);
             let t_wait = Instant::now();
             let got = loop {
-                match tokio::time::timeout_at(deadline, controls.next()).await {
+                let resend = (tokio::time::Instant::now() + Duration::from_secs(1)).min(deadline);
+                match tokio::time::timeout_at(resend, controls.next()).await {
                     Ok(Some(Ok((c, _)))) => {
                         let cs = c.header.stamp.sec as f64 + c.header.stamp.nanosec as f64 * 1e-9;
                         if cs + 1e-6 >= 1.0 + t {
@@ -163,7 +170,12 @@ pub fn run(argv: Vec<String>) -> Result<()> {
                         undecodable += 1;
                         log::warn!("undecodable control: {e:?}");
                     }
-                    Ok(None) | Err(_) => break None,
+                    Ok(None) => break None,
+                    Err(_) if tokio::time::Instant::now() >= deadline => break None,
+                    Err(_) => {
+                        republished += 1;
+                        publish()?;
+                    }
                 }
             };
             waited += t_wait.elapsed().as_secs_f64();
@@ -184,7 +196,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
             }
         }
         let wall = t_start.elapsed().as_secs_f64();
-        let stats = serde_json::json!({"ticks": ep.tick, "controls_received": received, "ticks_missed": missed, "undecodable_controls": undecodable,
+        let stats = serde_json::json!({"ticks": ep.tick, "controls_received": received, "ticks_missed": missed, "undecodable_controls": undecodable, "ticks_republished": republished,
             "wall_s": wall, "agent_wait_s": waited, "realtime_factor": ep.world.time / wall});
         Ok::<_, anyhow::Error>((ep.summary(format!("town{}_route{}", p.town_seed, p.route_seed), ep.tick), stats))
     })?;

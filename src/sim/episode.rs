@@ -100,6 +100,9 @@ pub struct Episode {
     pub blocked: bool,
     /// Scenarios actually placed on the route.
     pub placed: Vec<ScenarioKind>,
+    /// Wall time spent ray casting the LiDAR and the camera (s).
+    pub lidar_s: f64,
+    pub camera_s: f64,
 }
 
 /// CARLA's "agent blocked": no motion for this long.
@@ -126,6 +129,8 @@ impl Episode {
             still_since: 0.0,
             blocked: false,
             placed,
+            lidar_s: 0.0,
+            camera_s: 0.0,
             cfg,
         }
     }
@@ -153,6 +158,7 @@ impl Episode {
         if !(needs.lidar || needs.camera) {
             return obs;
         }
+        let t0 = std::time::Instant::now();
         let scene = self.world.scene();
         if needs.lidar {
             let az0 = (self.tick % 2) as f64 * std::f64::consts::PI;
@@ -169,6 +175,8 @@ impl Episode {
             obs.sweep = Some(sweep);
             self.prev_half = half_world;
         }
+        let t1 = std::time::Instant::now();
+        self.lidar_s += (t1 - t0).as_secs_f64();
         if needs.camera {
             let mut rgb = self.camera.render(&scene, &pose);
             if self.cfg.noise.camera_levels > 0.0 {
@@ -178,6 +186,7 @@ impl Episode {
                 }
             }
             obs.rgb = Some(rgb);
+            self.camera_s += t1.elapsed().as_secs_f64();
         }
         obs
     }

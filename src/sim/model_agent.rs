@@ -31,6 +31,8 @@ pub struct ModelAgent {
     pub log: Vec<UncertaintyRecord>,
     /// Frames the pipeline failed on (the agent braked).
     pub failures: usize,
+    /// Wall time in the pipeline (s).
+    pub model_s: f64,
     last: Control,
     fields: Vec<crate::preprocess::PointField>,
     packed: Vec<u8>,
@@ -38,7 +40,7 @@ pub struct ModelAgent {
 
 impl ModelAgent {
     pub fn new(pipeline: Pipeline, every: usize, route_name: String) -> Self {
-        Self { pipeline, every: every.max(1), route_name, log: vec![], failures: 0, last: Control { brake: 1.0, ..Default::default() }, fields: crate::scene::xyzi_fields(), packed: vec![] }
+        Self { pipeline, every: every.max(1), route_name, log: vec![], failures: 0, model_s: 0.0, last: Control { brake: 1.0, ..Default::default() }, fields: crate::scene::xyzi_fields(), packed: vec![] }
     }
 }
 
@@ -62,7 +64,10 @@ impl Agent for ModelAgent {
             target: XyRos { x: tp[0] as f32, y: tp[1] as f32 },
             speed: obs.speed,
         };
-        self.last = match self.pipeline.run(&frame) {
+        let t0 = std::time::Instant::now();
+        let result = self.pipeline.run(&frame);
+        self.model_s += t0.elapsed().as_secs_f64();
+        self.last = match result {
             Ok(r) => {
                 let ctx = ep.context();
                 let u = &r.plan.uncertainty;
