@@ -13,6 +13,7 @@ pub mod preprocess;
 pub mod ros;
 pub mod scene;
 pub mod sim;
+pub mod train;
 
 /// `cpu`, `cuda` or `cuda:N`.
 pub fn cli_device(s: &str) -> anyhow::Result<tch::Device> {

@@ -43,6 +43,8 @@ enum Cmd {
         #[command(subcommand)]
         cmd: sim_cli::SimCmd,
     },
+    /// Train EnDfuser on TF++-layout data (ours from `sim collect`, or the public TF++ dataset).
+    Train(TrainArgs),
     /// Print a preset's model config as YAML (the format of the weights sidecar).
     Config {
         #[arg(default_value = "lite")]
@@ -136,6 +138,95 @@ struct BenchArgs {
     /// Run only this row, "STEPS,N" (e.g. 2,1 to time the backbone with a negligible decoder).
     #[arg(long)]
     only: Option<String>,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Dataset roots (searched for TF++ route folders).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Validation roots (default: every 10th route of --data is held out).
+    #[arg(long, num_args = 1..)]
+    val_data: Vec<PathBuf>,
+    #[arg(long, default_value = "runs/lite")]
+    out: PathBuf,
+    #[arg(long, default_value = "lite")]
+    preset: String,
+    #[arg(long, default_value_t = 10)]
+    epochs: usize,
+    #[arg(long, default_value_t = 16)]
+    batch_size: i64,
+    /// Noisy copies of each label per backbone pass.
+    #[arg(long, default_value_t = 4)]
+    noises_per_frame: i64,
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f64,
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Colour augmentation strength (0 = off).
+    #[arg(long, default_value_t = 0.2)]
+    color_jitter: f64,
+    /// Initialise backbone.* from a TF++ checkpoint (safetensors with TF++ names).
+    #[arg(long)]
+    init_backbone: Option<PathBuf>,
+    /// Continue from <out>/checkpoint.safetensors.
+    #[arg(long)]
+    resume: bool,
+    /// Stop after the epoch that passes this wall-time budget.
+    #[arg(long)]
+    max_minutes: Option<f64>,
+    #[arg(long, default_value_t = 256)]
+    val_frames: i64,
+    /// Also use routes whose expert score is below 100.
+    #[arg(long)]
+    all_routes: bool,
+    /// cpu, cuda or cuda:N (default: cuda when available).
+    #[arg(long)]
+    device: Option<String>,
+    #[arg(long)]
+    threads: Option<i32>,
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    if let Some(t) = a.threads {
+        tch::set_num_threads(t);
+    }
+    let device = match &a.device {
+        Some(d) => endfuser::cli_device(d)?,
+        None => Device::cuda_if_available(),
+    };
+    let cfg = endfuser::train::TrainConfig {
+        data: a.data,
+        val_data: a.val_data,
+        out: a.out.clone(),
+        preset: a.preset,
+        epochs: a.epochs,
+        batch_size: a.batch_size,
+        noises_per_frame: a.noises_per_frame,
+        lr: a.lr,
+        weight_decay: a.weight_decay,
+        seed: a.seed,
+        color_jitter: a.color_jitter,
+        init_backbone: a.init_backbone,
+        max_minutes: a.max_minutes,
+        val_frames: a.val_frames,
+        all_routes: a.all_routes,
+        ..Default::default()
+    };
+    log::info!("training on {device:?}");
+    let last = endfuser::train::train(&cfg, device, a.resume)?;
+    println!("wrote {} (metrics in {})", last.display(), a.out.join("metrics.jsonl").display());
+    let plot = Path::new("launch_scripts/plot_training.py");
+    let py = Path::new(".venv/bin/python");
+    if plot.exists() && py.exists() {
+        let st = std::process::Command::new(py).arg(plot).arg(a.out.join("metrics.jsonl")).arg(a.out.join("curves.png")).status();
+        if !st.is_ok_and(|s| s.success()) {
+            log::warn!("plotting the curves failed ({})", plot.display());
+        }
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -389,6 +480,7 @@ fn main() -> Result<()> {
         Cmd::Scene { out_dir } => write_scene(&out_dir),
         Cmd::Sim { cmd } => sim_cli::run(cmd),
         Cmd::Node { args } => endfuser::ros::node::run(args),
+        Cmd::Train(a) => train(a),
         Cmd::Config { preset } => {
             let cfg = Config::preset(&preset).with_context(|| format!("unknown preset `{preset}` (have {:?})", Config::PRESETS))?;
             print!("{}", serde_yaml::to_string(&cfg)?);

@@ -2,7 +2,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use endfuser::sim::episode::{aggregate, drive, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
-use endfuser::sim::model_agent::{ModelAgent, UncertaintyRecord};
+use endfuser::sim::model_agent::{GalleryFrame, ModelAgent, UncertaintyRecord};
 use endfuser::sim::scenarios::ScenarioKind;
 use endfuser::sim::{geometry::EgoPose, pictures, town::{Town, TownConfig}};
 use rand::{Rng, SeedableRng};
@@ -111,9 +111,14 @@ pub struct EvalArgs {
     /// Only the first N routes of the evaluation set (a quick look; the standard set is all 20).
     #[arg(long)]
     routes: Option<usize>,
-    /// Log every inference frame's σ²_s with the ego position here (CSV).
+    /// Log every inference frame's σ²_s with the ego position here (CSV); the towns' maps are written next to
+    /// it (`<stem>_town<seed>.png` + `.json` with the pixel transform) for `launch_scripts/uncertainty_map.py`.
     #[arg(long)]
     uncertainty_log: Option<PathBuf>,
+    /// Write the highest-σ²_s frames (BEV, candidates, speeds, yaws) here as JSON, for
+    /// `launch_scripts/gallery.py`.
+    #[arg(long)]
+    gallery: Option<PathBuf>,
     #[command(flatten)]
     noise: NoiseArgs,
 }
@@ -216,7 +221,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     }
     let origin = if model_agent { crate::load_model(&a.model)?.1 } else { "rule-based expert (privileged)".into() };
     let n = set.len();
-    let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3]))> {
+    let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>))> {
         let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
         let cfg = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: a.vehicles, walkers: a.walkers, max_seconds: 300.0, scenarios: kinds.clone(), noise: a.noise.noise() };
         let mut ep = Episode::new(cfg);
@@ -231,15 +236,22 @@ fn eval(a: EvalArgs) -> Result<()> {
             let pipe = endfuser::pipeline::Pipeline::new(model, sampling, Default::default(), pl)?;
             let mut agent = ModelAgent::new(pipe, a.infer_every, name.clone());
             drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
-            Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s])))
+            Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s], agent.gallery)))
         } else {
             let mut agent = ExpertAgent::new(&ep);
             drive(&mut ep, &mut agent, &none, &mut |_, _, _| Ok(()))?;
-            Ok((ep.summary(name, 0), (vec![], [0.0; 3])))
+            Ok((ep.summary(name, 0), (vec![], [0.0; 3], vec![])))
         }
     })?;
-    let (rows, extra): (Vec<RouteSummary>, Vec<(Vec<UncertaintyRecord>, [f64; 3])>) = results.into_iter().unzip();
-    let (logs, times): (Vec<Vec<UncertaintyRecord>>, Vec<[f64; 3]>) = extra.into_iter().unzip();
+    let (rows, extra): (Vec<RouteSummary>, Vec<(Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>)>) = results.into_iter().unzip();
+    let mut logs = vec![];
+    let mut times = vec![];
+    let mut gallery = vec![];
+    for (l, t, g) in extra {
+        logs.push(l);
+        times.push(t);
+        gallery.extend(g);
+    }
     let frames: usize = logs.iter().map(Vec::len).sum();
     let ticks: f64 = rows.iter().map(|r| r.seconds / 0.05).sum();
     let total = |k: usize| times.iter().map(|t| t[k]).sum::<f64>();
@@ -278,6 +290,22 @@ fn eval(a: EvalArgs) -> Result<()> {
         }
         std::fs::write(path, w).with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {} inference frames to {}", logs.iter().map(Vec::len).sum::<usize>(), path.display());
+        let mut towns: Vec<u64> = set.iter().map(|s| s.0).collect();
+        towns.dedup();
+        for t in towns {
+            let town = Town::generate(TownConfig { seed: t, ..Default::default() });
+            let routes: Vec<Vec<[f64; 2]>> = set.iter().filter(|s| s.0 == t).map(|s| town.lane_route(&town.random_route(s.1, 3))).collect();
+            let (img, meta) = pictures::town_map_with_transform(&town, &routes, 0.5);
+            let stem = path.with_file_name(format!("{}_town{t}", path.file_stem().unwrap().to_string_lossy()));
+            img.save(stem.with_extension("png"))?;
+            std::fs::write(stem.with_extension("json"), serde_json::to_string(&meta)?)?;
+        }
+    }
+    if let Some(path) = &a.gallery {
+        gallery.sort_by(|a, b| b.sigma2_s.total_cmp(&a.sigma2_s));
+        gallery.truncate(12);
+        std::fs::write(path, serde_json::to_string(&gallery)?).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote the {} highest-variance frames to {}", gallery.len(), path.display());
     }
     println!("evaluation took {:.1} s; wrote {} and {}", t0.elapsed().as_secs_f64(), a.out.display(), a.out.with_extension("md").display());
     Ok(())

@@ -91,7 +91,8 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     let mut agent = ExpertAgent::new(&ep);
     let save_every = cfg.save_every;
     let mut frame = 0usize;
-    let needs = |tick: usize| Needs { lidar: true, camera: tick % save_every == 0 };
+    // A saved frame needs this tick's half sweep and the previous tick's; no other tick is sensed.
+    let needs = |tick: usize| Needs { lidar: tick % save_every == 0 || (tick + 1) % save_every == 0, camera: tick % save_every == 0 };
     drive(&mut ep, &mut agent, &needs, &mut |ep, obs, d| {
         let world = &ep.world;
         let time = world.time;

@@ -23,6 +23,25 @@ pub struct UncertaintyRecord {
     pub interaction: bool,
 }
 
+/// A high-variance frame kept for the gallery: the BEV the model saw, its candidates and Algorithm 1's outputs.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct GalleryFrame {
+    pub route: String,
+    pub t: f64,
+    pub sigma2_s: f64,
+    pub speed: f64,
+    /// CARLA ego frame (x forward, y right), metres.
+    pub candidates: Vec<[[f32; 2]; 8]>,
+    pub speeds: Vec<f64>,
+    pub yaws_deg: Vec<f64>,
+    pub selected: Option<usize>,
+    pub safety_brake: bool,
+    /// TF++ BEV histogram (256 × 256, rows = CARLA y from −32 m, columns = x from −32 m), values 0..1.
+    pub bev: Vec<f32>,
+    pub junction: bool,
+    pub interaction: bool,
+}
+
 pub struct ModelAgent {
     pub pipeline: Pipeline,
     /// Infer every this many 20 Hz ticks and hold the control in between (1 = every tick, as TF++).
@@ -33,6 +52,9 @@ pub struct ModelAgent {
     pub failures: usize,
     /// Wall time in the pipeline (s).
     pub model_s: f64,
+    /// The route's highest-σ²_s frames (at most `gallery_size`, at least 2 s apart).
+    pub gallery: Vec<GalleryFrame>,
+    pub gallery_size: usize,
     last: Control,
     fields: Vec<crate::preprocess::PointField>,
     packed: Vec<u8>,
@@ -40,7 +62,7 @@ pub struct ModelAgent {
 
 impl ModelAgent {
     pub fn new(pipeline: Pipeline, every: usize, route_name: String) -> Self {
-        Self { pipeline, every: every.max(1), route_name, log: vec![], failures: 0, model_s: 0.0, last: Control { brake: 1.0, ..Default::default() }, fields: crate::scene::xyzi_fields(), packed: vec![] }
+        Self { pipeline, every: every.max(1), route_name, log: vec![], failures: 0, model_s: 0.0, gallery: vec![], gallery_size: 3, last: Control { brake: 1.0, ..Default::default() }, fields: crate::scene::xyzi_fields(), packed: vec![] }
     }
 }
 
@@ -83,6 +105,35 @@ impl Agent for ModelAgent {
                     junction: ctx.junction,
                     interaction: ctx.interaction,
                 });
+                let v = u.speed_var;
+                let weakest = self.gallery.iter().map(|g| g.sigma2_s).fold(f64::INFINITY, f64::min);
+                let near = self.gallery.iter().position(|g| (g.t - ep.world.time).abs() < 2.0);
+                let keep = match near {
+                    Some(i) => v > self.gallery[i].sigma2_s,
+                    None => self.gallery.len() < self.gallery_size || v > weakest,
+                };
+                if keep && self.gallery_size > 0 {
+                    if let Some(i) = near {
+                        self.gallery.remove(i);
+                    } else if self.gallery.len() >= self.gallery_size {
+                        let i = self.gallery.iter().enumerate().min_by(|a, b| a.1.sigma2_s.total_cmp(&b.1.sigma2_s)).unwrap().0;
+                        self.gallery.remove(i);
+                    }
+                    self.gallery.push(GalleryFrame {
+                        route: self.route_name.clone(),
+                        t: ep.world.time,
+                        sigma2_s: v,
+                        speed: obs.speed,
+                        candidates: r.candidates.clone(),
+                        speeds: r.plan.speeds.clone(),
+                        yaws_deg: r.plan.yaws_deg.clone(),
+                        selected: r.plan.selected,
+                        safety_brake: r.plan.safety_brake,
+                        bev: super::sensors::bev_of_sweep(sweep),
+                        junction: ctx.junction,
+                        interaction: ctx.interaction,
+                    });
+                }
                 let c = r.plan.control;
                 Control { throttle: c.throttle, brake: c.brake, steer: c.steer }
             }

@@ -12,6 +12,11 @@ fn in_box(b: &Box3, x: f64, y: f64) -> bool {
 
 /// Top view of the town at `m_per_px`, with each route's lane line and its target points.
 pub fn town_map(town: &Town, routes: &[Vec<[f64; 2]>], m_per_px: f64) -> image::RgbImage {
+    town_map_with_transform(town, routes, m_per_px).0
+}
+
+/// [`town_map`] and its pixel transform: world (x, y) → pixel ((x − x0) / m_per_px, (y1 − y) / m_per_px).
+pub fn town_map_with_transform(town: &Town, routes: &[Vec<[f64; 2]>], m_per_px: f64) -> (image::RgbImage, serde_json::Value) {
     let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
     for n in &town.nodes {
         x0 = x0.min(n[0] - 40.0);
@@ -60,7 +65,10 @@ pub fn town_map(town: &Town, routes: &[Vec<[f64; 2]>], m_per_px: f64) -> image::
     for (_, p, _) in &town.lights {
         dot(p[0], p[1], 2, [255, 40, 40], &mut img);
     }
-    img
+    for (_, p, _) in &town.stop_signs {
+        dot(p[0], p[1], 2, [255, 255, 255], &mut img);
+    }
+    (img, serde_json::json!({"x0": x0, "y1": y1, "m_per_px": m_per_px, "width": w, "height": h}))
 }
 
 /// The camera image (1024×256) above the LiDAR BEV the model sees (256×256, shown 2×; forward is to the right,

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The paper's Table 1 in the synthetic world: the shipped lite model on the held-out evaluation routes (towns
+# 100-103) with no rule, the safety rule at λ = 0.3 and 0.4, and the naïve speed reduction of Fig. 4 (1 km/h),
+# each REPS times with different sampling seeds; then the Markdown table, the uncertainty map and the gallery.
+# One repetition of one configuration takes about 9 minutes on 2 cores (inference at 10 Hz, 2 routes in parallel).
+# Usage: launch_scripts/eval_ablation.sh [reps] [configs...]   configs ⊆ {none, l0.3, l0.4, naive1}
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$ROOT"
+source launch_scripts/env.sh
+REPS="${1:-3}"
+shift || true
+CONFIGS=("${@:-none l0.3 l0.4 naive1}")
+read -r -a CONFIGS <<< "${CONFIGS[*]}"
+BIN=target/release/endfuser
+mkdir -p results
+for c in "${CONFIGS[@]}"; do
+  case "$c" in
+    none) args=(--lambda none); out=results/eval_lite.json; extra=(--uncertainty-log results/uncertainty.csv --gallery results/gallery.json) ;;
+    l0.3) args=(--lambda 0.3); out=results/eval_lite_lambda0.3.json; extra=() ;;
+    l0.4) args=(--lambda 0.4); out=results/eval_lite_lambda0.4.json; extra=() ;;
+    naive1) args=(--lambda none --naive-kmh 1.0); out=results/eval_lite_naive1kmh.json; extra=() ;;
+    *) echo "unknown config $c" >&2; exit 2 ;;
+  esac
+  "$BIN" sim eval --agent model --weights weights/lite.safetensors --reps "$REPS" --jobs 2 --infer-every 2 "${args[@]}" --out "$out" "${extra[@]}"
+done
+.venv/bin/python launch_scripts/ablation_table.py results/ablation.md
+if [ -f results/uncertainty.csv ]; then
+  .venv/bin/python launch_scripts/uncertainty_map.py results/uncertainty.csv results/uncertainty_map.png results/uncertainty_summary.json
+  .venv/bin/python launch_scripts/gallery.py results/gallery.json results/gallery.png 6
+fi

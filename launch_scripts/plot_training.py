@@ -1,0 +1,32 @@
+#!/usr/bin/env python3
+"""Training curves from `endfuser train`'s metrics.jsonl: loss (train, validation) and the per-epoch validation
+metrics (minADE / minFDE over the candidates, ADE of the selected one, σ²_s). Usage: plot_training.py metrics.jsonl out.png"""
+import json
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+rows = [json.loads(line) for line in open(sys.argv[1])]
+train = [r for r in rows if r["kind"] == "train"]
+val = [r for r in rows if r["kind"] == "val"]
+fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+ax[0].plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8, label="train (running mean per epoch)")
+ax[0].plot([r["step"] for r in val], [r["val"]["loss"] for r in val], "o-", label="validation")
+ax[0].set(xlabel="step", ylabel="x0 MSE (normalised)", yscale="log", title="DDPM x0 loss")
+ax[0].legend()
+ep = [r["epoch"] for r in val]
+for k, lab in [("min_ade", "minADE (128 cand.)"), ("min_fde", "minFDE (128 cand.)"), ("selected_ade", "ADE of selected")]:
+    ax[1].plot(ep, [r["val"][k] for r in val], "o-", label=lab)
+ax[1].set(xlabel="epoch", ylabel="m", title="validation displacement")
+ax[1].legend()
+ax[2].plot(ep, [r["val"]["sigma2_s_mean"] for r in val], "o-", label="mean")
+ax[2].plot(ep, [r["val"]["sigma2_s_median"] for r in val], "o-", label="median")
+ax[2].plot(ep, [r["val"]["sigma2_s_p90"] for r in val], "o-", label="90th percentile")
+ax[2].set(xlabel="epoch", ylabel="σ²_s (m/s)²", title="validation speed variance")
+ax[2].legend()
+fig.tight_layout()
+fig.savefig(sys.argv[2], dpi=110)
+print(f"wrote {sys.argv[2]}")

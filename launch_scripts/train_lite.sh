@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Reproduce weights/lite.safetensors from scratch on a 2-core CPU in about 75 minutes:
+#   1. expert drives in 12 training towns (seeds 0-11; the evaluation towns are 100-103), TF++ layout, ~18 min;
+#   2. `endfuser train` (DDPM x0 loss, AdamW amsgrad 3e-4, wd 0.01), stopped after the epoch that passes 45 min;
+#   3. the final checkpoint + its YAML sidecar copied to weights/, the curves to weights/lite_curves.png.
+# Usage: launch_scripts/train_lite.sh [workdir]   (default: runs/train_lite; the data goes to <workdir>/data)
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$ROOT"
+source launch_scripts/env.sh
+WORK="${1:-runs/train_lite}"
+ROUTES="${ROUTES:-30}"
+MINUTES="${MINUTES:-45}"
+SEED="${SEED:-0}"
+cargo build --release --quiet
+BIN=target/release/endfuser
+t0=$(date +%s)
+if [ ! -f "$WORK/data/collect_summary.json" ]; then
+  "$BIN" sim collect --out "$WORK/data" --routes "$ROUTES" --towns 12 --seed "$SEED" --seconds 200 --scenarios 2 --jobs 2
+fi
+t1=$(date +%s)
+"$BIN" train --data "$WORK/data" --out "$WORK/run" --preset lite --epochs 40 --batch-size 16 --noises-per-frame 4 \
+  --seed "$SEED" --max-minutes "$MINUTES" $( [ -f "$WORK/run/checkpoint.safetensors" ] && echo --resume )
+t2=$(date +%s)
+mkdir -p weights
+cp "$WORK/run/final.safetensors" weights/lite.safetensors
+cp "$WORK/run/final.yaml" weights/lite.yaml
+[ -f "$WORK/run/curves.png" ] && cp "$WORK/run/curves.png" weights/lite_curves.png
+cp "$WORK/run/metrics.jsonl" weights/lite_metrics.jsonl
+python3 - "$WORK" $((t1 - t0)) $((t2 - t1)) <<'PY'
+import json, sys
+work, collect_s, train_s = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+rows = [json.loads(l) for l in open(f"{work}/run/metrics.jsonl")]
+val = [r for r in rows if r["kind"] == "val"]
+json.dump({"collect_s": collect_s, "train_s": train_s, "epochs": len(val), "last_val": val[-1] if val else None},
+          open("weights/lite_run.json", "w"), indent=2)
+print(f"collect {collect_s/60:.1f} min, train {train_s/60:.1f} min, {len(val)} epochs; last validation: {val[-1]['val'] if val else None}")
+PY

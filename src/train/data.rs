@@ -1,0 +1,276 @@
+//! TF++-layout datasets (ours from `sim collect`, or the public TF++ data): route discovery, frame loading, TF++'s
+//! future-waypoint labels, and a preprocessed in-memory cache built with the inference preprocessing
+//! ([`ImagePreprocessor`], [`LidarPreprocessor`]) so that training sees exactly what the node sees.
+use crate::preprocess::{CloudView, Encoding, ImagePreprocessor, ImageView, LidarConfig, LidarPreprocessor};
+use anyhow::{bail, Context, Result};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use tch::{Kind, Tensor};
+
+/// TF++'s loader skips the first `skip_first` = 10 saved frames and needs 8 future frames for the labels.
+pub const SKIP_FIRST: usize = 10;
+pub const PRED_LEN: usize = 8;
+
+fn read_gz_json(path: &Path) -> Result<serde_json::Value> {
+    let f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut s = String::new();
+    flate2::read::GzDecoder::new(f).read_to_string(&mut s).with_context(|| format!("decompressing {}", path.display()))?;
+    serde_json::from_str(&s).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// A route folder (`rgb/`, `lidar/`, `measurements/`, `results.json.gz`).
+#[derive(Debug, Clone)]
+pub struct Route {
+    pub dir: PathBuf,
+    pub frames: usize,
+}
+
+/// Every route folder under `roots` that TF++ would train on: `results.json.gz` present with
+/// `scores.score_composed` == 100 (unless `all` is set), sorted by path.
+pub fn find_routes(roots: &[PathBuf], all: bool) -> Result<Vec<Route>> {
+    let mut out = vec![];
+    let mut stack: Vec<PathBuf> = roots.to_vec();
+    while let Some(d) = stack.pop() {
+        if d.join("measurements").is_dir() {
+            let res = d.join("results.json.gz");
+            let perfect = res.exists() && read_gz_json(&res)?["scores"]["score_composed"].as_f64().is_some_and(|s| s >= 100.0 - 1e-9);
+            if perfect || all {
+                let frames = std::fs::read_dir(d.join("measurements"))?.filter(|e| e.as_ref().is_ok_and(|e| e.file_name().to_string_lossy().ends_with(".json.gz"))).count();
+                out.push(Route { dir: d, frames });
+            }
+            continue;
+        }
+        if d.is_dir() {
+            for e in std::fs::read_dir(&d).with_context(|| format!("listing {}", d.display()))? {
+                stack.push(e?.path());
+            }
+        }
+    }
+    out.sort_by(|a, b| a.dir.cmp(&b.dir));
+    Ok(out)
+}
+
+/// One training sample's raw inputs and label, CARLA ego frame (x forward, y right), metres.
+#[derive(Debug, Clone)]
+pub struct RawSample {
+    pub rgb: image::RgbImage,
+    /// LiDAR points (ego frame, z up from the ground).
+    pub points: Vec<[f32; 3]>,
+    pub target_point: [f32; 2],
+    pub speed: f32,
+    pub waypoints: [[f32; 2]; PRED_LEN],
+}
+
+fn ego_matrix(m: &serde_json::Value, path: &Path) -> Result<nalgebra::Matrix4<f64>> {
+    let rows = m["ego_matrix"].as_array().with_context(|| format!("{}: no ego_matrix", path.display()))?;
+    let mut out = nalgebra::Matrix4::zeros();
+    for (r, row) in rows.iter().enumerate().take(4) {
+        for (c, v) in row.as_array().into_iter().flatten().enumerate().take(4) {
+            out[(r, c)] = v.as_f64().unwrap_or(f64::NAN);
+        }
+    }
+    Ok(out)
+}
+
+fn read_laz(path: &Path) -> Result<Vec<[f32; 3]>> {
+    use las::Reader;
+    let mut r = Reader::from_path(path).with_context(|| format!("opening {}", path.display()))?;
+    r.points().map(|p| p.map(|p| [p.x as f32, p.y as f32, p.z as f32]).with_context(|| format!("reading {}", path.display()))).collect()
+}
+
+/// TF++ `get_waypoints`: wp_k = R0ᵀ (t_k − t0) for the 8 frames after `i`, from the ego matrices.
+pub fn waypoint_labels(measurements: &[serde_json::Value], i: usize, dir: &Path) -> Result<[[f32; 2]; PRED_LEN]> {
+    let m0 = ego_matrix(&measurements[i], dir)?;
+    let inv = m0.try_inverse().with_context(|| format!("{}: singular ego_matrix at frame {i}", dir.display()))?;
+    let mut out = [[0f32; 2]; PRED_LEN];
+    for (k, w) in out.iter_mut().enumerate() {
+        let mk = ego_matrix(&measurements[i + 1 + k], dir)?;
+        let p = inv * mk * nalgebra::Vector4::new(0.0, 0.0, 0.0, 1.0);
+        *w = [p[0] as f32, p[1] as f32];
+    }
+    Ok(out)
+}
+
+/// Usable sample indices of a route: [SKIP_FIRST, N − PRED_LEN − 1).
+pub fn sample_range(frames: usize) -> std::ops::Range<usize> {
+    SKIP_FIRST..frames.saturating_sub(PRED_LEN + 1).max(SKIP_FIRST)
+}
+
+/// Load one route's samples.
+pub fn load_route(route: &Route) -> Result<Vec<RawSample>> {
+    let dir = &route.dir;
+    let ms: Vec<serde_json::Value> = (0..route.frames).map(|i| read_gz_json(&dir.join(format!("measurements/{i:04}.json.gz")))).collect::<Result<_>>()?;
+    sample_range(route.frames)
+        .map(|i| {
+            let m = &ms[i];
+            let f2 = |k: &str| -> Result<[f32; 2]> {
+                let a = m[k].as_array().with_context(|| format!("{}: frame {i} has no {k}", dir.display()))?;
+                Ok([a[0].as_f64().unwrap_or(f64::NAN) as f32, a[1].as_f64().unwrap_or(f64::NAN) as f32])
+            };
+            let rgb_path = dir.join(format!("rgb/{i:04}.jpg"));
+            let rgb = image::open(&rgb_path).with_context(|| format!("reading {}", rgb_path.display()))?.to_rgb8();
+            Ok(RawSample {
+                rgb,
+                points: read_laz(&dir.join(format!("lidar/{i:04}.laz")))?,
+                target_point: f2("target_point")?,
+                speed: m["speed"].as_f64().with_context(|| format!("{}: frame {i} has no speed", dir.display()))? as f32,
+                waypoints: waypoint_labels(&ms, i, dir)?,
+            })
+        })
+        .collect()
+}
+
+/// Preprocessed samples, stored compactly: the model-size image as u8 (the bilinear-aa resize rounded, at most
+/// half a grey level from the float the node computes), the BEV as hit counts (the histogram is count / 5, so the
+/// u8 counts are exact).
+pub struct Cache {
+    pub images: Tensor,
+    pub bevs: Tensor,
+    /// (N, 2) CARLA ego, m; (N, 1) m/s; (N, 8, 2) CARLA ego, m.
+    pub target_points: Tensor,
+    pub speeds: Tensor,
+    pub waypoints: Tensor,
+}
+
+/// Runs the inference preprocessing on raw samples.
+pub struct Preprocessor {
+    image: ImagePreprocessor,
+    lidar: LidarPreprocessor,
+    image_hw: [i64; 2],
+    max_hits: f32,
+    fields: Vec<crate::preprocess::PointField>,
+    packed: Vec<u8>,
+}
+
+impl Preprocessor {
+    pub fn new(image_hw: [i64; 2]) -> Self {
+        let lidar = LidarConfig::default();
+        let max_hits = lidar.bev.hist_max_per_pixel;
+        Self { image: ImagePreprocessor::default(), lidar: LidarPreprocessor::new(lidar), image_hw, max_hits, fields: crate::scene::xyzi_fields(), packed: vec![] }
+    }
+
+    /// (image u8 (3, H, W), BEV counts u8 (1, 256, 256)).
+    pub fn process(&mut self, s: &RawSample) -> Result<(Tensor, Tensor)> {
+        let view = ImageView { width: s.rgb.width(), height: s.rgb.height(), step: s.rgb.width() * 3, encoding: Encoding::Rgb8, data: s.rgb.as_raw() };
+        let img = self.image.to_tensor(&view, self.image_hw).map_err(|e| anyhow::anyhow!("image: {e}"))?;
+        let img = img.round().clamp(0.0, 255.0).to_kind(Kind::Uint8).squeeze_dim(0);
+        // The ego-frame (CARLA) points back into the LiDAR's own REP-103 frame, as a PointCloud2 would carry them.
+        let mount = self.lidar.config().extrinsics.translation;
+        self.packed.clear();
+        for p in &s.points {
+            for v in [p[0] - mount[0] as f32, -p[1] - mount[1] as f32, p[2] - mount[2] as f32, 0.0] {
+                self.packed.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        let n = s.points.len() as u32;
+        let cloud = CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &self.fields, is_bigendian: false, data: &self.packed };
+        let side = self.lidar.config().bev.side() as i64;
+        let (bev, _) = self.lidar.process(&cloud, None).map_err(|e| anyhow::anyhow!("lidar: {e}"))?;
+        let counts: Vec<u8> = bev.iter().map(|v| (v * self.max_hits).round() as u8).collect();
+        Ok((img, Tensor::from_slice(&counts).view([1, side, side])))
+    }
+
+    pub fn max_hits(&self) -> f32 {
+        self.max_hits
+    }
+}
+
+impl Cache {
+    /// Load and preprocess every sample of `routes` on `jobs` threads, with a progress bar.
+    pub fn build(routes: &[Route], image_hw: [i64; 2], jobs: usize, what: &str) -> Result<Self> {
+        if routes.is_empty() {
+            bail!("no usable routes for {what}");
+        }
+        let bar = indicatif::ProgressBar::new(routes.len() as u64);
+        bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} routes {{elapsed_precise}} eta {{eta}}")).unwrap());
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        type Part = (Vec<Tensor>, Vec<Tensor>, Vec<f32>, Vec<f32>, Vec<f32>);
+        let parts: std::sync::Mutex<Vec<(usize, Result<Part>)>> = Default::default();
+        std::thread::scope(|sc| {
+            for _ in 0..jobs.max(1) {
+                sc.spawn(|| {
+                    let mut pre = Preprocessor::new(image_hw);
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        if i >= routes.len() {
+                            break;
+                        }
+                        let r = (|| -> Result<Part> {
+                            let mut part: Part = Default::default();
+                            for s in load_route(&routes[i])? {
+                                let (img, bev) = pre.process(&s)?;
+                                part.0.push(img);
+                                part.1.push(bev);
+                                part.2.extend(s.target_point);
+                                part.3.push(s.speed);
+                                part.4.extend(s.waypoints.iter().flatten());
+                            }
+                            Ok(part)
+                        })();
+                        bar.inc(1);
+                        parts.lock().unwrap().push((i, r));
+                    }
+                });
+            }
+        });
+        bar.finish();
+        let mut parts = parts.into_inner().unwrap();
+        parts.sort_by_key(|p| p.0);
+        let (mut imgs, mut bevs, mut tps, mut sps, mut wps) = (vec![], vec![], vec![], vec![], vec![]);
+        for (_, p) in parts {
+            let p = p?;
+            imgs.extend(p.0);
+            bevs.extend(p.1);
+            tps.extend(p.2);
+            sps.extend(p.3);
+            wps.extend(p.4);
+        }
+        if imgs.is_empty() {
+            bail!("{what}: the routes have no usable frames (each needs more than {} saved frames)", SKIP_FIRST + PRED_LEN + 1);
+        }
+        let n = imgs.len() as i64;
+        Ok(Self {
+            images: Tensor::stack(&imgs, 0),
+            bevs: Tensor::stack(&bevs, 0),
+            target_points: Tensor::from_slice(&tps).view([n, 2]),
+            speeds: Tensor::from_slice(&sps).view([n, 1]),
+            waypoints: Tensor::from_slice(&wps).view([n, PRED_LEN as i64, 2]),
+        })
+    }
+
+    pub fn len(&self) -> i64 {
+        self.speeds.size()[0]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meas(x: f64, y: f64, theta: f64) -> serde_json::Value {
+        let (c, s) = (theta.cos(), theta.sin());
+        serde_json::json!({"ego_matrix": [[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]})
+    }
+
+    #[test]
+    fn waypoint_labels_by_hand() {
+        // Driving along CARLA world +y (θ = 90°) at 4 m/s, 0.25 s per frame: each label is 1 m further ahead, y 0.
+        let ms: Vec<_> = (0..10).map(|i| meas(5.0, 10.0 + i as f64, std::f64::consts::FRAC_PI_2)).collect();
+        let w = waypoint_labels(&ms, 0, Path::new("t")).unwrap();
+        for (k, p) in w.iter().enumerate() {
+            assert!((p[0] - (k + 1) as f32).abs() < 1e-5 && p[1].abs() < 1e-5, "{k}: {p:?}");
+        }
+        // A car 2 m to the ego's right stays at y = +2 in the ego frame (CARLA: y right): heading +x, the right is
+        // world +y in CARLA's left-handed world.
+        let mut ms: Vec<_> = (0..10).map(|_| meas(0.0, 0.0, 0.0)).collect();
+        ms[3] = meas(3.0, 2.0, 0.0);
+        let w = waypoint_labels(&ms, 2, Path::new("t")).unwrap();
+        assert!((w[0][0] - 3.0).abs() < 1e-6 && (w[0][1] - 2.0).abs() < 1e-6);
+        assert_eq!(sample_range(40), 10..31);
+        assert_eq!(sample_range(12), 10..10);
+    }
+}

@@ -1,0 +1,276 @@
+//! `endfuser train`: the DDPM x0 objective (paper Eq. 3, K = 100) on TF++-layout data, AdamW as TF++ uses it
+//! (amsgrad, lr 3e-4, weight decay 0.01), seeded, with colour augmentation, per-epoch validation (minADE / minFDE
+//! over the candidates, ADE of the selected one, the σ²_s distribution), checkpoints and resume.
+//!
+//! One forward of the backbone serves `noises_per_frame` noisy copies of the label (different k-independent noise,
+//! one k per frame, as the sampler uses one step per frame): the backbone is the expensive part on a CPU.
+pub mod data;
+
+use crate::model::{Config, DdimSampler, Model};
+use crate::planning::{candidate_speed, Planner, PlanningConfig, Trajectory};
+use anyhow::{bail, Context, Result};
+use data::Cache;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TrainConfig {
+    pub data: Vec<PathBuf>,
+    /// Validation routes; when empty, every `val_every_nth_route`-th route of `data` is held out.
+    pub val_data: Vec<PathBuf>,
+    pub val_every_nth_route: usize,
+    pub out: PathBuf,
+    pub preset: String,
+    pub epochs: usize,
+    pub batch_size: i64,
+    pub noises_per_frame: i64,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub seed: u64,
+    /// Colour augmentation: per-sample brightness and contrast jitter (± this fraction) and per-channel gain.
+    pub color_jitter: f64,
+    /// Initialise `backbone.*` from a TF++ checkpoint (safetensors, TF++ names).
+    pub init_backbone: Option<PathBuf>,
+    /// Stop (after a checkpoint) once this much wall time has passed; the run can be resumed.
+    pub max_minutes: Option<f64>,
+    /// Frames used for validation each epoch (the first ones of the validation set).
+    pub val_frames: i64,
+    pub val_candidates: i64,
+    pub val_steps: i64,
+    /// Also train on routes whose expert score is below 100 (TF++ does not).
+    pub all_routes: bool,
+    pub jobs: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            data: vec![],
+            val_data: vec![],
+            val_every_nth_route: 10,
+            out: "runs/lite".into(),
+            preset: "lite".into(),
+            epochs: 10,
+            batch_size: 16,
+            noises_per_frame: 4,
+            lr: 3e-4,
+            weight_decay: 0.01,
+            seed: 0,
+            color_jitter: 0.2,
+            init_backbone: None,
+            max_minutes: None,
+            val_frames: 256,
+            val_candidates: 128,
+            val_steps: 2,
+            all_routes: false,
+            jobs: 2,
+        }
+    }
+}
+
+/// Training state saved next to every checkpoint.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct RunState {
+    pub epoch: usize,
+    pub step: u64,
+    pub wall_s: f64,
+}
+
+/// One epoch's validation numbers.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Validation {
+    pub min_ade: f64,
+    pub min_fde: f64,
+    pub selected_ade: f64,
+    pub sigma2_s_mean: f64,
+    pub sigma2_s_median: f64,
+    pub sigma2_s_p90: f64,
+    pub loss: f64,
+}
+
+/// Colour augmentation on a float RGB batch (B, 3, H, W) in 0..255.
+fn color_augment(img: &Tensor, amount: f64) -> Tensor {
+    if amount <= 0.0 {
+        return img.shallow_clone();
+    }
+    let (b, dev) = (img.size()[0], img.device());
+    let u = |shape: &[i64]| Tensor::rand(shape, (Kind::Float, dev)) * (2.0 * amount) + (1.0 - amount);
+    let brightness = u(&[b, 1, 1, 1]);
+    let contrast = u(&[b, 1, 1, 1]);
+    let gain = Tensor::rand([b, 3, 1, 1], (Kind::Float, dev)) * amount + (1.0 - amount / 2.0);
+    let mean = img.mean_dim(&[1i64, 2, 3][..], true, Kind::Float);
+    (((img - &mean) * contrast + &mean) * brightness * gain).clamp(0.0, 255.0)
+}
+
+struct Batch {
+    image: Tensor,
+    lidar: Tensor,
+    tp: Tensor,
+    speed: Tensor,
+    wps: Tensor,
+}
+
+fn batch(c: &Cache, idx: &[i64], dev: Device, max_hits: f64) -> Batch {
+    let i = Tensor::from_slice(idx);
+    Batch {
+        image: c.images.index_select(0, &i).to_device(dev).to_kind(Kind::Float),
+        lidar: (c.bevs.index_select(0, &i).to_kind(Kind::Float) / max_hits).to_device(dev),
+        tp: c.target_points.index_select(0, &i).to_device(dev),
+        speed: c.speeds.index_select(0, &i).to_device(dev),
+        wps: c.waypoints.index_select(0, &i).to_device(dev),
+    }
+}
+
+/// The x0 loss for a batch: one k per frame, `m` noises per frame.
+fn loss(model: &Model, b: &Batch, m: i64) -> Tensor {
+    let net = &model.net;
+    let enc = net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
+    let bsz = b.wps.size()[0];
+    let dev = b.wps.device();
+    let k = Tensor::randint(net.schedule.train_steps() as i64, [bsz], (Kind::Int64, dev));
+    let x0 = net.normalize(&b.wps).repeat_interleave_self_int(m, Some(0), None);
+    let eps = Tensor::randn(x0.size(), (Kind::Float, dev));
+    let x_t = net.schedule.add_noise(&x0, &eps, &k.repeat_interleave_self_int(m, Some(0), None));
+    let pred = net.predict_x0(&enc.memory, &x_t, &k);
+    (pred - x0).square().mean(Kind::Float)
+}
+
+fn ade(a: &[[f32; 2]; 8], b: &[[f32; 2]; 8]) -> (f64, f64) {
+    let d: Vec<f64> = a.iter().zip(b).map(|(p, q)| ((p[0] - q[0]) as f64).hypot((p[1] - q[1]) as f64)).collect();
+    (d.iter().sum::<f64>() / 8.0, d[7])
+}
+
+/// Validation: sample candidates per frame with DDIM and score them against the labels.
+pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) -> Result<Validation> {
+    let dev = model.device;
+    let n = val.len().min(cfg.val_frames);
+    let sampler = DdimSampler::new(&model.net.schedule, cfg.val_steps, 0.0, model.net.config().diffusion.clip_sample)?;
+    let mut planner = Planner::new(PlanningConfig { lambda: None, seed: cfg.seed, ..Default::default() });
+    let (mut min_ade, mut min_fde, mut sel_ade, mut losses) = (0.0, 0.0, 0.0, 0.0);
+    let mut vars = vec![];
+    tch::manual_seed(cfg.seed as i64 + 7);
+    let chunk = 8i64;
+    let mut start = 0;
+    while start < n {
+        let idx: Vec<i64> = (start..(start + chunk).min(n)).collect();
+        let b = batch(val, &idx, dev, max_hits);
+        tch::no_grad(|| -> Result<()> {
+            losses += f64::try_from(loss(model, &b, 1))? * idx.len() as f64;
+            let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
+            let c = model.net.sample(&enc.memory, cfg.val_candidates, &sampler, None);
+            let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
+            let labels: Vec<f32> = Vec::try_from(b.wps.to_device(Device::Cpu).flatten(0, -1))?;
+            let per = (cfg.val_candidates * 16) as usize;
+            for (f, lab) in labels.chunks_exact(16).enumerate() {
+                let label: Trajectory = std::array::from_fn(|w| [lab[2 * w], lab[2 * w + 1]]);
+                let cands: Vec<Trajectory> = c[f * per..(f + 1) * per].chunks_exact(16).map(|t| std::array::from_fn(|w| [t[2 * w], t[2 * w + 1]])).collect();
+                let scores: Vec<(f64, f64)> = cands.iter().map(|t| ade(t, &label)).collect();
+                min_ade += scores.iter().map(|s| s.0).fold(f64::MAX, f64::min);
+                min_fde += scores.iter().map(|s| s.1).fold(f64::MAX, f64::min);
+                let (sel, _) = planner.select(&cands);
+                sel_ade += scores[sel.unwrap_or(0)].0;
+                let sp: Vec<f64> = cands.iter().map(candidate_speed).collect();
+                let m = sp.iter().sum::<f64>() / sp.len() as f64;
+                vars.push(sp.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (sp.len() - 1) as f64);
+            }
+            Ok(())
+        })?;
+        start += chunk;
+    }
+    vars.sort_by(f64::total_cmp);
+    let q = |p: f64| vars[((vars.len() - 1) as f64 * p).round() as usize];
+    let nf = n as f64;
+    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf })
+}
+
+/// Train; returns the path of the final weights.
+pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf> {
+    let t0 = Instant::now();
+    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
+    let ckpt = cfg.out.join("checkpoint.safetensors");
+    let state_path = cfg.out.join("state.json");
+    let (mut model, mut state) = if resume && ckpt.exists() {
+        let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path).with_context(|| format!("reading {}", state_path.display()))?)?;
+        log::info!("resuming from {} (epoch {}, step {}); AdamW moments start afresh (tch cannot save them)", ckpt.display(), st.epoch, st.step);
+        (Model::load(&ckpt, device)?, st)
+    } else {
+        let mc = Config::preset(&cfg.preset).with_context(|| format!("unknown preset `{}` (have {:?})", cfg.preset, Config::PRESETS))?;
+        let m = Model::new_init(&mc, device, cfg.seed as i64)?;
+        if let Some(b) = &cfg.init_backbone {
+            m.load_backbone(b)?;
+        }
+        (m, RunState::default())
+    };
+    std::fs::write(cfg.out.join("train_config.yaml"), serde_yaml::to_string(cfg)?)?;
+    // Data: held-out validation routes, then both caches through the inference preprocessing.
+    let mut routes = data::find_routes(&cfg.data, cfg.all_routes)?;
+    let val_routes = if cfg.val_data.is_empty() {
+        let nth = cfg.val_every_nth_route.clamp(2, routes.len().max(2));
+        let (v, t): (Vec<_>, Vec<_>) = routes.into_iter().enumerate().partition(|(i, _)| i % nth == nth - 1);
+        routes = t.into_iter().map(|x| x.1).collect();
+        v.into_iter().map(|x| x.1).collect()
+    } else {
+        data::find_routes(&cfg.val_data, true)?
+    };
+    if routes.is_empty() {
+        bail!("no training routes under {:?} (TF++ uses only routes with results.json.gz score_composed == 100; --all-routes to relax)", cfg.data);
+    }
+    let hw = model.net.config().backbone.image_size;
+    let train_set = Cache::build(&routes, hw, cfg.jobs, "train")?;
+    let val_set = Cache::build(&val_routes, hw, cfg.jobs, "validation")?;
+    let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
+    log::info!("{} training frames from {} routes, {} validation frames from {} routes", train_set.len(), routes.len(), val_set.len(), val_routes.len());
+
+    let mut opt = nn::AdamW { beta1: 0.9, beta2: 0.999, wd: cfg.weight_decay, eps: 1e-8, amsgrad: true }.build(&model.vs, cfg.lr)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(state.epoch as u64));
+    tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
+    let metrics_path = cfg.out.join("metrics.jsonl");
+    let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
+    let steps_per_epoch = (train_set.len() as usize).div_ceil(cfg.batch_size as usize);
+    let wall0 = state.wall_s;
+    while state.epoch < cfg.epochs {
+        let mut order: Vec<i64> = (0..train_set.len()).collect();
+        order.shuffle(&mut rng);
+        let bar = indicatif::ProgressBar::new(steps_per_epoch as u64);
+        bar.set_style(indicatif::ProgressStyle::with_template(&format!("epoch {}/{} {{bar:40}} {{pos}}/{{len}} {{elapsed_precise}} eta {{eta}} {{msg}}", state.epoch + 1, cfg.epochs)).unwrap());
+        let (mut sum, mut count) = (0.0, 0usize);
+        for idx in order.chunks(cfg.batch_size as usize) {
+            let mut b = batch(&train_set, idx, device, max_hits);
+            b.image = color_augment(&b.image, cfg.color_jitter);
+            let l = loss(&model, &b, cfg.noises_per_frame);
+            opt.backward_step(&l);
+            let lv = f64::try_from(&l)?;
+            if !lv.is_finite() {
+                bail!("loss became {lv} at step {}", state.step);
+            }
+            sum += lv;
+            count += 1;
+            state.step += 1;
+            bar.inc(1);
+            if count % 10 == 0 {
+                bar.set_message(format!("loss {:.4}", sum / count as f64));
+                writeln!(metrics, "{}", serde_json::json!({"kind": "train", "epoch": state.epoch, "step": state.step, "loss": sum / count as f64, "wall_s": wall0 + t0.elapsed().as_secs_f64()}))?;
+            }
+        }
+        bar.finish();
+        state.epoch += 1;
+        let v = validate(&model, &val_set, cfg, max_hits)?;
+        state.wall_s = wall0 + t0.elapsed().as_secs_f64();
+        log::info!("epoch {}: train loss {:.4}, val loss {:.4}, minADE {:.3} m, minFDE {:.3} m, selected ADE {:.3} m, σ²_s mean {:.3}", state.epoch, sum / count.max(1) as f64, v.loss, v.min_ade, v.min_fde, v.selected_ade, v.sigma2_s_mean);
+        writeln!(metrics, "{}", serde_json::json!({"kind": "val", "epoch": state.epoch, "step": state.step, "train_loss": sum / count.max(1) as f64, "val": v, "wall_s": state.wall_s}))?;
+        model.save(&ckpt)?;
+        std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)?;
+        if cfg.max_minutes.is_some_and(|m| t0.elapsed().as_secs_f64() > m * 60.0) {
+            log::warn!("stopping after epoch {} at the {} min budget (resume with --resume)", state.epoch, cfg.max_minutes.unwrap());
+            break;
+        }
+    }
+    let last = cfg.out.join("final.safetensors");
+    model.save(&last)?;
+    let _ = &mut model;
+    Ok(last)
+}

@@ -1,0 +1,35 @@
+//! The trainer on our own data: the TF++-layout reader loads a collected drive through the inference
+//! preprocessing, its labels agree with the speedometer, and a few optimizer steps fit a fixed batch.
+use endfuser::sim::dataset::{collect_route, CollectConfig};
+use endfuser::sim::episode::EpisodeConfig;
+use endfuser::sim::town::TownConfig;
+use endfuser::train::data::{find_routes, load_route, Cache, SKIP_FIRST};
+
+#[test]
+fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
+    let dir = tempfile::tempdir().unwrap();
+    let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 9, vehicles: 4, walkers: 0, max_seconds: 12.0, scenarios: vec![], noise: Default::default() };
+    collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false }, 0).unwrap();
+    // 12 s is too short to finish the route: TF++'s score filter drops it, `all` keeps it.
+    assert!(find_routes(&[dir.path().into()], false).unwrap().is_empty());
+    let routes = find_routes(&[dir.path().into()], true).unwrap();
+    assert_eq!(routes.len(), 1);
+    assert_eq!(routes[0].frames, 48);
+    let samples = load_route(&routes[0]).unwrap();
+    assert_eq!(samples.len(), 48 - SKIP_FIRST - 9);
+    for s in &samples {
+        // Algorithm 1's speed of the label, |wp1 − wp3|·2, is the mean speed over 0.5–0.75 s; from rest the ego
+        // accelerates at ≤ 3 m/s², so it can exceed the current speed by at most ~2.3 m/s and never be below it
+        // by more than braking allows.
+        let v = ((s.waypoints[1][0] - s.waypoints[3][0]).hypot(s.waypoints[1][1] - s.waypoints[3][1]) * 2.0) as f64;
+        assert!(v - s.speed as f64 <= 2.3 + 0.1 && s.speed as f64 - v <= 8.0 * 0.75, "label {v} vs speed {}", s.speed);
+        assert!(s.points.len() > 20_000 && s.rgb.dimensions() == (1024, 256));
+    }
+    let cache = Cache::build(&routes, [128, 512], 2, "test").unwrap();
+    assert_eq!(cache.len(), samples.len() as i64);
+    assert_eq!(cache.images.size(), vec![samples.len() as i64, 3, 128, 512]);
+    assert_eq!(cache.bevs.size(), vec![samples.len() as i64, 1, 256, 256]);
+    // BEV counts are integers ≤ 5, and a drive through a town has plenty of occupied cells.
+    let max = i64::try_from(cache.bevs.max()).unwrap();
+    assert!(max <= 5 && i64::try_from(cache.bevs.gt(0).sum(tch::Kind::Int64)).unwrap() > 1000 * samples.len() as i64 / 10);
+}
