@@ -223,7 +223,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let n = set.len();
     let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>))> {
         let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
-        let cfg = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: a.vehicles, walkers: a.walkers, max_seconds: 300.0, scenarios: kinds.clone(), noise: a.noise.noise() };
+        let cfg = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: a.vehicles, walkers: a.walkers, max_seconds: 0.0, scenarios: kinds.clone(), noise: a.noise.noise() };
         let mut ep = Episode::new(cfg);
         let name = format!("town{town}_route{route}_rep{rep}");
         let none = |_: usize| Needs::default();

@@ -30,6 +30,7 @@ pub struct SimNodeParams {
     pub walkers: i64,
     /// Comma-separated scenario kinds (`red-light-runner,cut-in,...`), empty for none.
     pub scenarios: String,
+    /// Sim-time limit; 0 = the route timeout (route length / 2 m/s + 30 s).
     pub max_seconds: f64,
     /// Wall seconds to wait for the agent's control each tick; then the tick brakes and counts as missed.
     pub control_timeout_s: f64,
@@ -50,7 +51,7 @@ impl Default for SimNodeParams {
             vehicles: 12,
             walkers: 6,
             scenarios: String::new(),
-            max_seconds: 300.0,
+            max_seconds: 0.0,
             control_timeout_s: 5.0,
             startup_timeout_s: 60.0,
             lidar_noise: 0.0,
@@ -66,8 +67,8 @@ impl SimNodeParams {
         if self.town_seed < 0 || self.route_seed < 0 || self.vehicles < 0 || self.walkers < 0 {
             return Err(ParamsError::Invalid("seeds and counts must be ≥ 0".into()));
         }
-        if !(self.max_seconds > 0.0 && self.control_timeout_s > 0.0) {
-            return Err(ParamsError::Invalid("max_seconds and control_timeout_s must be > 0".into()));
+        if !(self.max_seconds >= 0.0 && self.control_timeout_s > 0.0) {
+            return Err(ParamsError::Invalid("max_seconds must be ≥ 0 and control_timeout_s > 0".into()));
         }
         self.scenario_kinds().map(|_| ())
     }

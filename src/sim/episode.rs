@@ -30,6 +30,7 @@ pub struct EpisodeConfig {
     pub route_seed: u64,
     pub vehicles: usize,
     pub walkers: usize,
+    /// Time limit; 0 = from the route length like the leaderboard's route timeout (length / 2 m/s + 30 s).
     pub max_seconds: f64,
     pub scenarios: Vec<ScenarioKind>,
     pub noise: SensorNoise,
@@ -109,12 +110,16 @@ pub struct Episode {
 const BLOCKED_S: f64 = 90.0;
 
 impl Episode {
-    pub fn new(cfg: EpisodeConfig) -> Self {
+    pub fn new(mut cfg: EpisodeConfig) -> Self {
         let town = Town::generate(cfg.town.clone());
         let j = town.random_route(cfg.route_seed, 3);
         let mut world = World::new(town, cfg.vehicles, cfg.walkers, &j, cfg.route_seed ^ 0x5eed);
         let placed = scenarios::plan(&mut world, &cfg.scenarios);
         let targets = Town::target_points(&world.ego_route.route, 30.0);
+        if cfg.max_seconds <= 0.0 {
+            let len: f64 = world.ego_route.route.windows(2).map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1])).sum();
+            cfg.max_seconds = len / 2.0 + 30.0;
+        }
         let lidar = Lidar { range_noise: cfg.noise.lidar_range_m, ..Default::default() };
         Self {
             planner: targets.iter().copied().collect(),
@@ -344,7 +349,7 @@ mod tests {
     use super::*;
 
     fn eval_cfg(town: u64, route: u64, scenarios: Vec<ScenarioKind>) -> EpisodeConfig {
-        EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 300.0, scenarios, noise: SensorNoise::default() }
+        EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 0.0, scenarios, noise: SensorNoise::default() }
     }
 
     #[test]
