@@ -266,7 +266,7 @@ mod tests {
         }
         // A car 2 m to the ego's right stays at y = +2 in the ego frame (CARLA: y right): heading +x, the right is
         // world +y in CARLA's left-handed world.
-        let mut ms: Vec<_> = (0..10).map(|_| meas(0.0, 0.0, 0.0)).collect();
+        let mut ms: Vec<_> = (0..11).map(|_| meas(0.0, 0.0, 0.0)).collect();
         ms[3] = meas(3.0, 2.0, 0.0);
         let w = waypoint_labels(&ms, 2, Path::new("t")).unwrap();
         assert!((w[0][0] - 3.0).abs() < 1e-6 && (w[0][1] - 2.0).abs() < 1e-6);
