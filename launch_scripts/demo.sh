@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Demo: 1. plan one frame of the generated test scene with `endfuser infer` and summarise the result;
 #       2. run the ROS 2 node against a Cyclone DDS peer that replays a rosbag2 of sensor streams.
-# Uses weights/lite.safetensors when it exists; until trained weights ship, it runs the lite preset with
-# UNTRAINED (seeded) weights and says so: the numbers then show the machinery, not a driving policy.
+# Uses the shipped weights/lite.safetensors (trained on the synthetic world); without that file it runs the lite
+# preset with UNTRAINED (seeded) weights and says so: the numbers then show the machinery, not a driving policy.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
