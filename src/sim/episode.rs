@@ -117,8 +117,7 @@ impl Episode {
         let placed = scenarios::plan(&mut world, &cfg.scenarios);
         let targets = Town::target_points(&world.ego_route.route, 30.0);
         if cfg.max_seconds <= 0.0 {
-            let len: f64 = world.ego_route.route.windows(2).map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1])).sum();
-            cfg.max_seconds = len / 2.0 + 30.0;
+            cfg.max_seconds = world.ego_route.length_m() / 2.0 + 30.0;
         }
         let lidar = Lidar { range_noise: cfg.noise.lidar_range_m, ..Default::default() };
         Self {
@@ -233,7 +232,7 @@ impl Episode {
             infractions: w.infractions.iter().map(|(t, k)| format!("{k:?} at {t:.1} s")).collect(),
             seconds: w.time,
             km: self.km,
-            route_km: er.route.windows(2).map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1])).sum::<f64>() / 1000.0,
+            route_km: er.length_m() / 1000.0,
             timeout: self.timed_out(),
             blocked: self.blocked,
             collisions_pedestrian: count(Infraction::CollisionPedestrian),

@@ -166,6 +166,11 @@ impl EgoRoute {
         self.progress + 2 >= self.route.len()
     }
 
+    /// Length of the dense route, metres.
+    pub fn length_m(&self) -> f64 {
+        self.route.windows(2).map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1])).sum()
+    }
+
     /// Route completion, percent.
     pub fn completion(&self) -> f64 {
         100.0 * (self.progress + 2).min(self.route.len()) as f64 / self.route.len() as f64
