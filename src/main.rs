@@ -168,6 +168,10 @@ struct TrainArgs {
     /// Colour augmentation strength (0 = off).
     #[arg(long, default_value_t = 0.2)]
     color_jitter: f64,
+    /// Camera-shift augmentation: chance of training on a frame's `rgb_augmented/` twin (TF++: 0.5; 0 = off, for
+    /// data collected with --no-shift-camera).
+    #[arg(long, default_value_t = 0.5)]
+    shift_augment: f64,
     /// Initialise backbone.* from a TF++ checkpoint (safetensors with TF++ names).
     #[arg(long)]
     init_backbone: Option<PathBuf>,
@@ -209,6 +213,7 @@ fn train(a: TrainArgs) -> Result<()> {
         weight_decay: a.weight_decay,
         seed: a.seed,
         color_jitter: a.color_jitter,
+        shift_augment: a.shift_augment,
         init_backbone: a.init_backbone,
         max_minutes: a.max_minutes,
         val_frames: a.val_frames,

@@ -61,6 +61,9 @@ pub enum SimCmd {
         /// Also write each drive as a rosbag2 (MCAP) with carla-ros-bridge topics.
         #[arg(long)]
         bag: bool,
+        /// Skip TF++'s camera-shift copy (`rgb_augmented/`, a second render per saved frame).
+        #[arg(long)]
+        no_shift_camera: bool,
         #[command(flatten)]
         noise: NoiseArgs,
     },
@@ -164,7 +167,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
             let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
             save(pictures::town_map(&town, &rs, 0.5), &out)
         }
-        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, noise } => {
+        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, noise } => {
             use endfuser::sim::dataset::{collect_route, CollectConfig};
             if towns > 100 {
                 bail!("--towns {towns}: town seeds 100 and up are the held-out evaluation towns");
@@ -182,7 +185,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
                     scenarios: kinds,
                     noise: noise.noise(),
                 };
-                collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag }, i)
+                collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag, shift_camera: !no_shift_camera }, i)
             })?;
             let frames: usize = results.iter().map(|r| r.frames).sum();
             let ds = results.iter().map(|r| r.driving_score).sum::<f64>() / results.len().max(1) as f64;

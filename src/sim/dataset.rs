@@ -9,6 +9,7 @@ use super::geometry::EgoPose;
 use super::town::TownConfig;
 use super::world::{CAR_HALF, EGO_HALF, WALKER_HALF};
 use anyhow::{Context, Result};
+use rand::{Rng, SeedableRng};
 use serde_json::json;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -21,6 +22,21 @@ pub struct CollectConfig {
     pub save_every: usize,
     /// Also export the drive as a rosbag2 (MCAP) with carla-ros-bridge topics, in `<route>/bag/`.
     pub bag: bool,
+    /// TF++'s camera-shift augmentation: also render `rgb_augmented/` from a camera moved U[−1, 1] m sideways and
+    /// turned U[−5, 5]° (`tfpp.md` §7), recorded as `augmentation_translation` / `augmentation_rotation`.
+    pub shift_camera: bool,
+}
+
+/// TF++ `camera_translation_augmentation_min/max` (m) and `camera_rotation_augmentation_min/max` (degrees).
+pub const SHIFT_MAX_M: f64 = 1.0;
+pub const ROTATE_MAX_DEG: f64 = 5.0;
+
+/// The virtual ego of a camera-shift augmentation: moved `shift_m` to the right (CARLA y) and turned `rot_deg`
+/// clockwise (CARLA yaw), so that TF++'s label transform p' = R(rot)ᵀ · (p − [0, shift]) is exactly the move into
+/// its frame. The camera keeps its usual mount on it.
+pub fn shifted_pose(pose: &EgoPose, shift_m: f64, rot_deg: f64) -> EgoPose {
+    let p = pose.to_world([0.0, -shift_m, 0.0]);
+    EgoPose { x: p.x, y: p.y, yaw: pose.yaw - rot_deg.to_radians() }
 }
 
 /// Bag time of sim time 0 (1 s, so no stamp is zero).
@@ -83,6 +99,10 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     for sub in ["rgb", "lidar", "measurements", "boxes"] {
         std::fs::create_dir_all(dir.join(sub))?;
     }
+    if cfg.shift_camera {
+        std::fs::create_dir_all(dir.join("rgb_augmented"))?;
+    }
+    let mut aug_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.episode.route_seed ^ 0x5a17_cafe);
     let mut bag = if cfg.bag { Some(crate::bag::BagWriter::create(&dir.join("bag"))?) } else { None };
     if let Some(b) = bag.as_mut() {
         let poses = ep.targets.iter().map(|p| M::PoseStamped { header: M::Header { stamp: M::Time::default(), frame_id: "map".into() }, pose: M::Pose { position: M::Point { x: p[0], y: p[1], z: 0.0 }, ..Default::default() } }).collect();
@@ -114,7 +134,19 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             b.write("/carla/ego_vehicle/rgb_front/image", "sensor_msgs/msg/Image", t_ns, &bgra_image(rgb, cam.width, cam.height, h("ego_vehicle/rgb_front")))?;
             b.write("/carla/ego_vehicle/lidar", "sensor_msgs/msg/PointCloud2", t_ns, &point_cloud(sweep, h("ego_vehicle/lidar")))?;
         }
-        image::RgbImage::from_raw(ep.camera.width, ep.camera.height, rgb.clone()).context("camera buffer")?.save_with_format(dir.join(format!("rgb/{frame:04}.jpg")), image::ImageFormat::Jpeg)?;
+        let save_jpg = |rgb: Vec<u8>, sub: &str| -> Result<()> {
+            image::RgbImage::from_raw(ep.camera.width, ep.camera.height, rgb).context("camera buffer")?.save_with_format(dir.join(format!("{sub}/{frame:04}.jpg")), image::ImageFormat::Jpeg)?;
+            Ok(())
+        };
+        save_jpg(rgb.clone(), "rgb")?;
+        let (mut aug_t, mut aug_r) = (0.0, 0.0);
+        if cfg.shift_camera {
+            aug_t = aug_rng.gen_range(-SHIFT_MAX_M..=SHIFT_MAX_M);
+            aug_r = aug_rng.gen_range(-ROTATE_MAX_DEG..=ROTATE_MAX_DEG);
+            let mut shifted = ep.camera.render(&world.scene(), &shifted_pose(&pose, aug_t, aug_r));
+            super::episode::add_camera_noise(&mut shifted, ep.cfg.noise.camera_levels, &mut aug_rng);
+            save_jpg(shifted, "rgb_augmented")?;
+        }
         let er = &world.ego_route;
         let progress = er.progress;
         let route = &er.route;
@@ -139,7 +171,7 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             "junction": in_junction, "vehicle_hazard": sit.leader.is_some_and(|l| l.0 < 8.0) || sit.hazard_in.is_some_and(|d| d < 8.0),
             "light_hazard": sit.red_light_in.is_some_and(|d| d < 10.0), "walker_hazard": sit.pedestrian_close,
             "stop_sign_hazard": sit.stop_in.is_some_and(|d| d < 10.0), "stop_sign_close": sit.stop_in.is_some(), "walker_close": sit.pedestrian_close,
-            "augmentation_translation": 0.0, "augmentation_rotation": 0.0
+            "augmentation_translation": aug_t, "augmentation_rotation": aug_r
         });
         write_gz(&dir.join(format!("measurements/{frame:04}.json.gz")), &meas)?;
         write_gz(&dir.join(format!("boxes/{frame:04}.json.gz")), &boxes(ep, &pose, &pts, obs.speed))?;
@@ -229,15 +261,68 @@ mod tests {
     use super::*;
     use crate::sim::scenarios::ScenarioKind;
 
+    /// Centroid (u, v) of the pure-red pixels.
+    fn red_centroid(img: &[u8], w: usize) -> (f64, f64, f64) {
+        let (mut su, mut sv, mut n) = (0.0, 0.0, 0.0);
+        for (i, p) in img.chunks_exact(3).enumerate() {
+            if p[0] > 100 && p[1] < 30 && p[2] < 30 {
+                su += (i % w) as f64 + 0.5;
+                sv += (i / w) as f64 + 0.5;
+                n += 1.0;
+            }
+        }
+        (su / n, sv / n, n)
+    }
+
+    #[test]
+    fn the_shifted_camera_sees_what_the_trainers_label_transform_predicts() {
+        use crate::sim::geometry::{Box3, Class, Scene};
+        // A thin red post 15 m ahead and 2 m to the right (CARLA y = +2) of an ego at a non-trivial world pose.
+        let pose = EgoPose { x: 40.0, y: -12.0, yaw: 2.2 };
+        let c = pose.to_world([15.0, -2.0, 1.0]);
+        let mut scene = Scene::new(Box::new(|_, _| [80, 80, 80]));
+        scene.boxes.push(Box3 { center: [c.x, c.y, c.z], half: [0.1, 0.1, 1.0], yaw: 0.0, color: [255, 0, 0], class: Class::Pole });
+        let cam = super::super::sensors::Camera::default();
+        let (shift, rot) = (0.8, 4.0);
+        let img = cam.render(&scene, &shifted_pose(&pose, shift, rot));
+        let (u, v, n) = red_centroid(&img, 1024);
+        assert!(n > 20.0, "post visible ({n} px)");
+        // The trainer moves the post into the shifted frame; the camera model projects it (REP-103: y = −CARLA y).
+        let p = crate::train::data::into_shifted_frame([15.0, 2.0], shift as f32, rot as f32);
+        let (pu, pv) = cam.project([p[0] as f64, -p[1] as f64, 1.0]).unwrap();
+        assert!((u - pu).abs() < 1.5 && (v - pv).abs() < 1.5, "seen at ({u:.1}, {v:.1}), predicted ({pu:.1}, {pv:.1})");
+        // Without the shift the post is elsewhere, so the check above can fail.
+        let (u0, _, _) = red_centroid(&cam.render(&scene, &pose), 1024);
+        assert!((u0 - u).abs() > 20.0, "unshifted {u0:.1} vs shifted {u:.1}");
+    }
+
     #[test]
     fn a_collected_route_has_consistent_frames_and_labels() {
         let out = std::env::temp_dir().join(format!("endfuser_collect_{}", std::process::id()));
         let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 6, walkers: 3, max_seconds: 6.0, scenarios: vec![ScenarioKind::CutIn], noise: Default::default() };
-        let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false }, 0).unwrap();
+        let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: true }, 0).unwrap();
         // 6 s at 20 Hz saved every 5th tick: 24 frames, each with all four files.
         assert_eq!(s.frames, 24);
-        for sub in ["rgb", "lidar", "measurements", "boxes"] {
+        for sub in ["rgb", "rgb_augmented", "lidar", "measurements", "boxes"] {
             assert_eq!(std::fs::read_dir(route_dir(&out, 5, 0).join(sub)).unwrap().count(), 24, "{sub}");
+        }
+        // Camera-shift draws within TF++'s ranges, different per frame; the trainer reads the twins.
+        let route = crate::train::data::Route { dir: route_dir(&out, 5, 0), frames: 24 };
+        let twins = crate::train::data::load_route_with(&route, true).unwrap();
+        assert!(!twins.is_empty());
+        let mut shifts = vec![];
+        for i in 0..24 {
+            let f = std::fs::File::open(route_dir(&out, 5, 0).join(format!("measurements/{i:04}.json.gz"))).unwrap();
+            let m: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(f)).unwrap();
+            let (t, r) = (m["augmentation_translation"].as_f64().unwrap(), m["augmentation_rotation"].as_f64().unwrap());
+            assert!(t.abs() <= SHIFT_MAX_M && r.abs() <= ROTATE_MAX_DEG, "frame {i}: {t} m, {r}°");
+            shifts.push(t);
+        }
+        assert!(shifts.windows(2).any(|w| w[0] != w[1]));
+        for (plain, twin) in &twins {
+            let twin = twin.as_ref().expect("a twin per frame");
+            assert_eq!(plain.points.len(), twin.points.len());
+            assert_ne!(plain.target_point, twin.target_point);
         }
         std::fs::remove_dir_all(&out).ok();
     }

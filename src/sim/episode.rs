@@ -183,12 +183,7 @@ impl Episode {
         self.lidar_s += (t1 - t0).as_secs_f64();
         if needs.camera {
             let mut rgb = self.camera.render(&scene, &pose);
-            if self.cfg.noise.camera_levels > 0.0 {
-                let n = Normal::new(0.0, self.cfg.noise.camera_levels).unwrap();
-                for px in rgb.iter_mut() {
-                    *px = (*px as f64 + n.sample(&mut self.rng)).round().clamp(0.0, 255.0) as u8;
-                }
-            }
+            add_camera_noise(&mut rgb, self.cfg.noise.camera_levels, &mut self.rng);
             obs.rgb = Some(rgb);
             self.camera_s += t1.elapsed().as_secs_f64();
         }
@@ -273,6 +268,16 @@ pub struct RouteSummary {
     pub red_lights: usize,
     pub stop_signs: usize,
     pub scenarios: Vec<String>,
+}
+
+/// Gaussian pixel noise of std `levels` (8-bit levels); nothing when `levels` is 0.
+pub fn add_camera_noise(rgb: &mut [u8], levels: f64, rng: &mut impl rand::Rng) {
+    if levels > 0.0 {
+        let n = Normal::new(0.0, levels).unwrap();
+        for px in rgb.iter_mut() {
+            *px = (*px as f64 + n.sample(rng)).round().clamp(0.0, 255.0) as u8;
+        }
+    }
 }
 
 /// Drive until the route is done, the agent is blocked or time is up. `on_tick` sees every observation and

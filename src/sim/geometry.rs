@@ -41,6 +41,8 @@ pub struct Scene {
     pub boxes: Vec<Box3>,
     pub ground: Box<GroundPaint>,
     grid: Option<Grid>,
+    /// (sin, cos) of each box's yaw, filled by `build_index` (a sincos per ray-box test was 10 % of a frame).
+    trig: Vec<(f64, f64)>,
 }
 
 /// A uniform 2-D grid over the boxes' footprints, walked cell by cell along a ray (2-D DDA), so a ray tests only
@@ -82,12 +84,13 @@ impl Grid {
 
 impl Scene {
     pub fn new(ground: Box<GroundPaint>) -> Self {
-        Self { boxes: Vec::new(), ground, grid: None }
+        Self { boxes: Vec::new(), ground, grid: None, trig: Vec::new() }
     }
 
     /// Index the boxes for fast ray casting; call after the boxes are final (and again if they change).
     pub fn build_index(&mut self) {
         self.grid = Grid::build(&self.boxes, 8.0);
+        self.trig = self.boxes.iter().map(|b| b.yaw.sin_cos()).collect();
     }
 
     /// Nearest hit of the ray `o + t·d` (d unit length) with t in (0, max].
@@ -102,7 +105,9 @@ impl Scene {
         }
         let test = |i: usize, best: &mut Option<Hit>| {
             let lim = best.map_or(max, |h| h.t);
-            if let Some((t, n)) = ray_box(o, d, &self.boxes[i], lim) {
+            let b = &self.boxes[i];
+            let sc = self.trig.get(i).copied().filter(|_| self.trig.len() == self.boxes.len()).unwrap_or_else(|| b.yaw.sin_cos());
+            if let Some((t, n)) = ray_box_sc(o, d, b, sc, lim) {
                 *best = Some(Hit { t, normal: n, color: self.boxes[i].color, object: Some(i) });
             }
         };
@@ -150,8 +155,8 @@ impl Scene {
 }
 
 /// Slab test in the box's frame. Returns the entry distance (≤ `max`) and the world normal of the entry face.
-pub fn ray_box(o: &Point3<f64>, d: &Vector3<f64>, b: &Box3, max: f64) -> Option<(f64, Vector3<f64>)> {
-    let (s, c) = b.yaw.sin_cos();
+/// Slab test against an oriented box, with the box's (sin, cos) of yaw precomputed.
+fn ray_box_sc(o: &Point3<f64>, d: &Vector3<f64>, b: &Box3, (s, c): (f64, f64), max: f64) -> Option<(f64, Vector3<f64>)> {
     // World → box frame: rotate by −yaw about z around the centre.
     let rel = [o.x - b.center[0], o.y - b.center[1], o.z - b.center[2]];
     let lo = [c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], rel[2]];

@@ -47,12 +47,14 @@ impl Camera {
         let f = self.focal();
         let origin = ego.to_world(self.pos);
         let sun = Vector3::from(SUN).normalize();
+        let (sy, cy) = ego.yaw.sin_cos();
         let mut img = vec![0u8; w * h * 3];
         for v in 0..h {
+            let dz = -((v as f64 + 0.5) - h as f64 / 2.0) / f;
             for u in 0..w {
-                // Camera ray through the pixel centre, in base_link axes.
-                let d = [1.0, -((u as f64 + 0.5) - w as f64 / 2.0) / f, -((v as f64 + 0.5) - h as f64 / 2.0) / f];
-                let dir = ego.dir_to_world(d).normalize();
+                // Camera ray through the pixel centre, in base_link axes, then rotated by the ego yaw.
+                let dy = -((u as f64 + 0.5) - w as f64 / 2.0) / f;
+                let dir = Vector3::new(cy - sy * dy, sy + cy * dy, dz).normalize();
                 let px = &mut img[(v * w + u) * 3..][..3];
                 match scene.raycast(&origin, &dir, 200.0) {
                     Some(hit) => {
@@ -106,14 +108,16 @@ impl Lidar {
         let n_az = ((az1 - az0) / step).round().max(0.0) as u32;
         let noise = Normal::new(0.0, self.range_noise.max(1e-12)).unwrap();
         let mut pts = Vec::with_capacity((n_az * self.channels) as usize);
+        let elevations: Vec<(f64, f64)> = (0..self.channels).map(|c| self.elevation_deg(c).to_radians().sin_cos()).collect();
+        let (sy, cy) = ego.yaw.sin_cos();
         for a in 0..n_az {
             let az = az0 + a as f64 * step;
             let (sa, ca) = az.sin_cos();
-            for c in 0..self.channels {
-                let el = self.elevation_deg(c).to_radians();
-                let (se, ce) = el.sin_cos();
+            // World azimuth = ego yaw + az, without a sincos per ray.
+            let (swa, cwa) = (sy * ca + cy * sa, cy * ca - sy * sa);
+            for &(se, ce) in &elevations {
                 let d_local = [ce * ca, ce * sa, se];
-                let dir = ego.dir_to_world(d_local);
+                let dir = Vector3::new(ce * cwa, ce * swa, se);
                 if let Some(hit) = scene.raycast(&origin, &dir, self.range) {
                     let r = if self.range_noise > 0.0 { hit.t + noise.sample(rng) } else { hit.t };
                     let i = (-self.attenuation * hit.t).exp();

@@ -149,7 +149,7 @@ struct SegmentGrid {
 
 impl SegmentGrid {
     fn new(roads: &[Polyline], reach: f64) -> Self {
-        let cell = 10.0;
+        let cell = 4.0;
         let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for p in roads.iter().flat_map(|r| &r.pts) {
             (x0, y0, x1, y1) = (x0.min(p[0]), y0.min(p[1]), x1.max(p[0]), y1.max(p[1]));
@@ -167,6 +167,11 @@ impl SegmentGrid {
                 let cy1 = (((a[1].max(b[1]) + reach - origin[1]) / cell).floor() as usize).min(ny - 1);
                 for cy in cy0..=cy1 {
                     for cx in cx0..=cx1 {
+                        // Skip cells whose every point is farther than `reach` from the segment.
+                        let c = [origin[0] + (cx as f64 + 0.5) * cell, origin[1] + (cy as f64 + 0.5) * cell];
+                        if seg_dist(c, a, b).0 > reach + cell * std::f64::consts::FRAC_1_SQRT_2 {
+                            continue;
+                        }
                         cells[cy * nx + cx].push((k as u32, i as u32));
                     }
                 }
@@ -182,14 +187,26 @@ impl SegmentGrid {
         if cx < 0.0 || cy < 0.0 || cx as usize >= self.nx || cy as usize >= self.ny {
             return None;
         }
-        self.cells[cy as usize * self.nx + cx as usize]
-            .iter()
-            .map(|&(k, i)| {
-                let (d, s) = roads[k as usize].seg(p, i as usize);
-                (d, k as usize, s)
-            })
-            .filter(|h| h.0 <= self.reach)
-            .min_by(|a, b| a.0.total_cmp(&b.0))
+        // Squared distances in the loop (this runs for every ground pixel); one sqrt for the winner.
+        let mut best: Option<(f64, u32, u32, f64)> = None;
+        let reach2 = self.reach * self.reach;
+        for &(k, i) in &self.cells[cy as usize * self.nx + cx as usize] {
+            let r = &roads[k as usize];
+            let (a, b) = (r.pts[i as usize], r.pts[i as usize + 1]);
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let l2 = (dx * dx + dy * dy).max(1e-12);
+            let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0);
+            let (ex, ey) = (p[0] - a[0] - t * dx, p[1] - a[1] - t * dy);
+            let d2 = ex * ex + ey * ey;
+            if d2 <= reach2 && best.is_none_or(|h| d2 < h.0) {
+                best = Some((d2, k, i, t));
+            }
+        }
+        best.map(|(d2, k, i, t)| {
+            let r = &roads[k as usize];
+            let l = r.arc[i as usize + 1] - r.arc[i as usize];
+            (d2.sqrt(), k as usize, r.arc[i as usize] + t * l)
+        })
     }
 }
 

@@ -96,6 +96,51 @@ pub fn sample_range(frames: usize) -> std::ops::Range<usize> {
     SKIP_FIRST..frames.saturating_sub(PRED_LEN + 1).max(SKIP_FIRST)
 }
 
+/// TF++'s camera-shift label transform (`tfpp.md` §7), CARLA ego frame: p' = R(rot)ᵀ · (p − [0, shift]), i.e. a
+/// point seen from the virtual ego moved `shift_m` right and turned `rot_deg` clockwise.
+pub fn into_shifted_frame(p: [f32; 2], shift_m: f32, rot_deg: f32) -> [f32; 2] {
+    let (s, c) = rot_deg.to_radians().sin_cos();
+    let (qx, qy) = (p[0], p[1] - shift_m);
+    [c * qx + s * qy, -s * qx + c * qy]
+}
+
+impl RawSample {
+    /// The same frame through the augmented camera: its image, and every geometric input and label moved into
+    /// the shifted frame (the LiDAR before binning, as TF++ does).
+    pub fn shifted(&self, rgb: image::RgbImage, shift_m: f32, rot_deg: f32) -> Self {
+        let mv = |p: [f32; 2]| into_shifted_frame(p, shift_m, rot_deg);
+        Self {
+            rgb,
+            points: self.points.iter().map(|p| { let q = mv([p[0], p[1]]); [q[0], q[1], p[2]] }).collect(),
+            target_point: mv(self.target_point),
+            speed: self.speed,
+            waypoints: self.waypoints.map(mv),
+        }
+    }
+}
+
+/// Load one route's samples, each with its camera-shift twin when `augmented` (which then needs `rgb_augmented/`).
+pub fn load_route_with(route: &Route, augmented: bool) -> Result<Vec<(RawSample, Option<RawSample>)>> {
+    let dir = &route.dir;
+    let ms: Vec<serde_json::Value> = (0..route.frames).map(|i| read_gz_json(&dir.join(format!("measurements/{i:04}.json.gz")))).collect::<Result<_>>()?;
+    let plain = load_route(route)?;
+    sample_range(route.frames)
+        .zip(plain)
+        .map(|(i, s)| {
+            if !augmented {
+                return Ok((s, None));
+            }
+            let m = &ms[i];
+            let num = |k: &str| m[k].as_f64().with_context(|| format!("{}: frame {i} has no {k} (collected with --no-shift-camera?)", dir.display()));
+            let (t, r) = (num("augmentation_translation")? as f32, num("augmentation_rotation")? as f32);
+            let path = dir.join(format!("rgb_augmented/{i:04}.jpg"));
+            let rgb = image::open(&path).with_context(|| format!("reading {} (camera-shift augmentation needs it; collect without --no-shift-camera)", path.display()))?.to_rgb8();
+            let aug = s.shifted(rgb, t, r);
+            Ok((s, Some(aug)))
+        })
+        .collect()
+}
+
 /// Load one route's samples.
 pub fn load_route(route: &Route) -> Result<Vec<RawSample>> {
     let dir = &route.dir;
@@ -130,6 +175,9 @@ pub struct Cache {
     pub target_points: Tensor,
     pub speeds: Tensor,
     pub waypoints: Tensor,
+    /// Frames; with camera-shift twins the tensors hold 2 × `frames` rows and row `i + frames` is frame `i`'s twin.
+    pub frames: i64,
+    pub has_shifted: bool,
 }
 
 /// Runs the inference preprocessing on raw samples.
@@ -178,6 +226,11 @@ impl Preprocessor {
 impl Cache {
     /// Load and preprocess every sample of `routes` on `jobs` threads, with a progress bar.
     pub fn build(routes: &[Route], image_hw: [i64; 2], jobs: usize, what: &str) -> Result<Self> {
+        Self::build_with(routes, image_hw, jobs, what, false)
+    }
+
+    /// [`Cache::build`], with the camera-shift twins appended after the plain frames when `shifted`.
+    pub fn build_with(routes: &[Route], image_hw: [i64; 2], jobs: usize, what: &str, shifted: bool) -> Result<Self> {
         if routes.is_empty() {
             bail!("no usable routes for {what}");
         }
@@ -185,7 +238,7 @@ impl Cache {
         bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} routes {{elapsed_precise}} eta {{eta}}")).unwrap());
         let next = std::sync::atomic::AtomicUsize::new(0);
         type Part = (Vec<Tensor>, Vec<Tensor>, Vec<f32>, Vec<f32>, Vec<f32>);
-        let parts: std::sync::Mutex<Vec<(usize, Result<Part>)>> = Default::default();
+        let parts: std::sync::Mutex<Vec<(usize, Result<(Part, Part)>)>> = Default::default();
         std::thread::scope(|sc| {
             for _ in 0..jobs.max(1) {
                 sc.spawn(|| {
@@ -195,17 +248,20 @@ impl Cache {
                         if i >= routes.len() {
                             break;
                         }
-                        let r = (|| -> Result<Part> {
-                            let mut part: Part = Default::default();
-                            for s in load_route(&routes[i])? {
-                                let (img, bev) = pre.process(&s)?;
-                                part.0.push(img);
-                                part.1.push(bev);
-                                part.2.extend(s.target_point);
-                                part.3.push(s.speed);
-                                part.4.extend(s.waypoints.iter().flatten());
+                        let r = (|| -> Result<(Part, Part)> {
+                            // Plain frames in `part`, twins in `twins`, so each route's twins line up after concatenation.
+                            let (mut part, mut twins): (Part, Part) = Default::default();
+                            for (s, twin) in load_route_with(&routes[i], shifted)? {
+                                for (s, p) in std::iter::once((s, &mut part)).chain(twin.map(|t| (t, &mut twins))) {
+                                    let (img, bev) = pre.process(&s)?;
+                                    p.0.push(img);
+                                    p.1.push(bev);
+                                    p.2.extend(s.target_point);
+                                    p.3.push(s.speed);
+                                    p.4.extend(s.waypoints.iter().flatten());
+                                }
                             }
-                            Ok(part)
+                            Ok((part, twins))
                         })();
                         bar.inc(1);
                         parts.lock().unwrap().push((i, r));
@@ -217,16 +273,26 @@ impl Cache {
         let mut parts = parts.into_inner().unwrap();
         parts.sort_by_key(|p| p.0);
         let (mut imgs, mut bevs, mut tps, mut sps, mut wps) = (vec![], vec![], vec![], vec![], vec![]);
+        let mut all_twins = vec![];
         for (_, p) in parts {
-            let p = p?;
+            let (p, twins) = p?;
             imgs.extend(p.0);
             bevs.extend(p.1);
             tps.extend(p.2);
             sps.extend(p.3);
             wps.extend(p.4);
+            all_twins.push(twins);
         }
         if imgs.is_empty() {
             bail!("{what}: the routes have no usable frames (each needs more than {} saved frames)", SKIP_FIRST + PRED_LEN + 1);
+        }
+        let frames = imgs.len() as i64;
+        for t in all_twins {
+            imgs.extend(t.0);
+            bevs.extend(t.1);
+            tps.extend(t.2);
+            sps.extend(t.3);
+            wps.extend(t.4);
         }
         let n = imgs.len() as i64;
         Ok(Self {
@@ -235,11 +301,14 @@ impl Cache {
             target_points: Tensor::from_slice(&tps).view([n, 2]),
             speeds: Tensor::from_slice(&sps).view([n, 1]),
             waypoints: Tensor::from_slice(&wps).view([n, PRED_LEN as i64, 2]),
+            frames,
+            has_shifted: shifted,
         })
     }
 
+    /// Frames (not counting camera-shift twins).
     pub fn len(&self) -> i64 {
-        self.speeds.size()[0]
+        self.frames
     }
 
     pub fn is_empty(&self) -> bool {
@@ -254,6 +323,19 @@ mod tests {
     fn meas(x: f64, y: f64, theta: f64) -> serde_json::Value {
         let (c, s) = (theta.cos(), theta.sin());
         serde_json::json!({"ego_matrix": [[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]})
+    }
+
+    #[test]
+    fn shifted_frame_by_hand() {
+        // Virtual ego 1 m right, turned 90° clockwise (facing CARLA +y): (0, 1) is its origin, (0, 3) 2 m ahead,
+        // (1, 1) 1 m to its left (y' = −1).
+        let f = |p| into_shifted_frame(p, 1.0, 90.0);
+        let close = |a: [f32; 2], b: [f32; 2]| (a[0] - b[0]).abs() < 1e-5 && (a[1] - b[1]).abs() < 1e-5;
+        assert!(close(f([0.0, 1.0]), [0.0, 0.0]));
+        assert!(close(f([0.0, 3.0]), [2.0, 0.0]));
+        assert!(close(f([1.0, 1.0]), [0.0, -1.0]));
+        // Pure shift: a point 10 m ahead on the old centre line is 0.5 m to the left of a camera moved 0.5 m right.
+        assert!(close(into_shifted_frame([10.0, 0.0], 0.5, 0.0), [10.0, -0.5]));
     }
 
     #[test]

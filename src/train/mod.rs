@@ -10,7 +10,7 @@ use crate::model::{Config, DdimSampler, Model};
 use crate::planning::{candidate_speed, Planner, PlanningConfig, Trajectory};
 use anyhow::{bail, Context, Result};
 use data::Cache;
-use rand::seq::SliceRandom;
+use rand::{seq::SliceRandom, Rng};
 use rand::SeedableRng;
 use std::io::Write;
 use std::path::PathBuf;
@@ -33,6 +33,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Colour augmentation: per-sample brightness and contrast jitter (± this fraction) and per-channel gain.
     pub color_jitter: f64,
+    /// TF++ camera-shift augmentation (`augment_percentage`): the chance that a training frame is replaced by its
+    /// `rgb_augmented/` twin, labels and LiDAR moved into the shifted frame. 0 turns it off (and then data without
+    /// `rgb_augmented/` can be used).
+    pub shift_augment: f64,
     /// Initialise `backbone.*` from a TF++ checkpoint (safetensors, TF++ names).
     pub init_backbone: Option<PathBuf>,
     /// Stop (after a checkpoint) once this much wall time has passed; the run can be resumed.
@@ -61,6 +65,7 @@ impl Default for TrainConfig {
             weight_decay: 0.01,
             seed: 0,
             color_jitter: 0.2,
+            shift_augment: 0.5,
             init_backbone: None,
             max_minutes: None,
             val_frames: 256,
@@ -220,7 +225,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         bail!("no training routes under {:?} (TF++ uses only routes with results.json.gz score_composed == 100; --all-routes to relax)", cfg.data);
     }
     let hw = model.net.config().backbone.image_size;
-    let train_set = Cache::build(&routes, hw, cfg.jobs, "train")?;
+    let train_set = Cache::build_with(&routes, hw, cfg.jobs, "train", cfg.shift_augment > 0.0)?;
     let val_set = Cache::build(&val_routes, hw, cfg.jobs, "validation")?;
     let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
     log::info!("{} training frames from {} routes, {} validation frames from {} routes", train_set.len(), routes.len(), val_set.len(), val_routes.len());
@@ -239,7 +244,9 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         bar.set_style(indicatif::ProgressStyle::with_template(&format!("epoch {}/{} {{bar:40}} {{pos}}/{{len}} {{elapsed_precise}} eta {{eta}} {{msg}}", state.epoch + 1, cfg.epochs)).unwrap());
         let (mut sum, mut count) = (0.0, 0usize);
         for idx in order.chunks(cfg.batch_size as usize) {
-            let mut b = batch(&train_set, idx, device, max_hits);
+            // Swap frames for their camera-shift twins (stored `frames` rows further on) with chance `shift_augment`.
+            let idx: Vec<i64> = idx.iter().map(|&i| if train_set.has_shifted && rng.gen_bool(cfg.shift_augment.min(1.0)) { i + train_set.frames } else { i }).collect();
+            let mut b = batch(&train_set, &idx, device, max_hits);
             b.image = color_augment(&b.image, cfg.color_jitter);
             let l = loss(&model, &b, cfg.noises_per_frame);
             opt.backward_step(&l);
