@@ -325,6 +325,7 @@ fn infer(a: InferArgs) -> Result<()> {
         pose: None,
         target: XyRos { x: tp[0] as f32, y: tp[1] as f32 },
         speed: a.speed,
+        stamp_s: None,
     };
     let r = pipe.run(&frame)?;
     let p = &r.plan;
@@ -386,6 +387,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         pose: None,
         target: XyRos { x: 20.0, y: 1.0 },
         speed: 4.0,
+        stamp_s: None,
     };
     let mut configs: Vec<(i64, i64)> = vec![(2, 128), (4, 128), (8, 128), (16, 128), (2, 1), (2, 256)];
     if let Some(only) = &a.only {

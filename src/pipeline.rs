@@ -34,6 +34,8 @@ pub struct SensorFrame<'a> {
     pub target: XyRos,
     /// Ego speed, m/s.
     pub speed: f64,
+    /// Sensor time (s, sim or wall clock) for the time-based overrides (TF++'s creep); `None` skips them.
+    pub stamp_s: Option<f64>,
 }
 
 /// Wall time per stage, milliseconds.
@@ -76,6 +78,7 @@ pub struct Pipeline {
     image_pre: ImagePreprocessor,
     lidar_pre: LidarPreprocessor,
     pub planner: Planner,
+    creep: crate::planning::Creep,
     frame_index: i64,
 }
 
@@ -83,7 +86,7 @@ impl Pipeline {
     pub fn new(model: Model, sampling: SamplingConfig, lidar: LidarConfig, planning: PlanningConfig) -> Result<Self, PipelineError> {
         let d = &model.net.config().diffusion;
         let sampler = DdimSampler::new(&model.net.schedule, sampling.ddim_steps, sampling.eta, d.clip_sample)?;
-        Ok(Self { model, sampler, sampling, image_pre: ImagePreprocessor::default(), lidar_pre: LidarPreprocessor::new(lidar), planner: Planner::new(planning), frame_index: 0 })
+        Ok(Self { model, sampler, sampling, image_pre: ImagePreprocessor::default(), lidar_pre: LidarPreprocessor::new(lidar), creep: crate::planning::Creep::new(planning.creep), planner: Planner::new(planning), frame_index: 0 })
     }
 
     pub fn sampling(&self) -> &SamplingConfig {
@@ -141,7 +144,10 @@ impl Pipeline {
             return Err(PipelineError::ModelOutput);
         }
         let candidates: Vec<Trajectory> = candidates.chunks_exact(16).map(|c| std::array::from_fn(|w| [c[2 * w], c[2 * w + 1]])).collect();
-        let plan = self.planner.plan(&candidates, frame.speed);
+        let mut plan = self.planner.plan(&candidates, frame.speed);
+        if let Some(t) = frame.stamp_s {
+            plan.creeping = self.creep.apply(t, frame.speed, cloud.safety_box, &mut plan.control);
+        }
         let t4 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok(FrameResult { candidates, plan, cloud, times: StageTimes { preprocess_ms: ms(t0, t1), backbone_ms: ms(t1, t2), decoder_ms: ms(t2, t3), postprocess_ms: ms(t3, t4) } })

@@ -26,6 +26,7 @@ fn scene_frame_plans_and_bad_input_is_an_error() {
         pose: None,
         target: XyRos { x: 25.0, y: 0.0 },
         speed: 3.0,
+        stamp_s: None,
     };
     let mut p = pipeline();
     let r = p.run(&good).unwrap();

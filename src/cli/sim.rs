@@ -102,6 +102,10 @@ pub struct EvalArgs {
     /// The naïve baseline: subtract this many km/h from every desired speed (the paper's Fig. 4 uses 0.5 and 1).
     #[arg(long, default_value_t = 0.0)]
     naive_kmh: f64,
+    /// TF++'s creep override: after this many seconds standing still, 1 s at throttle ≥ 0.4 unless LiDAR points
+    /// fill the box ahead (the leaderboard calls an agent blocked after 90 s); 0 = off.
+    #[arg(long, default_value_t = 55.0)]
+    creep_after_s: f64,
     /// Repetitions with different sampling seeds (seed, seed + 1, …); the table reports mean ± std.
     #[arg(long, default_value_t = 1)]
     reps: usize,
@@ -219,6 +223,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let reps = if model_agent { a.reps.max(1) } else { 1 };
     let mut planning = crate::planning_config(&a.sampling)?;
     planning.naive_speed_reduction = a.naive_kmh / 3.6;
+    planning.creep = endfuser::planning::CreepConfig::after(a.creep_after_s);
     if model_agent && a.jobs > 1 && a.model.threads.is_none() {
         tch::set_num_threads(1);
     }
@@ -264,6 +269,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     res["weights"] = json!(origin);
     res["lambda"] = json!(planning.lambda);
     res["naive_kmh"] = json!(a.naive_kmh);
+    res["creep_after_s"] = json!(a.creep_after_s);
     res["repetitions"] = json!(reps);
     res["routes"] = json!(n);
     res["scenarios_per_route"] = json!(set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>());

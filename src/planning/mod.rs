@@ -3,9 +3,11 @@
 //!
 //! Plain arrays only (no tch, no ROS). Trajectories are in the CARLA ego frame (x forward, y right), as the model
 //! produces them; the Twist is converted to REP-103 here because it is a ROS-facing quantity.
+pub mod creep;
 pub mod pid;
 pub mod uncertainty;
 
+pub use creep::{Creep, CreepConfig};
 pub use pid::{ControlOutput, Controller, ControllerConfig, VehicleControl};
 pub use uncertainty::Uncertainty;
 
@@ -101,6 +103,9 @@ pub struct PlanningConfig {
     /// The paper's naïve baseline (Fig. 4): subtract this much (m/s) from every desired speed, floored at 0.
     #[serde(default)]
     pub naive_speed_reduction: f64,
+    /// TF++'s creep override for a car standing still too long (needs sensor stamps).
+    #[serde(default)]
+    pub creep: CreepConfig,
 }
 
 impl Default for PlanningConfig {
@@ -114,6 +119,7 @@ impl Default for PlanningConfig {
             seed: 0,
             controller: ControllerConfig::default(),
             naive_speed_reduction: 0.0,
+            creep: CreepConfig::default(),
         }
     }
 }
@@ -143,6 +149,8 @@ pub struct Plan {
     pub control: VehicleControl,
     pub twist: Twist,
     pub aim_point: [f32; 2],
+    /// TF++'s creep override replaced the controller's throttle / brake this frame.
+    pub creeping: bool,
 }
 
 /// Stateful planner: owns the PID windows and the selection RNG.
@@ -196,6 +204,7 @@ impl Planner {
             control: out.control,
             twist,
             aim_point: out.aim_point,
+            creeping: false,
         }
     }
 

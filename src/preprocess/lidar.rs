@@ -183,6 +183,8 @@ pub struct CloudStats {
     pub merged_previous: usize,
     /// Points counted in the histogram (inside the grid, above the split height).
     pub binned: usize,
+    /// Points of this sweep in TF++'s creep safety box ahead of the bumper ([`crate::planning::creep::in_safety_box`]).
+    pub safety_box: usize,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -263,6 +265,7 @@ impl LidarPreprocessor {
                 }
             };
             self.current.iter().for_each(&mut add);
+            stats.safety_box = self.current.iter().filter(|p| crate::planning::creep::in_safety_box(p.x, p.y, p.z)).count();
             if merge {
                 if let (Some(prev_pose), Some(now)) = (self.previous_pose, pose) {
                     // p_now = T_now⁻¹ · T_prev · p_prev (exact rigid motion between the two ego poses).

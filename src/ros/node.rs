@@ -173,7 +173,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         input_timeout_s: params.input_timeout_s,
     };
     let sampling = SamplingConfig { num_candidates: dynamic.num_candidates, ddim_steps: dynamic.ddim_steps, eta: dynamic.eta, seed: Some(params.seed) };
-    let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, ..Default::default() };
+    let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, creep: crate::planning::CreepConfig::after(params.creep_after_s), ..Default::default() };
     let pipeline = Pipeline::new(model, sampling, lidar, planning)?;
     let device_name = params.device.clone();
 
@@ -346,6 +346,7 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
             pose,
             target,
             speed,
+            stamp_s: Some(stamp.as_secs_f64()),
         };
         match pipe.run(&frame) {
             Ok(r) => {

@@ -44,6 +44,9 @@ pub struct NodeParams {
     pub lidar_extrinsics: Vec<f64>,
     #[serde(rename = "lidar.merge_previous_sweep")]
     pub lidar_merge_previous_sweep: bool,
+    /// TF++'s creep override: after this long standing still (s, by the sensor stamps) drive on for 1 s unless
+    /// something is right ahead; 0 turns it off.
+    pub creep_after_s: f64,
     /// TF++ RoutePlanner distances (m).
     #[serde(rename = "route.min_distance")]
     pub route_min_distance: f64,
@@ -89,6 +92,7 @@ impl Default for NodeParams {
             use_sim_time: false,
             lidar_extrinsics: vec![0.0, 0.0, 2.5, 0.0, 0.0, 0.0],
             lidar_merge_previous_sweep: false,
+            creep_after_s: 55.0,
             route_min_distance: 7.5,
             route_max_distance: 50.0,
             topic_camera: "/carla/ego_vehicle/rgb_front/image".into(),

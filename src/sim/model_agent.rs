@@ -68,8 +68,8 @@ impl ModelAgent {
 
 impl Agent for ModelAgent {
     fn needs(&self, tick: usize) -> Needs {
-        // The LiDAR is cast every tick so that each inference sees a full turn (this half + the previous one).
-        Needs { lidar: true, camera: tick % self.every == 0 }
+        // Each inference sees a full turn: this tick's half sweep and the previous tick's, so only those are cast.
+        Needs { lidar: tick % self.every == 0 || (tick + 1) % self.every == 0, camera: tick % self.every == 0 }
     }
 
     fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
@@ -85,6 +85,7 @@ impl Agent for ModelAgent {
             pose: None,
             target: XyRos { x: tp[0] as f32, y: tp[1] as f32 },
             speed: obs.speed,
+            stamp_s: Some(ep.world.time),
         };
         let t0 = std::time::Instant::now();
         let result = self.pipeline.run(&frame);
