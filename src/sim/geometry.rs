@@ -43,6 +43,8 @@ pub struct Scene {
     grid: Option<Grid>,
     /// (sin, cos) of each box's yaw, filled by `build_index` (a sincos per ray-box test was 10 % of a frame).
     trig: Vec<(f64, f64)>,
+    /// Highest box top (m): a rising ray above it hits nothing, so sky rays stop there instead of at `max`.
+    top: f64,
 }
 
 /// A uniform 2-D grid over the boxes' footprints, walked cell by cell along a ray (2-D DDA), so a ray tests only
@@ -84,18 +86,20 @@ impl Grid {
 
 impl Scene {
     pub fn new(ground: Box<GroundPaint>) -> Self {
-        Self { boxes: Vec::new(), ground, grid: None, trig: Vec::new() }
+        Self { boxes: Vec::new(), ground, grid: None, trig: Vec::new(), top: f64::INFINITY }
     }
 
     /// Index the boxes for fast ray casting; call after the boxes are final (and again if they change).
     pub fn build_index(&mut self) {
         self.grid = Grid::build(&self.boxes, 8.0);
         self.trig = self.boxes.iter().map(|b| b.yaw.sin_cos()).collect();
+        self.top = self.boxes.iter().map(|b| b.center[2] + b.half[2]).fold(f64::NEG_INFINITY, f64::max);
     }
 
     /// Nearest hit of the ray `o + t·d` (d unit length) with t in (0, max].
     pub fn raycast(&self, o: &Point3<f64>, d: &Vector3<f64>, max: f64) -> Option<Hit> {
         let mut best: Option<Hit> = None;
+        let max = if d.z > 1e-9 { max.min(((self.top - o.z) / d.z).max(0.0)) } else { max };
         if d.z < -1e-9 {
             let t = -o.z / d.z;
             if t > 0.0 && t <= max {
