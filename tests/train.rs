@@ -9,7 +9,7 @@ use endfuser::train::data::{find_routes, load_route, Cache, SKIP_FIRST};
 fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
     let dir = tempfile::tempdir().unwrap();
     let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 9, vehicles: 4, walkers: 0, max_seconds: 12.0, scenarios: vec![], noise: Default::default() };
-    collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false }, 0).unwrap();
+    collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false, shift_camera: true }, 0).unwrap();
     // 12 s is too short to finish the route: TF++'s score filter drops it, `all` keeps it.
     assert!(find_routes(&[dir.path().into()], false).unwrap().is_empty());
     let routes = find_routes(&[dir.path().into()], true).unwrap();
@@ -32,4 +32,17 @@ fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
     // BEV counts are integers ≤ 5, and a drive through a town has plenty of occupied cells.
     let max = i64::try_from(cache.bevs.max()).unwrap();
     assert!(max <= 5 && i64::try_from(cache.bevs.gt(0).sum(tch::Kind::Int64)).unwrap() > 1000 * samples.len() as i64 / 10);
+    // With the camera-shift twins: 2N rows, row i + N is frame i seen from the shifted camera, its waypoints moved
+    // by the augmentation recorded in that frame's measurements.
+    let n = samples.len() as i64;
+    let twins = Cache::build_with(&routes, [128, 512], 2, "test", true).unwrap();
+    assert_eq!((twins.len(), twins.images.size()[0], twins.waypoints.size()[0]), (n, 2 * n, 2 * n));
+    let m: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(std::fs::File::open(routes[0].dir.join(format!("measurements/{SKIP_FIRST:04}.json.gz"))).unwrap())).unwrap();
+    let (t, r) = (m["augmentation_translation"].as_f64().unwrap() as f32, m["augmentation_rotation"].as_f64().unwrap() as f32);
+    let wp = Vec::<f32>::try_from(twins.waypoints.get(n).flatten(0, -1)).unwrap();
+    for k in 0..8 {
+        let p = endfuser::train::data::into_shifted_frame(samples[0].waypoints[k], t, r);
+        assert!((wp[2 * k] - p[0]).abs() < 1e-4 && (wp[2 * k + 1] - p[1]).abs() < 1e-4, "waypoint {k}");
+    }
+    assert!((twins.images.get(n).to_kind(tch::Kind::Float) - twins.images.get(0).to_kind(tch::Kind::Float)).abs().mean(tch::Kind::Float).double_value(&[]) > 1.0, "the twin image differs");
 }
