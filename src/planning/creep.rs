@@ -93,19 +93,16 @@ mod tests {
     #[test]
     fn creeps_for_one_second_after_55_seconds_standing() {
         let mut c = Creep::new(CreepConfig::default());
-        // 20 Hz ticks standing still: nothing until more than 55 s have passed.
-        let mut first = None;
-        for k in 0..=1200 {
-            let t = k as f64 * 0.05;
+        // 120 s of 20 Hz ticks standing still (braking): record the ticks that creep.
+        let mut creeping = vec![];
+        for k in 0..=2400 {
             let mut u = braking();
-            if c.apply(t, 0.0, 0, &mut u) {
+            if c.apply(k as f64 * 0.05, 0.0, 0, &mut u) {
                 assert_eq!((u.throttle, u.brake, u.steer), (0.4, 0.0, 0.1));
-                first.get_or_insert(k);
+                creeping.push(k);
             }
         }
         // Ticks 1101..=1120 creep (still for > 1100 ticks, then 20 ticks); the counter restarts after.
-        let creeping: Vec<usize> = (0..=2400).filter(|&k| { let mut u = braking(); let mut c2 = Creep::new(CreepConfig::default()); (0..=k).map(|j| c2.apply(j as f64 * 0.05, 0.0, 0, &mut u)).last().unwrap() }).take(25).collect();
-        assert_eq!(first, Some(1101));
         assert_eq!(creeping.first(), Some(&1101));
         assert_eq!(creeping.iter().take_while(|&&k| k <= 1120).count(), 20);
         assert!(!creeping.contains(&1121));

@@ -122,14 +122,14 @@ impl RawSample {
 /// Load one route's samples, each with its camera-shift twin when `augmented` (which then needs `rgb_augmented/`).
 pub fn load_route_with(route: &Route, augmented: bool) -> Result<Vec<(RawSample, Option<RawSample>)>> {
     let dir = &route.dir;
-    let ms: Vec<serde_json::Value> = (0..route.frames).map(|i| read_gz_json(&dir.join(format!("measurements/{i:04}.json.gz")))).collect::<Result<_>>()?;
-    let plain = load_route(route)?;
+    let ms = read_measurements(route)?;
+    let plain = samples_of(route, &ms)?;
+    if !augmented {
+        return Ok(plain.into_iter().map(|s| (s, None)).collect());
+    }
     sample_range(route.frames)
         .zip(plain)
         .map(|(i, s)| {
-            if !augmented {
-                return Ok((s, None));
-            }
             let m = &ms[i];
             let num = |k: &str| m[k].as_f64().with_context(|| format!("{}: frame {i} has no {k} (collected with --no-shift-camera?)", dir.display()));
             let (t, r) = (num("augmentation_translation")? as f32, num("augmentation_rotation")? as f32);
@@ -143,8 +143,17 @@ pub fn load_route_with(route: &Route, augmented: bool) -> Result<Vec<(RawSample,
 
 /// Load one route's samples.
 pub fn load_route(route: &Route) -> Result<Vec<RawSample>> {
+    samples_of(route, &read_measurements(route)?)
+}
+
+/// Every frame's `measurements/*.json.gz` of a route (the labels need the frames after each sample too).
+fn read_measurements(route: &Route) -> Result<Vec<serde_json::Value>> {
+    (0..route.frames).map(|i| read_gz_json(&route.dir.join(format!("measurements/{i:04}.json.gz")))).collect()
+}
+
+/// The usable samples of a route, given its measurements.
+fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>> {
     let dir = &route.dir;
-    let ms: Vec<serde_json::Value> = (0..route.frames).map(|i| read_gz_json(&dir.join(format!("measurements/{i:04}.json.gz")))).collect::<Result<_>>()?;
     sample_range(route.frames)
         .map(|i| {
             let m = &ms[i];
@@ -159,7 +168,7 @@ pub fn load_route(route: &Route) -> Result<Vec<RawSample>> {
                 points: read_laz(&dir.join(format!("lidar/{i:04}.laz")))?,
                 target_point: f2("target_point")?,
                 speed: m["speed"].as_f64().with_context(|| format!("{}: frame {i} has no speed", dir.display()))? as f32,
-                waypoints: waypoint_labels(&ms, i, dir)?,
+                waypoints: waypoint_labels(ms, i, dir)?,
             })
         })
         .collect()
