@@ -3,7 +3,7 @@
 #   1. expert drives in 12 training towns (seeds 0-11; the evaluation towns are 100-103), TF++ layout with the
 #      camera-shift copy (rgb_augmented/), ~20 min;
 #   2. `endfuser train` (DDPM x0 loss, AdamW amsgrad 3e-4, wd 0.01, camera-shift augmentation 0.5, colour jitter),
-#      stopped after the epoch that passes 45 min;
+#      ego-speed input noise 1 m/s, stopped after the epoch that passes 50 min;
 #   3. the final checkpoint + its YAML sidecar copied to weights/, the curves to weights/lite_curves.png.
 # Usage: launch_scripts/train_lite.sh [workdir]   (default: runs/train_lite; the data goes to <workdir>/data)
 set -euo pipefail
@@ -12,7 +12,7 @@ cd "$ROOT"
 source launch_scripts/env.sh
 WORK="${1:-runs/train_lite}"
 ROUTES="${ROUTES:-40}"
-MINUTES="${MINUTES:-45}"
+MINUTES="${MINUTES:-50}"
 SEED="${SEED:-0}"
 cargo build --release --quiet
 BIN=target/release/endfuser

@@ -172,6 +172,9 @@ struct TrainArgs {
     /// data collected with --no-shift-camera).
     #[arg(long, default_value_t = 0.5)]
     shift_augment: f64,
+    /// Std (m/s) of the Gaussian noise on the ego-speed input in training, against copycat (0 = off).
+    #[arg(long, default_value_t = 1.0)]
+    speed_noise: f64,
     /// Initialise backbone.* from a TF++ checkpoint (safetensors with TF++ names).
     #[arg(long)]
     init_backbone: Option<PathBuf>,
@@ -214,6 +217,7 @@ fn train(a: TrainArgs) -> Result<()> {
         seed: a.seed,
         color_jitter: a.color_jitter,
         shift_augment: a.shift_augment,
+        speed_noise: a.speed_noise,
         init_backbone: a.init_backbone,
         max_minutes: a.max_minutes,
         val_frames: a.val_frames,

@@ -189,7 +189,51 @@ pub struct World {
     pub scenarios: Vec<Scenario>,
     pub time: f64,
     pub infractions: Vec<(f64, Infraction)>,
+    collisions: CollisionMemory,
     next_id: usize,
+}
+
+/// What the ego touched: a traffic vehicle (by id), a walker or a town box (by index).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Other {
+    Vehicle(usize),
+    Walker(usize),
+    Static(usize),
+}
+
+/// CARLA leaderboard 1.0's `CollisionTest` bookkeeping (scenario_runner `atomic_criteria.py`). The collision sensor
+/// reports every tick of contact; one of them counts unless it is with the same actor as the last counted collision
+/// (remembered for `MAX_ID_TIME` = 5 s), or the ego is within `MIN_AREA_OF_COLLISION` = 3 m of where an earlier one
+/// was counted (those places are forgotten once the ego is `MAX_AREA_OF_COLLISION` = 5 m away). So an ego pinned
+/// against a wall counts once, and one scraping along it counts again every few metres.
+#[derive(Debug, Clone, Default)]
+struct CollisionMemory {
+    places: Vec<[f64; 2]>,
+    last: Option<(Other, f64)>,
+}
+
+impl CollisionMemory {
+    const MIN_AREA: f64 = 3.0;
+    const MAX_AREA: f64 = 5.0;
+    const MAX_ID_TIME: f64 = 5.0;
+
+    /// Once per tick, before the contacts: forget far places and an old last actor.
+    fn update(&mut self, ego: [f64; 2], time: f64) {
+        self.places.retain(|p| (p[0] - ego[0]).hypot(p[1] - ego[1]) <= Self::MAX_AREA);
+        if self.last.is_some_and(|(_, t)| time - t > Self::MAX_ID_TIME) {
+            self.last = None;
+        }
+    }
+
+    /// Does this contact count as a new collision? Registers it when it does.
+    fn counts(&mut self, other: Other, ego: [f64; 2], time: f64) -> bool {
+        if self.last.is_some_and(|(o, _)| o == other) || self.places.iter().any(|p| (p[0] - ego[0]).hypot(p[1] - ego[1]) <= Self::MIN_AREA) {
+            return false;
+        }
+        self.places.push(ego);
+        self.last = Some((other, time));
+        true
+    }
 }
 
 /// Oriented-rectangle overlap in the plane (separating axis test).
@@ -233,7 +277,7 @@ impl World {
         let ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0 };
         let n_entries = entries.len();
         let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries] };
-        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], next_id: 1 };
+        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], collisions: CollisionMemory::default(), next_id: 1 };
         for k in 0..n_vehicles {
             let j = w.town.random_route(seed.wrapping_mul(7919).wrapping_add(k as u64), 3);
             let route = w.town.lane_route(&j);
@@ -508,17 +552,29 @@ impl World {
                 _ => {}
             }
         }
-        // Collisions (each actor once).
+        // Collisions, counted as the leaderboard's CollisionTest counts them.
         let ego_box = ([self.ego.x, self.ego.y], self.ego.yaw, [EGO_HALF[0], EGO_HALF[1]]);
-        let hit_vehicle = self.vehicles.iter().any(|v| {
+        let mut contacts: Vec<(Other, Infraction)> = vec![];
+        for v in &self.vehicles {
             let (p, yaw) = v.pose();
-            boxes_overlap(ego_box, (p, yaw, [CAR_HALF[0], CAR_HALF[1]]))
-        });
-        let hit_walker = self.walkers.iter().any(|w| boxes_overlap(ego_box, (w.position(), 0.0, [WALKER_HALF[0], WALKER_HALF[1]])));
-        let hit_static = self.town.boxes.iter().any(|b| boxes_overlap(ego_box, ([b.center[0], b.center[1]], b.yaw, [b.half[0], b.half[1]])));
-        for (hit, kind) in [(hit_vehicle, Infraction::CollisionVehicle), (hit_walker, Infraction::CollisionPedestrian), (hit_static, Infraction::CollisionStatic)] {
-            // A collision counts again only after 2 s without contact of that kind.
-            if hit && !self.infractions.iter().any(|(t, k)| *k == kind && self.time - *t < 2.0) {
+            if boxes_overlap(ego_box, (p, yaw, [CAR_HALF[0], CAR_HALF[1]])) {
+                contacts.push((Other::Vehicle(v.id), Infraction::CollisionVehicle));
+            }
+        }
+        for (i, w) in self.walkers.iter().enumerate() {
+            if boxes_overlap(ego_box, (w.position(), 0.0, [WALKER_HALF[0], WALKER_HALF[1]])) {
+                contacts.push((Other::Walker(i), Infraction::CollisionPedestrian));
+            }
+        }
+        for (i, b) in self.town.boxes.iter().enumerate() {
+            if boxes_overlap(ego_box, ([b.center[0], b.center[1]], b.yaw, [b.half[0], b.half[1]])) {
+                contacts.push((Other::Static(i), Infraction::CollisionStatic));
+            }
+        }
+        let ego_xy = [self.ego.x, self.ego.y];
+        self.collisions.update(ego_xy, self.time);
+        for (other, kind) in contacts {
+            if self.collisions.counts(other, ego_xy, self.time) {
                 self.infractions.push((self.time, kind));
             }
         }
@@ -684,6 +740,31 @@ mod tests {
         // Rotated 45°: its corner reaches 1.414 along x.
         assert!(boxes_overlap(a, ([3.3, 0.0], std::f64::consts::FRAC_PI_4, [1.0, 1.0])));
         assert!(!boxes_overlap(a, ([3.5, 0.0], std::f64::consts::FRAC_PI_4, [1.0, 1.0])));
+    }
+
+    #[test]
+    fn collisions_count_as_the_leaderboard_counts_them() {
+        let mut m = CollisionMemory::default();
+        let mut count = |m: &mut CollisionMemory, other, x: f64, t: f64| {
+            m.update([x, 0.0], t);
+            m.counts(other, [x, 0.0], t)
+        };
+        // Pinned against one wall for 10 s at 20 Hz: one collision.
+        let pinned = (0..200).filter(|&k| count(&mut m, Other::Static(7), 0.0, k as f64 / 20.0)).count();
+        assert_eq!(pinned, 1);
+        // Scraping along one wall at 1 m per tick (t = k/20 s): counted at k = 0, then again only once the last
+        // actor is forgotten (t − 0 > 5 s, k = 101); the first place is far behind by then.
+        let mut m = CollisionMemory::default();
+        let ticks: Vec<usize> = (0..150).filter(|&k| count(&mut m, Other::Static(7), 100.0 + k as f64, k as f64 / 20.0)).collect();
+        assert_eq!(ticks, vec![0, 101]);
+        // Two actors: A at x = 0 counts; B at x = 2 is within 3 m of it; B at 3.5 counts; A at 4 is within 3 m of 3.5.
+        let mut m = CollisionMemory::default();
+        let got: Vec<bool> = [(Other::Vehicle(1), 0.0), (Other::Vehicle(2), 2.0), (Other::Vehicle(2), 3.5), (Other::Vehicle(1), 4.0)]
+            .into_iter()
+            .enumerate()
+            .map(|(k, (o, x))| count(&mut m, o, x, k as f64 * 0.05))
+            .collect();
+        assert_eq!(got, vec![true, false, true, false]);
     }
 
     #[test]

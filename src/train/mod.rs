@@ -37,6 +37,11 @@ pub struct TrainConfig {
     /// `rgb_augmented/` twin, labels and LiDAR moved into the shifted frame. 0 turns it off (and then data without
     /// `rgb_augmented/` can be used).
     pub shift_augment: f64,
+    /// Std (m/s) of Gaussian noise added to the ego-speed input of every training frame (clamped at 0; the labels
+    /// stay). Against copycat: the expert's next speed is its current one, so a net that trusts the speed input keeps
+    /// standing once stopped and, above the expert's 8 m/s, extrapolates into a speed runaway. With noise the input
+    /// only hints at the speed and the image has to decide. 0 turns it off.
+    pub speed_noise: f64,
     /// Initialise `backbone.*` from a TF++ checkpoint (safetensors, TF++ names).
     pub init_backbone: Option<PathBuf>,
     /// Stop (after a checkpoint) once this much wall time has passed; the run can be resumed.
@@ -66,6 +71,7 @@ impl Default for TrainConfig {
             seed: 0,
             color_jitter: 0.2,
             shift_augment: 0.5,
+            speed_noise: 1.0,
             init_backbone: None,
             max_minutes: None,
             val_frames: 256,
@@ -109,6 +115,14 @@ fn color_augment(img: &Tensor, amount: f64) -> Tensor {
     let gain = Tensor::rand([b, 3, 1, 1], (Kind::Float, dev)) * amount + (1.0 - amount / 2.0);
     let mean = img.mean_dim(&[1i64, 2, 3][..], true, Kind::Float);
     (((img - &mean) * contrast + &mean) * brightness * gain).clamp(0.0, 255.0)
+}
+
+/// The ego-speed input with N(0, std²) noise, clamped at 0 m/s (see `TrainConfig::speed_noise`).
+fn noisy_speed(speed: &Tensor, std: f64) -> Tensor {
+    if std <= 0.0 {
+        return speed.shallow_clone();
+    }
+    (speed + speed.randn_like() * std).clamp_min(0.0)
 }
 
 struct Batch {
@@ -248,6 +262,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             let idx: Vec<i64> = idx.iter().map(|&i| if train_set.has_shifted && rng.gen_bool(cfg.shift_augment.min(1.0)) { i + train_set.frames } else { i }).collect();
             let mut b = batch(&train_set, &idx, device, max_hits);
             b.image = color_augment(&b.image, cfg.color_jitter);
+            b.speed = noisy_speed(&b.speed, cfg.speed_noise);
             let l = loss(&model, &b, cfg.noises_per_frame);
             opt.backward_step(&l);
             let lv = f64::try_from(&l)?;
@@ -280,4 +295,29 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     model.save(&last)?;
     let _ = &mut model;
     Ok(last)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn speed_noise_is_gaussian_and_clamped_at_zero() {
+        tch::manual_seed(3);
+        let n = 40_000;
+        let fast = noisy_speed(&Tensor::full([n, 1], 5.0, (Kind::Float, Device::Cpu)), 1.0);
+        let (mean, std) = (f64::try_from(fast.mean(Kind::Float)).unwrap(), f64::try_from(fast.std(true)).unwrap());
+        assert!((mean - 5.0).abs() < 0.03 && (std - 1.0).abs() < 0.03, "mean {mean}, std {std}");
+        // From standstill, half the draws are negative and clamp to exactly 0; the rest follow |N(0, 1)|.
+        let still = noisy_speed(&Tensor::zeros([n, 1], (Kind::Float, Device::Cpu)), 1.0);
+        let zeros = f64::try_from(still.eq(0.0).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+        assert!((zeros - 0.5).abs() < 0.02, "{zeros}");
+        assert!(f64::try_from(still.min()).unwrap() >= 0.0);
+        // E[max(0, N(0,1))] = 1/√(2π) ≈ 0.3989.
+        let m = f64::try_from(still.mean(Kind::Float)).unwrap();
+        assert!((m - 0.3989).abs() < 0.01, "{m}");
+        // Off: the input passes through unchanged.
+        let s = Tensor::from_slice(&[0.0f32, 3.0, 8.0]);
+        assert!(noisy_speed(&s, 0.0).equal(&s));
+    }
 }
