@@ -206,6 +206,50 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf })
 }
 
+/// The training and validation routes of a config: `val_data`, or else every `val_every_nth_route`-th route of `data`.
+pub fn split_routes(cfg: &TrainConfig) -> Result<(Vec<data::Route>, Vec<data::Route>)> {
+    let mut routes = data::find_routes(&cfg.data, cfg.all_routes)?;
+    let val_routes = if cfg.val_data.is_empty() {
+        let nth = cfg.val_every_nth_route.clamp(2, routes.len().max(2));
+        let (v, t): (Vec<_>, Vec<_>) = routes.into_iter().enumerate().partition(|(i, _)| i % nth == nth - 1);
+        routes = t.into_iter().map(|x| x.1).collect();
+        v.into_iter().map(|x| x.1).collect()
+    } else {
+        data::find_routes(&cfg.val_data, true)?
+    };
+    if routes.is_empty() {
+        bail!("no training routes under {:?} (TF++ uses only routes with results.json.gz score_composed == 100; --all-routes to relax)", cfg.data);
+    }
+    Ok((routes, val_routes))
+}
+
+/// The copycat probe: the mean Algorithm-1 speed of `candidates` DDIM candidates over the first `frames` validation
+/// frames with the ego-speed input set to each of `speeds` (m/s), whatever the frame's real speed. The expert
+/// (IDM towards ≤ 8 m/s, ≤ 2 m/s² up) plans to speed up from a standstill on a free road and to slow down above
+/// 8 m/s; a planner that copies its speed input plans the input back. Returns (input, mean planned speed) pairs.
+pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, steps: i64, speeds: &[f64], max_hits: f64) -> Result<Vec<(f64, f64)>> {
+    let n = val.len().min(frames);
+    let sampler = DdimSampler::new(&model.net.schedule, steps, 0.0, model.net.config().diffusion.clip_sample)?;
+    let mut out = vec![];
+    for &v in speeds {
+        tch::manual_seed(11);
+        let mut planned = 0.0;
+        for start in (0..n).step_by(8) {
+            let idx: Vec<i64> = (start..(start + 8).min(n)).collect();
+            let mut b = batch(val, &idx, model.device, max_hits);
+            b.speed = b.speed.full_like(v);
+            let c = tch::no_grad(|| {
+                let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
+                model.net.sample(&enc.memory, candidates, &sampler, None)
+            });
+            let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
+            planned += c.chunks_exact(16).map(|t| candidate_speed(&std::array::from_fn(|w| [t[2 * w], t[2 * w + 1]]))).sum::<f64>() / candidates as f64;
+        }
+        out.push((v, planned / n as f64));
+    }
+    Ok(out)
+}
+
 /// Train; returns the path of the final weights.
 pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf> {
     let t0 = Instant::now();
@@ -226,18 +270,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     };
     std::fs::write(cfg.out.join("train_config.yaml"), serde_yaml::to_string(cfg)?)?;
     // Data: held-out validation routes, then both caches through the inference preprocessing.
-    let mut routes = data::find_routes(&cfg.data, cfg.all_routes)?;
-    let val_routes = if cfg.val_data.is_empty() {
-        let nth = cfg.val_every_nth_route.clamp(2, routes.len().max(2));
-        let (v, t): (Vec<_>, Vec<_>) = routes.into_iter().enumerate().partition(|(i, _)| i % nth == nth - 1);
-        routes = t.into_iter().map(|x| x.1).collect();
-        v.into_iter().map(|x| x.1).collect()
-    } else {
-        data::find_routes(&cfg.val_data, true)?
-    };
-    if routes.is_empty() {
-        bail!("no training routes under {:?} (TF++ uses only routes with results.json.gz score_composed == 100; --all-routes to relax)", cfg.data);
-    }
+    let (routes, val_routes) = split_routes(cfg)?;
     let hw = model.net.config().backbone.image_size;
     let train_set = Cache::build_with(&routes, hw, cfg.jobs, "train", cfg.shift_augment > 0.0)?;
     let val_set = Cache::build(&val_routes, hw, cfg.jobs, "validation")?;
