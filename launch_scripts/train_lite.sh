@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Reproduce weights/lite.safetensors from scratch on a 2-core CPU in about 75 minutes:
+# Reproduce weights/lite.safetensors from scratch on a 2-core CPU in about 80 minutes:
 #   1. expert drives in 12 training towns (seeds 0-11; the evaluation towns are 100-103), TF++ layout with the
-#      camera-shift copy (rgb_augmented/), ~20 min;
+#      camera-shift copy (rgb_augmented/), ~20 min (skipped when <workdir>/data is already there);
 #   2. `endfuser train` (DDPM x0 loss, AdamW amsgrad 3e-4, wd 0.01, camera-shift augmentation 0.5, colour jitter),
 #      ego-speed input noise 1 m/s, stopped after the epoch that passes 50 min;
 #   3. the final checkpoint + its YAML sidecar copied to weights/, the curves to weights/lite_curves.png.
