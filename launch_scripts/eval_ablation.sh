@@ -2,9 +2,9 @@
 # The paper's Table 1 in the synthetic world: the shipped lite model on the held-out evaluation routes (towns
 # 100-103) with no rule, the safety rule at λ = 0.3 and 0.4, and the naïve speed reduction of Fig. 4 (1 km/h),
 # each REPS times with different sampling seeds; then the Markdown table, the uncertainty map and the gallery.
-# One repetition of one configuration took 30 minutes on 2 cores with the shipped model (inference at 10 Hz, 2 routes
-# in parallel; per inference frame ~39 ms camera rendering + ~38 ms pipeline, ~4 ms LiDAR per tick): all 20 routes
-# ran to their timeout (3986 s of simulated driving). A driver that finishes its routes needs about a third of that.
+# One repetition of one configuration takes 14 minutes on 2 cores with the shipped model (inference at 10 Hz, 2 routes
+# in parallel; per inference frame ~42 ms camera rendering + ~38 ms pipeline, ~4.6 ms LiDAR per tick), longer when
+# routes time out (the naive row: 19 min).
 # Usage: launch_scripts/eval_ablation.sh [reps] [configs...]   configs ⊆ {none, l0.3, l0.4, naive1}
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
