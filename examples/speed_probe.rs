@@ -8,34 +8,33 @@
 //! holds more than 8 m/s; a planner that copies its speed input plans ~0 at 0 and ≥ 12 at 12.
 use anyhow::{bail, Result};
 use endfuser::model::Model;
-use endfuser::planning::candidate_speed;
+use endfuser::planning::{candidate_speed, trajectories};
 use endfuser::train::{data, speed_response, split_routes, TrainConfig};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use tch::Device;
 
 const SPEEDS: [f64; 6] = [0.0, 2.0, 4.0, 8.0, 10.0, 12.0];
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let [data_dir, weights @ ..] = args.as_slice() else { bail!("usage: speed_probe <dataset dir> <weights.safetensors>...") };
-    if weights.is_empty() {
-        bail!("usage: speed_probe <dataset dir> <weights.safetensors>...");
-    }
+    let (data_dir, weights) = match args.as_slice() {
+        [data_dir, weights @ ..] if !weights.is_empty() => (data_dir, weights),
+        _ => bail!("usage: speed_probe <dataset dir> <weights.safetensors>..."),
+    };
+    let models: Vec<Model> = weights.iter().map(|w| Model::load(Path::new(w), Device::Cpu)).collect::<Result<_, _>>()?;
     let cfg = TrainConfig { data: vec![PathBuf::from(data_dir)], ..Default::default() };
     let (_, val_routes) = split_routes(&cfg)?;
-    let first = Model::load(PathBuf::from(&weights[0]).as_path(), Device::Cpu)?;
-    let hw = first.net.config().backbone.image_size;
+    let hw = models[0].net.config().backbone.image_size;
     let val = data::Cache::build(&val_routes, hw, 2, "validation")?;
     let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
     let frames = 256.min(val.len());
     let labels: Vec<f32> = Vec::try_from(val.waypoints.narrow(0, 0, frames).flatten(0, -1))?;
-    let label_speed = labels.chunks_exact(16).map(|t| candidate_speed(&std::array::from_fn(|w| [t[2 * w], t[2 * w + 1]]))).sum::<f64>() / frames as f64;
+    let label_speed = trajectories(&labels).map(|t| candidate_speed(&t)).sum::<f64>() / frames as f64;
     println!("{frames} validation frames from {} routes; mean label speed (Algorithm 1) {label_speed:.2} m/s\n", val_routes.len());
     println!("| weights | {} |", SPEEDS.map(|v| format!("input {v} m/s")).join(" | "));
     println!("|---|{}", "---:|".repeat(SPEEDS.len()));
-    for w in weights {
-        let model = Model::load(PathBuf::from(w).as_path(), Device::Cpu)?;
-        let rows = speed_response(&model, &val, frames, 32, 2, &SPEEDS, max_hits)?;
+    for (w, model) in weights.iter().zip(&models) {
+        let rows = speed_response(model, &val, frames, 32, 2, &SPEEDS, max_hits)?;
         println!("| {w} | {} |", rows.iter().map(|(_, p)| format!("{p:.2}")).collect::<Vec<_>>().join(" | "));
     }
     Ok(())

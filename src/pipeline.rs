@@ -2,7 +2,7 @@
 //! Algorithm 1 / safety rule / PID. Owns the model, the reusable buffers and the planner state.
 use crate::frames::{XyCarla, XyRos};
 use crate::model::{DdimSampler, Model};
-use crate::planning::{Plan, Planner, PlanningConfig, Trajectory};
+use crate::planning::{trajectories, Plan, Planner, PlanningConfig, Trajectory};
 use crate::preprocess::{CloudStats, CloudView, ImagePreprocessor, ImageView, LidarConfig, LidarPreprocessor, Pose2, PreprocessError};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -143,7 +143,7 @@ impl Pipeline {
         if candidates.iter().any(|v| !v.is_finite()) {
             return Err(PipelineError::ModelOutput);
         }
-        let candidates: Vec<Trajectory> = candidates.chunks_exact(16).map(|c| std::array::from_fn(|w| [c[2 * w], c[2 * w + 1]])).collect();
+        let candidates: Vec<Trajectory> = trajectories(&candidates).collect();
         let mut plan = self.planner.plan(&candidates, frame.speed);
         if let Some(t) = frame.stamp_s {
             plan.creeping = self.creep.apply(t, frame.speed, cloud.safety_box, &mut plan.control);

@@ -224,6 +224,11 @@ pub fn twist_from_aim(aim_carla: [f32; 2], v: f64) -> Twist {
     Twist { linear_x: v, angular_z }
 }
 
+/// Flat waypoint values, 16 per trajectory (a (…, 8, 2) tensor's data in order), as trajectories.
+pub fn trajectories(flat: &[f32]) -> impl Iterator<Item = Trajectory> + '_ {
+    flat.chunks_exact(16).map(|c| std::array::from_fn(|w| [c[2 * w], c[2 * w + 1]]))
+}
+
 pub fn mean_trajectory(cands: &[Trajectory]) -> Trajectory {
     let n = cands.len() as f32;
     std::array::from_fn(|w| std::array::from_fn(|a| cands.iter().map(|t| t[w][a]).sum::<f32>() / n))

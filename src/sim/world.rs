@@ -745,7 +745,7 @@ mod tests {
     #[test]
     fn collisions_count_as_the_leaderboard_counts_them() {
         let mut m = CollisionMemory::default();
-        let mut count = |m: &mut CollisionMemory, other, x: f64, t: f64| {
+        let count = |m: &mut CollisionMemory, other, x: f64, t: f64| {
             m.update([x, 0.0], t);
             m.counts(other, [x, 0.0], t)
         };

@@ -7,7 +7,7 @@
 pub mod data;
 
 use crate::model::{Config, DdimSampler, Model};
-use crate::planning::{candidate_speed, Planner, PlanningConfig, Trajectory};
+use crate::planning::{candidate_speed, trajectories, Planner, PlanningConfig, Trajectory};
 use anyhow::{bail, Context, Result};
 use data::Cache;
 use rand::{seq::SliceRandom, Rng};
@@ -184,9 +184,8 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
             let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
             let labels: Vec<f32> = Vec::try_from(b.wps.to_device(Device::Cpu).flatten(0, -1))?;
             let per = (cfg.val_candidates * 16) as usize;
-            for (f, lab) in labels.chunks_exact(16).enumerate() {
-                let label: Trajectory = std::array::from_fn(|w| [lab[2 * w], lab[2 * w + 1]]);
-                let cands: Vec<Trajectory> = c[f * per..(f + 1) * per].chunks_exact(16).map(|t| std::array::from_fn(|w| [t[2 * w], t[2 * w + 1]])).collect();
+            for (f, label) in trajectories(&labels).enumerate() {
+                let cands: Vec<Trajectory> = trajectories(&c[f * per..(f + 1) * per]).collect();
                 let scores: Vec<(f64, f64)> = cands.iter().map(|t| ade(t, &label)).collect();
                 min_ade += scores.iter().map(|s| s.0).fold(f64::MAX, f64::min);
                 min_fde += scores.iter().map(|s| s.1).fold(f64::MAX, f64::min);
@@ -243,7 +242,7 @@ pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, 
                 model.net.sample(&enc.memory, candidates, &sampler, None)
             });
             let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
-            planned += c.chunks_exact(16).map(|t| candidate_speed(&std::array::from_fn(|w| [t[2 * w], t[2 * w + 1]]))).sum::<f64>() / candidates as f64;
+            planned += trajectories(&c).map(|t| candidate_speed(&t)).sum::<f64>() / candidates as f64;
         }
         out.push((v, planned / n as f64));
     }
