@@ -5,7 +5,10 @@
 # One repetition of one configuration takes 14 minutes on 2 cores with the shipped model (inference at 10 Hz, 2 routes
 # in parallel; per inference frame ~42 ms camera rendering + ~38 ms pipeline, ~4.6 ms LiDAR per tick), longer when
 # routes time out (the naive row: 19 min).
-# Usage: launch_scripts/eval_ablation.sh [reps] [configs...]   configs ⊆ {none, l0.3, l0.4, naive1}
+# Repetitions can also be added later, one sampling seed at a time: SEED=1 launch_scripts/eval_ablation.sh 1 none
+# writes results/eval_lite_seed1.json (and so on per configuration), and ablation_table.py pools every repetition
+# it finds for a row.
+# Usage: [SEED=n] [BIN=path] launch_scripts/eval_ablation.sh [reps] [configs...]   configs ⊆ {none, l0.3, l0.4, naive1}
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$ROOT"
@@ -14,7 +17,8 @@ REPS="${1:-3}"
 shift || true
 CONFIGS=("${@:-none l0.3 l0.4 naive1}")
 read -r -a CONFIGS <<< "${CONFIGS[*]}"
-BIN=target/release/endfuser
+BIN="${BIN:-target/release/endfuser}"
+SEED="${SEED:-0}"
 mkdir -p results
 for c in "${CONFIGS[@]}"; do
   case "$c" in
@@ -24,7 +28,11 @@ for c in "${CONFIGS[@]}"; do
     naive1) args=(--lambda none --naive-kmh 1.0); out=results/eval_lite_naive1kmh.json; extra=() ;;
     *) echo "unknown config $c" >&2; exit 2 ;;
   esac
-  "$BIN" sim eval --agent model --weights weights/lite.safetensors --reps "$REPS" --jobs 2 --infer-every 2 "${args[@]}" --out "$out" "${extra[@]}"
+  if [ "$SEED" != 0 ]; then
+    out="${out%.json}_seed$SEED.json"
+    extra=()
+  fi
+  "$BIN" sim eval --agent model --weights weights/lite.safetensors --reps "$REPS" --seed "$SEED" --jobs 2 --infer-every 2 "${args[@]}" --out "$out" "${extra[@]}"
 done
 .venv/bin/python launch_scripts/ablation_table.py results/ablation.md
 if [ -f results/uncertainty.csv ]; then

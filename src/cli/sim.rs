@@ -3,6 +3,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use endfuser::sim::episode::{aggregate, drive, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
 use endfuser::sim::model_agent::{GalleryFrame, ModelAgent, UncertaintyRecord};
+use endfuser::sim::oracle_agent::WaypointOracle;
 use endfuser::sim::scenarios::ScenarioKind;
 use endfuser::sim::{geometry::EgoPose, pictures, town::{Town, TownConfig}};
 use rand::{Rng, SeedableRng};
@@ -86,7 +87,8 @@ pub enum SimCmd {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// `expert`, or `model` (EnDfuser closed loop, in process).
+    /// `expert`, `model` (EnDfuser closed loop, in process) or `oracle` (perfect waypoints through the model's
+    /// controller: how much of the model's score the controller loses).
     #[arg(long, default_value = "expert")]
     agent: String,
     #[arg(long, default_value = "results/eval_expert.json")]
@@ -216,9 +218,9 @@ fn eval(a: EvalArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let set: Vec<_> = eval_set().into_iter().take(a.routes.unwrap_or(usize::MAX)).collect();
     let model_agent = match a.agent.as_str() {
-        "expert" => false,
+        "expert" | "oracle" => false,
         "model" => true,
-        other => bail!("--agent {other}: expected `expert` or `model`"),
+        other => bail!("--agent {other}: expected `expert`, `model` or `oracle`"),
     };
     let reps = if model_agent { a.reps.max(1) } else { 1 };
     let mut planning = crate::planning_config(&a.sampling)?;
@@ -227,7 +229,11 @@ fn eval(a: EvalArgs) -> Result<()> {
     if model_agent && a.jobs > 1 && a.model.threads.is_none() {
         tch::set_num_threads(1);
     }
-    let origin = if model_agent { crate::load_model(&a.model)?.1 } else { "rule-based expert (privileged)".into() };
+    let origin = match a.agent.as_str() {
+        "model" => crate::load_model(&a.model)?.1,
+        "oracle" => "lane-centre waypoints at the expert's target speed through the TF++ PID (privileged)".into(),
+        _ => "rule-based expert (privileged)".into(),
+    };
     let n = set.len();
     let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>))> {
         let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
@@ -245,6 +251,10 @@ fn eval(a: EvalArgs) -> Result<()> {
             let mut agent = ModelAgent::new(pipe, a.infer_every, name.clone());
             drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
             Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s], agent.gallery)))
+        } else if a.agent == "oracle" {
+            let mut agent = WaypointOracle::new(&ep, planning.controller.clone(), a.infer_every);
+            drive(&mut ep, &mut agent, &none, &mut |_, _, _| Ok(()))?;
+            Ok((ep.summary(name, 0), (vec![], [0.0; 3], vec![])))
         } else {
             let mut agent = ExpertAgent::new(&ep);
             drive(&mut ep, &mut agent, &none, &mut |_, _, _| Ok(()))?;
@@ -284,9 +294,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         std::fs::create_dir_all(d)?;
     }
     std::fs::write(&a.out, serde_json::to_string_pretty(&res)?)?;
-    let mut md = String::from("| route | RC | IS | DS | km | ped | veh | static | red | stop | timeout | blocked | scenarios |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut md = String::from("| route | RC | IS | DS | km | ped | veh | static | red | stop | outside lanes % | deviation | timeout | blocked | scenarios |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in &rows {
-        md += &format!("| {} | {:.1} | {:.3} | {:.1} | {:.2} | {} | {} | {} | {} | {} | {} | {} | {} |\n", r.name, r.route_completion, r.infraction_score, r.driving_score, r.km, r.collisions_pedestrian, r.collisions_vehicle, r.collisions_static, r.red_lights, r.stop_signs, r.timeout, r.blocked, r.scenarios.join(", "));
+        md += &format!("| {} | {:.1} | {:.3} | {:.1} | {:.2} | {} | {} | {} | {} | {} | {:.1} | {} | {} | {} | {} |\n", r.name, r.route_completion, r.infraction_score, r.driving_score, r.km, r.collisions_pedestrian, r.collisions_vehicle, r.collisions_static, r.red_lights, r.stop_signs, r.outside_lanes_percent, r.route_deviation, r.timeout, r.blocked, r.scenarios.join(", "));
     }
     let f = |k: &str| if reps == 1 { format!("{:.2}", res[k].as_f64().unwrap()) } else { format!("{:.2} ± {:.2}", res[k]["mean"].as_f64().unwrap(), res[k]["std"].as_f64().unwrap()) };
     md += &format!("\n**{} ({origin}): DS {}, RC {}, IS {}** over {n} routes × {reps} repetitions\n", a.agent, f("driving_score"), f("route_completion"), f("infraction_score"));

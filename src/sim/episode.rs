@@ -144,7 +144,12 @@ impl Episode {
     }
 
     pub fn finished(&self) -> bool {
-        self.world.ego_route.done() || self.blocked || self.timed_out()
+        self.world.ego_route.done() || self.blocked || self.timed_out() || self.deviated()
+    }
+
+    /// The leaderboard's route deviation (`InRouteTest`), which ends the route.
+    pub fn deviated(&self) -> bool {
+        self.world.ego_route.criteria.deviated_at.is_some()
     }
 
     pub fn timed_out(&self) -> bool {
@@ -213,7 +218,16 @@ impl Episode {
     pub fn summary(&self, name: String, frames: usize) -> RouteSummary {
         let w = &self.world;
         let er = &w.ego_route;
-        let is: f64 = w.infractions.iter().map(|(_, k)| k.penalty()).product();
+        // Leaderboard 1.0: the product of the penalties, times the share of the covered route inside its lanes.
+        let outside = er.criteria.outside_percent();
+        let is: f64 = w.infractions.iter().map(|(_, k)| k.penalty()).product::<f64>() * (1.0 - outside / 100.0);
+        let mut infractions: Vec<String> = w.infractions.iter().map(|(t, k)| format!("{k:?} at {t:.1} s")).collect();
+        if outside > 0.0 {
+            infractions.push(format!("OutsideRouteLanes {outside:.1} % of {:.0} m", er.criteria.covered_m));
+        }
+        if let Some(t) = er.criteria.deviated_at {
+            infractions.push(format!("RouteDeviation at {t:.1} s"));
+        }
         let rc = er.completion();
         let count = |k: Infraction| w.infractions.iter().filter(|(_, x)| *x == k).count();
         RouteSummary {
@@ -224,12 +238,14 @@ impl Episode {
             route_completion: rc,
             infraction_score: is,
             driving_score: rc * is,
-            infractions: w.infractions.iter().map(|(t, k)| format!("{k:?} at {t:.1} s")).collect(),
+            infractions,
             seconds: w.time,
             km: self.km,
             route_km: er.length_m() / 1000.0,
             timeout: self.timed_out(),
             blocked: self.blocked,
+            route_deviation: self.deviated(),
+            outside_lanes_percent: outside,
             collisions_pedestrian: count(Infraction::CollisionPedestrian),
             collisions_vehicle: count(Infraction::CollisionVehicle),
             collisions_static: count(Infraction::CollisionStatic),
@@ -262,6 +278,10 @@ pub struct RouteSummary {
     pub route_km: f64,
     pub timeout: bool,
     pub blocked: bool,
+    /// The route ended in a route deviation (30 m from the route, or 30 % of it 15 m away).
+    pub route_deviation: bool,
+    /// Share of the covered route driven outside the route lanes (%); IS is multiplied by (1 − it / 100).
+    pub outside_lanes_percent: f64,
     pub collisions_pedestrian: usize,
     pub collisions_vehicle: usize,
     pub collisions_static: usize,
@@ -335,6 +355,7 @@ pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
         "route_completion": mean(|r| r.route_completion),
         "infraction_score": mean(|r| r.infraction_score),
         "km_driven": km,
+        "outside_lanes_percent": mean(|r| r.outside_lanes_percent),
         "per_km": {
             "collisions_pedestrian": per_km(|r| r.collisions_pedestrian),
             "collisions_vehicle": per_km(|r| r.collisions_vehicle),
@@ -342,6 +363,7 @@ pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
             "red_light": per_km(|r| r.red_lights),
             "stop_sign": per_km(|r| r.stop_signs),
             "timeouts": per_km(|r| usize::from(r.timeout)),
+            "route_deviations": per_km(|r| usize::from(r.route_deviation)),
             "blocked": per_km(|r| usize::from(r.blocked)),
         },
         "per_route": rows,
@@ -377,8 +399,57 @@ mod tests {
         }
         // The LB 1.0 arithmetic: DS per route = RC · IS, IS = product of penalties.
         for r in &rows {
-            let is = 0.5f64.powi(r.collisions_pedestrian as i32) * 0.6f64.powi(r.collisions_vehicle as i32) * 0.65f64.powi(r.collisions_static as i32) * 0.7f64.powi(r.red_lights as i32) * 0.8f64.powi(r.stop_signs as i32);
+            let is = 0.5f64.powi(r.collisions_pedestrian as i32) * 0.6f64.powi(r.collisions_vehicle as i32) * 0.65f64.powi(r.collisions_static as i32) * 0.7f64.powi(r.red_lights as i32) * 0.8f64.powi(r.stop_signs as i32) * (1.0 - r.outside_lanes_percent / 100.0);
             assert!((r.infraction_score - is).abs() < 1e-12 && (r.driving_score - r.route_completion * is).abs() < 1e-9);
         }
+    }
+
+    /// Full throttle, wheel straight: leaves the route at its first turn.
+    struct StraightOn;
+
+    impl Agent for StraightOn {
+        fn needs(&self, _: usize) -> Needs {
+            Needs::default()
+        }
+        fn act(&mut self, _: &Episode, _: &Observation) -> Result<Decision> {
+            Ok(Decision { control: Control { throttle: 0.5, brake: 0.0, steer: 0.0 }, expert: None })
+        }
+    }
+
+    #[test]
+    fn leaving_the_route_ends_it_with_a_route_deviation() {
+        // The first evaluation route that is 40 m off its start heading 150 m in.
+        let (town, route, sc) = eval_set().into_iter().find(|(t, r, sc)| {
+            let ep = Episode::new(eval_cfg(*t, *r, sc.clone()));
+            let rt = &ep.world.ego_route.route;
+            let (a, b, c) = (rt[0], rt[1], rt[150.min(rt.len() - 1)]);
+            let heading = (b[1] - a[1]).atan2(b[0] - a[0]);
+            let (dx, dy) = (c[0] - a[0], c[1] - a[1]);
+            (-heading.sin() * dx + heading.cos() * dy).abs() > 40.0
+        }).expect("a route that turns early");
+        let mut ep = Episode::new(eval_cfg(town, route, sc));
+        drive(&mut ep, &mut StraightOn, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+        let r = ep.summary("straight on".into(), 0);
+        assert!(r.route_deviation && !r.timeout, "{r:?}");
+        assert!(r.route_completion < 50.0 && r.seconds < 60.0, "{r:?}");
+        assert!(r.infractions.iter().any(|i| i.starts_with("RouteDeviation")), "{:?}", r.infractions);
+    }
+
+    #[test]
+    fn perfect_waypoints_through_the_model_controller_drive_the_evaluation_set() {
+        // The controller + vehicle half of the model agent, fed the route's lane centre at the expert's speed at
+        // the model's 10 Hz: if this fails, closed-loop losses are not the planner's.
+        let rows: Vec<RouteSummary> = eval_set()
+            .into_iter()
+            .map(|(town, route, sc)| {
+                let mut ep = Episode::new(eval_cfg(town, route, sc));
+                let mut agent = super::super::oracle_agent::WaypointOracle::new(&ep, Default::default(), 2);
+                drive(&mut ep, &mut agent, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+                ep.summary(format!("{town}/{route}"), 0)
+            })
+            .collect();
+        let agg = aggregate(&rows);
+        assert!(agg["driving_score"].as_f64().unwrap() >= 90.0, "{agg}");
+        assert!(rows.iter().all(|r| r.outside_lanes_percent < 1.0 && !r.route_deviation && !r.blocked && !r.timeout), "{agg}");
     }
 }

@@ -1,6 +1,7 @@
 //! A running world: the town, traffic vehicles that follow their own routes with IDM, obey lights and stop signs
 //! and give way inside junctions, pedestrians crossing the road, scripted adversarial scenarios, the ego on its
 //! route, and the infractions the scoring needs (collisions, red lights, stop signs).
+use super::criteria::{cumulative_length, LaneGeometry, RouteCriteria};
 use super::dynamics::{advance_progress, idm_accel, phase_group, Bicycle, LightCycle, LightState, Situation};
 use super::geometry::{Box3, Class, Scene};
 use super::scenarios::Scenario;
@@ -159,6 +160,10 @@ pub struct EgoRoute {
     passed: Vec<bool>,
     /// Per entry: the ego halted before its stop sign.
     halted: Vec<bool>,
+    /// Cumulative length of `route` (m).
+    cum: Vec<f64>,
+    /// Outside-route-lanes and route-deviation bookkeeping.
+    pub criteria: RouteCriteria,
 }
 
 impl EgoRoute {
@@ -168,7 +173,7 @@ impl EgoRoute {
 
     /// Length of the dense route, metres.
     pub fn length_m(&self) -> f64 {
-        self.route.windows(2).map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1])).sum()
+        self.cum.last().copied().unwrap_or(0.0)
     }
 
     /// Route completion, percent.
@@ -276,7 +281,8 @@ impl World {
         let yaw = (route[1][1] - route[0][1]).atan2(route[1][0] - route[0][0]);
         let ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0 };
         let n_entries = entries.len();
-        let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries] };
+        let cum = cumulative_length(&route);
+        let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries], cum, criteria: RouteCriteria::default() };
         let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], collisions: CollisionMemory::default(), next_id: 1 };
         for k in 0..n_vehicles {
             let j = w.town.random_route(seed.wrapping_mul(7919).wrapping_add(k as u64), 3);
@@ -532,8 +538,12 @@ impl World {
             w.t += dt;
         }
         self.ego.step(throttle, brake, steer, dt);
+        let in_junction = self.ego_in_junction(0.0);
+        let lanes = LaneGeometry { lane_width: self.town.cfg.lane_width, parking_width: self.town.cfg.parking_width };
         let er = &mut self.ego_route;
+        let from = er.progress;
         er.progress = advance_progress(&er.route, er.progress, [self.ego.x, self.ego.y]);
+        er.criteria.update(&er.route, &er.cum, from, er.progress, [self.ego.x, self.ego.y], in_junction, lanes, self.time + dt);
         // Red lights and stop signs are judged when the ego crosses the stop line.
         for i in 0..er.entries.len() {
             let e = er.entries[i];
