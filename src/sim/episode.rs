@@ -2,7 +2,7 @@
 //! and the CARLA leaderboard 1.0 score of the result. Data collection, evaluation and `sim drive` all run through
 //! [`drive`], so every agent is scored by the same code.
 use super::dynamics::{ExpertControl, Situation};
-use super::geometry::EgoPose;
+use super::geometry::{Class, EgoPose};
 use super::scenarios::{self, ScenarioKind};
 use super::sensors::{Camera, Lidar};
 use super::town::{Town, TownConfig};
@@ -249,6 +249,17 @@ impl Episode {
             collisions_pedestrian: count(Infraction::CollisionPedestrian),
             collisions_vehicle: count(Infraction::CollisionVehicle),
             collisions_static: count(Infraction::CollisionStatic),
+            static_hits: w.static_hits.iter().fold(std::collections::BTreeMap::new(), |mut m, c| {
+                let name = match c {
+                    Class::Vehicle => "parked_car",
+                    Class::Building => "building",
+                    Class::Pole => "pole",
+                    Class::TrafficLight => "traffic_light",
+                    Class::Pedestrian => "pedestrian",
+                };
+                *m.entry(name.to_string()).or_insert(0) += 1;
+                m
+            }),
             red_lights: count(Infraction::RedLight),
             stop_signs: count(Infraction::StopSign),
             scenarios: self.placed.iter().map(|k| format!("{k:?}")).collect(),
@@ -285,6 +296,8 @@ pub struct RouteSummary {
     pub collisions_pedestrian: usize,
     pub collisions_vehicle: usize,
     pub collisions_static: usize,
+    /// The static collisions by what was hit.
+    pub static_hits: std::collections::BTreeMap<String, usize>,
     pub red_lights: usize,
     pub stop_signs: usize,
     pub scenarios: Vec<String>,
@@ -356,6 +369,11 @@ pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
         "infraction_score": mean(|r| r.infraction_score),
         "km_driven": km,
         "outside_lanes_percent": mean(|r| r.outside_lanes_percent),
+        "static_hits": rows.iter().flat_map(|r| r.static_hits.iter()).fold(serde_json::Map::new(), |mut m, (k, n)| {
+            let total = m.get(k).and_then(|v| v.as_u64()).unwrap_or(0) + *n as u64;
+            m.insert(k.clone(), total.into());
+            m
+        }),
         "per_km": {
             "collisions_pedestrian": per_km(|r| r.collisions_pedestrian),
             "collisions_vehicle": per_km(|r| r.collisions_vehicle),

@@ -194,6 +194,8 @@ pub struct World {
     pub scenarios: Vec<Scenario>,
     pub time: f64,
     pub infractions: Vec<(f64, Infraction)>,
+    /// What each counted static collision hit (parked car, building, pole, light), in order.
+    pub static_hits: Vec<Class>,
     collisions: CollisionMemory,
     next_id: usize,
 }
@@ -283,7 +285,7 @@ impl World {
         let n_entries = entries.len();
         let cum = cumulative_length(&route);
         let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries], cum, criteria: RouteCriteria::default() };
-        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], collisions: CollisionMemory::default(), next_id: 1 };
+        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], static_hits: vec![], collisions: CollisionMemory::default(), next_id: 1 };
         for k in 0..n_vehicles {
             let j = w.town.random_route(seed.wrapping_mul(7919).wrapping_add(k as u64), 3);
             let route = w.town.lane_route(&j);
@@ -585,6 +587,9 @@ impl World {
         self.collisions.update(ego_xy, self.time);
         for (other, kind) in contacts {
             if self.collisions.counts(other, ego_xy, self.time) {
+                if let Other::Static(i) = other {
+                    self.static_hits.push(self.town.boxes[i].class);
+                }
                 self.infractions.push((self.time, kind));
             }
         }
@@ -627,6 +632,24 @@ mod tests {
         let mut t = Town::from_graph(cfg, nodes, links, &[0.0; 4]);
         t.lights = (0..4).map(|k| (0, [0.0, 0.0], k)).collect();
         t
+    }
+
+    #[test]
+    fn static_collisions_record_what_was_hit() {
+        // Box 0 a pole, box 1 a parked car, both on the ego's lane ahead; the ego is moved onto each in turn.
+        let mut town = plus_town();
+        town.boxes = vec![
+            Box3 { center: [-100.0, -1.75, 1.0], half: [0.2, 0.2, 1.0], yaw: 0.0, color: [0; 3], class: Class::Pole },
+            Box3 { center: [-80.0, -1.75, 0.75], half: [2.2, 0.95, 0.75], yaw: 0.0, color: [0; 3], class: Class::Vehicle },
+        ];
+        let mut w = World::new(town, 0, 0, &[1, 0, 4], 1);
+        for x in [-100.0, -80.0] {
+            w.ego.x = x;
+            w.ego.y = -1.75;
+            w.step(0.0, 1.0, 0.0, 0.05);
+        }
+        assert_eq!(w.static_hits, vec![Class::Pole, Class::Vehicle]);
+        assert_eq!(w.infractions.iter().filter(|(_, k)| *k == Infraction::CollisionStatic).count(), 2);
     }
 
     fn expert_for(w: &World) -> Expert {
