@@ -12,6 +12,7 @@ from pathlib import Path
 
 ROWS = [("EnDfuser lite, no rule", "results/eval_lite.json"), ("+ safety rule λ = 0.3", "results/eval_lite_lambda0.3.json"),
         ("+ safety rule λ = 0.4", "results/eval_lite_lambda0.4.json"), ("+ naïve −1 km/h", "results/eval_lite_naive1kmh.json"),
+        ("no rule, medoid candidate instead of a random one", "results/eval_lite_medoid.json"),
         ("waypoint oracle through the model's PID (privileged)", "results/eval_oracle.json"),
         ("expert (privileged)", "results/eval_expert.json")]
 PER_KM = ["collisions_pedestrian", "collisions_vehicle", "collisions_static", "red_light", "stop_sign", "route_deviations", "timeouts", "blocked"]

@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # The paper's Table 1 in the synthetic world: the shipped lite model on the held-out evaluation routes (towns
 # 100-103) with no rule, the safety rule at λ = 0.3 and 0.4, and the naïve speed reduction of Fig. 4 (1 km/h),
-# each REPS times with different sampling seeds; then the Markdown table, the uncertainty map and the gallery.
+# each REPS times with different sampling seeds (and, beyond the paper, no rule with the medoid candidate instead of
+# a random one); then the Markdown table, the uncertainty map and the gallery.
 # One repetition of one configuration takes 14 minutes on 2 cores with the shipped model (inference at 10 Hz, 2 routes
 # in parallel; per inference frame ~42 ms camera rendering + ~38 ms pipeline, ~4.6 ms LiDAR per tick), longer when
 # routes time out (the naive row: 19 min).
 # Repetitions can also be added later, one sampling seed at a time: SEED=1 launch_scripts/eval_ablation.sh 1 none
 # writes results/eval_lite_seed1.json (and so on per configuration), and ablation_table.py pools every repetition
 # it finds for a row.
-# Usage: [SEED=n] [BIN=path] launch_scripts/eval_ablation.sh [reps] [configs...]   configs ⊆ {none, l0.3, l0.4, naive1}
+# Usage: [SEED=n] [BIN=path] launch_scripts/eval_ablation.sh [reps] [configs...]   configs ⊆ {none, l0.3, l0.4, naive1, medoid}
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$ROOT"
@@ -26,6 +27,7 @@ for c in "${CONFIGS[@]}"; do
     l0.3) args=(--lambda 0.3); out=results/eval_lite_lambda0.3.json; extra=() ;;
     l0.4) args=(--lambda 0.4); out=results/eval_lite_lambda0.4.json; extra=() ;;
     naive1) args=(--lambda none --naive-kmh 1.0); out=results/eval_lite_naive1kmh.json; extra=() ;;
+    medoid) args=(--lambda none --selection medoid); out=results/eval_lite_medoid.json; extra=() ;;
     *) echo "unknown config $c" >&2; exit 2 ;;
   esac
   if [ "$SEED" != 0 ]; then
