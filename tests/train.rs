@@ -1,5 +1,5 @@
 //! The trainer on our own data: the TF++-layout reader loads a collected drive through the inference
-//! preprocessing, its labels agree with the speedometer, and a few optimizer steps fit a fixed batch.
+//! preprocessing and its labels agree with the speedometer; collection and training are bit-for-bit reproducible.
 use endfuser::sim::dataset::{collect_route, CollectConfig};
 use endfuser::sim::episode::EpisodeConfig;
 use endfuser::sim::town::TownConfig;
@@ -45,4 +45,62 @@ fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
         assert!((wp[2 * k] - p[0]).abs() < 1e-4 && (wp[2 * k + 1] - p[1]).abs() < 1e-4, "waypoint {k}");
     }
     assert!((twins.images.get(n).to_kind(tch::Kind::Float) - twins.images.get(0).to_kind(tch::Kind::Float)).abs().mean(tch::Kind::Float).double_value(&[]) > 1.0, "the twin image differs");
+}
+
+/// Every file of a collected dataset, relative path → bytes.
+fn tree(root: &std::path::Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn collection_and_training_are_reproducible_from_the_seed() {
+    // What `train_lite.sh` relies on for "retraining reproduces the shipped model": the same seeds give the same
+    // dataset, byte for byte, and the same weights; another training seed gives other weights.
+    let collect = |dir: &std::path::Path| {
+        for (i, (town, route)) in [(3u64, 9u64), (4, 10), (5, 11)].into_iter().enumerate() {
+            let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default() };
+            collect_route(&CollectConfig { out: dir.into(), episode, save_every: 5, bag: false, shift_camera: true }, i).unwrap();
+        }
+    };
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    collect(a.path());
+    collect(b.path());
+    let (ta, tb) = (tree(a.path()), tree(b.path()));
+    assert!(ta.len() > 3 * 4 * 30, "{} files", ta.len());
+    assert!(ta == tb, "the two collections differ");
+
+    let train = |seed: u64, out: &std::path::Path| {
+        let cfg = endfuser::train::TrainConfig {
+            data: vec![a.path().into()],
+            out: out.into(),
+            epochs: 1,
+            batch_size: 8,
+            noises_per_frame: 2,
+            seed,
+            all_routes: true,
+            val_every_nth_route: 3,
+            val_frames: 4,
+            val_candidates: 8,
+            ..Default::default()
+        };
+        std::fs::read(endfuser::train::train(&cfg, tch::Device::Cpu, false).unwrap()).unwrap()
+    };
+    let runs = tempfile::tempdir().unwrap();
+    let w0 = train(0, &runs.path().join("a"));
+    let w0_again = train(0, &runs.path().join("b"));
+    let w1 = train(1, &runs.path().join("c"));
+    assert!(w0 == w0_again, "same seed, different weights");
+    assert!(w0 != w1, "another seed gave the same weights");
 }
