@@ -184,6 +184,9 @@ struct TrainArgs {
     /// Stop after the epoch that passes this wall-time budget.
     #[arg(long)]
     max_minutes: Option<f64>,
+    /// Stop after this many optimiser steps (mid-epoch, no validation; final.safetensors is still written).
+    #[arg(long)]
+    max_steps: Option<u64>,
     #[arg(long, default_value_t = 256)]
     val_frames: i64,
     /// Also use routes whose expert score is below 100.
@@ -220,6 +223,7 @@ fn train(a: TrainArgs) -> Result<()> {
         speed_noise: a.speed_noise,
         init_backbone: a.init_backbone,
         max_minutes: a.max_minutes,
+        max_steps: a.max_steps,
         val_frames: a.val_frames,
         all_routes: a.all_routes,
         ..Default::default()

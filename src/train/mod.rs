@@ -46,6 +46,10 @@ pub struct TrainConfig {
     pub init_backbone: Option<PathBuf>,
     /// Stop (after a checkpoint) once this much wall time has passed; the run can be resumed.
     pub max_minutes: Option<f64>,
+    /// Stop after this many optimiser steps (mid-epoch; no validation), for smoke runs and for checking that a
+    /// retraining follows a logged run step for step.
+    #[serde(default)]
+    pub max_steps: Option<u64>,
     /// Frames used for validation each epoch (the first ones of the validation set).
     pub val_frames: i64,
     pub val_candidates: i64,
@@ -74,6 +78,7 @@ impl Default for TrainConfig {
             speed_noise: 1.0,
             init_backbone: None,
             max_minutes: None,
+            max_steps: None,
             val_frames: 256,
             val_candidates: 128,
             val_steps: 2,
@@ -309,6 +314,14 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
                 bar.set_message(format!("loss {:.4}", sum / count as f64));
                 writeln!(metrics, "{}", serde_json::json!({"kind": "train", "epoch": state.epoch, "step": state.step, "loss": sum / count as f64, "wall_s": wall0 + t0.elapsed().as_secs_f64()}))?;
             }
+            if cfg.max_steps.is_some_and(|m| state.step >= m) {
+                break;
+            }
+        }
+        if cfg.max_steps.is_some_and(|m| state.step >= m) {
+            bar.finish();
+            log::warn!("stopping at step {} (--max-steps)", state.step);
+            break;
         }
         bar.finish();
         state.epoch += 1;
