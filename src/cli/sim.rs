@@ -214,14 +214,24 @@ pub fn run(cmd: SimCmd) -> Result<()> {
     }
 }
 
+/// Who drives `sim eval`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum EvalAgent {
+    Expert,
+    Model,
+    Oracle,
+}
+
 fn eval(a: EvalArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let set: Vec<_> = eval_set().into_iter().take(a.routes.unwrap_or(usize::MAX)).collect();
-    let model_agent = match a.agent.as_str() {
-        "expert" | "oracle" => false,
-        "model" => true,
+    let kind = match a.agent.as_str() {
+        "expert" => EvalAgent::Expert,
+        "model" => EvalAgent::Model,
+        "oracle" => EvalAgent::Oracle,
         other => bail!("--agent {other}: expected `expert`, `model` or `oracle`"),
     };
+    let model_agent = kind == EvalAgent::Model;
     let reps = if model_agent { a.reps.max(1) } else { 1 };
     let mut planning = crate::planning_config(&a.sampling)?;
     planning.naive_speed_reduction = a.naive_kmh / 3.6;
@@ -229,10 +239,10 @@ fn eval(a: EvalArgs) -> Result<()> {
     if model_agent && a.jobs > 1 && a.model.threads.is_none() {
         tch::set_num_threads(1);
     }
-    let origin = match a.agent.as_str() {
-        "model" => crate::load_model(&a.model)?.1,
-        "oracle" => "lane-centre waypoints at the expert's target speed through the TF++ PID (privileged)".into(),
-        _ => "rule-based expert (privileged)".into(),
+    let origin = match kind {
+        EvalAgent::Model => crate::load_model(&a.model)?.1,
+        EvalAgent::Oracle => "lane-centre waypoints at the expert's target speed through the TF++ PID (privileged)".into(),
+        EvalAgent::Expert => "rule-based expert (privileged)".into(),
     };
     let n = set.len();
     let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>))> {
@@ -241,24 +251,27 @@ fn eval(a: EvalArgs) -> Result<()> {
         let mut ep = Episode::new(cfg);
         let name = format!("town{town}_route{route}_rep{rep}");
         let none = |_: usize| Needs::default();
-        if model_agent {
-            let (model, _) = crate::load_model(&a.model)?;
-            let mut sampling = crate::sampling_config(&model, &a.sampling);
-            sampling.seed = Some(a.sampling.seed + rep as i64 * 1_000_003 + i as i64);
-            let mut pl = planning.clone();
-            pl.seed = planning.seed + (rep * 1000 + i) as u64;
-            let pipe = endfuser::pipeline::Pipeline::new(model, sampling, Default::default(), pl)?;
-            let mut agent = ModelAgent::new(pipe, a.infer_every, name.clone());
-            drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
-            Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s], agent.gallery)))
-        } else if a.agent == "oracle" {
-            let mut agent = WaypointOracle::new(&ep, planning.controller.clone(), a.infer_every);
-            drive(&mut ep, &mut agent, &none, &mut |_, _, _| Ok(()))?;
-            Ok((ep.summary(name, 0), (vec![], [0.0; 3], vec![])))
-        } else {
-            let mut agent = ExpertAgent::new(&ep);
-            drive(&mut ep, &mut agent, &none, &mut |_, _, _| Ok(()))?;
-            Ok((ep.summary(name, 0), (vec![], [0.0; 3], vec![])))
+        match kind {
+            EvalAgent::Model => {
+                let (model, _) = crate::load_model(&a.model)?;
+                let mut sampling = crate::sampling_config(&model, &a.sampling);
+                sampling.seed = Some(a.sampling.seed + rep as i64 * 1_000_003 + i as i64);
+                let mut pl = planning.clone();
+                pl.seed = planning.seed + (rep * 1000 + i) as u64;
+                let pipe = endfuser::pipeline::Pipeline::new(model, sampling, Default::default(), pl)?;
+                let mut agent = ModelAgent::new(pipe, a.infer_every, name.clone());
+                drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
+                Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s], agent.gallery)))
+            }
+            // The privileged agents log no uncertainty, time no model and keep no gallery.
+            EvalAgent::Oracle | EvalAgent::Expert => {
+                let mut agent: Box<dyn Agent> = match kind {
+                    EvalAgent::Oracle => Box::new(WaypointOracle::new(&ep, planning.controller.clone(), a.infer_every)),
+                    _ => Box::new(ExpertAgent::new(&ep)),
+                };
+                drive(&mut ep, agent.as_mut(), &none, &mut |_, _, _| Ok(()))?;
+                Ok((ep.summary(name, 0), (vec![], [0.0; 3], vec![])))
+            }
         }
     })?;
     let (rows, extra): (Vec<RouteSummary>, Vec<(Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>)>) = results.into_iter().unzip();

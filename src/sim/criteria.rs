@@ -7,6 +7,7 @@
 //!   15 m or more away from it; the route ends there (route completion as reached, no penalty factor).
 //!
 //! Distances are counted the leaderboard way: by how far the route progress advanced, not by the distance driven.
+use super::town::seg_dist;
 
 /// scenario_runner `OutsideRouteLanesTest.ALLOWED_OUT_DISTANCE` (m).
 pub const ALLOWED_OUT_M: f64 = 1.3;
@@ -45,31 +46,23 @@ pub struct RouteCriteria {
 /// Signed distance (left positive) of `p` from the route near index `i`, and its absolute distance: the nearer of
 /// the segments before and after the route point.
 pub fn route_offset(route: &[[f64; 2]], i: usize, p: [f64; 2]) -> (f64, f64) {
-    let seg = |a: [f64; 2], b: [f64; 2]| {
-        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let l2 = (dx * dx + dy * dy).max(1e-12);
-        let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0);
-        let (qx, qy) = (a[0] + t * dx, a[1] + t * dy);
-        let d = (p[0] - qx).hypot(p[1] - qy);
-        let side = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
-        (if side >= 0.0 { d } else { -d }, d)
-    };
     let n = route.len();
     let i = i.min(n - 1);
-    let mut best = (0.0, f64::INFINITY);
-    for (a, b) in [(i.saturating_sub(1), i), (i, (i + 1).min(n - 1))] {
-        if a != b {
-            let s = seg(route[a], route[b]);
-            if s.1 < best.1 {
-                best = s;
-            }
-        }
-    }
-    if best.1.is_infinite() {
-        let d = (p[0] - route[i][0]).hypot(p[1] - route[i][1]);
-        best = (d, d);
-    }
-    best
+    let signed = |a: [f64; 2], b: [f64; 2]| {
+        let d = seg_dist(p, a, b).0;
+        let left = (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]) >= 0.0;
+        (if left { d } else { -d }, d)
+    };
+    [(i.saturating_sub(1), i), (i, (i + 1).min(n - 1))]
+        .into_iter()
+        .filter(|(a, b)| a != b)
+        .map(|(a, b)| signed(route[a], route[b]))
+        .min_by(|x, y| x.1.total_cmp(&y.1))
+        .unwrap_or_else(|| {
+            // A one-point route: the distance to that point.
+            let d = (p[0] - route[i][0]).hypot(p[1] - route[i][1]);
+            (d, d)
+        })
 }
 
 impl RouteCriteria {
@@ -101,29 +94,17 @@ impl RouteCriteria {
     }
 }
 
-/// Cumulative arc length of a polyline, starting at 0.
-pub fn cumulative_length(route: &[[f64; 2]]) -> Vec<f64> {
-    let mut cum = Vec::with_capacity(route.len());
-    let mut s = 0.0;
-    for (i, p) in route.iter().enumerate() {
-        if i > 0 {
-            s += (p[0] - route[i - 1][0]).hypot(p[1] - route[i - 1][1]);
-        }
-        cum.push(s);
-    }
-    cum
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::town::arc_lengths;
 
     const LANES: LaneGeometry = LaneGeometry { lane_width: 3.5, parking_width: 2.5 };
 
     /// A straight route along +x, points 1 m apart.
     fn straight(n: usize) -> (Vec<[f64; 2]>, Vec<f64>) {
         let r: Vec<[f64; 2]> = (0..n).map(|i| [i as f64, 0.0]).collect();
-        let c = cumulative_length(&r);
+        let c = arc_lengths(&r);
         (r, c)
     }
 

@@ -396,17 +396,22 @@ mod tests {
         EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 0.0, scenarios, noise: SensorNoise::default() }
     }
 
-    #[test]
-    fn the_expert_drives_the_evaluation_set_with_ds_at_least_90() {
-        let rows: Vec<RouteSummary> = eval_set()
+    /// Drive every evaluation route with the agent `make` builds for it; the routes' summaries.
+    fn drive_eval_set(make: impl Fn(&Episode) -> Box<dyn Agent>) -> Vec<RouteSummary> {
+        eval_set()
             .into_iter()
             .map(|(town, route, sc)| {
                 let mut ep = Episode::new(eval_cfg(town, route, sc));
-                let mut agent = ExpertAgent::new(&ep);
-                drive(&mut ep, &mut agent, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+                let mut agent = make(&ep);
+                drive(&mut ep, agent.as_mut(), &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
                 ep.summary(format!("{town}/{route}"), 0)
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn the_expert_drives_the_evaluation_set_with_ds_at_least_90() {
+        let rows = drive_eval_set(|ep| Box::new(ExpertAgent::new(ep)));
         let agg = aggregate(&rows);
         let ds = agg["driving_score"].as_f64().unwrap();
         assert!(ds >= 90.0, "expert DS {ds:.1}: {agg}");
@@ -457,15 +462,7 @@ mod tests {
     fn perfect_waypoints_through_the_model_controller_drive_the_evaluation_set() {
         // The controller + vehicle half of the model agent, fed the route's lane centre at the expert's speed at
         // the model's 10 Hz: if this fails, closed-loop losses are not the planner's.
-        let rows: Vec<RouteSummary> = eval_set()
-            .into_iter()
-            .map(|(town, route, sc)| {
-                let mut ep = Episode::new(eval_cfg(town, route, sc));
-                let mut agent = super::super::oracle_agent::WaypointOracle::new(&ep, Default::default(), 2);
-                drive(&mut ep, &mut agent, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
-                ep.summary(format!("{town}/{route}"), 0)
-            })
-            .collect();
+        let rows = drive_eval_set(|ep| Box::new(super::super::oracle_agent::WaypointOracle::new(ep, Default::default(), 2)));
         let agg = aggregate(&rows);
         assert!(agg["driving_score"].as_f64().unwrap() >= 90.0, "{agg}");
         assert!(rows.iter().all(|r| r.outside_lanes_percent < 1.0 && !r.route_deviation && !r.blocked && !r.timeout), "{agg}");

@@ -62,12 +62,23 @@ pub struct Town {
     paint_index: Arc<SegmentGrid>,
 }
 
-fn seg_dist(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> (f64, f64) {
+/// Distance from `p` to the segment a → b, and the distance along it of the closest point.
+pub fn seg_dist(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> (f64, f64) {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let l2 = (dx * dx + dy * dy).max(1e-12);
     let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0);
     let (qx, qy) = (a[0] + t * dx, a[1] + t * dy);
     (((p[0] - qx).powi(2) + (p[1] - qy).powi(2)).sqrt(), t * l2.sqrt())
+}
+
+/// Arc length at each vertex of a polyline (`[0]` = 0).
+pub fn arc_lengths(pts: &[[f64; 2]]) -> Vec<f64> {
+    let mut arc = Vec::with_capacity(pts.len().max(1));
+    arc.push(0.0);
+    for w in pts.windows(2) {
+        arc.push(arc.last().unwrap() + (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]));
+    }
+    arc
 }
 
 /// A polyline with its cumulative arc length.
@@ -80,10 +91,7 @@ pub struct Polyline {
 
 impl Polyline {
     pub fn new(pts: Vec<[f64; 2]>) -> Self {
-        let mut arc = vec![0.0];
-        for w in pts.windows(2) {
-            arc.push(arc.last().unwrap() + (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]));
-        }
+        let arc = arc_lengths(&pts);
         Self { pts, arc }
     }
 

@@ -1,11 +1,11 @@
 //! A running world: the town, traffic vehicles that follow their own routes with IDM, obey lights and stop signs
 //! and give way inside junctions, pedestrians crossing the road, scripted adversarial scenarios, the ego on its
 //! route, and the infractions the scoring needs (collisions, red lights, stop signs).
-use super::criteria::{cumulative_length, LaneGeometry, RouteCriteria};
+use super::criteria::{LaneGeometry, RouteCriteria};
 use super::dynamics::{advance_progress, idm_accel, phase_group, Bicycle, LightCycle, LightState, Situation};
 use super::geometry::{Box3, Class, Scene};
 use super::scenarios::Scenario;
-use super::town::{JunctionControl, Town};
+use super::town::{arc_lengths, JunctionControl, Town};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
@@ -283,7 +283,7 @@ impl World {
         let yaw = (route[1][1] - route[0][1]).atan2(route[1][0] - route[0][0]);
         let ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0 };
         let n_entries = entries.len();
-        let cum = cumulative_length(&route);
+        let cum = arc_lengths(&route);
         let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries], cum, criteria: RouteCriteria::default() };
         let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], static_hits: vec![], collisions: CollisionMemory::default(), next_id: 1 };
         for k in 0..n_vehicles {

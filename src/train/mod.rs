@@ -288,6 +288,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     let steps_per_epoch = (train_set.len() as usize).div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
+    let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
     while state.epoch < cfg.epochs {
         let mut order: Vec<i64> = (0..train_set.len()).collect();
         order.shuffle(&mut rng);
@@ -314,16 +315,15 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
                 bar.set_message(format!("loss {:.4}", sum / count as f64));
                 writeln!(metrics, "{}", serde_json::json!({"kind": "train", "epoch": state.epoch, "step": state.step, "loss": sum / count as f64, "wall_s": wall0 + t0.elapsed().as_secs_f64()}))?;
             }
-            if cfg.max_steps.is_some_and(|m| state.step >= m) {
+            if steps_spent(state.step) {
                 break;
             }
         }
-        if cfg.max_steps.is_some_and(|m| state.step >= m) {
-            bar.finish();
+        bar.finish();
+        if steps_spent(state.step) {
             log::warn!("stopping at step {} (--max-steps)", state.step);
             break;
         }
-        bar.finish();
         state.epoch += 1;
         let v = validate(&model, &val_set, cfg, max_hits)?;
         state.wall_s = wall0 + t0.elapsed().as_secs_f64();
