@@ -65,6 +65,10 @@ pub enum SimCmd {
         /// Skip TF++'s camera-shift copy (`rgb_augmented/`, a second render per saved frame).
         #[arg(long)]
         no_shift_camera: bool,
+        /// DART-style recovery data: short seeded steering bursts knock the expert off the lane centre and its
+        /// correction is recorded; frames whose labels would contain a burst are flagged `expert_perturbed`.
+        #[arg(long)]
+        perturb: bool,
         #[command(flatten)]
         noise: NoiseArgs,
     },
@@ -173,7 +177,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
             let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
             save(pictures::town_map(&town, &rs, 0.5), &out)
         }
-        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, noise } => {
+        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, perturb, noise } => {
             use endfuser::sim::dataset::{collect_route, CollectConfig};
             if towns > 100 {
                 bail!("--towns {towns}: town seeds 100 and up are the held-out evaluation towns");
@@ -191,7 +195,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
                     scenarios: kinds,
                     noise: noise.noise(),
                 };
-                collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag, shift_camera: !no_shift_camera }, i)
+                collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag, shift_camera: !no_shift_camera, perturb: perturb.then(Default::default) }, i)
             })?;
             let frames: usize = results.iter().map(|r| r.frames).sum();
             let ds = results.iter().map(|r| r.driving_score).sum::<f64>() / results.len().max(1) as f64;

@@ -3,7 +3,8 @@
 //! saved every 5th tick (4 Hz). Conversions into TF++'s CARLA conventions (y right, yaw clockwise-positive,
 //! left-handed world) happen here, once, for everything written.
 use super::dynamics::ExpertConfig;
-use super::episode::{drive, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary};
+use super::episode::{drive, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary};
+use super::perturb::{PerturbConfig, PerturbedExpert};
 use super::geometry::EgoPose;
 #[cfg(test)]
 use super::town::TownConfig;
@@ -25,6 +26,9 @@ pub struct CollectConfig {
     /// TF++'s camera-shift augmentation: also render `rgb_augmented/` from a camera moved U[−1, 1] m sideways and
     /// turned U[−5, 5]° (`tfpp.md` §7), recorded as `augmentation_translation` / `augmentation_rotation`.
     pub shift_camera: bool,
+    /// DART-style steering bursts (`perturb.rs`); frames then carry `expert_perturbed` (the control after the frame
+    /// was disturbed), and the trainer skips samples whose label window holds one.
+    pub perturb: Option<PerturbConfig>,
 }
 
 /// TF++ `camera_translation_augmentation_min/max` (m) and `camera_rotation_augmentation_min/max` (degrees).
@@ -108,12 +112,15 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
         let poses = ep.targets.iter().map(|p| M::PoseStamped { header: M::Header { stamp: M::Time::default(), frame_id: "map".into() }, pose: M::Pose { position: M::Point { x: p[0], y: p[1], z: 0.0 }, ..Default::default() } }).collect();
         b.write("/carla/ego_vehicle/waypoints", "nav_msgs/msg/Path", BAG_T0, &M::Path { header: M::Header { stamp: stamp(0.0), frame_id: "map".into() }, poses })?;
     }
-    let mut agent = ExpertAgent::new(&ep);
     let save_every = cfg.save_every;
+    let mut agent: Box<dyn Agent> = match cfg.perturb {
+        Some(p) => Box::new(PerturbedExpert::new(&ep, p, save_every, cfg.episode.route_seed)),
+        None => Box::new(ExpertAgent::new(&ep)),
+    };
     let mut frame = 0usize;
     // A saved frame needs this tick's half sweep and the previous tick's; no other tick is sensed.
     let needs = |tick: usize| Needs { lidar: tick % save_every == 0 || (tick + 1) % save_every == 0, camera: tick % save_every == 0 };
-    drive(&mut ep, &mut agent, &needs, &mut |ep, obs, d| {
+    drive(&mut ep, agent.as_mut(), &needs, &mut |ep, obs, d| {
         let world = &ep.world;
         let time = world.time;
         let pose = obs.pose;
@@ -159,7 +166,7 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
         let tp_e = ego_carla(&pose, obs.target_world, 0.0);
         let tpn_e = ego_carla(&pose, obs.target_next_world, 0.0);
         let angle = aim[1].atan2(aim[0]).to_degrees() / 90.0;
-        let meas = json!({
+        let mut meas = json!({
             "pos_global": g, "theta": -pose.yaw, "speed": obs.speed,
             "ego_matrix": [[cy, -sy, 0.0, g[0]], [sy, cy, 0.0, g[1]], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
             "target_point": [tp_e[0], tp_e[1]],
@@ -173,6 +180,10 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             "stop_sign_hazard": sit.stop_in.is_some_and(|d| d < 10.0), "stop_sign_close": sit.stop_in.is_some(), "walker_close": sit.pedestrian_close,
             "augmentation_translation": aug_t, "augmentation_rotation": aug_r
         });
+        if cfg.perturb.is_some() {
+            // Only when perturbing, so that plain collections stay byte-identical to earlier ones.
+            meas["expert_perturbed"] = json!(d.perturbed);
+        }
         write_gz(&dir.join(format!("measurements/{frame:04}.json.gz")), &meas)?;
         write_gz(&dir.join(format!("boxes/{frame:04}.json.gz")), &boxes(ep, &pose, &pts, obs.speed))?;
         frame += 1;
@@ -300,7 +311,7 @@ mod tests {
     fn a_collected_route_has_consistent_frames_and_labels() {
         let out = std::env::temp_dir().join(format!("endfuser_collect_{}", std::process::id()));
         let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 6, walkers: 3, max_seconds: 6.0, scenarios: vec![ScenarioKind::CutIn], noise: Default::default() };
-        let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: true }, 0).unwrap();
+        let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None }, 0).unwrap();
         // 6 s at 20 Hz saved every 5th tick: 24 frames, each with all four files.
         assert_eq!(s.frames, 24);
         for sub in ["rgb", "rgb_augmented", "lidar", "measurements", "boxes"] {

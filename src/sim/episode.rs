@@ -77,6 +77,8 @@ pub struct Control {
 pub struct Decision {
     pub control: Control,
     pub expert: Option<(Situation, ExpertControl)>,
+    /// The control is not the agent's own (a DART recovery burst, `perturb.rs`).
+    pub perturbed: bool,
 }
 
 pub trait Agent {
@@ -346,7 +348,7 @@ impl Agent for ExpertAgent {
     fn act(&mut self, ep: &Episode, _: &Observation) -> Result<Decision> {
         let sit = ep.world.ego_situation();
         let c = self.expert.step(&ep.world.ego, &sit);
-        Ok(Decision { control: Control { throttle: c.throttle, brake: c.brake, steer: c.steer }, expert: Some((sit, c)) })
+        Ok(Decision { control: Control { throttle: c.throttle, brake: c.brake, steer: c.steer }, expert: Some((sit, c)), perturbed: false })
     }
 }
 
@@ -435,7 +437,7 @@ mod tests {
             Needs::default()
         }
         fn act(&mut self, _: &Episode, _: &Observation) -> Result<Decision> {
-            Ok(Decision { control: Control { throttle: 0.5, brake: 0.0, steer: 0.0 }, expert: None })
+            Ok(Decision { control: Control { throttle: 0.5, brake: 0.0, steer: 0.0 }, expert: None, perturbed: false })
         }
     }
 

@@ -14,3 +14,4 @@ pub mod episode;
 pub mod scenarios;
 pub mod model_agent;
 pub mod oracle_agent;
+pub mod perturb;

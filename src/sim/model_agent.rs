@@ -73,7 +73,7 @@ impl Agent for ModelAgent {
     }
 
     fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
-        let (Some(rgb), Some(sweep)) = (&obs.rgb, &obs.sweep) else { return Ok(Decision { control: self.last, expert: None }) };
+        let (Some(rgb), Some(sweep)) = (&obs.rgb, &obs.sweep) else { return Ok(Decision { control: self.last, expert: None, perturbed: false }) };
         self.packed.clear();
         self.packed.extend(sweep.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())));
         let n = sweep.len() as u32;
@@ -145,6 +145,6 @@ impl Agent for ModelAgent {
                 Control { brake: 1.0, ..Default::default() }
             }
         };
-        Ok(Decision { control: self.last, expert: None })
+        Ok(Decision { control: self.last, expert: None, perturbed: false })
     }
 }

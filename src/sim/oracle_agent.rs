@@ -52,6 +52,6 @@ impl Agent for WaypointOracle {
             let c = self.controller.step(&wps, obs.speed, candidate_speed(&wps)).control;
             self.last = Control { throttle: c.throttle, brake: c.brake, steer: c.steer };
         }
-        Ok(Decision { control: self.last, expert: None })
+        Ok(Decision { control: self.last, expert: None, perturbed: false })
     }
 }

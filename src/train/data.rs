@@ -91,9 +91,17 @@ pub fn waypoint_labels(measurements: &[serde_json::Value], i: usize, dir: &Path)
     Ok(out)
 }
 
-/// Usable sample indices of a route: [SKIP_FIRST, N − PRED_LEN − 1).
+/// Candidate sample indices of a route: [SKIP_FIRST, N − PRED_LEN − 1).
 pub fn sample_range(frames: usize) -> std::ops::Range<usize> {
     SKIP_FIRST..frames.saturating_sub(PRED_LEN + 1).max(SKIP_FIRST)
+}
+
+/// The samples trained on: `sample_range`, less those whose label window (the intervals after frames
+/// i..i+PRED_LEN) holds a disturbed control (`expert_perturbed`, recovery data), so every label is the expert's own
+/// driving. Datasets without the field (TF++'s, plain collections) keep every sample.
+pub fn sample_indices(ms: &[serde_json::Value]) -> Vec<usize> {
+    let disturbed = |k: usize| ms[k]["expert_perturbed"].as_bool().unwrap_or(false);
+    sample_range(ms.len()).filter(|&i| !(i..i + PRED_LEN).any(disturbed)).collect()
 }
 
 /// TF++'s camera-shift label transform (`tfpp.md` §7), CARLA ego frame: p' = R(rot)ᵀ · (p − [0, shift]), i.e. a
@@ -127,7 +135,8 @@ pub fn load_route_with(route: &Route, augmented: bool) -> Result<Vec<(RawSample,
     if !augmented {
         return Ok(plain.into_iter().map(|s| (s, None)).collect());
     }
-    sample_range(route.frames)
+    sample_indices(&ms)
+        .into_iter()
         .zip(plain)
         .map(|(i, s)| {
             let m = &ms[i];
@@ -154,7 +163,8 @@ fn read_measurements(route: &Route) -> Result<Vec<serde_json::Value>> {
 /// The usable samples of a route, given its measurements.
 fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>> {
     let dir = &route.dir;
-    sample_range(route.frames)
+    sample_indices(ms)
+        .into_iter()
         .map(|i| {
             let m = &ms[i];
             let f2 = |k: &str| -> Result<[f32; 2]> {
@@ -363,5 +373,18 @@ mod tests {
         assert!((w[0][0] - 3.0).abs() < 1e-6 && (w[0][1] - 2.0).abs() < 1e-6);
         assert_eq!(sample_range(40), 10..31);
         assert_eq!(sample_range(12), 10..10);
+    }
+
+    #[test]
+    fn samples_whose_labels_hold_a_disturbed_interval_are_skipped() {
+        // 40 frames, the control after frame 20 disturbed: sample i's labels are the drive over the intervals after
+        // frames i..i+8, so i = 13..=20 go; of sample_range(40) = 10..31 that leaves 10..13 and 21..31.
+        let mut ms: Vec<serde_json::Value> = (0..40).map(|_| serde_json::json!({"expert_perturbed": false})).collect();
+        ms[20]["expert_perturbed"] = serde_json::json!(true);
+        let want: Vec<usize> = (10..13).chain(21..31).collect();
+        assert_eq!(sample_indices(&ms), want);
+        // Without the field (TF++ data) nothing is skipped.
+        let plain: Vec<serde_json::Value> = (0..40).map(|_| serde_json::json!({})).collect();
+        assert_eq!(sample_indices(&plain), (10..31).collect::<Vec<_>>());
     }
 }
