@@ -66,7 +66,8 @@ pub enum SimCmd {
         #[arg(long)]
         no_shift_camera: bool,
         /// DART-style recovery data: short seeded steering bursts knock the expert off the lane centre and its
-        /// correction is recorded; frames whose labels would contain a burst are flagged `expert_perturbed`.
+        /// correction is recorded; a frame followed by a burst is flagged `expert_perturbed`, and the trainer skips
+        /// samples whose label window holds one.
         #[arg(long)]
         perturb: bool,
         #[command(flatten)]

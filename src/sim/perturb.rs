@@ -23,7 +23,7 @@ pub struct PerturbConfig {
 
 impl Default for PerturbConfig {
     fn default() -> Self {
-        // Measured on 20 training routes: 0.5 m or more off the lane centre in 18 % of the kept samples, 1 m or more
+        // Measured on 20 training routes: 0.5 m or more off the lane centre in 18 % of the usable samples, 1 m or more
         // in 4 %, p99 1.5 m: the range the model drifts into closed loop (it hits parked cars at ~1 m right).
         // Weaker bursts (0.08–0.22, 2–3 frames) gave 8 % beyond 0.5 m, an additive disturbance almost nothing.
         Self { gap_frames: (12, 24), burst_frames: (2, 4), steer: (0.12, 0.3), min_speed: 3.0 }
@@ -38,14 +38,15 @@ pub struct PerturbedExpert {
     rng: rand_chacha::ChaCha8Rng,
     /// Frames until the next burst, or left in the current one.
     frames_left: usize,
-    offset: Option<f64>,
+    /// The steer held while a burst lasts.
+    burst_steer: Option<f64>,
 }
 
 impl PerturbedExpert {
     pub fn new(ep: &Episode, cfg: PerturbConfig, save_every: usize, seed: u64) -> Self {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xda27);
         let frames_left = rng.gen_range(cfg.gap_frames.0..=cfg.gap_frames.1);
-        Self { inner: ExpertAgent::new(ep), cfg, save_every, rng, frames_left, offset: None }
+        Self { inner: ExpertAgent::new(ep), cfg, save_every, rng, frames_left, burst_steer: None }
     }
 
     /// At a saved frame: count down, and start or end a burst.
@@ -55,13 +56,13 @@ impl PerturbedExpert {
             return;
         }
         let c = self.cfg;
-        if self.offset.take().is_some() {
+        if self.burst_steer.take().is_some() {
             self.frames_left = self.rng.gen_range(c.gap_frames.0..=c.gap_frames.1);
         } else if speed < c.min_speed || !calm {
             self.frames_left = 1; // not now: try again at the next frame
         } else {
             let mag = self.rng.gen_range(c.steer.0..=c.steer.1);
-            self.offset = Some(if self.rng.gen_bool(0.5) { mag } else { -mag });
+            self.burst_steer = Some(if self.rng.gen_bool(0.5) { mag } else { -mag });
             self.frames_left = self.rng.gen_range(c.burst_frames.0..=c.burst_frames.1);
         }
     }
@@ -75,14 +76,14 @@ impl Agent for PerturbedExpert {
     fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
         let mut d = self.inner.act(ep, obs)?;
         if ep.tick % self.save_every == 0 {
-            let sit = &d.expert.as_ref().expect("the expert agent reports its situation").0;
+            let (sit, c) = d.expert.as_ref().expect("the expert agent reports its situation");
             // Not next to pedestrians or while the expert is braking for something: a burst there is a crash,
             // and a crashed route is not trained on at all.
-            let calm = !sit.pedestrian_close && !d.expert.as_ref().unwrap().1.hazard_brake && sit.leader.is_none_or(|l| l.0 > 15.0);
+            let calm = !sit.pedestrian_close && !c.hazard_brake && sit.leader.is_none_or(|l| l.0 > 15.0);
             self.next_frame(obs.speed, calm);
         }
-        if let Some(o) = self.offset {
-            d.control.steer = o;
+        if let Some(steer) = self.burst_steer {
+            d.control.steer = steer;
             d.perturbed = true;
         }
         Ok(d)
@@ -92,18 +93,16 @@ impl Agent for PerturbedExpert {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::episode::{drive, EpisodeConfig};
-    use crate::sim::episode::SensorNoise;
-    use crate::sim::town::{seg_dist, TownConfig};
+    use crate::sim::criteria::route_offset;
+    use crate::sim::episode::{drive, EpisodeConfig, SensorNoise};
+    use crate::sim::town::TownConfig;
 
     /// Drive one training-town route; per tick: (perturbed, distance of the ego from the dense route).
     fn run(agent: &mut dyn Agent, ep: &mut Episode) -> Vec<(bool, f64)> {
         let mut log = vec![];
         drive(ep, agent, &|_| Needs::default(), &mut |ep, obs, d| {
             let er = &ep.world.ego_route;
-            let (lo, hi) = (er.progress.saturating_sub(3), (er.progress + 3).min(er.route.len() - 1));
-            let off = (lo..hi).map(|k| seg_dist([obs.pose.x, obs.pose.y], er.route[k], er.route[k + 1]).0).fold(f64::INFINITY, f64::min);
-            log.push((d.perturbed, off));
+            log.push((d.perturbed, route_offset(&er.route, er.progress, [obs.pose.x, obs.pose.y]).1));
             Ok(())
         })
         .unwrap();
