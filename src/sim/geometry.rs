@@ -100,31 +100,71 @@ impl Scene {
     pub fn raycast(&self, o: &Point3<f64>, d: &Vector3<f64>, max: f64) -> Option<Hit> {
         let mut best: Option<Hit> = None;
         let max = if d.z > 1e-9 { max.min(((self.top - o.z) / d.z).max(0.0)) } else { max };
+        // The ground hit bounds the box search; its paint is looked up only if no box is in front of it.
         if d.z < -1e-9 {
             let t = -o.z / d.z;
             if t > 0.0 && t <= max {
-                let p = o + d * t;
-                best = Some(Hit { t, normal: Vector3::z(), color: (self.ground)(p.x, p.y), object: None });
+                best = Some(Hit { t, normal: Vector3::z(), color: [0; 3], object: None });
             }
         }
-        let test = |i: usize, best: &mut Option<Hit>| {
-            let lim = best.map_or(max, |h| h.t);
-            let b = &self.boxes[i];
-            let sc = self.trig.get(i).copied().filter(|_| self.trig.len() == self.boxes.len()).unwrap_or_else(|| b.yaw.sin_cos());
-            if let Some((t, n)) = ray_box_sc(o, d, b, sc, lim) {
-                *best = Some(Hit { t, normal: n, color: self.boxes[i].color, object: Some(i) });
+        let best = self.nearest_box(o, d, max, best);
+        best.map(|h| match h.object {
+            Some(_) => h,
+            None => {
+                let p = o + d * h.t;
+                Hit { color: (self.ground)(p.x, p.y), ..h }
             }
-        };
+        })
+    }
+
+    /// Nearest box hit closer than `ground` (the ground hit, if any) and `max`.
+    fn nearest_box(&self, o: &Point3<f64>, d: &Vector3<f64>, max: f64, ground: Option<Hit>) -> Option<Hit> {
+        let mut best = ground;
         let Some(g) = &self.grid else {
             for i in 0..self.boxes.len() {
-                test(i, &mut best);
+                self.test_box(i, o, d, max, &mut best);
             }
             return best;
         };
-        // 2-D DDA over the grid, in units of the 3-D ray parameter t.
+        // A box spans several cells; the mailbox skips re-testing it in each (same answer, so the same hit).
+        MAILBOX.with_borrow_mut(|(ray, seen)| {
+            *ray = ray.wrapping_add(1);
+            if *ray == 0 || seen.len() < self.boxes.len() {
+                seen.clear();
+                seen.resize(self.boxes.len(), 0);
+                *ray = 1;
+            }
+            self.walk_grid(g, o, d, max, &mut best, |i| std::mem::replace(&mut seen[i], *ray) != *ray);
+        });
+        best
+    }
+
+    /// Test box `i` against the ray and keep the hit if it is nearer than `best` (and `max`).
+    #[inline]
+    fn test_box(&self, i: usize, o: &Point3<f64>, d: &Vector3<f64>, max: f64, best: &mut Option<Hit>) {
+        let lim = best.map_or(max, |h| h.t);
+        let b = &self.boxes[i];
+        // Cheap exact rejection first: the ray's line passes the box's footprint circle (with slack for rounding).
+        let (rx, ry) = (o.x - b.center[0], o.y - b.center[1]);
+        let cross = rx * d.y - ry * d.x;
+        let r2 = b.half[0] * b.half[0] + b.half[1] * b.half[1];
+        if cross * cross > r2 * (d.x * d.x + d.y * d.y) * (1.0 + 1e-9) + 1e-12 {
+            return;
+        }
+        let sc = self.trig.get(i).copied().filter(|_| self.trig.len() == self.boxes.len()).unwrap_or_else(|| b.yaw.sin_cos());
+        if let Some((t, n)) = ray_box_sc(o, d, b, sc, lim) {
+            *best = Some(Hit { t, normal: n, color: self.boxes[i].color, object: Some(i) });
+        }
+    }
+
+    /// 2-D DDA over the grid, in units of the 3-D ray parameter t, testing the boxes of each cell the ray crosses
+    /// (those `first_visit` lets through) until a hit is nearer than the next cell.
+    fn walk_grid(&self, g: &Grid, o: &Point3<f64>, d: &Vector3<f64>, max: f64, best: &mut Option<Hit>, mut first_visit: impl FnMut(usize) -> bool) {
         let lim = best.map_or(max, |h| h.t);
         let (fx, fy) = ((o.x - g.x0) / g.cell, (o.y - g.y0) / g.cell);
-        let (mut ci, mut cj) = (fx.floor() as i64, fy.floor() as i64);
+        // Floor by truncation and a correction: exact, and without the libm call `f64::floor` is on baseline x86-64.
+        let floor = |x: f64| (x as i64) - i64::from(((x as i64) as f64) > x);
+        let (mut ci, mut cj) = (floor(fx), floor(fy));
         let step = |dv: f64| if dv > 0.0 { 1i64 } else { -1 };
         let (si, sj) = (step(d.x), step(d.y));
         let inf = f64::INFINITY;
@@ -136,7 +176,9 @@ impl Scene {
             let inside = ci >= 0 && cj >= 0 && (ci as usize) < g.nx && (cj as usize) < g.ny;
             if inside {
                 for &i in &g.cells[cj as usize * g.nx + ci as usize] {
-                    test(i as usize, &mut best);
+                    if first_visit(i as usize) {
+                        self.test_box(i as usize, o, d, max, best);
+                    }
                 }
             } else if (ci < 0 && si < 0) || (cj < 0 && sj < 0) || (ci >= g.nx as i64 && si > 0) || (cj >= g.ny as i64 && sj > 0) {
                 break; // outside and moving away
@@ -154,8 +196,12 @@ impl Scene {
                 ty += dty;
             }
         }
-        best
     }
+}
+
+thread_local! {
+    /// Per thread: the current ray's number and, per box, the number of the last ray that tested it.
+    static MAILBOX: std::cell::RefCell<(u32, Vec<u32>)> = const { std::cell::RefCell::new((0, Vec::new())) };
 }
 
 /// Slab test in the box's frame. Returns the entry distance (≤ `max`) and the world normal of the entry face.

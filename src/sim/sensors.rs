@@ -61,7 +61,7 @@ impl Camera {
                         let shade = 0.45 + 0.55 * hit.normal.dot(&sun).max(0.0);
                         let fog = (-hit.t / 250.0).exp();
                         for k in 0..3 {
-                            px[k] = (hit.color[k] as f64 * shade * fog + SKY[k] as f64 * (1.0 - fog)).round().clamp(0.0, 255.0) as u8;
+                            px[k] = round_to_u8(hit.color[k] as f64 * shade * fog + SKY[k] as f64 * (1.0 - fog));
                         }
                     }
                     None => px.copy_from_slice(&SKY),
@@ -70,6 +70,15 @@ impl Camera {
         }
         img
     }
+}
+
+/// `x.round().clamp(0.0, 255.0) as u8` for x ≥ 0 (half away from zero), by truncation: `f64::round` is a libm call
+/// on baseline x86-64, three per pixel.
+#[inline]
+fn round_to_u8(x: f64) -> u8 {
+    let x = x.min(255.0);
+    let t = x as u32;
+    (t + u32::from(x - t as f64 >= 0.5)).min(255) as u8
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -149,6 +158,14 @@ mod tests {
         let mut s = Scene::new(Box::new(|_, _| [80, 80, 80]));
         s.boxes.push(b);
         s
+    }
+
+    #[test]
+    fn round_to_u8_is_round_then_clamp() {
+        let xs = [0.0, 0.49999999999999994, 0.5, 1.5, 2.5, 126.49999999999999, 126.5, 254.5, 254.99, 255.0, 255.4, 300.0, 1e12];
+        for x in xs.into_iter().chain((0..100_000).map(|i| i as f64 * 0.002_7)) {
+            assert_eq!(round_to_u8(x), x.round().clamp(0.0, 255.0) as u8, "{x}");
+        }
     }
 
     #[test]

@@ -157,7 +157,7 @@ struct SegmentGrid {
 
 impl SegmentGrid {
     fn new(roads: &[Polyline], reach: f64) -> Self {
-        let cell = 4.0;
+        let cell = 2.0;
         let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for p in roads.iter().flat_map(|r| &r.pts) {
             (x0, y0, x1, y1) = (x0.min(p[0]), y0.min(p[1]), x1.max(p[0]), y1.max(p[1]));
@@ -190,8 +190,9 @@ impl SegmentGrid {
 
     /// (distance, link, arc position) of the nearest road within `reach`.
     fn nearest(&self, roads: &[Polyline], p: [f64; 2]) -> Option<(f64, usize, f64)> {
-        let cx = ((p[0] - self.origin[0]) / self.cell).floor();
-        let cy = ((p[1] - self.origin[1]) / self.cell).floor();
+        let cx = (p[0] - self.origin[0]) / self.cell;
+        let cy = (p[1] - self.origin[1]) / self.cell;
+        // For non-negative values the cast is the floor (and no libm call: this runs for every ground pixel).
         if cx < 0.0 || cy < 0.0 || cx as usize >= self.nx || cy as usize >= self.ny {
             return None;
         }
