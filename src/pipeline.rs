@@ -67,7 +67,10 @@ pub struct SamplingConfig {
     pub num_candidates: i64,
     pub ddim_steps: i64,
     pub eta: f64,
-    /// Seed for the initial noise; frame i uses seed + i. `None` leaves libtorch's generator alone.
+    /// Seed for the initial noise; frame i uses seed + i. The noise is drawn on the host from this pipeline's own
+    /// ChaCha8 stream, not libtorch's process-wide generator, so that pipelines in parallel threads (`sim eval
+    /// --jobs 2`) cannot interleave each other's draws, and CPU and CUDA see the same noise. `None` draws from
+    /// libtorch's generator. (η > 0 adds fresh noise from libtorch's generator at every step.)
     pub seed: Option<i64>,
 }
 
@@ -80,13 +83,22 @@ pub struct Pipeline {
     pub planner: Planner,
     creep: crate::planning::Creep,
     frame_index: i64,
+    noise: Vec<f32>,
+}
+
+/// Fill `buf` with `n` standard normal draws from ChaCha8 seeded with `seed`.
+fn seeded_normal(buf: &mut Vec<f32>, seed: u64, n: usize) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    buf.clear();
+    buf.extend((0..n).map(|_| rng.sample::<f32, _>(rand_distr::StandardNormal)));
 }
 
 impl Pipeline {
     pub fn new(model: Model, sampling: SamplingConfig, lidar: LidarConfig, planning: PlanningConfig) -> Result<Self, PipelineError> {
         let d = &model.net.config().diffusion;
         let sampler = DdimSampler::new(&model.net.schedule, sampling.ddim_steps, sampling.eta, d.clip_sample)?;
-        Ok(Self { model, sampler, sampling, image_pre: ImagePreprocessor::default(), lidar_pre: LidarPreprocessor::new(lidar), creep: crate::planning::Creep::new(planning.creep), planner: Planner::new(planning), frame_index: 0 })
+        Ok(Self { model, sampler, sampling, image_pre: ImagePreprocessor::default(), lidar_pre: LidarPreprocessor::new(lidar), creep: crate::planning::Creep::new(planning.creep), planner: Planner::new(planning), frame_index: 0, noise: vec![] })
     }
 
     pub fn sampling(&self) -> &SamplingConfig {
@@ -131,10 +143,13 @@ impl Pipeline {
             let enc = self.model.net.encode(&image, &lidar, &tp, &speed);
             self.sync();
             let t2 = Instant::now();
-            if let Some(s) = self.sampling.seed {
-                tch::manual_seed(s.wrapping_add(self.frame_index));
-            }
-            let c = self.model.net.sample(&enc.memory, self.sampling.num_candidates, &self.sampler, None);
+            let n = self.sampling.num_candidates;
+            let noise = self.sampling.seed.map(|s| {
+                let shape = [n, self.model.net.config().denoiser.n_waypoints, 2];
+                seeded_normal(&mut self.noise, s.wrapping_add(self.frame_index) as u64, shape.iter().product::<i64>() as usize);
+                Tensor::from_slice(&self.noise).view(shape)
+            });
+            let c = self.model.net.sample(&enc.memory, n, &self.sampler, noise.as_ref());
             let flat = Vec::<f32>::try_from(c.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1))?;
             let t3 = Instant::now();
             Ok((flat, t2, t3))

@@ -83,3 +83,50 @@ fn cli_infer_writes_rep103_json_and_runs_in_a_clean_shell() {
     assert!(j["frame"].as_str().unwrap().contains("REP-103"));
     assert_eq!(j["speeds"].as_array().unwrap().len(), 16);
 }
+
+/// The candidates of three consecutive frames of the generated scene.
+fn three_frames(p: &mut Pipeline) -> Vec<Vec<[[f32; 2]; 8]>> {
+    let image = scene::camera_bgra();
+    let pts = scene::lidar_xyzi(20_000);
+    let cloud = scene::pack(&pts);
+    let fields = scene::xyzi_fields();
+    let n = pts.len() as u32;
+    let frame = SensorFrame {
+        image: ImageView { width: scene::WIDTH, height: scene::HEIGHT, step: scene::WIDTH * 4, encoding: Encoding::Bgra8, data: &image },
+        cloud: CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &fields, is_bigendian: false, data: &cloud },
+        pose: None,
+        target: XyRos { x: 25.0, y: -4.0 },
+        speed: 4.0,
+        stamp_s: None,
+    };
+    (0..3).map(|_| p.run(&frame).unwrap().candidates).collect()
+}
+
+#[test]
+fn seeded_sampling_is_the_same_in_parallel_threads() {
+    // `sim eval --jobs 2` runs one pipeline per route in parallel threads. Their noise must not come from
+    // libtorch's process-wide generator, where one thread's reseed lands between the other's seed and draw.
+    let serial = three_frames(&mut pipeline());
+    assert!(serial[0] != serial[1], "frame i draws with seed + i");
+    // The (untrained) weights come from libtorch's generator: made here, before the threads start.
+    let pipelines = [pipeline(), pipeline()];
+    let done = std::sync::atomic::AtomicBool::new(false);
+    let parallel: Vec<_> = std::thread::scope(|s| {
+        // A third thread keeps reseeding and drawing from the global generator meanwhile.
+        s.spawn(|| {
+            let mut i = 0;
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                tch::manual_seed(i);
+                let _ = tch::Tensor::randn([4096], (tch::Kind::Float, tch::Device::Cpu));
+                i += 1;
+            }
+        });
+        let runs: Vec<_> = pipelines.into_iter().map(|mut p| s.spawn(move || three_frames(&mut p))).collect();
+        let out = runs.into_iter().map(|h| h.join().unwrap()).collect();
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        out
+    });
+    for p in &parallel {
+        assert!(p == &serial, "bit-identical candidates in every thread");
+    }
+}
