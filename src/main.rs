@@ -192,6 +192,10 @@ struct TrainArgs {
     /// Also use routes whose expert score is below 100.
     #[arg(long)]
     all_routes: bool,
+    /// Ship an exponential moving average of the weights with this per-step decay (e.g. 0.999; 0 = off): it is
+    /// validated next to the raw weights and written as final.safetensors (the raw ones as final_raw.safetensors).
+    #[arg(long, default_value_t = 0.0)]
+    ema_decay: f64,
     /// cpu, cuda or cuda:N (default: cuda when available).
     #[arg(long)]
     device: Option<String>,
@@ -226,6 +230,7 @@ fn train(a: TrainArgs) -> Result<()> {
         max_steps: a.max_steps,
         val_frames: a.val_frames,
         all_routes: a.all_routes,
+        ema_decay: a.ema_decay,
         ..Default::default()
     };
     log::info!("training on {device:?}");

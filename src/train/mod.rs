@@ -57,6 +57,11 @@ pub struct TrainConfig {
     /// Also train on routes whose expert score is below 100 (TF++ does not).
     pub all_routes: bool,
     pub jobs: usize,
+    /// Keep an exponential moving average of the weights with this decay per step (0 = off). The EMA weights are
+    /// validated (the raw ones too, as `val_raw`) and become `final.safetensors`; the raw ones are
+    /// `final_raw.safetensors`. The raw run is the same as without EMA, step for step.
+    #[serde(default)]
+    pub ema_decay: f64,
 }
 
 impl Default for TrainConfig {
@@ -84,6 +89,7 @@ impl Default for TrainConfig {
             val_steps: 2,
             all_routes: false,
             jobs: 2,
+            ema_decay: 0.0,
         }
     }
 }
@@ -254,6 +260,45 @@ pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, 
     Ok(out)
 }
 
+/// An exponential moving average of a VarStore's weights, `shadow ← decay · shadow + (1 − decay) · weights` after
+/// every optimiser step (Polyak averaging, as diffusion models are usually shipped). Starts as a copy.
+pub struct Ema {
+    pub decay: f64,
+    /// (shadow, live) tensor pairs, matched by variable name.
+    pairs: Vec<(Tensor, Tensor)>,
+}
+
+impl Ema {
+    /// Track `live` in `shadow` (same variable names), copying `live` into `shadow` first unless `keep_shadow`.
+    pub fn new(shadow: &nn::VarStore, live: &nn::VarStore, decay: f64, keep_shadow: bool) -> Result<Self> {
+        let (sv, lv) = (shadow.variables(), live.variables());
+        let mut names: Vec<&String> = lv.keys().collect();
+        names.sort();
+        let mut pairs = vec![];
+        for n in names {
+            let s = sv.get(n).with_context(|| format!("EMA: no shadow for `{n}`"))?;
+            pairs.push((s.shallow_clone(), lv[n].shallow_clone()));
+        }
+        let ema = Self { decay, pairs };
+        if !keep_shadow {
+            tch::no_grad(|| ema.pairs.iter().for_each(|(s, l)| s.shallow_clone().copy_(l)));
+        }
+        Ok(ema)
+    }
+
+    pub fn update(&self) {
+        tch::no_grad(|| {
+            for (s, l) in &self.pairs {
+                if s.is_floating_point() {
+                    let _ = s.shallow_clone().lerp_(l, 1.0 - self.decay);
+                } else {
+                    s.shallow_clone().copy_(l);
+                }
+            }
+        });
+    }
+}
+
 /// Train; returns the path of the final weights.
 pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf> {
     let t0 = Instant::now();
@@ -271,6 +316,16 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             m.load_backbone(b)?;
         }
         (m, RunState::default())
+    };
+    // The EMA copy; made before the training seed is set, so that the raw run is the same with and without it.
+    let ema_ckpt = cfg.out.join("checkpoint_ema.safetensors");
+    let ema = if cfg.ema_decay > 0.0 {
+        let resumed = resume && ema_ckpt.exists();
+        let shadow = if resumed { Model::load(&ema_ckpt, device)? } else { Model::new_init(model.net.config(), device, cfg.seed as i64)? };
+        let e = Ema::new(&shadow.vs, &model.vs, cfg.ema_decay, resumed)?;
+        Some((shadow, e))
+    } else {
+        None
     };
     std::fs::write(cfg.out.join("train_config.yaml"), serde_yaml::to_string(cfg)?)?;
     // Data: held-out validation routes, then both caches through the inference preprocessing.
@@ -303,6 +358,9 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             b.speed = noisy_speed(&b.speed, cfg.speed_noise);
             let l = loss(&model, &b, cfg.noises_per_frame);
             opt.backward_step(&l);
+            if let Some((_, e)) = &ema {
+                e.update();
+            }
             let lv = f64::try_from(&l)?;
             if !lv.is_finite() {
                 bail!("loss became {lv} at step {}", state.step);
@@ -325,11 +383,26 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             break;
         }
         state.epoch += 1;
+        // The EMA first: `validate` reseeds, so the raw validation leaves the RNG as a run without EMA does.
+        let v_ema = ema.as_ref().map(|(m, _)| validate(m, &val_set, cfg, max_hits)).transpose()?;
         let v = validate(&model, &val_set, cfg, max_hits)?;
         state.wall_s = wall0 + t0.elapsed().as_secs_f64();
-        log::info!("epoch {}: train loss {:.4}, val loss {:.4}, minADE {:.3} m, minFDE {:.3} m, selected ADE {:.3} m, σ²_s mean {:.3}", state.epoch, sum / count.max(1) as f64, v.loss, v.min_ade, v.min_fde, v.selected_ade, v.sigma2_s_mean);
-        writeln!(metrics, "{}", serde_json::json!({"kind": "val", "epoch": state.epoch, "step": state.step, "train_loss": sum / count.max(1) as f64, "val": v, "wall_s": state.wall_s}))?;
+        let log_val = |what: &str, v: &Validation| {
+            log::info!("epoch {}{what}: train loss {:.4}, val loss {:.4}, minADE {:.3} m, minFDE {:.3} m, selected ADE {:.3} m, σ²_s mean {:.3}", state.epoch, sum / count.max(1) as f64, v.loss, v.min_ade, v.min_fde, v.selected_ade, v.sigma2_s_mean)
+        };
+        log_val(if v_ema.is_some() { " (raw weights)" } else { "" }, &v);
+        let row = match &v_ema {
+            Some(ve) => {
+                log_val(" (EMA weights)", ve);
+                serde_json::json!({"kind": "val", "epoch": state.epoch, "step": state.step, "train_loss": sum / count.max(1) as f64, "val": ve, "val_raw": v, "wall_s": state.wall_s})
+            }
+            None => serde_json::json!({"kind": "val", "epoch": state.epoch, "step": state.step, "train_loss": sum / count.max(1) as f64, "val": v, "wall_s": state.wall_s}),
+        };
+        writeln!(metrics, "{row}")?;
         model.save(&ckpt)?;
+        if let Some((m, _)) = &ema {
+            m.save(&ema_ckpt)?;
+        }
         std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)?;
         if cfg.max_minutes.is_some_and(|m| t0.elapsed().as_secs_f64() > m * 60.0) {
             log::warn!("stopping after epoch {} at the {} min budget (resume with --resume)", state.epoch, cfg.max_minutes.unwrap());
@@ -337,7 +410,13 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         }
     }
     let last = cfg.out.join("final.safetensors");
-    model.save(&last)?;
+    match &ema {
+        Some((m, _)) => {
+            m.save(&last)?;
+            model.save(&cfg.out.join("final_raw.safetensors"))?;
+        }
+        None => model.save(&last)?,
+    }
     let _ = &mut model;
     Ok(last)
 }
@@ -345,6 +424,33 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ema_starts_as_a_copy_and_moves_by_one_minus_decay_per_step() {
+        let (live, shadow) = (nn::VarStore::new(Device::Cpu), nn::VarStore::new(Device::Cpu));
+        let w = live.root().var("w", &[2], nn::Init::Const(0.0));
+        tch::no_grad(|| w.shallow_clone().copy_(&Tensor::from_slice(&[1.0f32, 2.0])));
+        let _ = shadow.root().var("w", &[2], nn::Init::Const(-7.0));
+        let ema = Ema::new(&shadow, &live, 0.9, false).unwrap();
+        let get = || Vec::<f32>::try_from(&shadow.variables()["w"]).unwrap();
+        assert_eq!(get(), vec![1.0, 2.0], "starts as a copy of the live weights");
+        tch::no_grad(|| w.shallow_clone().copy_(&Tensor::from_slice(&[3.0f32, 4.0])));
+        ema.update();
+        // By hand: 0.9 · [1, 2] + 0.1 · [3, 4] = [1.2, 2.2], then 0.9 · [1.2, 2.2] + 0.1 · [3, 4] = [1.38, 2.38].
+        let g = get();
+        assert!((g[0] - 1.2).abs() < 1e-6 && (g[1] - 2.2).abs() < 1e-6, "{g:?}");
+        ema.update();
+        let g = get();
+        assert!((g[0] - 1.38).abs() < 1e-6 && (g[1] - 2.38).abs() < 1e-6, "{g:?}");
+        assert_eq!(Vec::<f32>::try_from(&w).unwrap(), vec![3.0, 4.0], "the live weights are untouched");
+        // A resumed shadow is kept, not overwritten; a missing name is an error that names it.
+        let kept = Ema::new(&shadow, &live, 0.9, true).unwrap();
+        drop(kept);
+        assert!((get()[0] - 1.38).abs() < 1e-6);
+        let _ = live.root().var("extra", &[1], nn::Init::Const(0.0));
+        let err = Ema::new(&shadow, &live, 0.9, false).err().unwrap().to_string();
+        assert!(err.contains("extra"), "{err}");
+    }
 
     #[test]
     fn speed_noise_is_gaussian_and_clamped_at_zero() {
