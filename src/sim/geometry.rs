@@ -117,7 +117,9 @@ impl Scene {
         })
     }
 
-    /// Nearest box hit closer than `ground` (the ground hit, if any) and `max`.
+    /// Nearest box hit closer than `ground` (the ground hit, if any) and `max`. Among boxes hit at exactly the same
+    /// distance (coincident faces) the one tested last wins, where a box spanning several grid cells is tested
+    /// again in each: the images depend on that order, and the mailbox below keeps it.
     fn nearest_box(&self, o: &Point3<f64>, d: &Vector3<f64>, max: f64, ground: Option<Hit>) -> Option<Hit> {
         let mut best = ground;
         let Some(g) = &self.grid else {
@@ -126,22 +128,31 @@ impl Scene {
             }
             return best;
         };
-        // A box spans several cells; the mailbox skips re-testing it in each (same answer, so the same hit).
+        // The mailbox remembers each box's entry distance for this ray, so that a box met again in the next cell is
+        // not tested again: the re-test can only win (again) on a tie with the current best, and then it does.
         MAILBOX.with_borrow_mut(|(ray, seen)| {
             *ray = ray.wrapping_add(1);
             if *ray == 0 || seen.len() < self.boxes.len() {
                 seen.clear();
-                seen.resize(self.boxes.len(), 0);
+                seen.resize(self.boxes.len(), (0, f64::INFINITY));
                 *ray = 1;
             }
-            self.walk_grid(g, o, d, max, &mut best, |i| std::mem::replace(&mut seen[i], *ray) != *ray);
+            self.walk_grid(g, o, d, max, &mut best, |i, best| {
+                let (stamp, t) = seen[i];
+                if stamp != *ray {
+                    seen[i] = (*ray, self.test_box(i, o, d, max, best));
+                } else if t <= best.map_or(max, |h| h.t) && best.is_some_and(|h| h.object != Some(i)) {
+                    self.test_box(i, o, d, max, best); // a tie with another box: this one was tested last
+                }
+            });
         });
         best
     }
 
-    /// Test box `i` against the ray and keep the hit if it is nearer than `best` (and `max`).
+    /// Test box `i` against the ray and keep the hit if it is not farther than `best` (and `max`). Returns the
+    /// entry distance (∞ for a miss) whether or not it was kept.
     #[inline]
-    fn test_box(&self, i: usize, o: &Point3<f64>, d: &Vector3<f64>, max: f64, best: &mut Option<Hit>) {
+    fn test_box(&self, i: usize, o: &Point3<f64>, d: &Vector3<f64>, max: f64, best: &mut Option<Hit>) -> f64 {
         let lim = best.map_or(max, |h| h.t);
         let b = &self.boxes[i];
         // Cheap exact rejection first: the ray's line passes the box's footprint circle (with slack for rounding).
@@ -149,17 +160,23 @@ impl Scene {
         let cross = rx * d.y - ry * d.x;
         let r2 = b.half[0] * b.half[0] + b.half[1] * b.half[1];
         if cross * cross > r2 * (d.x * d.x + d.y * d.y) * (1.0 + 1e-9) + 1e-12 {
-            return;
+            return f64::INFINITY;
         }
         let sc = self.trig.get(i).copied().filter(|_| self.trig.len() == self.boxes.len()).unwrap_or_else(|| b.yaw.sin_cos());
-        if let Some((t, n)) = ray_box_sc(o, d, b, sc, lim) {
-            *best = Some(Hit { t, normal: n, color: self.boxes[i].color, object: Some(i) });
+        match ray_box_sc(o, d, b, sc, f64::INFINITY) {
+            Some((t, n)) => {
+                if t <= lim {
+                    *best = Some(Hit { t, normal: n, color: self.boxes[i].color, object: Some(i) });
+                }
+                t
+            }
+            None => f64::INFINITY,
         }
     }
 
-    /// 2-D DDA over the grid, in units of the 3-D ray parameter t, testing the boxes of each cell the ray crosses
-    /// (those `first_visit` lets through) until a hit is nearer than the next cell.
-    fn walk_grid(&self, g: &Grid, o: &Point3<f64>, d: &Vector3<f64>, max: f64, best: &mut Option<Hit>, mut first_visit: impl FnMut(usize) -> bool) {
+    /// 2-D DDA over the grid, in units of the 3-D ray parameter t, handing `visit` the boxes of each cell the ray
+    /// crosses until a hit is nearer than the next cell.
+    fn walk_grid(&self, g: &Grid, o: &Point3<f64>, d: &Vector3<f64>, max: f64, best: &mut Option<Hit>, mut visit: impl FnMut(usize, &mut Option<Hit>)) {
         let lim = best.map_or(max, |h| h.t);
         let (fx, fy) = ((o.x - g.x0) / g.cell, (o.y - g.y0) / g.cell);
         // Floor by truncation and a correction: exact, and without the libm call `f64::floor` is on baseline x86-64.
@@ -176,9 +193,7 @@ impl Scene {
             let inside = ci >= 0 && cj >= 0 && (ci as usize) < g.nx && (cj as usize) < g.ny;
             if inside {
                 for &i in &g.cells[cj as usize * g.nx + ci as usize] {
-                    if first_visit(i as usize) {
-                        self.test_box(i as usize, o, d, max, best);
-                    }
+                    visit(i as usize, best);
                 }
             } else if (ci < 0 && si < 0) || (cj < 0 && sj < 0) || (ci >= g.nx as i64 && si > 0) || (cj >= g.ny as i64 && sj > 0) {
                 break; // outside and moving away
@@ -200,8 +215,9 @@ impl Scene {
 }
 
 thread_local! {
-    /// Per thread: the current ray's number and, per box, the number of the last ray that tested it.
-    static MAILBOX: std::cell::RefCell<(u32, Vec<u32>)> = const { std::cell::RefCell::new((0, Vec::new())) };
+    /// Per thread: the current ray's number and, per box, the number of the last ray that tested it and the entry
+    /// distance it found.
+    static MAILBOX: std::cell::RefCell<(u32, Vec<(u32, f64)>)> = const { std::cell::RefCell::new((0, Vec::new())) };
 }
 
 /// Slab test in the box's frame. Returns the entry distance (≤ `max`) and the world normal of the entry face.
@@ -328,6 +344,25 @@ mod tests {
             if let (Some(g), Some(b)) = (g, b) {
                 assert!((g.t - b.t).abs() < 1e-9);
             }
+        }
+    }
+
+    #[test]
+    fn coincident_faces_resolve_as_without_the_index() {
+        // A wide box spanning several grid cells and a small one whose front face is the same plane (x = 25): the ray
+        // along +x hits both at exactly t = 25. Brute force keeps the one tested last (the higher index); the grid
+        // walk meets the wide box first in an earlier cell and both again in the next, and must end the same way.
+        let wide = Box3 { center: [30.0, 0.0, 1.0], half: [5.0, 20.0, 2.0], yaw: 0.0, color: [1, 1, 1], class: Class::Building };
+        let small = Box3 { center: [26.0, 0.0, 1.0], half: [1.0, 1.0, 1.0], yaw: 0.0, color: [2, 2, 2], class: Class::Vehicle };
+        let o = Point3::new(0.0, 0.0, 1.0);
+        for boxes in [vec![small, wide], vec![wide, small]] {
+            let mut s = Scene::new(Box::new(|_, _| [0, 0, 0]));
+            s.boxes = boxes;
+            let brute = s.raycast(&o, &Vector3::x(), 100.0).unwrap();
+            assert_eq!((brute.t, brute.object), (25.0, Some(1)));
+            s.build_index();
+            let indexed = s.raycast(&o, &Vector3::x(), 100.0).unwrap();
+            assert_eq!((indexed.t, indexed.object, indexed.color), (brute.t, brute.object, brute.color));
         }
     }
 
