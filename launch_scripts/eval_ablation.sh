@@ -3,9 +3,10 @@
 # 100-103) with no rule, the safety rule at λ = 0.3 and 0.4, and the naïve speed reduction of Fig. 4 (1 km/h),
 # each REPS times with different sampling seeds (and, beyond the paper, no rule with the medoid candidate instead of
 # a random one); then the Markdown table, the uncertainty map and the gallery.
-# One repetition of one configuration takes 12-15 minutes on 2 cores with the shipped model (inference at 10 Hz, 2
-# routes in parallel; per inference frame ~42 ms camera rendering + ~38 ms pipeline, ~4.6 ms LiDAR per tick), more
-# when a route runs to its timeout or the CPU is shared.
+# One repetition of one configuration takes about 9-12.5 minutes on 2 cores with the shipped model (inference at
+# 10 Hz, 2 routes in parallel; per inference frame ~27 ms camera rendering + ~35 ms pipeline, ~3.5 ms LiDAR per
+# tick), more when a route runs to its timeout or the CPU is shared. A repetition is deterministic: the same seed
+# gives the same drives (the sampling noise comes from each route's own generator).
 # Repetitions can also be added later, one sampling seed at a time: SEED=1 launch_scripts/eval_ablation.sh 1 none
 # writes results/eval_lite_seed1.json (and so on per configuration), and ablation_table.py pools every repetition
 # it finds for a row.
