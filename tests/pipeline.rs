@@ -13,21 +13,38 @@ fn pipeline() -> Pipeline {
     Pipeline::new(model, SamplingConfig { num_candidates: 128, ddim_steps: 2, eta: 0.0, seed: Some(0) }, LidarConfig::default(), PlanningConfig::default()).unwrap()
 }
 
+/// The generated scene's camera image and LiDAR sweep, packed as the node receives them.
+struct SceneData {
+    image: Vec<u8>,
+    pts: Vec<[f32; 4]>,
+    cloud: Vec<u8>,
+    fields: Vec<endfuser::preprocess::PointField>,
+}
+
+impl SceneData {
+    fn new() -> Self {
+        let pts = scene::lidar_xyzi(20_000);
+        Self { image: scene::camera_bgra(), cloud: scene::pack(&pts), pts, fields: scene::xyzi_fields() }
+    }
+
+    fn frame(&self, target: XyRos, speed: f64) -> SensorFrame<'_> {
+        let n = self.pts.len() as u32;
+        SensorFrame {
+            image: ImageView { width: scene::WIDTH, height: scene::HEIGHT, step: scene::WIDTH * 4, encoding: Encoding::Bgra8, data: &self.image },
+            cloud: CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &self.fields, is_bigendian: false, data: &self.cloud },
+            pose: None,
+            target,
+            speed,
+            stamp_s: None,
+        }
+    }
+}
+
 #[test]
 fn scene_frame_plans_and_bad_input_is_an_error() {
-    let image = scene::camera_bgra();
-    let pts = scene::lidar_xyzi(20_000);
-    let cloud = scene::pack(&pts);
-    let fields = scene::xyzi_fields();
-    let n = pts.len() as u32;
-    let good = SensorFrame {
-        image: ImageView { width: scene::WIDTH, height: scene::HEIGHT, step: scene::WIDTH * 4, encoding: Encoding::Bgra8, data: &image },
-        cloud: CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &fields, is_bigendian: false, data: &cloud },
-        pose: None,
-        target: XyRos { x: 25.0, y: 0.0 },
-        speed: 3.0,
-        stamp_s: None,
-    };
+    let data = SceneData::new();
+    let (image, pts, fields) = (&data.image, &data.pts, &data.fields);
+    let good = data.frame(XyRos { x: 25.0, y: 0.0 }, 3.0);
     let mut p = pipeline();
     let r = p.run(&good).unwrap();
     assert_eq!(r.candidates.len(), 128);
@@ -86,19 +103,8 @@ fn cli_infer_writes_rep103_json_and_runs_in_a_clean_shell() {
 
 /// The candidates of three consecutive frames of the generated scene.
 fn three_frames(p: &mut Pipeline) -> Vec<Vec<[[f32; 2]; 8]>> {
-    let image = scene::camera_bgra();
-    let pts = scene::lidar_xyzi(20_000);
-    let cloud = scene::pack(&pts);
-    let fields = scene::xyzi_fields();
-    let n = pts.len() as u32;
-    let frame = SensorFrame {
-        image: ImageView { width: scene::WIDTH, height: scene::HEIGHT, step: scene::WIDTH * 4, encoding: Encoding::Bgra8, data: &image },
-        cloud: CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &fields, is_bigendian: false, data: &cloud },
-        pose: None,
-        target: XyRos { x: 25.0, y: -4.0 },
-        speed: 4.0,
-        stamp_s: None,
-    };
+    let data = SceneData::new();
+    let frame = data.frame(XyRos { x: 25.0, y: -4.0 }, 4.0);
     (0..3).map(|_| p.run(&frame).unwrap().candidates).collect()
 }
 

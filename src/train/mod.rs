@@ -391,13 +391,12 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             log::info!("epoch {}{what}: train loss {:.4}, val loss {:.4}, minADE {:.3} m, minFDE {:.3} m, selected ADE {:.3} m, σ²_s mean {:.3}", state.epoch, sum / count.max(1) as f64, v.loss, v.min_ade, v.min_fde, v.selected_ade, v.sigma2_s_mean)
         };
         log_val(if v_ema.is_some() { " (raw weights)" } else { "" }, &v);
-        let row = match &v_ema {
-            Some(ve) => {
-                log_val(" (EMA weights)", ve);
-                serde_json::json!({"kind": "val", "epoch": state.epoch, "step": state.step, "train_loss": sum / count.max(1) as f64, "val": ve, "val_raw": v, "wall_s": state.wall_s})
-            }
-            None => serde_json::json!({"kind": "val", "epoch": state.epoch, "step": state.step, "train_loss": sum / count.max(1) as f64, "val": v, "wall_s": state.wall_s}),
-        };
+        // `val` is what final.safetensors will hold: the EMA when there is one, with the raw weights as `val_raw`.
+        let mut row = serde_json::json!({"kind": "val", "epoch": state.epoch, "step": state.step, "train_loss": sum / count.max(1) as f64, "val": v_ema.as_ref().unwrap_or(&v), "wall_s": state.wall_s});
+        if let Some(ve) = &v_ema {
+            log_val(" (EMA weights)", ve);
+            row["val_raw"] = serde_json::json!(v);
+        }
         writeln!(metrics, "{row}")?;
         model.save(&ckpt)?;
         if let Some((m, _)) = &ema {
