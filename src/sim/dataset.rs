@@ -1,5 +1,6 @@
 //! Expert drives saved in the TF++ dataset layout (`tfpp.md` §7): `rgb/%04d.jpg`, `lidar/%04d.laz` (CARLA ego
-//! frame, both half sweeps), `measurements/%04d.json.gz`, `boxes/%04d.json.gz`, `results.json.gz`; 20 Hz simulation,
+//! frame, both half sweeps), `measurements/%04d.json.gz`, `boxes/%04d.json.gz`, `bev_semantics/%04d.png` (`bev.rs`),
+//! `results.json.gz`; 20 Hz simulation,
 //! saved every 5th tick (4 Hz). Conversions into TF++'s CARLA conventions (y right, yaw clockwise-positive,
 //! left-handed world) happen here, once, for everything written.
 use super::dynamics::ExpertConfig;
@@ -100,11 +101,12 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
     let town_seed = cfg.episode.town.seed;
     let dir = route_dir(&cfg.out, town_seed, route_index);
     let stem = dir.file_name().unwrap().to_string_lossy().to_string();
-    for sub in ["rgb", "lidar", "measurements", "boxes"] {
+    for sub in ["rgb", "lidar", "measurements", "boxes", "bev_semantics"] {
         std::fs::create_dir_all(dir.join(sub))?;
     }
     if cfg.shift_camera {
         std::fs::create_dir_all(dir.join("rgb_augmented"))?;
+        std::fs::create_dir_all(dir.join("bev_semantics_augmented"))?;
     }
     let mut aug_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.episode.route_seed ^ 0x5a17_cafe);
     let mut bag = if cfg.bag { Some(crate::bag::BagWriter::create(&dir.join("bag"))?) } else { None };
@@ -146,13 +148,23 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             Ok(())
         };
         save_jpg(rgb.clone(), "rgb")?;
+        // BEV semantic labels draw no random numbers, so every other file stays as it was without them.
+        let save_bev = |p: &EgoPose, sub: &str| -> Result<()> {
+            let side = super::bev::SIDE as u32;
+            let path = dir.join(format!("{sub}/{frame:04}.png"));
+            image::GrayImage::from_raw(side, side, super::bev::bev_semantics(world, p)).context("BEV buffer")?.save_with_format(&path, image::ImageFormat::Png).with_context(|| format!("writing {}", path.display()))?;
+            Ok(())
+        };
+        save_bev(&pose, "bev_semantics")?;
         let (mut aug_t, mut aug_r) = (0.0, 0.0);
         if cfg.shift_camera {
             aug_t = aug_rng.gen_range(-SHIFT_MAX_M..=SHIFT_MAX_M);
             aug_r = aug_rng.gen_range(-ROTATE_MAX_DEG..=ROTATE_MAX_DEG);
-            let mut shifted = ep.camera.render(&world.scene(), &shifted_pose(&pose, aug_t, aug_r));
+            let shifted_ego = shifted_pose(&pose, aug_t, aug_r);
+            let mut shifted = ep.camera.render(&world.scene(), &shifted_ego);
             super::episode::add_camera_noise(&mut shifted, ep.cfg.noise.camera_levels, &mut aug_rng);
             save_jpg(shifted, "rgb_augmented")?;
+            save_bev(&shifted_ego, "bev_semantics_augmented")?;
         }
         let er = &world.ego_route;
         let progress = er.progress;
@@ -314,7 +326,7 @@ mod tests {
         let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None }, 0).unwrap();
         // 6 s at 20 Hz saved every 5th tick: 24 frames, each with all four files.
         assert_eq!(s.frames, 24);
-        for sub in ["rgb", "rgb_augmented", "lidar", "measurements", "boxes"] {
+        for sub in ["rgb", "rgb_augmented", "lidar", "measurements", "boxes", "bev_semantics", "bev_semantics_augmented"] {
             assert_eq!(std::fs::read_dir(route_dir(&out, 5, 0).join(sub)).unwrap().count(), 24, "{sub}");
         }
         // Camera-shift draws within TF++'s ranges, different per frame; the trainer reads the twins.
@@ -335,6 +347,31 @@ mod tests {
             assert_eq!(plain.points.len(), twin.points.len());
             assert_ne!(plain.target_point, twin.target_point);
         }
+        // BEV labels: every car of boxes/ (CARLA ego frame) is class 9 at its centre pixel (tfpp.md §3: row ↔ y,
+        // col ↔ x, 4 px/m), and in the twin's label at the centre moved by the trainer's label transform.
+        let (mut checked, mut hits, mut twin_hits) = (0, 0, 0);
+        let pixel = |p: [f32; 2]| -> Option<usize> {
+            let (row, col) = (((p[1] + 32.0) * 4.0).floor(), ((p[0] + 32.0) * 4.0).floor());
+            (row >= 0.0 && col >= 0.0 && row < 256.0 && col < 256.0).then(|| row as usize * 256 + col as usize)
+        };
+        let png = |sub: &str, i: usize| image::open(route_dir(&out, 5, 0).join(format!("{sub}/{i:04}.png"))).unwrap().to_luma8().into_raw();
+        for i in 0..24 {
+            let f = std::fs::File::open(route_dir(&out, 5, 0).join(format!("boxes/{i:04}.json.gz"))).unwrap();
+            let b: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(f)).unwrap();
+            let m = std::fs::File::open(route_dir(&out, 5, 0).join(format!("measurements/{i:04}.json.gz"))).unwrap();
+            let m: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(m)).unwrap();
+            let (t, r) = (m["augmentation_translation"].as_f64().unwrap() as f32, m["augmentation_rotation"].as_f64().unwrap() as f32);
+            let (bev, bev_twin) = (png("bev_semantics", i), png("bev_semantics_augmented", i));
+            for car in b.as_array().unwrap().iter().filter(|c| c["class"] == "car") {
+                let c = [car["position"][0].as_f64().unwrap() as f32, car["position"][1].as_f64().unwrap() as f32];
+                let (Some(p), Some(q)) = (pixel(c), pixel(crate::train::data::into_shifted_frame(c, t, r))) else { continue };
+                checked += 1;
+                hits += usize::from(bev[p] == 9);
+                twin_hits += usize::from(bev_twin[q] == 9);
+            }
+        }
+        assert!(checked >= 5, "{checked} cars checked");
+        assert!(hits == checked && twin_hits == checked, "plain {hits}/{checked}, twin {twin_hits}/{checked}");
         std::fs::remove_dir_all(&out).ok();
     }
 }

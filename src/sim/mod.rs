@@ -4,6 +4,7 @@
 //! closed-loop episodes scored like CARLA leaderboard 1.0, driven by the expert, the model or the waypoint oracle.
 pub mod geometry;
 pub mod sensors;
+pub mod bev;
 pub mod town;
 pub mod pictures;
 pub mod dynamics;

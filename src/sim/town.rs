@@ -37,6 +37,18 @@ impl Default for TownConfig {
     }
 }
 
+/// What covers the ground (`Town::ground_class`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ground {
+    Grass,
+    Road,
+    Sidewalk,
+    /// The solid line between a lane and its parking strip.
+    LaneEdge,
+    /// The dashed centre line.
+    CentreDash,
+}
+
 /// What controls an approach into a junction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 pub enum JunctionControl {
@@ -403,28 +415,41 @@ impl Town {
         }
     }
 
-    /// Ground paint: asphalt, a dashed centre line, solid lane edges, parking strips, sidewalks, grass.
-    pub fn ground_paint(&self) -> Arc<dyn Fn(f64, f64) -> [u8; 3] + Send + Sync> {
+    /// What covers the ground at (x, y): the one classification behind both the camera's paint and the BEV
+    /// semantic labels. `widen` (m) thickens the markings (the BEV labels' 0.25 m pixels would miss a 0.16 m line).
+    pub fn ground_class(&self, widen: f64) -> Arc<dyn Fn(f64, f64) -> Ground + Send + Sync> {
         let roads = Arc::new(self.roads.clone());
         let grid = self.paint_index.clone();
         let (lw, hw, sw) = (self.cfg.lane_width, self.road_half_width(), self.cfg.sidewalk_width);
         Arc::new(move |x, y| {
-            let Some((d, k, s)) = grid.nearest(&roads, [x, y]) else { return [80, 130, 60] };
+            let Some((d, k, s)) = grid.nearest(&roads, [x, y]) else { return Ground::Grass };
             let len = roads[k].len();
             let near_end = s < hw + 2.0 || s > len - hw - 2.0; // inside or next to a junction: no markings
             if d < hw {
-                if !near_end && d < 0.12 && (s / 3.0).floor() as i64 % 2 == 0 {
-                    [235, 235, 235]
-                } else if !near_end && (d - lw).abs() < 0.08 {
-                    [220, 220, 220]
+                if !near_end && d < 0.12 + widen && (s / 3.0).floor() as i64 % 2 == 0 {
+                    Ground::CentreDash
+                } else if !near_end && (d - lw).abs() < 0.08 + widen {
+                    Ground::LaneEdge
                 } else {
-                    [70, 70, 74]
+                    Ground::Road
                 }
             } else if d < hw + sw {
-                [165, 160, 150]
+                Ground::Sidewalk
             } else {
-                [80, 130, 60]
+                Ground::Grass
             }
+        })
+    }
+
+    /// Ground paint: asphalt (the parking strips too), a dashed centre line, solid lane edges, sidewalks, grass.
+    pub fn ground_paint(&self) -> Arc<dyn Fn(f64, f64) -> [u8; 3] + Send + Sync> {
+        let class = self.ground_class(0.0);
+        Arc::new(move |x, y| match class(x, y) {
+            Ground::CentreDash => [235, 235, 235],
+            Ground::LaneEdge => [220, 220, 220],
+            Ground::Road => [70, 70, 74],
+            Ground::Sidewalk => [165, 160, 150],
+            Ground::Grass => [80, 130, 60],
         })
     }
 

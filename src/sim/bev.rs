@@ -1,0 +1,181 @@
+//! TF++ BEV semantic labels (`bev_semantics/%04d.png`, `tfpp.md` §7 and §9): 256 × 256 class ids at 4 px/m around
+//! the ego, in the LiDAR histogram's orientation (row ↔ CARLA y, row 0 = 32 m to the left; column ↔ x, column 0 =
+//! 32 m behind). The classes are TF++'s 11: 0 unlabeled, 1 road, 2 sidewalk, 3 lane markings, 4 broken lane
+//! markings, 5 stop sign, 6/7/8 traffic light green/yellow/red, 9 vehicle, 10 walker. Lights and stop signs are
+//! painted where they act, on the stop line of their approach lane (roach paints their trigger areas there).
+use super::dynamics::LightState;
+use super::geometry::{Class, EgoPose};
+use super::town::Ground;
+use super::world::{World, CAR_HALF, WALKER_HALF};
+
+pub const SIDE: usize = 256;
+pub const PIXELS_PER_METER: f64 = 4.0;
+pub const CLASSES: usize = 11;
+
+/// Extra half width (m) of the painted markings, so that a 0.16 m line covers a row of 0.25 m pixels.
+const MARKING_WIDEN: f64 = 0.12;
+/// Length (m) of the stop-line area painted for a light or stop sign, measured back from the line.
+const STOP_AREA_M: f64 = 3.0;
+
+/// The world point at the centre of BEV pixel (row, col) of an ego at `pose`.
+fn pixel_world(pose: &EgoPose, row: usize, col: usize) -> [f64; 2] {
+    let half = SIDE as f64 / 2.0 / PIXELS_PER_METER;
+    let x = -half + (col as f64 + 0.5) / PIXELS_PER_METER;
+    let y_carla = -half + (row as f64 + 0.5) / PIXELS_PER_METER;
+    let p = pose.to_world([x, -y_carla, 0.0]); // REP-103 y = −CARLA y
+    [p.x, p.y]
+}
+
+/// Paint `class` into every pixel whose centre lies in the oriented rectangle (world centre, heading, half length
+/// and half width).
+fn paint_rect(bev: &mut [u8], pose: &EgoPose, c: [f64; 2], yaw: f64, half: [f64; 2], class: u8) {
+    let q = pose.to_ego(&nalgebra::Point3::new(c[0], c[1], 0.0));
+    let rel = yaw - pose.yaw;
+    let (s, co) = rel.sin_cos();
+    // Axis-aligned bound in the ego frame (REP-103), then the exact test per pixel centre.
+    let r = half[0] * co.abs() + half[1] * s.abs();
+    let r_y = half[0] * s.abs() + half[1] * co.abs();
+    let h = SIDE as f64 / 2.0 / PIXELS_PER_METER;
+    let to_px = |v: f64| ((v + h) * PIXELS_PER_METER).floor();
+    let (c0, c1) = (to_px(q[0] - r).max(0.0), to_px(q[0] + r).min(SIDE as f64 - 1.0));
+    // CARLA y = −REP-103 y.
+    let (r0, r1) = (to_px(-q[1] - r_y).max(0.0), to_px(-q[1] + r_y).min(SIDE as f64 - 1.0));
+    if c0 > c1 || r0 > r1 {
+        return;
+    }
+    for row in r0 as usize..=r1 as usize {
+        for col in c0 as usize..=c1 as usize {
+            let x = -h + (col as f64 + 0.5) / PIXELS_PER_METER - q[0];
+            let y = -(-h + (row as f64 + 0.5) / PIXELS_PER_METER) - q[1];
+            if (co * x + s * y).abs() <= half[0] && (-s * x + co * y).abs() <= half[1] {
+                bev[row * SIDE + col] = class;
+            }
+        }
+    }
+}
+
+/// The BEV semantic label of the world around an ego at `pose` (row-major, SIDE × SIDE class ids).
+pub fn bev_semantics(world: &World, pose: &EgoPose) -> Vec<u8> {
+    let town = &world.town;
+    let ground = town.ground_class(MARKING_WIDEN);
+    let mut bev = vec![0u8; SIDE * SIDE];
+    for row in 0..SIDE {
+        for col in 0..SIDE {
+            let p = pixel_world(pose, row, col);
+            bev[row * SIDE + col] = match ground(p[0], p[1]) {
+                Ground::Grass => 0,
+                Ground::Road => 1,
+                Ground::Sidewalk => 2,
+                Ground::LaneEdge => 3,
+                Ground::CentreDash => 4,
+            };
+        }
+    }
+    // Stop-line areas: the approach lane (right of the centre line), STOP_AREA_M back from where a route enters the
+    // junction (`world::junction_entries`: road half width + 2.5 m from the node).
+    let (hw, lw) = (town.road_half_width(), town.cfg.lane_width);
+    let approach = |n: usize, k: usize| {
+        let (a, b) = town.links[k];
+        let other = if a == n { b } else { a };
+        let (pn, po) = (town.nodes[n], town.nodes[other]);
+        let len = (pn[0] - po[0]).hypot(pn[1] - po[1]);
+        let dir = [(pn[0] - po[0]) / len, (pn[1] - po[1]) / len];
+        let back = hw + 2.5 + STOP_AREA_M / 2.0;
+        let right = [dir[1], -dir[0]];
+        let c = [pn[0] - dir[0] * back + right[0] * lw / 2.0, pn[1] - dir[1] * back + right[1] * lw / 2.0];
+        (c, dir[1].atan2(dir[0]))
+    };
+    for &(n, _, k) in &town.stop_signs {
+        let (c, yaw) = approach(n, k);
+        paint_rect(&mut bev, pose, c, yaw, [STOP_AREA_M / 2.0, lw / 2.0], 5);
+    }
+    for &(n, _, k) in &town.lights {
+        let (c, yaw) = approach(n, k);
+        let class = match world.light(n, k) {
+            LightState::Green => 6,
+            LightState::Yellow => 7,
+            LightState::Red => 8,
+        };
+        paint_rect(&mut bev, pose, c, yaw, [STOP_AREA_M / 2.0, lw / 2.0], class);
+    }
+    for b in town.boxes.iter().filter(|b| b.class == Class::Vehicle) {
+        paint_rect(&mut bev, pose, [b.center[0], b.center[1]], b.yaw, [b.half[0], b.half[1]], 9);
+    }
+    for v in &world.vehicles {
+        let (p, yaw) = v.pose();
+        paint_rect(&mut bev, pose, p, yaw, [CAR_HALF[0], CAR_HALF[1]], 9);
+    }
+    for w in &world.walkers {
+        paint_rect(&mut bev, pose, w.position(), 0.0, [WALKER_HALF[0], WALKER_HALF[1]], 10);
+    }
+    bev
+}
+
+/// TF++'s `valid_bev_pixels`: the BEV pixels inside the camera's horizontal field of view (apex at the camera,
+/// `cam_x` m along x). About 34.8 % of the grid for the TF++ rig (110°, x = −1.5 m).
+pub fn camera_visible(fov_deg: f64, cam_x: f64) -> Vec<bool> {
+    let h = SIDE as f64 / 2.0 / PIXELS_PER_METER;
+    let t = (fov_deg.to_radians() / 2.0).tan();
+    (0..SIDE * SIDE)
+        .map(|i| {
+            let (row, col) = (i / SIDE, i % SIDE);
+            let x = -h + (col as f64 + 0.5) / PIXELS_PER_METER - cam_x;
+            let y = -h + (row as f64 + 0.5) / PIXELS_PER_METER;
+            x > 0.0 && y.abs() <= t * x
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::town::{Town, TownConfig};
+
+    #[test]
+    fn boxes_land_where_the_lidar_histogram_puts_their_points() {
+        // A straight E–W road; ego at the origin heading +x (east). A parked car 10 m ahead and 5 m to the LEFT
+        // (REP-103 y = +5, CARLA y = −5): tfpp.md §3 puts CARLA (10, −5) at row 108, col 168.
+        let cfg = TownConfig { seed: 0, ..Default::default() };
+        let mut town = Town::from_graph(cfg, vec![[-200.0, 0.0], [200.0, 0.0]], vec![(0, 1)], &[0.0]);
+        town.boxes.push(crate::sim::geometry::Box3 { center: [10.0, 5.0, 0.75], half: [1.0, 0.5, 0.75], yaw: 0.0, color: [0; 3], class: Class::Vehicle });
+        let world = World::new(town, 0, 0, &[0, 1], 1);
+        let pose = EgoPose { x: 0.0, y: 0.0, yaw: 0.0 };
+        let bev = bev_semantics(&world, &pose);
+        assert_eq!(bev[108 * SIDE + 168], 9);
+        // Its 2 m × 1 m footprint covers 8 columns × 4 rows exactly: cols 164..=171, rows 106..=109.
+        let cars: Vec<(usize, usize)> = (0..SIDE * SIDE).filter(|&i| bev[i] == 9).map(|i| (i / SIDE, i % SIDE)).collect();
+        assert_eq!(cars.len(), 32, "{cars:?}");
+        assert!(cars.iter().all(|&(r, c)| (106..=109).contains(&r) && (164..=171).contains(&c)));
+        // Nothing at the mirror position (5 m to the right).
+        assert_ne!(bev[148 * SIDE + 168], 9);
+        // Road (half width 6 m) along the ego row band, sidewalk beyond it, grass beyond that.
+        assert_eq!(bev[132 * SIDE + 200], 1, "1.1 m right: the lane");
+        assert_eq!(bev[(128 + 4 * 7) * SIDE + 200], 2, "7 m right: sidewalk (6..8.5 m)");
+        assert_eq!(bev[(128 - 4 * 10) * SIDE + 200], 0, "10 m left: grass");
+        // The solid lane edges at ±3.5 m and the dashed centre line are painted.
+        assert_eq!(bev[(128 + 14) * SIDE + 200], 3);
+        assert!((0..SIDE).any(|c| bev[127 * SIDE + c] == 4) && (0..SIDE).any(|c| bev[127 * SIDE + c] == 1));
+    }
+
+    #[test]
+    fn a_turned_ego_sees_the_same_scene_turned() {
+        // Ego heading north (+y); a car 10 m north and 5 m west of it is 10 m ahead and 5 m left: row 108, col 168.
+        let cfg = TownConfig { seed: 0, ..Default::default() };
+        let mut town = Town::from_graph(cfg, vec![[0.0, -200.0], [0.0, 200.0]], vec![(0, 1)], &[0.0]);
+        town.boxes.push(crate::sim::geometry::Box3 { center: [-5.0, 10.0, 0.75], half: [1.0, 0.5, 0.75], yaw: std::f64::consts::FRAC_PI_2, color: [0; 3], class: Class::Vehicle });
+        let world = World::new(town, 0, 0, &[0, 1], 1);
+        let bev = bev_semantics(&world, &EgoPose { x: 0.0, y: 0.0, yaw: std::f64::consts::FRAC_PI_2 });
+        let cars: Vec<(usize, usize)> = (0..SIDE * SIDE).filter(|&i| bev[i] == 9).map(|i| (i / SIDE, i % SIDE)).collect();
+        assert_eq!(cars.len(), 32);
+        assert!(cars.iter().all(|&(r, c)| (106..=109).contains(&r) && (164..=171).contains(&c)), "{cars:?}");
+    }
+
+    #[test]
+    fn the_camera_mask_covers_tfpps_share_of_the_grid() {
+        let m = camera_visible(110.0, -1.5);
+        let share = m.iter().filter(|&&v| v).count() as f64 / m.len() as f64;
+        assert!((share - 0.348).abs() < 0.005, "{share}");
+        // Ahead is visible, behind and 60° to the side are not.
+        assert!(m[128 * SIDE + 200] && !m[128 * SIDE + 60] && !m[20 * SIDE + 140]);
+    }
+}
