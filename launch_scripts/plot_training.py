@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Training curves from `endfuser train`'s metrics.jsonl: loss (train, validation) and the per-epoch validation
-metrics (minADE / minFDE over the candidates, ADE of the selected one, σ²_s). Usage: plot_training.py metrics.jsonl out.png"""
+metrics (minADE / minFDE over the candidates, ADE of the selected one, σ²_s), and the auxiliary BEV semantic loss and
+mIoU when the run has them. Usage: plot_training.py metrics.jsonl out.png"""
 import json
 import sys
 
@@ -12,7 +13,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 rows = [json.loads(line) for line in open(sys.argv[1])]
 train = [r for r in rows if r["kind"] == "train"]
 val = [r for r in rows if r["kind"] == "val"]
-fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+bev = any("bev_loss" in r for r in train)
+fig, ax = plt.subplots(1, 4 if bev else 3, figsize=(20 if bev else 15, 4))
 ax[0].plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8, label="train (running mean per epoch)")
 ax[0].plot([r["step"] for r in val], [r["val"]["loss"] for r in val], "o-", label="validation")
 ax[0].set(xlabel="step", ylabel="x0 MSE (normalised)", yscale="log", title="DDPM x0 loss")
@@ -27,6 +29,13 @@ ax[2].plot(ep, [r["val"]["sigma2_s_median"] for r in val], "o-", label="median")
 ax[2].plot(ep, [r["val"]["sigma2_s_p90"] for r in val], "o-", label="90th percentile")
 ax[2].set(xlabel="epoch", ylabel="σ²_s (m/s)²", title="validation speed variance")
 ax[2].legend()
+if bev:
+    t = [r for r in train if "bev_loss" in r]
+    ax[3].plot([r["step"] for r in t], [r["bev_loss"] for r in t], lw=0.8, label="train CE")
+    ax[3].plot([r["step"] for r in val], [r["val"]["bev_loss"] for r in val], "o-", label="validation CE")
+    ax[3].plot([r["step"] for r in val], [r["val"]["bev_miou"] for r in val], "s-", label="validation mIoU")
+    ax[3].set(xlabel="step", title="auxiliary BEV semantics (camera-visible pixels)")
+    ax[3].legend()
 fig.tight_layout()
 fig.savefig(sys.argv[2], dpi=110)
 print(f"wrote {sys.argv[2]}")

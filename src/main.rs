@@ -196,6 +196,11 @@ struct TrainArgs {
     /// validated next to the raw weights and written as final.safetensors (the raw ones as final_raw.safetensors).
     #[arg(long, default_value_t = 0.0)]
     ema_decay: f64,
+    /// Weight of the auxiliary BEV semantic cross-entropy (TF++'s `loss_bev_semantic`, on `bev_semantics/`) next to
+    /// the x0 loss; 0 = off. Needs a model with the head (`--preset lite_bev`, `aux.bev_semantic`) and data with
+    /// the labels.
+    #[arg(long, default_value_t = 0.0)]
+    bev_semantic_weight: f64,
     /// cpu, cuda or cuda:N (default: cuda when available).
     #[arg(long)]
     device: Option<String>,
@@ -231,6 +236,7 @@ fn train(a: TrainArgs) -> Result<()> {
         val_frames: a.val_frames,
         all_routes: a.all_routes,
         ema_decay: a.ema_decay,
+        bev_semantic_weight: a.bev_semantic_weight,
         ..Default::default()
     };
     log::info!("training on {device:?}");
@@ -467,6 +473,9 @@ fn features(a: FeaturesArgs) -> Result<()> {
         out.push(("image_grid".into(), enc.backbone.image_grid.shallow_clone()));
         if let Some(bev) = model.net.backbone.bev_features(&enc.backbone.lidar_features) {
             out.push(("bev_features".into(), bev));
+        }
+        if let Some(logits) = model.net.bev_semantic_logits(&enc.backbone.lidar_features) {
+            out.push(("bev_semantic".into(), logits));
         }
         out.push(("memory".into(), enc.memory.tokens.shallow_clone()));
         tch::manual_seed(s.seed.unwrap_or(0));

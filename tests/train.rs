@@ -104,3 +104,45 @@ fn collection_and_training_are_reproducible_from_the_seed() {
     assert!(w0 == w0_again, "same seed, different weights");
     assert!(w0 != w1, "another seed gave the same weights");
 }
+
+#[test]
+fn the_bev_semantic_head_trains_on_collected_labels_and_bad_setups_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    for (i, (town, route)) in [(3u64, 9u64), (4, 10)].into_iter().enumerate() {
+        let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default() };
+        collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None }, i).unwrap();
+    }
+    let runs = tempfile::tempdir().unwrap();
+    let cfg = |preset: &str, out: &str| endfuser::train::TrainConfig {
+        data: vec![dir.path().into()],
+        out: runs.path().join(out),
+        preset: preset.into(),
+        epochs: 1,
+        batch_size: 8,
+        noises_per_frame: 2,
+        all_routes: true,
+        val_every_nth_route: 2,
+        val_frames: 4,
+        val_candidates: 8,
+        bev_semantic_weight: 0.1,
+        ..Default::default()
+    };
+    // A model without the head cannot take the loss: an error that says so, not a silent no-op.
+    let err = endfuser::train::train(&cfg("lite", "a"), tch::Device::Cpu, false).unwrap_err().to_string();
+    assert!(err.contains("no BEV semantic head"), "{err}");
+    // With the head: the validation row carries the BEV loss and mIoU, and the weights hold TF++'s head names.
+    let w = endfuser::train::train(&cfg("lite_bev", "b"), tch::Device::Cpu, false).unwrap();
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(runs.path().join("b/metrics.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let val = rows.iter().find(|r| r["kind"] == "val").unwrap();
+    let (ce, miou) = (val["val"]["bev_loss"].as_f64().unwrap(), val["val"]["bev_miou"].as_f64().unwrap());
+    // Untrained 11-way logits score about ln 11 = 2.4; the loss must be finite and the IoU a fraction.
+    assert!(ce.is_finite() && ce > 0.0 && (0.0..=1.0).contains(&miou), "{ce} {miou}");
+    let names: Vec<String> = tch::Tensor::read_safetensors(&w).unwrap().into_iter().map(|(n, _)| n).collect();
+    assert!(names.iter().any(|n| n == "bev_semantic_decoder.2.weight") && names.iter().any(|n| n == "backbone.up_conv4.weight"), "{names:?}");
+    // Data without the labels (collected before they existed): an error naming the missing labels.
+    for r in find_routes(&[dir.path().into()], true).unwrap() {
+        std::fs::remove_dir_all(r.dir.join("bev_semantics")).unwrap();
+    }
+    let err = endfuser::train::train(&cfg("lite_bev", "c"), tch::Device::Cpu, false).unwrap_err().to_string();
+    assert!(err.contains("bev_semantics"), "{err}");
+}

@@ -8,7 +8,8 @@ use super::layers::{conv1x1, conv3x3, resize_bilinear};
 use super::regnet::RegNet;
 use tch::{nn, nn::Module, Kind, Tensor};
 
-/// TF++'s BEV FPN head. Not on the planning path; built so TF++ checkpoints load strictly.
+/// TF++'s BEV FPN head. Not on the planning path: it feeds the auxiliary BEV semantic head in training, and it is
+/// built for the `tfpp` preset so TF++ checkpoints load strictly.
 #[derive(Debug)]
 struct BevFpn {
     c5_conv: nn::Conv2D,
@@ -18,8 +19,6 @@ struct BevFpn {
 }
 
 impl BevFpn {
-    const CHANNELS: i64 = 64;
-
     fn forward(&self, lidar_features: &Tensor) -> Tensor {
         let p5 = self.c5_conv.forward(lidar_features).relu();
         let (_, _, h, w) = p5.size4().unwrap();
@@ -77,7 +76,7 @@ impl TransfuserBackbone {
             i2l.push(conv1x1(&p / "img_channel_to_lidar" / i, ci, cl));
         }
         let fpn = cfg.bev_fpn.then(|| {
-            let c = BevFpn::CHANNELS;
+            let c = cfg.bev_channels;
             BevFpn {
                 c5_conv: conv1x1(&p / "c5_conv", cfg.lidar_encoder.widths[3], c),
                 up_conv5: conv3x3(&p / "up_conv5", c, c),
@@ -141,7 +140,7 @@ impl TransfuserBackbone {
         BackboneOutput { stage_image, stage_lidar, lidar_features: lid, image_grid: img }
     }
 
-    /// TF++'s 64-channel BEV feature map (for BEV semantics / detection heads), if the FPN is built.
+    /// TF++'s BEV feature map (`bev_channels` × 64 × 64, for the BEV semantic head), if the FPN is built.
     pub fn bev_features(&self, lidar_features: &Tensor) -> Option<Tensor> {
         self.fpn.as_ref().map(|f| f.forward(lidar_features))
     }

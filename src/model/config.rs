@@ -43,9 +43,25 @@ pub struct BackboneConfig {
     pub fusion_block_exp: i64,
     /// ImageNet normalisation inside the model (TF++ `normalize_imagenet`); the input is RGB 0..255.
     pub normalize_imagenet: bool,
-    /// Build the BEV FPN (`c5_conv`, `up_conv5`, `up_conv4`). Planning never uses it; it exists so a TF++
-    /// checkpoint's backbone loads strictly.
+    /// Build the BEV FPN (`c5_conv`, `up_conv5`, `up_conv4`). Planning never uses it: it feeds the auxiliary BEV
+    /// semantic head in training, and lets a TF++ checkpoint's backbone load strictly.
     pub bev_fpn: bool,
+    /// Channels of the BEV FPN (TF++ `bev_features_chanels`: 64).
+    #[serde(default = "default_bev_channels")]
+    pub bev_channels: i64,
+}
+
+fn default_bev_channels() -> i64 {
+    64
+}
+
+/// Auxiliary perception heads, trained alongside the planner and never evaluated at inference (the paper's
+/// Fig. 2a: TF++ learns BEV segmentation, BEV detection, depth and perspective segmentation next to planning).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AuxConfig {
+    /// TF++'s BEV semantic head (`bev_semantic_decoder`, 11 classes, on the BEV FPN features).
+    pub bev_semantic: bool,
 }
 
 /// The diffusion-transformer denoiser (after Chi et al.'s `TransformerForDiffusion`).
@@ -112,6 +128,8 @@ pub struct Config {
     pub denoiser: DenoiserConfig,
     pub diffusion: DiffusionConfig,
     #[serde(default)]
+    pub aux: AuxConfig,
+    #[serde(default)]
     pub runtime: RuntimeConfig,
 }
 
@@ -132,6 +150,7 @@ impl Config {
                 fusion_block_exp: 4,
                 normalize_imagenet: true,
                 bev_fpn: true,
+                bev_channels: 64,
             },
             denoiser: DenoiserConfig {
                 d_model: 256,
@@ -143,6 +162,7 @@ impl Config {
                 speed_scale: 1.0 / 10.0,
             },
             diffusion: DiffusionConfig::default_paper(),
+            aux: AuxConfig { bev_semantic: true },
             runtime: RuntimeConfig::default(),
         }
     }
@@ -153,7 +173,8 @@ impl Config {
     /// - RegNet widths [24, 48, 96, 192], depths [1, 1, 2, 1], stem 16, group width 8;
     /// - fusion tokens 4 × 16 image + 8 × 8 LiDAR = 128;
     /// - denoiser 96 wide, 2 layers, 4 heads, FF 2×: the decoder runs N·8 = 1024 tokens per DDIM step, and at this
-    ///   size a frame (S=2, N=128) fits a 20 Hz budget on one core.
+    ///   size a frame (S=2, N=128) fits a 20 Hz budget on one core;
+    /// No auxiliary head: see `lite_bev`.
     pub fn lite() -> Self {
         let enc = RegNetConfig { stem_width: 16, widths: [24, 48, 96, 192], depths: [1, 1, 2, 1], group_width: 8, se_ratio: 0.25 };
         Self {
@@ -170,6 +191,7 @@ impl Config {
                 fusion_block_exp: 4,
                 normalize_imagenet: true,
                 bev_fpn: false,
+                bev_channels: 64,
             },
             denoiser: DenoiserConfig {
                 d_model: 96,
@@ -181,19 +203,33 @@ impl Config {
                 speed_scale: 1.0 / 10.0,
             },
             diffusion: DiffusionConfig::default_paper(),
+            aux: AuxConfig::default(),
             runtime: RuntimeConfig::default(),
         }
+    }
+
+    /// `lite` with TF++'s auxiliary BEV semantic head (training only; the planning path is `lite`'s) on a
+    /// 32-channel BEV FPN (TF++: 64): at 64 × 64 cells its 3 × 3 convolutions are the costliest layers of a training
+    /// step, and 32 channels keep the step 24 % slower than `lite`'s instead of about twice.
+    pub fn lite_bev() -> Self {
+        let mut c = Self::lite();
+        c.name = "lite_bev".into();
+        c.backbone.bev_fpn = true;
+        c.backbone.bev_channels = 32;
+        c.aux.bev_semantic = true;
+        c
     }
 
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "tfpp" => Some(Self::tfpp()),
             "lite" => Some(Self::lite()),
+            "lite_bev" => Some(Self::lite_bev()),
             _ => None,
         }
     }
 
-    pub const PRESETS: [&'static str; 2] = ["tfpp", "lite"];
+    pub const PRESETS: [&'static str; 3] = ["tfpp", "lite", "lite_bev"];
 
     /// Structural checks that would otherwise surface as an obscure libtorch shape error.
     pub fn validate(&self) -> Result<(), String> {
@@ -209,6 +245,12 @@ impl Config {
             if w % b.fusion_heads != 0 {
                 return Err(format!("backbone.image_encoder.widths[{i}]={w} is not divisible by fusion_heads {}", b.fusion_heads));
             }
+        }
+        if self.aux.bev_semantic && !b.bev_fpn {
+            return Err("aux.bev_semantic needs backbone.bev_fpn (the head reads the BEV FPN features)".into());
+        }
+        if b.bev_fpn && b.bev_channels < 1 {
+            return Err(format!("backbone.bev_channels={} must be ≥ 1", b.bev_channels));
         }
         let d = &self.denoiser;
         if d.n_waypoints != 8 {

@@ -49,10 +49,36 @@ pub struct FrameEncoding {
     pub memory: FrameMemory,
 }
 
-/// The network. Parameter paths: `backbone.*` (TF++ names), `change_channel.*` (TF++ name), `cond.*`, `denoiser.*`.
+/// TF++'s `bev_semantic_decoder` (`tfpp.md` §9): conv 3 × 3 + ReLU, conv 1 × 1 to the 11 BEV classes, on the BEV
+/// FPN features; the logits are upsampled bilinearly to the 256 × 256 label grid. Training only.
+#[derive(Debug)]
+pub struct BevSemanticHead {
+    conv: nn::Conv2D,
+    classify: nn::Conv2D,
+    out_size: [i64; 2],
+}
+
+impl BevSemanticHead {
+    pub const CLASSES: i64 = 11;
+
+    pub fn new(p: nn::Path, channels: i64, out_size: [i64; 2]) -> Self {
+        // Sequential indices as in TF++: 0 conv, 1 ReLU, 2 conv.
+        Self { conv: layers::conv3x3(&p / 0, channels, channels), classify: layers::conv1x1(&p / 2, channels, Self::CLASSES), out_size }
+    }
+
+    /// (B, C, 64, 64) BEV features → (B, 11, 256, 256) logits.
+    pub fn forward(&self, bev_features: &Tensor) -> Tensor {
+        let x = self.classify.forward(&self.conv.forward(bev_features).relu());
+        layers::resize_bilinear(&x, self.out_size[0], self.out_size[1])
+    }
+}
+
+/// The network. Parameter paths: `backbone.*` (TF++ names), `change_channel.*` (TF++ name), `cond.*`, `denoiser.*`,
+/// and the training-only `bev_semantic_decoder.*` (TF++ name).
 #[derive(Debug)]
 pub struct EnDfuser {
     pub backbone: TransfuserBackbone,
+    bev_semantic: Option<BevSemanticHead>,
     change_channel: nn::Conv2D,
     bev_pos: Tensor,
     pub cond: Conditioning,
@@ -67,6 +93,7 @@ impl EnDfuser {
         let [h, w] = cfg.backbone.lidar_anchors;
         Self {
             backbone: TransfuserBackbone::new(p / "backbone", &cfg.backbone),
+            bev_semantic: cfg.aux.bev_semantic.then(|| BevSemanticHead::new(p / "bev_semantic_decoder", cfg.backbone.bev_channels, cfg.backbone.lidar_size)),
             change_channel: layers::conv1x1(p / "change_channel", cfg.backbone.lidar_encoder.widths[3], d),
             bev_pos: sine_position_encoding(h, w, d / 2).to_device(p.device()),
             cond: Conditioning::new(p / "cond", &cfg.denoiser),
@@ -100,6 +127,12 @@ impl EnDfuser {
         let backbone = self.backbone.forward(image, lidar);
         let tokens = self.memory_tokens(&backbone.lidar_features, target_point, speed);
         FrameEncoding { memory: self.denoiser.frame_memory(tokens), backbone }
+    }
+
+    /// BEV semantic logits (B, 11, 256, 256) from the final LiDAR-branch features, when the model has the head.
+    pub fn bev_semantic_logits(&self, lidar_features: &Tensor) -> Option<Tensor> {
+        let head = self.bev_semantic.as_ref()?;
+        Some(head.forward(&self.backbone.bev_features(lidar_features)?).to_kind(Kind::Float))
     }
 
     /// τ̂⁰ for normalised noisy trajectories x_t (Bm·N, 8, 2) at steps k (Bm,), one k per frame.

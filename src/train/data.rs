@@ -59,6 +59,29 @@ pub struct RawSample {
     pub target_point: [f32; 2],
     pub speed: f32,
     pub waypoints: [[f32; 2]; PRED_LEN],
+    /// TF++ BEV semantic label (`bev_semantics/%04d.png`, 256 × 256 class ids, LiDAR-histogram orientation), when the
+    /// dataset has it.
+    pub bev_semantics: Option<Vec<u8>>,
+}
+
+/// Side of the BEV semantic labels (TF++: 256, 4 px/m).
+pub const BEV_SIDE: usize = 256;
+
+/// Read a BEV semantic label PNG if it exists: `None` when the file is absent, an error naming it when it is not
+/// a 256 × 256 grey image of class ids < 11.
+fn read_bev_semantics(path: &Path) -> Result<Option<Vec<u8>>> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let img = image::open(path).with_context(|| format!("reading {}", path.display()))?.to_luma8();
+    if img.width() as usize != BEV_SIDE || img.height() as usize != BEV_SIDE {
+        bail!("{}: BEV semantics must be {BEV_SIDE} x {BEV_SIDE}, is {} x {}", path.display(), img.width(), img.height());
+    }
+    let v = img.into_raw();
+    if let Some(c) = v.iter().find(|&&c| c as usize >= crate::sim::bev::CLASSES) {
+        bail!("{}: class id {c} out of range (TF++ has {} BEV classes)", path.display(), crate::sim::bev::CLASSES);
+    }
+    Ok(Some(v))
 }
 
 fn ego_matrix(m: &serde_json::Value, path: &Path) -> Result<nalgebra::Matrix4<f64>> {
@@ -113,9 +136,9 @@ pub fn into_shifted_frame(p: [f32; 2], shift_m: f32, rot_deg: f32) -> [f32; 2] {
 }
 
 impl RawSample {
-    /// The same frame through the augmented camera: its image, and every geometric input and label moved into
-    /// the shifted frame (the LiDAR before binning, as TF++ does).
-    pub fn shifted(&self, rgb: image::RgbImage, shift_m: f32, rot_deg: f32) -> Self {
+    /// The same frame through the augmented camera: its image (and BEV label, rendered from the shifted camera),
+    /// and every geometric input and label moved into the shifted frame (the LiDAR before binning, as TF++ does).
+    pub fn shifted(&self, rgb: image::RgbImage, bev_semantics: Option<Vec<u8>>, shift_m: f32, rot_deg: f32) -> Self {
         let mv = |p: [f32; 2]| into_shifted_frame(p, shift_m, rot_deg);
         Self {
             rgb,
@@ -123,6 +146,7 @@ impl RawSample {
             target_point: mv(self.target_point),
             speed: self.speed,
             waypoints: self.waypoints.map(mv),
+            bev_semantics,
         }
     }
 }
@@ -144,7 +168,13 @@ pub fn load_route_with(route: &Route, augmented: bool) -> Result<Vec<(RawSample,
             let (t, r) = (num("augmentation_translation")? as f32, num("augmentation_rotation")? as f32);
             let path = dir.join(format!("rgb_augmented/{i:04}.jpg"));
             let rgb = image::open(&path).with_context(|| format!("reading {} (camera-shift augmentation needs it; collect without --no-shift-camera)", path.display()))?.to_rgb8();
-            let aug = s.shifted(rgb, t, r);
+            let bev = if s.bev_semantics.is_some() {
+                let p = dir.join(format!("bev_semantics_augmented/{i:04}.png"));
+                Some(read_bev_semantics(&p)?.with_context(|| format!("{} missing (the plain frame has its BEV label)", p.display()))?)
+            } else {
+                None
+            };
+            let aug = s.shifted(rgb, bev, t, r);
             Ok((s, Some(aug)))
         })
         .collect()
@@ -179,6 +209,7 @@ fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>>
                 target_point: f2("target_point")?,
                 speed: m["speed"].as_f64().with_context(|| format!("{}: frame {i} has no speed", dir.display()))? as f32,
                 waypoints: waypoint_labels(ms, i, dir)?,
+                bev_semantics: read_bev_semantics(&dir.join(format!("bev_semantics/{i:04}.png")))?,
             })
         })
         .collect()
@@ -194,6 +225,8 @@ pub struct Cache {
     pub target_points: Tensor,
     pub speeds: Tensor,
     pub waypoints: Tensor,
+    /// (N, 256, 256) u8 BEV semantic class ids, when every frame (and twin) has its label.
+    pub bev_labels: Option<Tensor>,
     /// Frames; with camera-shift twins the tensors hold 2 × `frames` rows and row `i + frames` is frame `i`'s twin.
     pub frames: i64,
     pub has_shifted: bool,
@@ -256,7 +289,7 @@ impl Cache {
         let bar = indicatif::ProgressBar::new(routes.len() as u64);
         bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} routes {{elapsed_precise}} eta {{eta}}")).unwrap());
         let next = std::sync::atomic::AtomicUsize::new(0);
-        type Part = (Vec<Tensor>, Vec<Tensor>, Vec<f32>, Vec<f32>, Vec<f32>);
+        type Part = (Vec<Tensor>, Vec<Tensor>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<Option<Tensor>>);
         let parts: std::sync::Mutex<Vec<(usize, Result<(Part, Part)>)>> = Default::default();
         std::thread::scope(|sc| {
             for _ in 0..jobs.max(1) {
@@ -278,6 +311,7 @@ impl Cache {
                                     p.2.extend(s.target_point);
                                     p.3.push(s.speed);
                                     p.4.extend(s.waypoints.iter().flatten());
+                                    p.5.push(s.bev_semantics.as_ref().map(|b| Tensor::from_slice(b).view([BEV_SIDE as i64, BEV_SIDE as i64])));
                                 }
                             }
                             Ok((part, twins))
@@ -291,7 +325,7 @@ impl Cache {
         bar.finish();
         let mut parts = parts.into_inner().unwrap();
         parts.sort_by_key(|p| p.0);
-        let (mut imgs, mut bevs, mut tps, mut sps, mut wps) = (vec![], vec![], vec![], vec![], vec![]);
+        let (mut imgs, mut bevs, mut tps, mut sps, mut wps, mut sem) = (vec![], vec![], vec![], vec![], vec![], vec![]);
         let mut all_twins = vec![];
         for (_, p) in parts {
             let (p, twins) = p?;
@@ -300,6 +334,7 @@ impl Cache {
             tps.extend(p.2);
             sps.extend(p.3);
             wps.extend(p.4);
+            sem.extend(p.5);
             all_twins.push(twins);
         }
         if imgs.is_empty() {
@@ -312,6 +347,7 @@ impl Cache {
             tps.extend(t.2);
             sps.extend(t.3);
             wps.extend(t.4);
+            sem.extend(t.5);
         }
         let n = imgs.len() as i64;
         Ok(Self {
@@ -320,6 +356,8 @@ impl Cache {
             target_points: Tensor::from_slice(&tps).view([n, 2]),
             speeds: Tensor::from_slice(&sps).view([n, 1]),
             waypoints: Tensor::from_slice(&wps).view([n, PRED_LEN as i64, 2]),
+            // All or nothing: a dataset with labels on only some frames cannot supervise every batch.
+            bev_labels: sem.iter().all(Option::is_some).then(|| Tensor::stack(&sem.into_iter().flatten().collect::<Vec<_>>(), 0)),
             frames,
             has_shifted: shifted,
         })

@@ -62,6 +62,11 @@ pub struct TrainConfig {
     /// `final_raw.safetensors`. The raw run is the same as without EMA, step for step.
     #[serde(default)]
     pub ema_decay: f64,
+    /// Weight of TF++'s auxiliary BEV semantic loss (cross-entropy over the 11 classes on the camera-visible BEV
+    /// pixels, `bev_semantics/` labels) added to the x0 loss; 0 = off. The paper's backbone learns four such tasks
+    /// next to planning; this is the one our data labels.
+    #[serde(default)]
+    pub bev_semantic_weight: f64,
 }
 
 impl Default for TrainConfig {
@@ -90,6 +95,7 @@ impl Default for TrainConfig {
             all_routes: false,
             jobs: 2,
             ema_decay: 0.0,
+            bev_semantic_weight: 0.0,
         }
     }
 }
@@ -112,6 +118,12 @@ pub struct Validation {
     pub sigma2_s_median: f64,
     pub sigma2_s_p90: f64,
     pub loss: f64,
+    /// BEV semantic cross-entropy and mean IoU over the classes present, on the camera-visible pixels (models with
+    /// the head, data with the labels).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bev_loss: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bev_miou: Option<f64>,
 }
 
 /// Colour augmentation on a float RGB batch (B, 3, H, W) in 0..255.
@@ -142,21 +154,61 @@ struct Batch {
     tp: Tensor,
     speed: Tensor,
     wps: Tensor,
+    /// (B, 256, 256) int64 BEV class ids, `IGNORE` outside the camera's view.
+    bev: Option<Tensor>,
 }
 
-fn batch(c: &Cache, idx: &[i64], dev: Device, max_hits: f64) -> Batch {
+/// Cross-entropy's ignore index: TF++ labels the BEV pixels outside the camera frustum −1 and ignores them.
+const IGNORE: i64 = -100;
+
+/// TF++'s `valid_bev_pixels` for our camera rig, (256, 256) bool.
+fn visible_mask(dev: Device) -> Tensor {
+    let cam = crate::sim::sensors::Camera::default();
+    let m: Vec<u8> = crate::sim::bev::camera_visible(cam.fov_deg, cam.pos[0]).into_iter().map(u8::from).collect();
+    let side = crate::sim::bev::SIDE as i64;
+    Tensor::from_slice(&m).view([side, side]).to_kind(Kind::Bool).to_device(dev)
+}
+
+/// Cross-entropy targets from u8 class ids: int64, `IGNORE` where the camera does not see.
+fn bev_targets(labels: &Tensor, visible: &Tensor) -> Tensor {
+    labels.to_kind(Kind::Int64).where_scalarother(visible, IGNORE)
+}
+
+fn batch(c: &Cache, idx: &[i64], dev: Device, max_hits: f64, visible: Option<&Tensor>) -> Batch {
     let i = Tensor::from_slice(idx);
+    let bev = match (&c.bev_labels, visible) {
+        (Some(l), Some(v)) => Some(bev_targets(&l.index_select(0, &i).to_device(dev), v)),
+        _ => None,
+    };
     Batch {
         image: c.images.index_select(0, &i).to_device(dev).to_kind(Kind::Float),
         lidar: (c.bevs.index_select(0, &i).to_kind(Kind::Float) / max_hits).to_device(dev),
         tp: c.target_points.index_select(0, &i).to_device(dev),
         speed: c.speeds.index_select(0, &i).to_device(dev),
         wps: c.waypoints.index_select(0, &i).to_device(dev),
+        bev,
     }
 }
 
-/// The x0 loss for a batch: one k per frame, `m` noises per frame.
-fn loss(model: &Model, b: &Batch, m: i64) -> Tensor {
+/// A batch's losses: the x0 loss (one k per frame, `m` noises per frame) and, when the batch has BEV labels and the
+/// model the head, the BEV semantic cross-entropy.
+struct Losses {
+    x0: Tensor,
+    bev: Option<Tensor>,
+    /// BEV logits (B, 11, 256, 256), kept for validation metrics.
+    bev_logits: Option<Tensor>,
+}
+
+impl Losses {
+    fn total(&self, bev_weight: f64) -> Tensor {
+        match &self.bev {
+            Some(b) if bev_weight > 0.0 => &self.x0 + b * bev_weight,
+            _ => self.x0.shallow_clone(),
+        }
+    }
+}
+
+fn loss(model: &Model, b: &Batch, m: i64) -> Losses {
     let net = &model.net;
     let enc = net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
     let bsz = b.wps.size()[0];
@@ -166,7 +218,22 @@ fn loss(model: &Model, b: &Batch, m: i64) -> Tensor {
     let eps = Tensor::randn(x0.size(), (Kind::Float, dev));
     let x_t = net.schedule.add_noise(&x0, &eps, &k.repeat_interleave_self_int(m, Some(0), None));
     let pred = net.predict_x0(&enc.memory, &x_t, &k);
-    (pred - x0).square().mean(Kind::Float)
+    let x0_loss = (pred - x0).square().mean(Kind::Float);
+    let bev_logits = b.bev.as_ref().and_then(|_| net.bev_semantic_logits(&enc.backbone.lidar_features));
+    let bev = bev_logits.as_ref().zip(b.bev.as_ref()).map(|(l, t)| l.cross_entropy_loss::<Tensor>(t, None, tch::Reduction::Mean, IGNORE, 0.0));
+    Losses { x0: x0_loss, bev, bev_logits }
+}
+
+/// Per-class (intersection, union) pixel counts of a BEV prediction, visible pixels only.
+fn bev_iou_counts(logits: &Tensor, labels: &Tensor, acc: &mut [(f64, f64); 11]) {
+    let pred = logits.argmax(1, false);
+    let valid = labels.ne(IGNORE);
+    for (c, a) in acc.iter_mut().enumerate() {
+        let p = pred.eq(c as i64).logical_and(&valid);
+        let t = labels.eq(c as i64);
+        a.0 += f64::try_from(p.logical_and(&t).sum(Kind::Float)).unwrap_or(0.0);
+        a.1 += f64::try_from(p.logical_or(&t).sum(Kind::Float)).unwrap_or(0.0);
+    }
 }
 
 fn ade(a: &[[f32; 2]; 8], b: &[[f32; 2]; 8]) -> (f64, f64) {
@@ -182,14 +249,21 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let mut planner = Planner::new(PlanningConfig { lambda: None, seed: cfg.seed, ..Default::default() });
     let (mut min_ade, mut min_fde, mut sel_ade, mut losses) = (0.0, 0.0, 0.0, 0.0);
     let mut vars = vec![];
+    let visible = visible_mask(dev);
+    let (mut bev_loss, mut iou) = (None::<f64>, [(0.0, 0.0); 11]);
     tch::manual_seed(cfg.seed as i64 + 7);
     let chunk = 8i64;
     let mut start = 0;
     while start < n {
         let idx: Vec<i64> = (start..(start + chunk).min(n)).collect();
-        let b = batch(val, &idx, dev, max_hits);
+        let b = batch(val, &idx, dev, max_hits, Some(&visible));
         tch::no_grad(|| -> Result<()> {
-            losses += f64::try_from(loss(model, &b, 1))? * idx.len() as f64;
+            let l = loss(model, &b, 1);
+            losses += f64::try_from(&l.x0)? * idx.len() as f64;
+            if let (Some(bl), Some(logits), Some(labels)) = (&l.bev, &l.bev_logits, &b.bev) {
+                *bev_loss.get_or_insert(0.0) += f64::try_from(bl)? * idx.len() as f64;
+                bev_iou_counts(logits, labels, &mut iou);
+            }
             let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
             let c = model.net.sample(&enc.memory, cfg.val_candidates, &sampler, None);
             let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
@@ -213,7 +287,9 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     vars.sort_by(f64::total_cmp);
     let q = |p: f64| vars[((vars.len() - 1) as f64 * p).round() as usize];
     let nf = n as f64;
-    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf })
+    let present: Vec<f64> = iou.iter().filter(|a| a.1 > 0.0).map(|a| a.0 / a.1).collect();
+    let bev_miou = bev_loss.map(|_| present.iter().sum::<f64>() / present.len().max(1) as f64);
+    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf, bev_loss: bev_loss.map(|l| l / nf), bev_miou })
 }
 
 /// The training and validation routes of a config: `val_data`, or else every `val_every_nth_route`-th route of `data`.
@@ -246,7 +322,7 @@ pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, 
         let mut planned = 0.0;
         for start in (0..n).step_by(8) {
             let idx: Vec<i64> = (start..(start + 8).min(n)).collect();
-            let mut b = batch(val, &idx, model.device, max_hits);
+            let mut b = batch(val, &idx, model.device, max_hits, None);
             b.speed = b.speed.full_like(v);
             let c = tch::no_grad(|| {
                 let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
@@ -334,6 +410,16 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let train_set = Cache::build_with(&routes, hw, cfg.jobs, "train", cfg.shift_augment > 0.0)?;
     let val_set = Cache::build(&val_routes, hw, cfg.jobs, "validation")?;
     let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
+    // The BEV semantic loss needs the head and the labels; asking for it without either is an error, not a no-op.
+    let visible = (cfg.bev_semantic_weight > 0.0).then(|| visible_mask(device));
+    if visible.is_some() {
+        if !model.net.config().aux.bev_semantic {
+            bail!("--bev-semantic-weight {} but preset `{}` has no BEV semantic head (aux.bev_semantic); pass --bev-semantic-weight 0", cfg.bev_semantic_weight, cfg.preset);
+        }
+        if train_set.bev_labels.is_none() {
+            bail!("--bev-semantic-weight {} but some training frames under {:?} have no bev_semantics/ label (collected before the labels existed?); recollect or pass --bev-semantic-weight 0", cfg.bev_semantic_weight, cfg.data);
+        }
+    }
     log::info!("{} training frames from {} routes, {} validation frames from {} routes", train_set.len(), routes.len(), val_set.len(), val_routes.len());
 
     let mut opt = nn::AdamW { beta1: 0.9, beta2: 0.999, wd: cfg.weight_decay, eps: 1e-8, amsgrad: true }.build(&model.vs, cfg.lr)?;
@@ -349,29 +435,39 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         order.shuffle(&mut rng);
         let bar = indicatif::ProgressBar::new(steps_per_epoch as u64);
         bar.set_style(indicatif::ProgressStyle::with_template(&format!("epoch {}/{} {{bar:40}} {{pos}}/{{len}} {{elapsed_precise}} eta {{eta}} {{msg}}", state.epoch + 1, cfg.epochs)).unwrap());
-        let (mut sum, mut count) = (0.0, 0usize);
+        let (mut sum, mut bev_sum, mut count) = (0.0, 0.0, 0usize);
         for idx in order.chunks(cfg.batch_size as usize) {
             // Swap frames for their camera-shift twins (stored `frames` rows further on) with chance `shift_augment`.
             let idx: Vec<i64> = idx.iter().map(|&i| if train_set.has_shifted && rng.gen_bool(cfg.shift_augment.min(1.0)) { i + train_set.frames } else { i }).collect();
-            let mut b = batch(&train_set, &idx, device, max_hits);
+            let mut b = batch(&train_set, &idx, device, max_hits, visible.as_ref());
             b.image = color_augment(&b.image, cfg.color_jitter);
             b.speed = noisy_speed(&b.speed, cfg.speed_noise);
-            let l = loss(&model, &b, cfg.noises_per_frame);
+            let parts = loss(&model, &b, cfg.noises_per_frame);
+            let l = parts.total(cfg.bev_semantic_weight);
             opt.backward_step(&l);
             if let Some((_, e)) = &ema {
                 e.update();
             }
-            let lv = f64::try_from(&l)?;
-            if !lv.is_finite() {
-                bail!("loss became {lv} at step {}", state.step);
+            let total = f64::try_from(&l)?;
+            if !total.is_finite() {
+                bail!("loss became {total} at step {}", state.step);
             }
+            // `loss` stays the x0 loss (comparable with runs without the auxiliary head); the BEV loss is logged apart.
+            let lv = f64::try_from(&parts.x0)?;
             sum += lv;
+            if let Some(bl) = &parts.bev {
+                bev_sum += f64::try_from(bl)?;
+            }
             count += 1;
             state.step += 1;
             bar.inc(1);
             if count % 10 == 0 {
                 bar.set_message(format!("loss {:.4}", sum / count as f64));
-                writeln!(metrics, "{}", serde_json::json!({"kind": "train", "epoch": state.epoch, "step": state.step, "loss": sum / count as f64, "wall_s": wall0 + t0.elapsed().as_secs_f64()}))?;
+                let mut row = serde_json::json!({"kind": "train", "epoch": state.epoch, "step": state.step, "loss": sum / count as f64, "wall_s": wall0 + t0.elapsed().as_secs_f64()});
+                if parts.bev.is_some() {
+                    row["bev_loss"] = serde_json::json!(bev_sum / count as f64);
+                }
+                writeln!(metrics, "{row}")?;
             }
             if steps_spent(state.step) {
                 break;
@@ -388,11 +484,15 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         let v = validate(&model, &val_set, cfg, max_hits)?;
         state.wall_s = wall0 + t0.elapsed().as_secs_f64();
         let log_val = |what: &str, v: &Validation| {
-            log::info!("epoch {}{what}: train loss {:.4}, val loss {:.4}, minADE {:.3} m, minFDE {:.3} m, selected ADE {:.3} m, σ²_s mean {:.3}", state.epoch, sum / count.max(1) as f64, v.loss, v.min_ade, v.min_fde, v.selected_ade, v.sigma2_s_mean)
+            let bev = v.bev_loss.zip(v.bev_miou).map(|(l, m)| format!(", BEV CE {l:.3}, BEV mIoU {m:.3}")).unwrap_or_default();
+            log::info!("epoch {}{what}: train loss {:.4}, val loss {:.4}, minADE {:.3} m, minFDE {:.3} m, selected ADE {:.3} m, σ²_s mean {:.3}{bev}", state.epoch, sum / count.max(1) as f64, v.loss, v.min_ade, v.min_fde, v.selected_ade, v.sigma2_s_mean)
         };
         log_val(if v_ema.is_some() { " (raw weights)" } else { "" }, &v);
         // `val` is what final.safetensors will hold: the EMA when there is one, with the raw weights as `val_raw`.
         let mut row = serde_json::json!({"kind": "val", "epoch": state.epoch, "step": state.step, "train_loss": sum / count.max(1) as f64, "val": v_ema.as_ref().unwrap_or(&v), "wall_s": state.wall_s});
+        if visible.is_some() {
+            row["train_bev_loss"] = serde_json::json!(bev_sum / count.max(1) as f64);
+        }
         if let Some(ve) = &v_ema {
             log_val(" (EMA weights)", ve);
             row["val_raw"] = serde_json::json!(v);
@@ -449,6 +549,31 @@ mod tests {
         let _ = live.root().var("extra", &[1], nn::Init::Const(0.0));
         let err = Ema::new(&shadow, &live, 0.9, false).err().unwrap().to_string();
         assert!(err.contains("extra"), "{err}");
+    }
+
+    #[test]
+    fn the_bev_loss_ignores_what_the_camera_does_not_see() {
+        let visible = visible_mask(Device::Cpu);
+        // Labels: class 1 (road) everywhere. Logits: confidently right (class 1) on visible pixels, confidently wrong
+        // (class 9) elsewhere. Only visible pixels count, so the loss is that of a right answer at margin 10:
+        // −log(e¹⁰ / (e¹⁰ + 10)) = log(1 + 10 e⁻¹⁰) ≈ 4.54e-4.
+        let labels = Tensor::ones([2, 256, 256], (Kind::Uint8, Device::Cpu));
+        let t = bev_targets(&labels, &visible);
+        let hot = |c: i64| Tensor::zeros([2, 11, 256, 256], (Kind::Float, Device::Cpu)).index_fill(1, &Tensor::from_slice(&[c]), 10.0);
+        let v = visible.to_kind(Kind::Float).view([1, 1, 256, 256]);
+        let logits: Tensor = hot(1) * &v + hot(9) * (v.ones_like() - &v);
+        let l = f64::try_from(logits.cross_entropy_loss::<Tensor>(&t, None, tch::Reduction::Mean, IGNORE, 0.0)).unwrap();
+        let want = (1.0 + 10.0 * (-10f64).exp()).ln();
+        assert!((l - want).abs() < 1e-6, "{l} vs {want}");
+        // With the camera mask off, the wrong pixels count too.
+        let all = bev_targets(&labels, &visible.ones_like());
+        let l_all = f64::try_from(logits.cross_entropy_loss::<Tensor>(&all, None, tch::Reduction::Mean, IGNORE, 0.0)).unwrap();
+        assert!(l_all > 5.0, "{l_all}");
+        // IoU bookkeeping: perfect on the visible pixels → class 1 IoU 1, no other class present.
+        let mut acc = [(0.0, 0.0); 11];
+        bev_iou_counts(&logits, &t, &mut acc);
+        assert_eq!(acc[1].0, acc[1].1);
+        assert!(acc.iter().enumerate().all(|(c, a)| c == 1 || a.1 == 0.0), "{acc:?}");
     }
 
     #[test]

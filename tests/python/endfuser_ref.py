@@ -142,9 +142,10 @@ class Backbone(nn.Module):
         self.lidar_channel_to_img = nn.ModuleList(nn.Conv2d(wl[i], wi[i], 1) for i in range(4))
         self.img_channel_to_lidar = nn.ModuleList(nn.Conv2d(wi[i], wl[i], 1) for i in range(4))
         if b["bev_fpn"]:
-            self.c5_conv = nn.Conv2d(wl[3], 64, 1)
-            self.up_conv5 = nn.Conv2d(64, 64, 3, padding=1)
-            self.up_conv4 = nn.Conv2d(64, 64, 3, padding=1)
+            c = b.get("bev_channels", 64)
+            self.c5_conv = nn.Conv2d(wl[3], c, 1)
+            self.up_conv5 = nn.Conv2d(c, c, 3, padding=1)
+            self.up_conv4 = nn.Conv2d(c, c, 3, padding=1)
 
     def forward(self, image, lidar):
         mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
@@ -228,6 +229,13 @@ class EnDfuserRef(nn.Module):
         self.change_channel = nn.Conv2d(cfg["backbone"]["lidar_encoder"]["widths"][3], d, 1)
         self.cond = Cond(d)
         self.denoiser = Denoiser(cfg["denoiser"])
+        if cfg.get("aux", {}).get("bev_semantic", False):
+            # TF++ LidarCenterNet.bev_semantic_decoder.
+            c = cfg["backbone"].get("bev_channels", 64)
+            self.bev_semantic_decoder = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, 11, 1))
+
+    def bev_semantic(self, bev_features):
+        return F.interpolate(self.bev_semantic_decoder(bev_features), size=(256, 256), mode="bilinear", align_corners=False)
 
     def memory(self, lidar_features, tp, speed):
         dc = self.cfg["denoiser"]

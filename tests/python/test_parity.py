@@ -93,9 +93,9 @@ def test_tfpp_backbone_matches_timm_reference(tmp_path):
     print("relative max errors:", {k: f"{v:.1e}" for k, v in errs.items()})
 
 
-@pytest.mark.parametrize("steps", [2, 4])
-def test_lite_memory_and_ddim_candidates_match(tmp_path, steps):
-    cfg = preset("lite")
+@pytest.mark.parametrize("name,steps", [("lite", 2), ("lite", 4), ("lite_bev", 2)])
+def test_lite_memory_and_ddim_candidates_match(tmp_path, name, steps):
+    cfg = preset(name)
     model = ref.EnDfuserRef(cfg).eval()
     ref.randomize_(model, 4)
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, tmp_path / "m.safetensors")
@@ -112,5 +112,13 @@ def test_lite_memory_and_ddim_candidates_match(tmp_path, steps):
         cands = ref.ddim(model, mem, x["noise"], steps)
     close("memory", got["memory"], mem)
     close("candidates", got["candidates"], cands)
+    if cfg["aux"]["bev_semantic"]:
+        # The training-only BEV semantic head (TF++ names and layout; 11 classes at 256 x 256).
+        close("bev_features", got["bev_features"], bb["bev_features"])
+        with torch.no_grad():
+            close("bev_semantic", got["bev_semantic"], model.bev_semantic(bb["bev_features"]))
+        assert got["bev_semantic"].shape == (x["image"].shape[0], 11, 256, 256)
+    else:
+        assert "bev_semantic" not in got and "bev_features" not in got
     # The candidates are not all the same: the test would catch a sampler that ignores the noise.
     assert cands.std(0).mean() > 1e-3
