@@ -173,7 +173,8 @@ impl Config {
     /// - RegNet widths [24, 48, 96, 192], depths [1, 1, 2, 1], stem 16, group width 8;
     /// - fusion tokens 4 × 16 image + 8 × 8 LiDAR = 128;
     /// - denoiser 96 wide, 2 layers, 4 heads, FF 2×: the decoder runs N·8 = 1024 tokens per DDIM step, and at this
-    ///   size a frame (S=2, N=128) fits a 20 Hz budget on one core;
+    ///   size a frame (S=2, N=128) fits a 20 Hz budget on one core.
+    ///
     /// No auxiliary head: see `lite_bev`.
     pub fn lite() -> Self {
         let enc = RegNetConfig { stem_width: 16, widths: [24, 48, 96, 192], depths: [1, 1, 2, 1], group_width: 8, se_ratio: 0.25 };

@@ -17,11 +17,17 @@ const MARKING_WIDEN: f64 = 0.12;
 /// Length (m) of the stop-line area painted for a light or stop sign, measured back from the line.
 const STOP_AREA_M: f64 = 3.0;
 
+/// Half the grid's extent (m).
+const HALF_M: f64 = SIDE as f64 / 2.0 / PIXELS_PER_METER;
+
+/// The centre of BEV pixel (row, col) in the CARLA ego frame: [x forward, y right] (m).
+fn pixel_center(row: usize, col: usize) -> [f64; 2] {
+    [-HALF_M + (col as f64 + 0.5) / PIXELS_PER_METER, -HALF_M + (row as f64 + 0.5) / PIXELS_PER_METER]
+}
+
 /// The world point at the centre of BEV pixel (row, col) of an ego at `pose`.
 fn pixel_world(pose: &EgoPose, row: usize, col: usize) -> [f64; 2] {
-    let half = SIDE as f64 / 2.0 / PIXELS_PER_METER;
-    let x = -half + (col as f64 + 0.5) / PIXELS_PER_METER;
-    let y_carla = -half + (row as f64 + 0.5) / PIXELS_PER_METER;
+    let [x, y_carla] = pixel_center(row, col);
     let p = pose.to_world([x, -y_carla, 0.0]); // REP-103 y = −CARLA y
     [p.x, p.y]
 }
@@ -35,8 +41,7 @@ fn paint_rect(bev: &mut [u8], pose: &EgoPose, c: [f64; 2], yaw: f64, half: [f64;
     // Axis-aligned bound in the ego frame (REP-103), then the exact test per pixel centre.
     let r = half[0] * co.abs() + half[1] * s.abs();
     let r_y = half[0] * s.abs() + half[1] * co.abs();
-    let h = SIDE as f64 / 2.0 / PIXELS_PER_METER;
-    let to_px = |v: f64| ((v + h) * PIXELS_PER_METER).floor();
+    let to_px = |v: f64| ((v + HALF_M) * PIXELS_PER_METER).floor();
     let (c0, c1) = (to_px(q[0] - r).max(0.0), to_px(q[0] + r).min(SIDE as f64 - 1.0));
     // CARLA y = −REP-103 y.
     let (r0, r1) = (to_px(-q[1] - r_y).max(0.0), to_px(-q[1] + r_y).min(SIDE as f64 - 1.0));
@@ -45,8 +50,8 @@ fn paint_rect(bev: &mut [u8], pose: &EgoPose, c: [f64; 2], yaw: f64, half: [f64;
     }
     for row in r0 as usize..=r1 as usize {
         for col in c0 as usize..=c1 as usize {
-            let x = -h + (col as f64 + 0.5) / PIXELS_PER_METER - q[0];
-            let y = -(-h + (row as f64 + 0.5) / PIXELS_PER_METER) - q[1];
+            let [px, py_carla] = pixel_center(row, col);
+            let (x, y) = (px - q[0], -py_carla - q[1]);
             if (co * x + s * y).abs() <= half[0] && (-s * x + co * y).abs() <= half[1] {
                 bev[row * SIDE + col] = class;
             }
@@ -74,17 +79,7 @@ pub fn bev_semantics(world: &World, pose: &EgoPose) -> Vec<u8> {
     // Stop-line areas: the approach lane (right of the centre line), STOP_AREA_M back from where a route enters the
     // junction (`world::junction_entries`: road half width + 2.5 m from the node).
     let (hw, lw) = (town.road_half_width(), town.cfg.lane_width);
-    let approach = |n: usize, k: usize| {
-        let (a, b) = town.links[k];
-        let other = if a == n { b } else { a };
-        let (pn, po) = (town.nodes[n], town.nodes[other]);
-        let len = (pn[0] - po[0]).hypot(pn[1] - po[1]);
-        let dir = [(pn[0] - po[0]) / len, (pn[1] - po[1]) / len];
-        let back = hw + 2.5 + STOP_AREA_M / 2.0;
-        let right = [dir[1], -dir[0]];
-        let c = [pn[0] - dir[0] * back + right[0] * lw / 2.0, pn[1] - dir[1] * back + right[1] * lw / 2.0];
-        (c, dir[1].atan2(dir[0]))
-    };
+    let approach = |n: usize, k: usize| town.approach_point(n, k, hw + 2.5 + STOP_AREA_M / 2.0, lw / 2.0);
     for &(n, _, k) in &town.stop_signs {
         let (c, yaw) = approach(n, k);
         paint_rect(&mut bev, pose, c, yaw, [STOP_AREA_M / 2.0, lw / 2.0], 5);
@@ -114,13 +109,11 @@ pub fn bev_semantics(world: &World, pose: &EgoPose) -> Vec<u8> {
 /// TF++'s `valid_bev_pixels`: the BEV pixels inside the camera's horizontal field of view (apex at the camera,
 /// `cam_x` m along x). About 34.8 % of the grid for the TF++ rig (110°, x = −1.5 m).
 pub fn camera_visible(fov_deg: f64, cam_x: f64) -> Vec<bool> {
-    let h = SIDE as f64 / 2.0 / PIXELS_PER_METER;
     let t = (fov_deg.to_radians() / 2.0).tan();
     (0..SIDE * SIDE)
         .map(|i| {
-            let (row, col) = (i / SIDE, i % SIDE);
-            let x = -h + (col as f64 + 0.5) / PIXELS_PER_METER - cam_x;
-            let y = -h + (row as f64 + 0.5) / PIXELS_PER_METER;
+            let [x, y] = pixel_center(i / SIDE, i % SIDE);
+            let x = x - cam_x;
             x > 0.0 && y.abs() <= t * x
         })
         .collect()

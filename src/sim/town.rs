@@ -394,17 +394,13 @@ impl Town {
             }
             let stop = self.degree(n) == 3 && rng.gen_bool(self.cfg.stop_sign_share);
             for (k, &(a, b)) in self.links.iter().enumerate() {
-                let other = if a == n { b } else if b == n { a } else { continue };
-                let (pn, po) = (self.nodes[n], self.nodes[other]);
-                let len = (pn[0] - po[0]).hypot(pn[1] - po[1]);
-                let dir = [(pn[0] - po[0]) / len, (pn[1] - po[1]) / len]; // travel direction into the junction
-                let back = hw + 3.0;
-                let right = [dir[1], -dir[0]];
-                let p = [pn[0] - dir[0] * back + right[0] * (hw + 0.8), pn[1] - dir[1] * back + right[1] * (hw + 0.8)];
+                if a != n && b != n {
+                    continue;
+                }
+                let (p, yaw) = self.approach_point(n, k, hw + 3.0, hw + 0.8);
                 if stop {
                     // A 2.2 m post with a red sign plate facing the approach.
                     self.boxes.push(Box3 { center: [p[0], p[1], 1.1], half: [0.05, 0.05, 1.1], yaw: 0.0, color: [150, 150, 150], class: Class::Pole });
-                    let yaw = dir[1].atan2(dir[0]);
                     self.boxes.push(Box3 { center: [p[0], p[1], 2.5], half: [0.04, 0.38, 0.38], yaw, color: [210, 20, 20], class: Class::Pole });
                     self.stop_signs.push((n, p, k));
                 } else {
@@ -413,6 +409,18 @@ impl Town {
                 }
             }
         }
+    }
+
+    /// A point on the approach into junction `n` along link `k`, `back` m before the node and `right` m to the right
+    /// of the travel direction (on the chord: roads are straight near their junctions), with the travel heading.
+    pub fn approach_point(&self, n: usize, k: usize, back: f64, right: f64) -> ([f64; 2], f64) {
+        let (a, b) = self.links[k];
+        let other = if a == n { b } else { a };
+        let (pn, po) = (self.nodes[n], self.nodes[other]);
+        let len = (pn[0] - po[0]).hypot(pn[1] - po[1]);
+        let dir = [(pn[0] - po[0]) / len, (pn[1] - po[1]) / len]; // travel direction into the junction
+        let r = [dir[1], -dir[0]];
+        ([pn[0] - dir[0] * back + r[0] * right, pn[1] - dir[1] * back + r[1] * right], dir[1].atan2(dir[0]))
     }
 
     /// What covers the ground at (x, y): the one classification behind both the camera's paint and the BEV

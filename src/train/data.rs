@@ -64,8 +64,7 @@ pub struct RawSample {
     pub bev_semantics: Option<Vec<u8>>,
 }
 
-/// Side of the BEV semantic labels (TF++: 256, 4 px/m).
-pub const BEV_SIDE: usize = 256;
+use crate::sim::bev::SIDE as BEV_SIDE;
 
 /// Read a BEV semantic label PNG if it exists: `None` when the file is absent, an error naming it when it is not
 /// a 256 × 256 grey image of class ids < 11.

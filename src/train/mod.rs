@@ -158,6 +158,8 @@ struct Batch {
     bev: Option<Tensor>,
 }
 
+use crate::sim::bev::CLASSES as BEV_CLASSES;
+
 /// Cross-entropy's ignore index: TF++ labels the BEV pixels outside the camera frustum −1 and ignores them.
 const IGNORE: i64 = -100;
 
@@ -209,8 +211,12 @@ impl Losses {
 }
 
 fn loss(model: &Model, b: &Batch, m: i64) -> Losses {
+    loss_on(model, &model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed), b, m)
+}
+
+/// [`loss`] on a batch already encoded (validation samples candidates from the same encoding).
+fn loss_on(model: &Model, enc: &crate::model::FrameEncoding, b: &Batch, m: i64) -> Losses {
     let net = &model.net;
-    let enc = net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
     let bsz = b.wps.size()[0];
     let dev = b.wps.device();
     let k = Tensor::randint(net.schedule.train_steps() as i64, [bsz], (Kind::Int64, dev));
@@ -225,7 +231,7 @@ fn loss(model: &Model, b: &Batch, m: i64) -> Losses {
 }
 
 /// Per-class (intersection, union) pixel counts of a BEV prediction, visible pixels only.
-fn bev_iou_counts(logits: &Tensor, labels: &Tensor, acc: &mut [(f64, f64); 11]) {
+fn bev_iou_counts(logits: &Tensor, labels: &Tensor, acc: &mut [(f64, f64); BEV_CLASSES]) {
     let pred = logits.argmax(1, false);
     let valid = labels.ne(IGNORE);
     for (c, a) in acc.iter_mut().enumerate() {
@@ -250,7 +256,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let (mut min_ade, mut min_fde, mut sel_ade, mut losses) = (0.0, 0.0, 0.0, 0.0);
     let mut vars = vec![];
     let visible = visible_mask(dev);
-    let (mut bev_loss, mut iou) = (None::<f64>, [(0.0, 0.0); 11]);
+    let (mut bev_loss, mut iou) = (None::<f64>, [(0.0, 0.0); BEV_CLASSES]);
     tch::manual_seed(cfg.seed as i64 + 7);
     let chunk = 8i64;
     let mut start = 0;
@@ -258,13 +264,13 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
         let idx: Vec<i64> = (start..(start + chunk).min(n)).collect();
         let b = batch(val, &idx, dev, max_hits, Some(&visible));
         tch::no_grad(|| -> Result<()> {
-            let l = loss(model, &b, 1);
+            let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
+            let l = loss_on(model, &enc, &b, 1);
             losses += f64::try_from(&l.x0)? * idx.len() as f64;
             if let (Some(bl), Some(logits), Some(labels)) = (&l.bev, &l.bev_logits, &b.bev) {
                 *bev_loss.get_or_insert(0.0) += f64::try_from(bl)? * idx.len() as f64;
                 bev_iou_counts(logits, labels, &mut iou);
             }
-            let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
             let c = model.net.sample(&enc.memory, cfg.val_candidates, &sampler, None);
             let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
             let labels: Vec<f32> = Vec::try_from(b.wps.to_device(Device::Cpu).flatten(0, -1))?;
@@ -570,7 +576,7 @@ mod tests {
         let l_all = f64::try_from(logits.cross_entropy_loss::<Tensor>(&all, None, tch::Reduction::Mean, IGNORE, 0.0)).unwrap();
         assert!(l_all > 5.0, "{l_all}");
         // IoU bookkeeping: perfect on the visible pixels → class 1 IoU 1, no other class present.
-        let mut acc = [(0.0, 0.0); 11];
+        let mut acc = [(0.0, 0.0); BEV_CLASSES];
         bev_iou_counts(&logits, &t, &mut acc);
         assert_eq!(acc[1].0, acc[1].1);
         assert!(acc.iter().enumerate().all(|(c, a)| c == 1 || a.1 == 0.0), "{acc:?}");
