@@ -4,7 +4,7 @@ use clap::{Args, Parser, Subcommand};
 use endfuser::frames::{yaw_carla_to_ros, XyRos};
 use endfuser::model::{Config, DdimSampler, Model};
 use endfuser::pipeline::{Pipeline, SamplingConfig, SensorFrame, StageTimes};
-use endfuser::planning::{PlanningConfig, Selection, Trajectory};
+use endfuser::planning::{PlanningConfig, Selection, SpeedSource, Trajectory};
 use endfuser::preprocess::lidar::xyz_f32_fields;
 use endfuser::preprocess::{files, CloudView, Encoding, ImageView, LidarConfig};
 use endfuser::scene;
@@ -119,6 +119,9 @@ struct SamplingArgs {
     /// random, medoid or mean
     #[arg(long, default_value = "random")]
     selection: String,
+    /// The desired speed: `selected` (the chosen candidate's, as the paper) or `median` (over all candidates).
+    #[arg(long, default_value = "selected")]
+    speed_from: String,
 }
 
 #[derive(Args)]
@@ -316,7 +319,8 @@ fn planning_config(s: &SamplingArgs) -> Result<PlanningConfig> {
         v => Some(v.parse::<f64>().with_context(|| format!("--lambda `{v}`"))?),
     };
     let selection: Selection = s.selection.parse().map_err(anyhow::Error::msg)?;
-    Ok(PlanningConfig { lambda, selection, seed: s.seed as u64, ..Default::default() })
+    let speed_source: SpeedSource = s.speed_from.parse().map_err(anyhow::Error::msg)?;
+    Ok(PlanningConfig { lambda, selection, speed_source, seed: s.seed as u64, ..Default::default() })
 }
 
 fn to_ros(t: &Trajectory) -> Vec<[f32; 2]> {
@@ -364,6 +368,7 @@ fn infer(a: InferArgs) -> Result<()> {
         "lambda": pipe.planner.cfg.lambda,
         "safety_brake": p.safety_brake,
         "selection": a.sampling.selection,
+        "speed_from": a.sampling.speed_from,
         "selected_index": p.selected,
         "chosen": to_ros(&p.chosen),
         "planned_speed": p.planned_speed,

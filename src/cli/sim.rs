@@ -1,7 +1,7 @@
 //! `endfuser sim ...`: towns, pictures, data collection, closed-loop evaluation and the ROS 2 world node.
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use endfuser::sim::episode::{aggregate, drive, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
+use endfuser::sim::episode::{aggregate, dev_set, drive, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
 use endfuser::sim::model_agent::{GalleryFrame, ModelAgent, UncertaintyRecord};
 use endfuser::sim::oracle_agent::WaypointOracle;
 use endfuser::sim::scenarios::ScenarioKind;
@@ -125,6 +125,10 @@ pub struct EvalArgs {
     /// Only the first N routes of the evaluation set (a quick look; the standard set is all 20).
     #[arg(long)]
     routes: Option<usize>,
+    /// `test`: the held-out evaluation routes (towns 100–103, the reported numbers); `dev`: the same recipe in towns
+    /// 200–203, for choosing settings without looking at the test routes.
+    #[arg(long, default_value = "test")]
+    set: String,
     /// Log every inference frame's σ²_s with the ego position here (CSV); the towns' maps are written next to
     /// it (`<stem>_town<seed>.png` + `.json` with the pixel transform) for `launch_scripts/uncertainty_map.py`.
     #[arg(long)]
@@ -229,7 +233,12 @@ enum EvalAgent {
 
 fn eval(a: EvalArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
-    let set: Vec<_> = eval_set().into_iter().take(a.routes.unwrap_or(usize::MAX)).collect();
+    let set = match a.set.as_str() {
+        "test" => eval_set(),
+        "dev" => dev_set(),
+        other => bail!("--set {other}: expected `test` or `dev`"),
+    };
+    let set: Vec<_> = set.into_iter().take(a.routes.unwrap_or(usize::MAX)).collect();
     let kind = match a.agent.as_str() {
         "expert" => EvalAgent::Expert,
         "model" => EvalAgent::Model,
@@ -296,10 +305,13 @@ fn eval(a: EvalArgs) -> Result<()> {
     res["agent"] = json!(a.agent);
     res["weights"] = json!(origin);
     res["lambda"] = json!(planning.lambda);
+    res["selection"] = json!(planning.selection);
+    res["speed_from"] = json!(planning.speed_source);
     res["naive_kmh"] = json!(a.naive_kmh);
     res["creep_after_s"] = json!(a.creep_after_s);
     res["repetitions"] = json!(reps);
     res["routes"] = json!(n);
+    res["set"] = json!(a.set);
     res["scenarios_per_route"] = json!(set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>());
     res["noise"] = json!(a.noise.noise());
     res["wall_s"] = json!(t0.elapsed().as_secs_f64());

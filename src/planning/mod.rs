@@ -85,12 +85,46 @@ impl std::str::FromStr for Selection {
     }
 }
 
+/// Where the controller's desired speed comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpeedSource {
+    /// Algorithm 1's speed of the chosen trajectory (the paper: speed and path from one candidate).
+    Selected,
+    /// The median of all candidates' Algorithm 1 speeds; the path still comes from the chosen trajectory. One draw of
+    /// a random candidate is a noisy estimate of the speed the set agrees on: at a stop where most candidates stand
+    /// still, a few moving ones would otherwise release the brake on the frames they happen to be drawn.
+    Median,
+}
+
+impl std::str::FromStr for SpeedSource {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "selected" => Ok(Self::Selected),
+            "median" => Ok(Self::Median),
+            o => Err(format!("unknown speed source `{o}` (selected, median)")),
+        }
+    }
+}
+
+/// The median of a non-empty slice (the mean of the middle two for an even length).
+pub fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let n = s.len();
+    if n % 2 == 1 { s[n / 2] } else { 0.5 * (s[n / 2 - 1] + s[n / 2]) }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlanningConfig {
     /// Safety-rule threshold λ on σ²_s ((m/s)²); `None` disables the rule.
     pub lambda: Option<f64>,
     pub selection: Selection,
+    /// The desired speed: the chosen candidate's, or the median over all candidates.
+    #[serde(default = "default_speed_source")]
+    pub speed_source: SpeedSource,
     /// Aim rule for Algorithm 1's yaw. The paper's rule by default.
     pub yaw_aim_rule: AimRule,
     /// Histogram bin width (m/s) for the speed entropy.
@@ -113,6 +147,7 @@ impl Default for PlanningConfig {
         Self {
             lambda: Some(0.4),
             selection: Selection::Random,
+            speed_source: default_speed_source(),
             yaw_aim_rule: AimRule::FarthestWithin,
             entropy_bin_width: 0.5,
             lateral_arc_length: 3.0,
@@ -122,6 +157,10 @@ impl Default for PlanningConfig {
             creep: CreepConfig::default(),
         }
     }
+}
+
+fn default_speed_source() -> SpeedSource {
+    SpeedSource::Selected
 }
 
 /// geometry_msgs/Twist in REP-103 `base_link`: linear.x m/s, angular.z rad/s (positive = left).
@@ -141,7 +180,8 @@ pub struct Plan {
     /// The selected candidate; `None` for the `mean` policy.
     pub selected: Option<usize>,
     pub chosen: Trajectory,
-    /// Algorithm 1 speed of the chosen trajectory, before the safety rule.
+    /// Algorithm 1 speed of the chosen trajectory (or the candidates' median, per `speed_source`), before the
+    /// safety rule.
     pub planned_speed: f64,
     /// After the safety rule.
     pub desired_speed: f64,
@@ -187,7 +227,10 @@ impl Planner {
         let yaws_deg: Vec<f64> = cands.iter().map(|t| candidate_yaw_deg(t, self.cfg.yaw_aim_rule, &self.cfg.controller)).collect();
         let uncertainty = Uncertainty::compute(cands, &speeds, &yaws_deg, &self.cfg);
         let (selected, chosen) = self.select(cands);
-        let planned_speed = candidate_speed(&chosen);
+        let planned_speed = match self.cfg.speed_source {
+            SpeedSource::Selected => candidate_speed(&chosen),
+            SpeedSource::Median => median(&speeds),
+        };
         let safety_brake = self.cfg.lambda.is_some_and(|l| uncertainty.speed_var > l);
         let desired_speed = if safety_brake { 0.0 } else { (planned_speed - self.cfg.naive_speed_reduction).max(0.0) };
         let out = self.controller.step(&chosen, ego_speed, desired_speed);
@@ -354,6 +397,31 @@ mod tests {
         for i in 0..3 {
             assert!(da.contains(&i));
         }
+    }
+
+    #[test]
+    fn median_speed_source_brakes_when_most_candidates_stand_still() {
+        // Three of five candidates stand still, two move at 3 and 5 m/s: the median speed is 0 (brake) whichever
+        // candidate's path is drawn; with the chosen candidate's own speed a moving draw would drive.
+        let cands = [traj(0.0, 0.0), traj(3.0, 0.0), traj(0.0, 0.0), traj(5.0, 0.0), traj(0.0, 0.0)];
+        assert_eq!(median(&[3.0, 0.0, 5.0, 0.0, 0.0]), 0.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        let cfg = |speed_source| PlanningConfig { lambda: None, speed_source, ..Default::default() };
+        let (mut paper, mut med) = (Planner::new(cfg(SpeedSource::Selected)), Planner::new(cfg(SpeedSource::Median)));
+        let mut moving_draws = 0;
+        for _ in 0..40 {
+            let (a, b) = (paper.plan(&cands, 1.0), med.plan(&cands, 1.0));
+            assert_eq!(a.selected, b.selected, "same seed, same draws: only the speed differs");
+            assert_eq!(b.desired_speed, 0.0);
+            assert_eq!(b.control.brake, 1.0);
+            if matches!(a.selected, Some(1 | 3)) {
+                moving_draws += 1;
+                assert!(a.desired_speed >= 3.0 - 1e-5 && a.control.brake == 0.0);
+            }
+        }
+        assert!(moving_draws > 0);
+        assert_eq!("median".parse::<SpeedSource>(), Ok(SpeedSource::Median));
+        assert!("mode".parse::<SpeedSource>().is_err());
     }
 
     #[test]

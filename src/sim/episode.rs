@@ -355,8 +355,18 @@ impl Agent for ExpertAgent {
 /// The standard evaluation set: towns never used for training data (seeds 100–103), five fixed routes each, each
 /// route with two of the five scenario kinds (every kind on eight routes).
 pub fn eval_set() -> Vec<(u64, u64, Vec<ScenarioKind>)> {
+    routes_in_towns(100)
+}
+
+/// The development set: the same recipe in four other unseen towns (seeds 200–203), for choosing settings without
+/// looking at the evaluation routes.
+pub fn dev_set() -> Vec<(u64, u64, Vec<ScenarioKind>)> {
+    routes_in_towns(200)
+}
+
+fn routes_in_towns(first_town: u64) -> Vec<(u64, u64, Vec<ScenarioKind>)> {
     let k = ScenarioKind::ALL;
-    (100..104u64).flat_map(|t| (1..=5u64).map(move |r| (t, t * 1000 + r, vec![k[(r as usize - 1) % 5], k[(r as usize + 1) % 5]]))).collect()
+    (first_town..first_town + 4).flat_map(|t| (1..=5u64).map(move |r| (t, t * 1000 + r, vec![k[(r as usize - 1) % 5], k[(r as usize + 1) % 5]]))).collect()
 }
 
 /// Aggregate route summaries the CARLA leaderboard way: DS, RC and IS are means over routes; infractions per km.

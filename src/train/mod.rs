@@ -124,6 +124,39 @@ pub struct Validation {
     pub bev_loss: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bev_miou: Option<f64>,
+    /// The controller's stop decision, read the TF++ way (brake when the desired speed is under `brake_speed`):
+    /// the label's Algorithm-1 speed against the selected candidate's. `None` when the split has no such frame.
+    pub stop: StopAgreement,
+}
+
+/// How often a selected candidate makes the controller brake where the expert stops, and drive where it drives.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct StopAgreement {
+    /// Frames whose label speed is under the brake threshold.
+    pub stop_frames: usize,
+    /// Share of those where the selected candidate's speed is under it too (the controller brakes).
+    pub stop_recall: Option<f64>,
+    /// Share of all candidates under it on those frames (how unanimous the stop is).
+    pub stop_candidates: Option<f64>,
+    /// Mean selected-candidate speed on those frames (m/s); 0 for a perfect stop.
+    pub stop_speed: Option<f64>,
+    /// Share of the other frames where the selected candidate is at or above the threshold (the controller drives).
+    pub go_recall: Option<f64>,
+}
+
+impl StopAgreement {
+    /// From (label speed, selected speed, share of candidates under the threshold) per frame.
+    pub fn of(frames: &[(f64, f64, f64)], brake_speed: f64) -> Self {
+        let (stops, goes): (Vec<_>, Vec<_>) = frames.iter().partition(|f| f.0 < brake_speed);
+        let share = |v: &[&(f64, f64, f64)], f: &dyn Fn(&(f64, f64, f64)) -> f64| (!v.is_empty()).then(|| v.iter().map(|x| f(x)).sum::<f64>() / v.len() as f64);
+        Self {
+            stop_frames: stops.len(),
+            stop_recall: share(&stops, &|f| (f.1 < brake_speed) as u8 as f64),
+            stop_candidates: share(&stops, &|f| f.2),
+            stop_speed: share(&stops, &|f| f.1),
+            go_recall: share(&goes, &|f| (f.1 >= brake_speed) as u8 as f64),
+        }
+    }
 }
 
 /// Colour augmentation on a float RGB batch (B, 3, H, W) in 0..255.
@@ -255,6 +288,8 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let mut planner = Planner::new(PlanningConfig { lambda: None, seed: cfg.seed, ..Default::default() });
     let (mut min_ade, mut min_fde, mut sel_ade, mut losses) = (0.0, 0.0, 0.0, 0.0);
     let mut vars = vec![];
+    let mut stop_frames = vec![];
+    let brake_speed = planner.cfg.controller.brake_speed;
     let visible = visible_mask(dev);
     let (mut bev_loss, mut iou) = (None::<f64>, [(0.0, 0.0); BEV_CLASSES]);
     tch::manual_seed(cfg.seed as i64 + 7);
@@ -283,6 +318,8 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
                 let (sel, _) = planner.select(&cands);
                 sel_ade += scores[sel.unwrap_or(0)].0;
                 let sp: Vec<f64> = cands.iter().map(candidate_speed).collect();
+                let under = sp.iter().filter(|&&v| v < brake_speed).count() as f64 / sp.len() as f64;
+                stop_frames.push((candidate_speed(&label), sp[sel.unwrap_or(0)], under));
                 let m = sp.iter().sum::<f64>() / sp.len() as f64;
                 vars.push(sp.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (sp.len() - 1) as f64);
             }
@@ -295,7 +332,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let nf = n as f64;
     let present: Vec<f64> = iou.iter().filter(|a| a.1 > 0.0).map(|a| a.0 / a.1).collect();
     let bev_miou = bev_loss.map(|_| present.iter().sum::<f64>() / present.len().max(1) as f64);
-    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf, bev_loss: bev_loss.map(|l| l / nf), bev_miou })
+    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf, bev_loss: bev_loss.map(|l| l / nf), bev_miou, stop: StopAgreement::of(&stop_frames, brake_speed) })
 }
 
 /// The training and validation routes of a config: `val_data`, or else every `val_every_nth_route`-th route of `data`.
@@ -580,6 +617,19 @@ mod tests {
         bev_iou_counts(&logits, &t, &mut acc);
         assert_eq!(acc[1].0, acc[1].1);
         assert!(acc.iter().enumerate().all(|(c, a)| c == 1 || a.1 == 0.0), "{acc:?}");
+    }
+
+    #[test]
+    fn stop_agreement_by_hand() {
+        // (label speed, selected speed, share of candidates under 0.4): two stops, one met; two goes, both met.
+        let f = [(0.0, 0.1, 0.9), (0.2, 1.5, 0.3), (3.0, 2.8, 0.0), (6.0, 0.5, 0.1)];
+        let s = StopAgreement::of(&f, 0.4);
+        assert_eq!(s.stop_frames, 2);
+        assert_eq!(s.stop_recall, Some(0.5));
+        assert!((s.stop_candidates.unwrap() - 0.6).abs() < 1e-12);
+        assert!((s.stop_speed.unwrap() - 0.8).abs() < 1e-12);
+        assert_eq!(s.go_recall, Some(1.0));
+        assert_eq!(StopAgreement::of(&f[2..], 0.4).stop_recall, None);
     }
 
     #[test]
