@@ -5,7 +5,8 @@
 //!     cargo run --release --example validate -- [--frames N] <dataset dir> <weights.safetensors>...
 //!
 //! `--frames` scores the first N validation frames instead of the trainer's 256 (which come from the first one or
-//! two validation routes only).
+//! two validation routes only). On stderr: the stop agreement per hazard the expert's measurements name on the
+//! stop frames (a red light, a leading vehicle, a stop sign, a walker, or none of these).
 use anyhow::{bail, Result};
 use endfuser::model::Model;
 use endfuser::train::{data, split_routes, validate, TrainConfig};
@@ -34,6 +35,33 @@ fn main() -> Result<()> {
         let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
         let v = validate(&model, val, &cfg, max_hits)?;
         println!("{}", serde_json::json!({ "weights": w, "val": v }));
+        stops_by_hazard(&val_routes, &v.frame_speeds, 0.4)?;
+    }
+    Ok(())
+}
+
+/// The stop frames (label speed under `brake_speed`) grouped by the hazard flags of the expert's measurements, with
+/// the share the controller would brake on with the selected candidate's speed and with the median speed.
+fn stops_by_hazard(routes: &[data::Route], speeds: &[[f64; 3]], brake_speed: f64) -> Result<()> {
+    let mut hazards = vec![];
+    for r in routes {
+        let ms = data::read_measurements(r)?;
+        for i in data::sample_indices(&ms) {
+            let on = |k: &str| ms[i][k].as_bool().unwrap_or(false);
+            let h = ["light_hazard", "vehicle_hazard", "stop_sign_hazard", "walker_hazard"].into_iter().find(|k| on(k));
+            hazards.push(h.unwrap_or("none"));
+        }
+    }
+    let mut rows: std::collections::BTreeMap<&str, [usize; 3]> = Default::default();
+    for (h, s) in hazards.iter().zip(speeds).filter(|(_, s)| s[0] < brake_speed) {
+        let e = rows.entry(h).or_default();
+        e[0] += 1;
+        e[1] += (s[1] < brake_speed) as usize;
+        e[2] += (s[2] < brake_speed) as usize;
+    }
+    eprintln!("| stop frames by hazard | frames | brakes (selected) | brakes (median) |\n|---|---:|---:|---:|");
+    for (h, [n, a, b]) in rows {
+        eprintln!("| {h} | {n} | {:.0} % | {:.0} % |", 100.0 * a as f64 / n as f64, 100.0 * b as f64 / n as f64);
     }
     Ok(())
 }

@@ -1,6 +1,6 @@
 //! The TF++ sensor rig (`tfpp.md` §1) by ray casting: a 1024×256, 110° pinhole RGB camera at (−1.5, 0, 2.0) and a
 //! 64-beam LiDAR at (0, 0, 2.5) with +10°/−30° vertical FOV and 85 m range. Positions are REP-103 `base_link`.
-use super::geometry::{EgoPose, Scene};
+use super::geometry::{Class, EgoPose, Scene};
 use nalgebra::Vector3;
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
@@ -24,6 +24,9 @@ impl Default for Camera {
 /// Unit vector towards the sun (world frame), for Lambertian shading.
 const SUN: [f64; 3] = [0.3, 0.2, 0.93];
 const SKY: [u8; 3] = [135, 185, 235];
+/// cos of a signal lamp's half beam angle (40°), and the colour of a lamp seen from outside its beam.
+const LAMP_BEAM_COS: f64 = 0.766;
+const LAMP_OFF: [u8; 3] = [35, 35, 35];
 
 impl Camera {
     /// Focal length in pixels (square pixels): f = (W/2) / tan(fov/2).
@@ -58,10 +61,20 @@ impl Camera {
                 let px = &mut img[(v * w + u) * 3..][..3];
                 match scene.raycast(&origin, &dir, 200.0) {
                     Some(hit) => {
-                        let shade = 0.45 + 0.55 * hit.normal.dot(&sun).max(0.0);
+                        // Signal lamps emit in a beam: lit (whatever the sun) within LAMP_BEAM of their facing, and
+                        // dark like the housing outside it, so a car sees its own light and not the cross traffic's.
+                        // A lamp's face looks back along its box's local −x (the approach it serves).
+                        let lamp = hit.object.map(|i| &scene.boxes[i]).filter(|b| b.class == Class::TrafficLight);
+                        let lit = lamp.is_some_and(|b| {
+                            let face = Vector3::new(-b.yaw.cos(), -b.yaw.sin(), 0.0);
+                            hit.normal.dot(&face) > 0.99 && -dir.dot(&face) > LAMP_BEAM_COS
+                        });
+                        let lamp = lamp.is_some();
+                        let color = if lamp && !lit { LAMP_OFF } else { hit.color };
+                        let shade = if lit { 1.0 } else { 0.45 + 0.55 * hit.normal.dot(&sun).max(0.0) };
                         let fog = (-hit.t / 250.0).exp();
                         for k in 0..3 {
-                            px[k] = round_to_u8(hit.color[k] as f64 * shade * fog + SKY[k] as f64 * (1.0 - fog));
+                            px[k] = round_to_u8(color[k] as f64 * shade * fog + SKY[k] as f64 * (1.0 - fog));
                         }
                     }
                     None => px.copy_from_slice(&SKY),

@@ -411,6 +411,24 @@ impl Town {
         }
     }
 
+    /// The head of traffic light `i` (`lights[i]`), which shows `lamp` (the colour of its current state): a dark
+    /// housing over the approach lane on the far side of the junction, 4.4–5.6 m up, with the lamp face towards the
+    /// approaching car. From the stop line it is ~19 m ahead and ~9° above the camera's axis, inside the 110° × 39°
+    /// view (the pole on the near curb is beside a car waiting at the line and out of view). Overhead, so it is not
+    /// a collision obstacle: these boxes are for the sensors only (`World::scene`), not in `boxes`.
+    pub fn light_head(&self, i: usize, lamp: [u8; 3]) -> [Box3; 2] {
+        let (n, _, k) = self.lights[i];
+        let hw = self.road_half_width();
+        let (p, yaw) = self.approach_point(n, k, -(hw + 0.5), self.cfg.lane_width / 2.0);
+        let (c, s) = (yaw.cos(), yaw.sin());
+        let housing = Box3 { center: [p[0], p[1], 5.0], half: [0.25, 0.5, 0.6], yaw, color: [35, 35, 35], class: Class::Pole };
+        // The lamp: a plate on the housing's approach-facing side, standing out by 2 cm only, so cross traffic sees
+        // the housing and not the other approach's colour.
+        let front = [p[0] - c * 0.255, p[1] - s * 0.255];
+        let lamp = Box3 { center: [front[0], front[1], 5.0], half: [0.015, 0.4, 0.4], yaw, color: lamp, class: Class::TrafficLight };
+        [housing, lamp]
+    }
+
     /// A point on the approach into junction `n` along link `k`, `back` m before the node and `right` m to the right
     /// of the travel direction (on the chord: roads are straight near their junctions), with the travel heading.
     pub fn approach_point(&self, n: usize, k: usize, back: f64, right: f64) -> ([f64; 2], f64) {

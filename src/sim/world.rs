@@ -243,6 +243,15 @@ impl CollisionMemory {
     }
 }
 
+/// The lit lamp of a light head.
+pub fn lamp_color(state: LightState) -> [u8; 3] {
+    match state {
+        LightState::Red => [235, 25, 25],
+        LightState::Yellow => [245, 200, 20],
+        LightState::Green => [30, 225, 70],
+    }
+}
+
 /// Oriented-rectangle overlap in the plane (separating axis test).
 pub fn boxes_overlap(a: ([f64; 2], f64, [f64; 2]), b: ([f64; 2], f64, [f64; 2])) -> bool {
     let axes = |yaw: f64| {
@@ -602,7 +611,7 @@ impl World {
         self.ego_route.junctions.iter().any(|&n| (self.town.nodes[n][0] - self.ego.x).hypot(self.town.nodes[n][1] - self.ego.y) < r)
     }
 
-    /// The scene for the sensors: town + traffic + walkers (the ego itself is not rendered).
+    /// The scene for the sensors: town + traffic + walkers + the light heads (the ego itself is not rendered).
     pub fn scene(&self) -> Scene {
         let mut s = self.town.scene();
         for v in &self.vehicles {
@@ -612,6 +621,10 @@ impl World {
         for w in &self.walkers {
             let p = w.position();
             s.boxes.push(Box3 { center: [p[0], p[1], WALKER_HALF[2]], half: WALKER_HALF, yaw: 0.0, color: [230, 120, 40], class: Class::Pedestrian });
+        }
+        // The light heads in their current state: the camera is the only way the model can tell red from green.
+        for (i, &(n, _, k)) in self.town.lights.iter().enumerate() {
+            s.boxes.extend(self.town.light_head(i, lamp_color(self.light(n, k))));
         }
         s.build_index();
         s
@@ -632,6 +645,44 @@ mod tests {
         let mut t = Town::from_graph(cfg, nodes, links, &[0.0; 4]);
         t.lights = (0..4).map(|k| (0, [0.0, 0.0], k)).collect();
         t
+    }
+
+    #[test]
+    fn a_car_at_the_stop_line_sees_its_light_in_the_camera() {
+        // Ego waiting at the W approach's stop line (heading east, right lane). Its light's lamp is on the far side,
+        // ~19.5 m ahead of the camera and 3 m above it: a 0.8 m plate, ~15 px across at f = 358.5 px.
+        let mut w = World::new(plus_town(), 0, 0, &[1, 0, 4], 1);
+        w.lights = LightCycle { green_s: 20.0, yellow_s: 2.0, all_red_s: 1.0 };
+        w.light_offset = vec![0.0; 5];
+        w.ego.x = -11.5;
+        w.ego.y = -1.75;
+        w.ego.yaw = 0.0;
+        let cam = crate::sim::sensors::Camera::default();
+        let count = |img: &[u8], want: [u8; 3]| img.chunks_exact(3).filter(|p| (0..3).all(|k| (p[k] as i32 - want[k] as i32).abs() < 40)).count();
+        let mut seen = vec![];
+        for t in (0..46).map(|s| s as f64) {
+            w.time = t;
+            let state = w.light(0, 0);
+            if seen.contains(&state) {
+                continue;
+            }
+            seen.push(state);
+            let pose = crate::sim::geometry::EgoPose { x: w.ego.x, y: w.ego.y, yaw: w.ego.yaw };
+            let img = cam.render(&w.scene(), &pose);
+            let (red, green) = (count(&img, lamp_color(LightState::Red)), count(&img, lamp_color(LightState::Green)));
+            match state {
+                LightState::Red => assert!(red > 120 && green < 5, "red light: {red} red, {green} green pixels"),
+                LightState::Green => assert!(green > 120 && red < 5, "green light: {red} red, {green} green pixels"),
+                LightState::Yellow => assert!(count(&img, lamp_color(LightState::Yellow)) > 120 && red < 5 && green < 5),
+            }
+            // The lamp is above the horizon, near the image centre (the lane centre is straight ahead).
+            let want = lamp_color(state);
+            let rows: Vec<usize> = img.chunks_exact(3).enumerate().filter(|(_, p)| (0..3).all(|k| (p[k] as i32 - want[k] as i32).abs() < 40)).map(|(i, _)| i / cam.width as usize).collect();
+            assert!(rows.iter().all(|&r| r < cam.height as usize / 2), "{state:?} lamp below the horizon");
+        }
+        assert_eq!(seen.len(), 3, "the cycle shows all three states");
+        // The heads are for the sensors only: a car under one is no collision.
+        assert!(w.town.boxes.iter().all(|b| b.class != Class::TrafficLight));
     }
 
     #[test]

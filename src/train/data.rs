@@ -185,7 +185,7 @@ pub fn load_route(route: &Route) -> Result<Vec<RawSample>> {
 }
 
 /// Every frame's `measurements/*.json.gz` of a route (the labels need the frames after each sample too).
-fn read_measurements(route: &Route) -> Result<Vec<serde_json::Value>> {
+pub fn read_measurements(route: &Route) -> Result<Vec<serde_json::Value>> {
     (0..route.frames).map(|i| read_gz_json(&route.dir.join(format!("measurements/{i:04}.json.gz")))).collect()
 }
 

@@ -7,7 +7,7 @@
 pub mod data;
 
 use crate::model::{Config, DdimSampler, Model};
-use crate::planning::{candidate_speed, trajectories, Planner, PlanningConfig, Trajectory};
+use crate::planning::{candidate_speed, mean_trajectory, median, trajectories, Planner, PlanningConfig, Trajectory};
 use anyhow::{bail, Context, Result};
 use data::Cache;
 use rand::{seq::SliceRandom, Rng};
@@ -125,8 +125,14 @@ pub struct Validation {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bev_miou: Option<f64>,
     /// The controller's stop decision, read the TF++ way (brake when the desired speed is under `brake_speed`):
-    /// the label's Algorithm-1 speed against the selected candidate's. `None` when the split has no such frame.
+    /// the label's Algorithm-1 speed against the desired speed from the selected candidate (the paper's), from the
+    /// median over the candidates' speeds, and from the mean trajectory.
     pub stop: StopAgreement,
+    pub stop_by_median: StopAgreement,
+    pub stop_by_mean_trajectory: StopAgreement,
+    /// Per validation frame, in the cache's order: (label speed, selected candidate's speed, median speed), m/s.
+    #[serde(skip)]
+    pub frame_speeds: Vec<[f64; 3]>,
 }
 
 /// How often a selected candidate makes the controller brake where the expert stops, and drive where it drives.
@@ -288,7 +294,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let mut planner = Planner::new(PlanningConfig { lambda: None, seed: cfg.seed, ..Default::default() });
     let (mut min_ade, mut min_fde, mut sel_ade, mut losses) = (0.0, 0.0, 0.0, 0.0);
     let mut vars = vec![];
-    let mut stop_frames = vec![];
+    let (mut stop_frames, mut stop_median, mut stop_mean) = (vec![], vec![], vec![]);
     let brake_speed = planner.cfg.controller.brake_speed;
     let visible = visible_mask(dev);
     let (mut bev_loss, mut iou) = (None::<f64>, [(0.0, 0.0); BEV_CLASSES]);
@@ -319,7 +325,10 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
                 sel_ade += scores[sel.unwrap_or(0)].0;
                 let sp: Vec<f64> = cands.iter().map(candidate_speed).collect();
                 let under = sp.iter().filter(|&&v| v < brake_speed).count() as f64 / sp.len() as f64;
-                stop_frames.push((candidate_speed(&label), sp[sel.unwrap_or(0)], under));
+                let label_speed = candidate_speed(&label);
+                stop_frames.push((label_speed, sp[sel.unwrap_or(0)], under));
+                stop_median.push((label_speed, median(&sp), under));
+                stop_mean.push((label_speed, candidate_speed(&mean_trajectory(&cands)), under));
                 let m = sp.iter().sum::<f64>() / sp.len() as f64;
                 vars.push(sp.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (sp.len() - 1) as f64);
             }
@@ -332,7 +341,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let nf = n as f64;
     let present: Vec<f64> = iou.iter().filter(|a| a.1 > 0.0).map(|a| a.0 / a.1).collect();
     let bev_miou = bev_loss.map(|_| present.iter().sum::<f64>() / present.len().max(1) as f64);
-    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf, bev_loss: bev_loss.map(|l| l / nf), bev_miou, stop: StopAgreement::of(&stop_frames, brake_speed) })
+    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf, bev_loss: bev_loss.map(|l| l / nf), bev_miou, stop: StopAgreement::of(&stop_frames, brake_speed), stop_by_median: StopAgreement::of(&stop_median, brake_speed), stop_by_mean_trajectory: StopAgreement::of(&stop_mean, brake_speed), frame_speeds: stop_frames.iter().zip(&stop_median).map(|(a, b)| [a.0, a.1, b.1]).collect() })
 }
 
 /// The training and validation routes of a config: `val_data`, or else every `val_every_nth_route`-th route of `data`.
