@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Reproduce weights/lite.safetensors from scratch on a 2-core CPU in about 80 minutes:
+# Train the lite model from scratch on a 2-core CPU in about 80 minutes (since stop 14's traffic-light lamps the world
+# renders differently, so this trains results/experiments/lights_final.safetensors' recipe, not the shipped weights):
 #   1. expert drives in 12 training towns (seeds 0-11; the evaluation towns are 100-103), TF++ layout with the
 #      camera-shift copy (rgb_augmented/), ~20 min (skipped when <workdir>/data is already there);
 #   2. `endfuser train` (DDPM x0 loss, AdamW amsgrad 3e-4, wd 0.01, camera-shift augmentation 0.5, colour jitter),
