@@ -9,7 +9,8 @@
 //! stop frames (a red light, a leading vehicle, a stop sign, a walker, or none of these).
 use anyhow::{bail, Result};
 use endfuser::model::Model;
-use endfuser::train::{data, split_routes, validate, TrainConfig};
+use endfuser::planning::ControllerConfig;
+use endfuser::train::{data, split_routes, validate, FrameSpeeds, TrainConfig};
 use std::path::{Path, PathBuf};
 use tch::Device;
 
@@ -35,14 +36,14 @@ fn main() -> Result<()> {
         let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
         let v = validate(&model, val, &cfg, max_hits)?;
         println!("{}", serde_json::json!({ "weights": w, "val": v }));
-        stops_by_hazard(&val_routes, &v.frame_speeds, 0.4)?;
+        stops_by_hazard(&val_routes, &v.frame_speeds, ControllerConfig::default().brake_speed)?;
     }
     Ok(())
 }
 
 /// The stop frames (label speed under `brake_speed`) grouped by the hazard flags of the expert's measurements, with
 /// the share the controller would brake on with the selected candidate's speed and with the median speed.
-fn stops_by_hazard(routes: &[data::Route], speeds: &[[f64; 3]], brake_speed: f64) -> Result<()> {
+fn stops_by_hazard(routes: &[data::Route], speeds: &[FrameSpeeds], brake_speed: f64) -> Result<()> {
     let mut hazards = vec![];
     for r in routes {
         let ms = data::read_measurements(r)?;
@@ -53,11 +54,11 @@ fn stops_by_hazard(routes: &[data::Route], speeds: &[[f64; 3]], brake_speed: f64
         }
     }
     let mut rows: std::collections::BTreeMap<&str, [usize; 3]> = Default::default();
-    for (h, s) in hazards.iter().zip(speeds).filter(|(_, s)| s[0] < brake_speed) {
+    for (h, s) in hazards.iter().zip(speeds).filter(|(_, s)| s.label < brake_speed) {
         let e = rows.entry(h).or_default();
         e[0] += 1;
-        e[1] += (s[1] < brake_speed) as usize;
-        e[2] += (s[2] < brake_speed) as usize;
+        e[1] += (s.selected < brake_speed) as usize;
+        e[2] += (s.median < brake_speed) as usize;
     }
     eprintln!("| stop frames by hazard | frames | brakes (selected) | brakes (median) |\n|---|---:|---:|---:|");
     for (h, [n, a, b]) in rows {

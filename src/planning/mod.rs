@@ -86,10 +86,11 @@ impl std::str::FromStr for Selection {
 }
 
 /// Where the controller's desired speed comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SpeedSource {
     /// Algorithm 1's speed of the chosen trajectory (the paper: speed and path from one candidate).
+    #[default]
     Selected,
     /// The median of all candidates' Algorithm 1 speeds; the path still comes from the chosen trajectory. One draw of
     /// a random candidate is a noisy estimate of the speed the set agrees on: at a stop where most candidates stand
@@ -123,7 +124,6 @@ pub struct PlanningConfig {
     pub lambda: Option<f64>,
     pub selection: Selection,
     /// The desired speed: the chosen candidate's, or the median over all candidates.
-    #[serde(default = "default_speed_source")]
     pub speed_source: SpeedSource,
     /// Aim rule for Algorithm 1's yaw. The paper's rule by default.
     pub yaw_aim_rule: AimRule,
@@ -147,7 +147,7 @@ impl Default for PlanningConfig {
         Self {
             lambda: Some(0.4),
             selection: Selection::Random,
-            speed_source: default_speed_source(),
+            speed_source: SpeedSource::default(),
             yaw_aim_rule: AimRule::FarthestWithin,
             entropy_bin_width: 0.5,
             lateral_arc_length: 3.0,
@@ -157,10 +157,6 @@ impl Default for PlanningConfig {
             creep: CreepConfig::default(),
         }
     }
-}
-
-fn default_speed_source() -> SpeedSource {
-    SpeedSource::Selected
 }
 
 /// geometry_msgs/Twist in REP-103 `base_link`: linear.x m/s, angular.z rad/s (positive = left).

@@ -658,7 +658,8 @@ mod tests {
         w.ego.y = -1.75;
         w.ego.yaw = 0.0;
         let cam = crate::sim::sensors::Camera::default();
-        let count = |img: &[u8], want: [u8; 3]| img.chunks_exact(3).filter(|p| (0..3).all(|k| (p[k] as i32 - want[k] as i32).abs() < 40)).count();
+        let near = |p: &[u8], want: [u8; 3]| (0..3).all(|k| (p[k] as i32 - want[k] as i32).abs() < 40);
+        let count = |img: &[u8], want: [u8; 3]| img.chunks_exact(3).filter(|p| near(p, want)).count();
         let mut seen = vec![];
         for t in (0..46).map(|s| s as f64) {
             w.time = t;
@@ -677,7 +678,7 @@ mod tests {
             }
             // The lamp is above the horizon, near the image centre (the lane centre is straight ahead).
             let want = lamp_color(state);
-            let rows: Vec<usize> = img.chunks_exact(3).enumerate().filter(|(_, p)| (0..3).all(|k| (p[k] as i32 - want[k] as i32).abs() < 40)).map(|(i, _)| i / cam.width as usize).collect();
+            let rows: Vec<usize> = img.chunks_exact(3).enumerate().filter(|(_, p)| near(p, want)).map(|(i, _)| i / cam.width as usize).collect();
             assert!(rows.iter().all(|&r| r < cam.height as usize / 2), "{state:?} lamp below the horizon");
         }
         assert_eq!(seen.len(), 3, "the cycle shows all three states");

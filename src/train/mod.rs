@@ -7,7 +7,7 @@
 pub mod data;
 
 use crate::model::{Config, DdimSampler, Model};
-use crate::planning::{candidate_speed, mean_trajectory, median, trajectories, Planner, PlanningConfig, Trajectory};
+use crate::planning::{candidate_speed, mean_trajectory, median, sample_variance, trajectories, Planner, PlanningConfig, Trajectory};
 use anyhow::{bail, Context, Result};
 use data::Cache;
 use rand::{seq::SliceRandom, Rng};
@@ -130,9 +130,19 @@ pub struct Validation {
     pub stop: StopAgreement,
     pub stop_by_median: StopAgreement,
     pub stop_by_mean_trajectory: StopAgreement,
-    /// Per validation frame, in the cache's order: (label speed, selected candidate's speed, median speed), m/s.
+    /// Per validation frame, in the cache's order.
     #[serde(skip)]
-    pub frame_speeds: Vec<[f64; 3]>,
+    pub frame_speeds: Vec<FrameSpeeds>,
+}
+
+/// One validation frame's Algorithm 1 speeds (m/s) and the share of its candidates under the brake threshold.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameSpeeds {
+    pub label: f64,
+    pub selected: f64,
+    pub median: f64,
+    pub mean_trajectory: f64,
+    pub under: f64,
 }
 
 /// How often a selected candidate makes the controller brake where the expert stops, and drive where it drives.
@@ -151,16 +161,16 @@ pub struct StopAgreement {
 }
 
 impl StopAgreement {
-    /// From (label speed, selected speed, share of candidates under the threshold) per frame.
-    pub fn of(frames: &[(f64, f64, f64)], brake_speed: f64) -> Self {
-        let (stops, goes): (Vec<_>, Vec<_>) = frames.iter().partition(|f| f.0 < brake_speed);
-        let share = |v: &[&(f64, f64, f64)], f: &dyn Fn(&(f64, f64, f64)) -> f64| (!v.is_empty()).then(|| v.iter().map(|x| f(x)).sum::<f64>() / v.len() as f64);
+    /// From the frames, with `desired` picking the speed the controller is given (selected, median, ...).
+    pub fn of(frames: &[FrameSpeeds], desired: impl Fn(&FrameSpeeds) -> f64, brake_speed: f64) -> Self {
+        let (stops, goes): (Vec<_>, Vec<_>) = frames.iter().partition(|f| f.label < brake_speed);
+        let share = |v: &[&FrameSpeeds], f: &dyn Fn(&FrameSpeeds) -> f64| (!v.is_empty()).then(|| v.iter().map(|x| f(x)).sum::<f64>() / v.len() as f64);
         Self {
             stop_frames: stops.len(),
-            stop_recall: share(&stops, &|f| (f.1 < brake_speed) as u8 as f64),
-            stop_candidates: share(&stops, &|f| f.2),
-            stop_speed: share(&stops, &|f| f.1),
-            go_recall: share(&goes, &|f| (f.1 >= brake_speed) as u8 as f64),
+            stop_recall: share(&stops, &|f| (desired(f) < brake_speed) as u8 as f64),
+            stop_candidates: share(&stops, &|f| f.under),
+            stop_speed: share(&stops, &desired),
+            go_recall: share(&goes, &|f| (desired(f) >= brake_speed) as u8 as f64),
         }
     }
 }
@@ -294,7 +304,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let mut planner = Planner::new(PlanningConfig { lambda: None, seed: cfg.seed, ..Default::default() });
     let (mut min_ade, mut min_fde, mut sel_ade, mut losses) = (0.0, 0.0, 0.0, 0.0);
     let mut vars = vec![];
-    let (mut stop_frames, mut stop_median, mut stop_mean) = (vec![], vec![], vec![]);
+    let mut frame_speeds = vec![];
     let brake_speed = planner.cfg.controller.brake_speed;
     let visible = visible_mask(dev);
     let (mut bev_loss, mut iou) = (None::<f64>, [(0.0, 0.0); BEV_CLASSES]);
@@ -324,13 +334,14 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
                 let (sel, _) = planner.select(&cands);
                 sel_ade += scores[sel.unwrap_or(0)].0;
                 let sp: Vec<f64> = cands.iter().map(candidate_speed).collect();
-                let under = sp.iter().filter(|&&v| v < brake_speed).count() as f64 / sp.len() as f64;
-                let label_speed = candidate_speed(&label);
-                stop_frames.push((label_speed, sp[sel.unwrap_or(0)], under));
-                stop_median.push((label_speed, median(&sp), under));
-                stop_mean.push((label_speed, candidate_speed(&mean_trajectory(&cands)), under));
-                let m = sp.iter().sum::<f64>() / sp.len() as f64;
-                vars.push(sp.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (sp.len() - 1) as f64);
+                frame_speeds.push(FrameSpeeds {
+                    label: candidate_speed(&label),
+                    selected: sp[sel.unwrap_or(0)],
+                    median: median(&sp),
+                    mean_trajectory: candidate_speed(&mean_trajectory(&cands)),
+                    under: sp.iter().filter(|&&v| v < brake_speed).count() as f64 / sp.len() as f64,
+                });
+                vars.push(sample_variance(&sp));
             }
             Ok(())
         })?;
@@ -341,7 +352,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let nf = n as f64;
     let present: Vec<f64> = iou.iter().filter(|a| a.1 > 0.0).map(|a| a.0 / a.1).collect();
     let bev_miou = bev_loss.map(|_| present.iter().sum::<f64>() / present.len().max(1) as f64);
-    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf, bev_loss: bev_loss.map(|l| l / nf), bev_miou, stop: StopAgreement::of(&stop_frames, brake_speed), stop_by_median: StopAgreement::of(&stop_median, brake_speed), stop_by_mean_trajectory: StopAgreement::of(&stop_mean, brake_speed), frame_speeds: stop_frames.iter().zip(&stop_median).map(|(a, b)| [a.0, a.1, b.1]).collect() })
+    Ok(Validation { min_ade: min_ade / nf, min_fde: min_fde / nf, selected_ade: sel_ade / nf, sigma2_s_mean: vars.iter().sum::<f64>() / nf, sigma2_s_median: q(0.5), sigma2_s_p90: q(0.9), loss: losses / nf, bev_loss: bev_loss.map(|l| l / nf), bev_miou, stop: StopAgreement::of(&frame_speeds, |f| f.selected, brake_speed), stop_by_median: StopAgreement::of(&frame_speeds, |f| f.median, brake_speed), stop_by_mean_trajectory: StopAgreement::of(&frame_speeds, |f| f.mean_trajectory, brake_speed), frame_speeds })
 }
 
 /// The training and validation routes of a config: `val_data`, or else every `val_every_nth_route`-th route of `data`.
@@ -631,14 +642,16 @@ mod tests {
     #[test]
     fn stop_agreement_by_hand() {
         // (label speed, selected speed, share of candidates under 0.4): two stops, one met; two goes, both met.
-        let f = [(0.0, 0.1, 0.9), (0.2, 1.5, 0.3), (3.0, 2.8, 0.0), (6.0, 0.5, 0.1)];
-        let s = StopAgreement::of(&f, 0.4);
+        let f = [(0.0, 0.1, 0.9), (0.2, 1.5, 0.3), (3.0, 2.8, 0.0), (6.0, 0.5, 0.1)].map(|(label, selected, under)| FrameSpeeds { label, selected, median: 9.0, mean_trajectory: 9.0, under });
+        let s = StopAgreement::of(&f, |f| f.selected, 0.4);
         assert_eq!(s.stop_frames, 2);
         assert_eq!(s.stop_recall, Some(0.5));
         assert!((s.stop_candidates.unwrap() - 0.6).abs() < 1e-12);
         assert!((s.stop_speed.unwrap() - 0.8).abs() < 1e-12);
         assert_eq!(s.go_recall, Some(1.0));
-        assert_eq!(StopAgreement::of(&f[2..], 0.4).stop_recall, None);
+        assert_eq!(StopAgreement::of(&f[2..], |f| f.selected, 0.4).stop_recall, None);
+        // Another desired speed (9 m/s everywhere) is read from its own column: no stop is met.
+        assert_eq!(StopAgreement::of(&f, |f| f.median, 0.4).stop_recall, Some(0.0));
     }
 
     #[test]
