@@ -324,9 +324,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         std::fs::create_dir_all(d)?;
     }
     std::fs::write(&a.out, serde_json::to_string_pretty(&res)?)?;
-    let mut md = String::from("| route | RC | IS | DS | km | ped | veh | static | red | stop | outside lanes % | deviation | timeout | blocked | scenarios |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut md = String::from("| route | RC | IS | DS | km | ped | veh | static | red | stop | outside lanes % | deviation | timeout | blocked | stood s (free) | scenarios |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in &rows {
-        md += &format!("| {} | {:.1} | {:.3} | {:.1} | {:.2} | {} | {} | {} | {} | {} | {:.1} | {} | {} | {} | {} |\n", r.name, r.route_completion, r.infraction_score, r.driving_score, r.km, r.collisions_pedestrian, r.collisions_vehicle, r.collisions_static, r.red_lights, r.stop_signs, r.outside_lanes_percent, r.route_deviation, r.timeout, r.blocked, r.scenarios.join(", "));
+        md += &format!("| {} | {:.1} | {:.3} | {:.1} | {:.2} | {} | {} | {} | {} | {} | {:.1} | {} | {} | {} | {:.0} ({:.0}) | {} |\n", r.name, r.route_completion, r.infraction_score, r.driving_score, r.km, r.collisions_pedestrian, r.collisions_vehicle, r.collisions_static, r.red_lights, r.stop_signs, r.outside_lanes_percent, r.route_deviation, r.timeout, r.blocked, r.standing_s.total(), r.standing_s.free, r.scenarios.join(", "));
     }
     let f = |k: &str| if reps == 1 { format!("{:.2}", res[k].as_f64().unwrap()) } else { format!("{:.2} ± {:.2}", res[k]["mean"].as_f64().unwrap(), res[k]["std"].as_f64().unwrap()) };
     md += &format!("\n**{} ({origin}): DS {}, RC {}, IS {}** over {n} routes × {reps} repetitions\n", a.agent, f("driving_score"), f("route_completion"), f("infraction_score"));

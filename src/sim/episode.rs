@@ -101,6 +101,8 @@ pub struct Episode {
     pub km: f64,
     still_since: f64,
     pub blocked: bool,
+    /// Seconds stood still, by what the expert would be waiting for.
+    pub standing: StandingTime,
     /// Scenarios actually placed on the route.
     pub placed: Vec<ScenarioKind>,
     /// Wall time spent ray casting the LiDAR and the camera (s).
@@ -110,6 +112,68 @@ pub struct Episode {
 
 /// CARLA's "agent blocked": no motion for this long.
 const BLOCKED_S: f64 = 90.0;
+/// At or below this speed (m/s) the ego counts as standing still.
+const STILL_SPEED: f64 = 0.1;
+
+/// Time stood still, split by the nearest reason the privileged expert has to wait (an obstacle within
+/// [`StandingTime::NEAR_M`] of the bumper, or a pedestrian near the route). `free` is standing with none of them: a
+/// stop the expert would not make, the time a closed-loop agent loses to a false stop or a missed restart.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct StandingTime {
+    pub red_light: f64,
+    pub vehicle: f64,
+    pub stop_sign: f64,
+    pub yield_gap: f64,
+    pub hazard: f64,
+    pub pedestrian: f64,
+    pub free: f64,
+}
+
+impl StandingTime {
+    pub const NEAR_M: f64 = 10.0;
+    /// A leader slower than this (m/s) is one to wait behind.
+    pub const LEADER_STILL: f64 = 1.0;
+    pub const LEADER_CLOSE_M: f64 = 8.0;
+
+    pub fn add(&mut self, sit: &Situation, dt: f64) {
+        // A leader that is driving away is a reason to stand only while it is still inside the IDM's standstill gap
+        // (4 m, plus a car's length of margin); beyond, the expert accelerates behind it.
+        let leader = sit.leader.filter(|l| l.1 < Self::LEADER_STILL || l.0 < Self::LEADER_CLOSE_M).map(|l| l.0);
+        let near = [(sit.red_light_in, 0), (leader, 1), (sit.stop_in, 2), (sit.yield_in, 3), (sit.hazard_in, 4)]
+            .into_iter()
+            .filter_map(|(d, k)| d.filter(|&d| d < Self::NEAR_M).map(|d| (d, k)))
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        let slot = match near.map(|n| n.1) {
+            Some(0) => &mut self.red_light,
+            Some(1) => &mut self.vehicle,
+            Some(2) => &mut self.stop_sign,
+            Some(3) => &mut self.yield_gap,
+            Some(_) => &mut self.hazard,
+            None if sit.pedestrian_close => &mut self.pedestrian,
+            None => &mut self.free,
+        };
+        *slot += dt;
+    }
+
+    pub fn total(&self) -> f64 {
+        self.red_light + self.vehicle + self.stop_sign + self.yield_gap + self.hazard + self.pedestrian + self.free
+    }
+
+    fn sum(rows: &[RouteSummary]) -> StandingTime {
+        rows.iter().fold(StandingTime::default(), |a, r| {
+            let b = &r.standing_s;
+            StandingTime {
+                red_light: a.red_light + b.red_light,
+                vehicle: a.vehicle + b.vehicle,
+                stop_sign: a.stop_sign + b.stop_sign,
+                yield_gap: a.yield_gap + b.yield_gap,
+                hazard: a.hazard + b.hazard,
+                pedestrian: a.pedestrian + b.pedestrian,
+                free: a.free + b.free,
+            }
+        })
+    }
+}
 
 impl Episode {
     pub fn new(mut cfg: EpisodeConfig) -> Self {
@@ -134,6 +198,7 @@ impl Episode {
             km: 0.0,
             still_since: 0.0,
             blocked: false,
+            standing: StandingTime::default(),
             placed,
             lidar_s: 0.0,
             camera_s: 0.0,
@@ -200,8 +265,11 @@ impl Episode {
     /// Apply the control for one 20 Hz tick.
     pub fn step(&mut self, c: Control) {
         self.km += self.world.ego.v * DT / 1000.0;
+        if self.world.ego.v <= STILL_SPEED {
+            self.standing.add(&self.world.ego_situation(), DT);
+        }
         self.world.step(c.throttle, c.brake, c.steer, DT);
-        if self.world.ego.v > 0.1 {
+        if self.world.ego.v > STILL_SPEED {
             self.still_since = self.world.time;
         } else if self.world.time - self.still_since > BLOCKED_S {
             self.blocked = true;
@@ -264,6 +332,7 @@ impl Episode {
             }),
             red_lights: count(Infraction::RedLight),
             stop_signs: count(Infraction::StopSign),
+            standing_s: self.standing,
             scenarios: self.placed.iter().map(|k| format!("{k:?}")).collect(),
         }
     }
@@ -302,6 +371,8 @@ pub struct RouteSummary {
     pub static_hits: std::collections::BTreeMap<String, usize>,
     pub red_lights: usize,
     pub stop_signs: usize,
+    /// Seconds stood still, by the reason the expert would have to wait (`free`: none).
+    pub standing_s: StandingTime,
     pub scenarios: Vec<String>,
 }
 
@@ -396,6 +467,8 @@ pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
             "route_deviations": per_km(|r| usize::from(r.route_deviation)),
             "blocked": per_km(|r| usize::from(r.blocked)),
         },
+        // Where the route time went while standing: `free` is time lost to stops the expert would not make.
+        "standing_s": StandingTime::sum(rows),
         "per_route": rows,
     })
 }
@@ -437,6 +510,71 @@ mod tests {
             let is = 0.5f64.powi(r.collisions_pedestrian as i32) * 0.6f64.powi(r.collisions_vehicle as i32) * 0.65f64.powi(r.collisions_static as i32) * 0.7f64.powi(r.red_lights as i32) * 0.8f64.powi(r.stop_signs as i32) * (1.0 - r.outside_lanes_percent / 100.0);
             assert!((r.infraction_score - is).abs() < 1e-12 && (r.driving_score - r.route_completion * is).abs() < 1e-9);
         }
+    }
+
+    /// The expert, but every time it would pull away from standing still it keeps braking for `hold` ticks more.
+    struct LateStarter {
+        expert: ExpertAgent,
+        hold: usize,
+        holding: usize,
+        /// Held once already at this standstill.
+        held: bool,
+        restarts: usize,
+    }
+
+    impl Agent for LateStarter {
+        fn needs(&self, _: usize) -> Needs {
+            Needs::default()
+        }
+        fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
+            let mut d = self.expert.act(ep, obs)?;
+            if ep.world.ego.v > STILL_SPEED {
+                self.held = false;
+            } else if !self.held && d.control.throttle > 0.0 {
+                (self.holding, self.held) = (self.hold, true);
+                self.restarts += 1;
+            }
+            if self.holding > 0 {
+                self.holding -= 1;
+                d.control = Control { throttle: 0.0, brake: 1.0, steer: 0.0 };
+            }
+            Ok(d)
+        }
+    }
+
+    #[test]
+    fn standing_time_is_free_only_where_the_expert_would_drive() {
+        // The expert stands only for a reason; an agent that restarts 3 s late adds about 3 s of `free` standing per
+        // restart (less where a new reason to wait turns up meanwhile: the light turns, a leader stops again).
+        let set: Vec<_> = eval_set().into_iter().take(6).collect();
+        let run = |late: Option<usize>| {
+            let (mut free, mut total, mut restarts) = (0.0, 0.0, 0);
+            for (town, route, sc) in &set {
+                let mut ep = Episode::new(eval_cfg(*town, *route, sc.clone()));
+                let mut expert = ExpertAgent::new(&ep);
+                let r = match late {
+                    None => {
+                        drive(&mut ep, &mut expert, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+                        0
+                    }
+                    Some(hold) => {
+                        let mut a = LateStarter { expert, hold, holding: 0, held: false, restarts: 0 };
+                        drive(&mut ep, &mut a, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+                        a.restarts
+                    }
+                };
+                free += ep.standing.free;
+                total += ep.standing.total();
+                restarts += r;
+            }
+            (free, total, restarts)
+        };
+        let (free, total, _) = run(None);
+        assert!(total > 20.0 && free < 0.02 * total, "expert stood {total:.1} s, {free:.1} s of it free");
+        let (late_free, _, restarts) = run(Some(60));
+        let added = late_free - free;
+        assert!(restarts >= 6, "{restarts} restarts");
+        assert!(added > 0.7 * 3.0 * restarts as f64 && added <= 3.0 * restarts as f64 + 1.0, "{added:.1} s free added over {restarts} late restarts");
     }
 
     /// Full throttle, wheel straight: leaves the route at its first turn.
