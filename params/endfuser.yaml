@@ -16,6 +16,7 @@
     safety_lambda: 0.4              # brake when the speed variance exceeds this, (m/s)^2
     selection: random               # random | medoid | mean
     creep_after_s: 55.0             # TF++ creep: standing this long (s) -> 1 s at throttle 0.4 unless blocked; 0 = off
+    creep_reset_m: 0.0              # metres driven before that clock restarts; 0 = TF++ (any motion above 0.1 m/s)
     input_timeout_s: 0.5            # older inputs -> brake + ERROR
     sync_slop_s: 0.03               # camera/LiDAR approximate-time window
     sync_queue_size: 10

@@ -113,6 +113,10 @@ pub struct EvalArgs {
     /// fill the box ahead (the leaderboard calls an agent blocked after 90 s); 0 = off.
     #[arg(long, default_value_t = 55.0)]
     creep_after_s: f64,
+    /// Metres the car must cover before the creep's standstill clock restarts; 0 = TF++ (any frame above
+    /// 0.1 m/s restarts it, so a crawl of a few cm at a time never creeps).
+    #[arg(long, default_value_t = 0.0)]
+    creep_reset_m: f64,
     /// Repetitions with different sampling seeds (seed, seed + 1, …); the table reports mean ± std.
     #[arg(long, default_value_t = 1)]
     reps: usize,
@@ -249,7 +253,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let reps = if model_agent { a.reps.max(1) } else { 1 };
     let mut planning = crate::planning_config(&a.sampling)?;
     planning.naive_speed_reduction = a.naive_kmh / 3.6;
-    planning.creep = endfuser::planning::CreepConfig::after(a.creep_after_s);
+    planning.creep = endfuser::planning::CreepConfig { reset_m: a.creep_reset_m, ..endfuser::planning::CreepConfig::after(a.creep_after_s) };
     if model_agent && a.jobs > 1 && a.model.threads.is_none() {
         tch::set_num_threads(1);
     }
@@ -309,6 +313,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     res["speed_from"] = json!(planning.speed_source);
     res["naive_kmh"] = json!(a.naive_kmh);
     res["creep_after_s"] = json!(a.creep_after_s);
+    res["creep_reset_m"] = json!(a.creep_reset_m);
     res["repetitions"] = json!(reps);
     res["routes"] = json!(n);
     res["set"] = json!(a.set);

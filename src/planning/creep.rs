@@ -18,11 +18,15 @@ pub struct CreepConfig {
     pub throttle: f64,
     /// Speed (m/s) below which the car counts as standing (TF++: 0.1).
     pub still_speed: f64,
+    /// Distance (m) the car must cover before a standstill's clock restarts. TF++ (0) restarts it on any frame
+    /// above `still_speed`, so a planner that inches forward a few centimetres every few seconds is never "stuck"
+    /// and never creeps; with 1 m such a crawl counts as standing.
+    pub reset_m: f64,
 }
 
 impl Default for CreepConfig {
     fn default() -> Self {
-        Self { enabled: true, stuck_s: 55.0, duration_s: 1.0, throttle: 0.4, still_speed: 0.1 }
+        Self { enabled: true, stuck_s: 55.0, duration_s: 1.0, throttle: 0.4, still_speed: 0.1, reset_m: 0.0 }
     }
 }
 
@@ -43,6 +47,9 @@ pub struct Creep {
     pub cfg: CreepConfig,
     still_since: Option<f64>,
     creep_until: Option<f64>,
+    /// Distance covered since the standstill began (m, integrated from the speeds) and the last frame's stamp.
+    moved_m: f64,
+    last_s: Option<f64>,
 }
 
 impl Creep {
@@ -58,14 +65,20 @@ impl Creep {
         if self.still_since.is_some_and(|t| now_s < t) || self.creep_until.is_some_and(|t| now_s < t - self.cfg.duration_s) {
             *self = Self::new(self.cfg); // time went backwards (a replayed bag): start over
         }
+        // A gap in the input is not distance covered: count at most one second per frame.
+        let dt = self.last_s.map_or(0.0, |t| (now_s - t).min(1.0));
+        self.last_s = Some(now_s);
         if speed < self.cfg.still_speed {
             let since = *self.still_since.get_or_insert(now_s);
             if self.creep_until.is_none() && now_s - since > self.cfg.stuck_s {
                 self.creep_until = Some(now_s + self.cfg.duration_s);
-                self.still_since = None;
+                (self.still_since, self.moved_m) = (None, 0.0);
             }
         } else {
-            self.still_since = None;
+            self.moved_m += speed * dt;
+            if self.moved_m >= self.cfg.reset_m {
+                (self.still_since, self.moved_m) = (None, 0.0);
+            }
         }
         match self.creep_until {
             Some(end) if now_s < end && safety_box_points == 0 => {
@@ -122,5 +135,28 @@ mod tests {
         assert!(in_safety_box(3.0, 0.5, 1.0) && !in_safety_box(3.0, 1.0, 1.0) && !in_safety_box(6.0, 0.0, 1.0) && !in_safety_box(3.0, 0.0, 0.2));
         let mut off = Creep::new(CreepConfig { enabled: false, ..Default::default() });
         assert!(!off.apply(0.0, 0.0, 0, &mut u) && !off.apply(1000.0, 0.0, 0, &mut u));
+    }
+
+    /// 20 Hz ticks: 4.9 s standing, then 0.1 s at 0.2 m/s (2 cm), over and over; the ticks that creep.
+    fn crawl(cfg: CreepConfig) -> Vec<usize> {
+        let mut c = Creep::new(cfg);
+        (0..=2400).filter(|k| c.apply(*k as f64 * 0.05, if k % 100 >= 98 { 0.2 } else { 0.0 }, 0, &mut braking())).collect()
+    }
+
+    #[test]
+    fn a_crawl_is_standing_only_with_a_reset_distance() {
+        // TF++: each 2 cm roll restarts the clock, so 120 s of crawling never creeps.
+        assert!(crawl(CreepConfig::default()).is_empty());
+        // reset_m 1: 2 cm per 5 s is 48 cm in 120 s, so the clock runs from tick 0 and the creep starts as in
+        // TF++'s standstill, on the first standing tick after 55 s (tick 1101 is standing), for 20 ticks.
+        let c = crawl(CreepConfig { reset_m: 1.0, ..Default::default() });
+        assert_eq!(c.first(), Some(&1101));
+        assert_eq!(c.iter().take_while(|&&k| k <= 1120).count(), 20);
+        // A car that drives on (5 m/s for 0.3 s = 1.5 m) after 50 s restarts the clock even with reset_m 1: the
+        // creep comes 55 s after the roll (ticks 1006.. stand, so the first creeping tick is 1006 + 1100, or + 1101
+        // where the float stamps put exactly 55 s on the near side).
+        let mut c = Creep::new(CreepConfig { reset_m: 1.0, ..Default::default() });
+        let first = (0..=3000).find(|k| c.apply(*k as f64 * 0.05, if (1000..1006).contains(k) { 5.0 } else { 0.0 }, 0, &mut braking()));
+        assert!(matches!(first, Some(2106..=2107)), "{first:?}");
     }
 }

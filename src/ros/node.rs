@@ -173,7 +173,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         input_timeout_s: params.input_timeout_s,
     };
     let sampling = SamplingConfig { num_candidates: dynamic.num_candidates, ddim_steps: dynamic.ddim_steps, eta: dynamic.eta, seed: Some(params.seed) };
-    let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, creep: crate::planning::CreepConfig::after(params.creep_after_s), ..Default::default() };
+    let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, creep: crate::planning::CreepConfig { reset_m: params.creep_reset_m, ..crate::planning::CreepConfig::after(params.creep_after_s) }, ..Default::default() };
     let pipeline = Pipeline::new(model, sampling, lidar, planning)?;
     let device_name = params.device.clone();
 

@@ -47,6 +47,8 @@ pub struct NodeParams {
     /// TF++'s creep override: after this long standing still (s, by the sensor stamps) drive on for 1 s unless
     /// something is right ahead; 0 turns it off.
     pub creep_after_s: f64,
+    /// Metres driven before a standstill's creep clock restarts (0 = TF++: any frame above 0.1 m/s).
+    pub creep_reset_m: f64,
     /// TF++ RoutePlanner distances (m).
     #[serde(rename = "route.min_distance")]
     pub route_min_distance: f64,
@@ -93,6 +95,7 @@ impl Default for NodeParams {
             lidar_extrinsics: vec![0.0, 0.0, 2.5, 0.0, 0.0, 0.0],
             lidar_merge_previous_sweep: false,
             creep_after_s: 55.0,
+            creep_reset_m: 0.0,
             route_min_distance: 7.5,
             route_max_distance: 50.0,
             topic_camera: "/carla/ego_vehicle/rgb_front/image".into(),
