@@ -6,11 +6,12 @@
 //!
 //! `--frames` scores the first N validation frames instead of the trainer's 256 (which come from the first one or
 //! two validation routes only). On stderr: the stop agreement per hazard the expert's measurements name on the
-//! stop frames (a red light, a leading vehicle, a stop sign, a walker, or none of these).
+//! stop frames (a red light, a leading vehicle, a stop sign, a walker, or none of these), and how often the
+//! controller would pull away where the car stands and the expert drives off.
 use anyhow::{bail, Result};
 use endfuser::model::Model;
 use endfuser::planning::ControllerConfig;
-use endfuser::train::{data, split_routes, validate, FrameSpeeds, TrainConfig};
+use endfuser::train::{data, split_routes, validate, FrameSpeeds, StopAgreement, TrainConfig};
 use std::path::{Path, PathBuf};
 use tch::Device;
 
@@ -64,5 +65,8 @@ fn stops_by_hazard(routes: &[data::Route], speeds: &[FrameSpeeds], brake_speed: 
     for (h, [n, a, b]) in rows {
         eprintln!("| {h} | {n} | {:.0} % | {:.0} % |", 100.0 * a as f64 / n as f64, 100.0 * b as f64 / n as f64);
     }
+    let pct = |x: Option<f64>| x.map_or("-".into(), |x| format!("{:.0} %", 100.0 * x));
+    let (sel, med) = (StopAgreement::of(speeds, |f| f.selected, brake_speed), StopAgreement::of(speeds, |f| f.median, brake_speed));
+    eprintln!("pull-away frames (standing, the expert drives off): {}; the controller drives off on {} (selected), {} (median)", sel.pull_away_frames, pct(sel.pull_away_recall), pct(med.pull_away_recall));
     Ok(())
 }

@@ -138,6 +138,8 @@ pub struct Validation {
 /// One validation frame's Algorithm 1 speeds (m/s) and the share of its candidates under the brake threshold.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameSpeeds {
+    /// The measured ego speed the model was given (m/s).
+    pub ego: f64,
     pub label: f64,
     pub selected: f64,
     pub median: f64,
@@ -158,12 +160,21 @@ pub struct StopAgreement {
     pub stop_speed: Option<f64>,
     /// Share of the other frames where the selected candidate is at or above the threshold (the controller drives).
     pub go_recall: Option<f64>,
+    /// Frames where the car stands (ego speed under [`StopAgreement::STANDING`]) and the expert pulls away (label
+    /// at or above the threshold): the restarts a speed-conditioned planner tends to miss.
+    pub pull_away_frames: usize,
+    /// Share of those where the controller drives too.
+    pub pull_away_recall: Option<f64>,
 }
 
 impl StopAgreement {
+    /// TF++'s standing-still speed (m/s), as in its creep override.
+    pub const STANDING: f64 = 0.1;
+
     /// From the frames, with `desired` picking the speed the controller is given (selected, median, ...).
     pub fn of(frames: &[FrameSpeeds], desired: impl Fn(&FrameSpeeds) -> f64, brake_speed: f64) -> Self {
-        let (stops, goes): (Vec<_>, Vec<_>) = frames.iter().partition(|f| f.label < brake_speed);
+        let (stops, goes): (Vec<&FrameSpeeds>, Vec<&FrameSpeeds>) = frames.iter().partition(|f| f.label < brake_speed);
+        let pulls: Vec<&FrameSpeeds> = goes.iter().copied().filter(|f| f.ego < Self::STANDING).collect();
         let share = |v: &[&FrameSpeeds], f: &dyn Fn(&FrameSpeeds) -> f64| (!v.is_empty()).then(|| v.iter().map(|x| f(x)).sum::<f64>() / v.len() as f64);
         Self {
             stop_frames: stops.len(),
@@ -171,6 +182,8 @@ impl StopAgreement {
             stop_candidates: share(&stops, &|f| f.under),
             stop_speed: share(&stops, &desired),
             go_recall: share(&goes, &|f| (desired(f) >= brake_speed) as u8 as f64),
+            pull_away_frames: pulls.len(),
+            pull_away_recall: share(&pulls, &|f| (desired(f) >= brake_speed) as u8 as f64),
         }
     }
 }
@@ -325,6 +338,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
             let c = model.net.sample(&enc.memory, cfg.val_candidates, &sampler, None);
             let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
             let labels: Vec<f32> = Vec::try_from(b.wps.to_device(Device::Cpu).flatten(0, -1))?;
+            let ego: Vec<f32> = Vec::try_from(b.speed.to_device(Device::Cpu).flatten(0, -1))?;
             let per = (cfg.val_candidates * 16) as usize;
             for (f, label) in trajectories(&labels).enumerate() {
                 let cands: Vec<Trajectory> = trajectories(&c[f * per..(f + 1) * per]).collect();
@@ -335,6 +349,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
                 sel_ade += scores[sel.unwrap_or(0)].0;
                 let sp: Vec<f64> = cands.iter().map(candidate_speed).collect();
                 frame_speeds.push(FrameSpeeds {
+                    ego: ego[f] as f64,
                     label: candidate_speed(&label),
                     selected: sp[sel.unwrap_or(0)],
                     median: median(&sp),
@@ -641,15 +656,19 @@ mod tests {
 
     #[test]
     fn stop_agreement_by_hand() {
-        // (label speed, selected speed, share of candidates under 0.4): two stops, one met; two goes, both met.
-        let f = [(0.0, 0.1, 0.9), (0.2, 1.5, 0.3), (3.0, 2.8, 0.0), (6.0, 0.5, 0.1)].map(|(label, selected, under)| FrameSpeeds { label, selected, median: 9.0, mean_trajectory: 9.0, under });
+        // (ego speed, label speed, selected speed, share of candidates under 0.4): two stops, one met; three goes,
+        // two met, and two of them pull away from standing, one met.
+        let f = [(0.0, 0.0, 0.1, 0.9), (1.0, 0.2, 1.5, 0.3), (0.0, 3.0, 2.8, 0.0), (5.0, 6.0, 0.5, 0.1), (0.05, 1.0, 0.2, 0.9)]
+            .map(|(ego, label, selected, under)| FrameSpeeds { ego, label, selected, median: 9.0, mean_trajectory: 9.0, under });
         let s = StopAgreement::of(&f, |f| f.selected, 0.4);
         assert_eq!(s.stop_frames, 2);
         assert_eq!(s.stop_recall, Some(0.5));
         assert!((s.stop_candidates.unwrap() - 0.6).abs() < 1e-12);
         assert!((s.stop_speed.unwrap() - 0.8).abs() < 1e-12);
-        assert_eq!(s.go_recall, Some(1.0));
+        assert_eq!(s.go_recall, Some(2.0 / 3.0));
+        assert_eq!((s.pull_away_frames, s.pull_away_recall), (2, Some(0.5)));
         assert_eq!(StopAgreement::of(&f[2..], |f| f.selected, 0.4).stop_recall, None);
+        assert_eq!(StopAgreement::of(&f[..2], |f| f.selected, 0.4).pull_away_recall, None);
         // Another desired speed (9 m/s everywhere) is read from its own column: no stop is met.
         assert_eq!(StopAgreement::of(&f, |f| f.median, 0.4).stop_recall, Some(0.0));
     }
