@@ -133,22 +133,24 @@ impl StandingTime {
     pub const NEAR_M: f64 = 10.0;
     /// A leader slower than this (m/s) is one to wait behind.
     pub const LEADER_STILL: f64 = 1.0;
+    /// A leader closer than this (m) is one to wait behind at any speed (the IDM's 4 m standstill gap + a car).
     pub const LEADER_CLOSE_M: f64 = 8.0;
 
     pub fn add(&mut self, sit: &Situation, dt: f64) {
-        // A leader that is driving away is a reason to stand only while it is still inside the IDM's standstill gap
-        // (4 m, plus a car's length of margin); beyond, the expert accelerates behind it.
+        // A leader that is driving away is a reason to stand only while it is still close; beyond, the expert
+        // accelerates behind it.
         let leader = sit.leader.filter(|l| l.1 < Self::LEADER_STILL || l.0 < Self::LEADER_CLOSE_M).map(|l| l.0);
-        let near = [(sit.red_light_in, 0), (leader, 1), (sit.stop_in, 2), (sit.yield_in, 3), (sit.hazard_in, 4)]
-            .into_iter()
-            .filter_map(|(d, k)| d.filter(|&d| d < Self::NEAR_M).map(|d| (d, k)))
-            .min_by(|a, b| a.0.total_cmp(&b.0));
-        let slot = match near.map(|n| n.1) {
-            Some(0) => &mut self.red_light,
-            Some(1) => &mut self.vehicle,
-            Some(2) => &mut self.stop_sign,
-            Some(3) => &mut self.yield_gap,
-            Some(_) => &mut self.hazard,
+        type Slot = fn(&mut StandingTime) -> &mut f64;
+        let reasons: [(Option<f64>, Slot); 5] = [
+            (sit.red_light_in, |s| &mut s.red_light),
+            (leader, |s| &mut s.vehicle),
+            (sit.stop_in, |s| &mut s.stop_sign),
+            (sit.yield_in, |s| &mut s.yield_gap),
+            (sit.hazard_in, |s| &mut s.hazard),
+        ];
+        let nearest = reasons.into_iter().filter_map(|(d, slot)| d.filter(|&d| d < Self::NEAR_M).map(|d| (d, slot))).min_by(|a, b| a.0.total_cmp(&b.0));
+        let slot = match nearest {
+            Some((_, slot)) => slot(self),
             None if sit.pedestrian_close => &mut self.pedestrian,
             None => &mut self.free,
         };
