@@ -178,6 +178,9 @@ struct TrainArgs {
     /// Std (m/s) of the Gaussian noise on the ego-speed input in training, against copycat (0 = off).
     #[arg(long, default_value_t = 1.0)]
     speed_noise: f64,
+    /// Extra copies per epoch of every frame where the car stands and the expert drives off (0 = off).
+    #[arg(long, default_value_t = 0)]
+    oversample_pull_away: usize,
     /// Initialise backbone.* from a TF++ checkpoint (safetensors with TF++ names).
     #[arg(long)]
     init_backbone: Option<PathBuf>,
@@ -233,6 +236,7 @@ fn train(a: TrainArgs) -> Result<()> {
         color_jitter: a.color_jitter,
         shift_augment: a.shift_augment,
         speed_noise: a.speed_noise,
+        oversample_pull_away: a.oversample_pull_away,
         init_backbone: a.init_backbone,
         max_minutes: a.max_minutes,
         max_steps: a.max_steps,

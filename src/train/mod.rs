@@ -67,6 +67,10 @@ pub struct TrainConfig {
     /// next to planning; this is the one our data labels.
     #[serde(default)]
     pub bev_semantic_weight: f64,
+    /// Extra copies per epoch of every pull-away frame (the car stands and the expert drives off; 63 of 12 653 in
+    /// the lights recipe's data), against the missed restarts of a model that learned to stop; 0 = off.
+    #[serde(default)]
+    pub oversample_pull_away: usize,
 }
 
 impl Default for TrainConfig {
@@ -96,6 +100,7 @@ impl Default for TrainConfig {
             jobs: 2,
             ema_decay: 0.0,
             bev_semantic_weight: 0.0,
+            oversample_pull_away: 0,
         }
     }
 }
@@ -186,6 +191,19 @@ impl StopAgreement {
             pull_away_recall: share(&pulls, &|f| (desired(f) >= brake_speed) as u8 as f64),
         }
     }
+}
+
+/// The pull-away frames among `speeds` (N, 1) and `waypoints` (N, 8, 2): the ego stands (under
+/// [`StopAgreement::STANDING`]) and the label's Algorithm 1 speed is at or above `brake_speed`.
+pub fn pull_away_frames(speeds: &Tensor, waypoints: &Tensor, brake_speed: f64) -> Result<Vec<i64>> {
+    let ego: Vec<f32> = Vec::try_from(speeds.flatten(0, -1))?;
+    let wps: Vec<f32> = Vec::try_from(waypoints.flatten(0, -1))?;
+    Ok(trajectories(&wps).zip(ego).enumerate().filter(|(_, (t, v))| (*v as f64) < StopAgreement::STANDING && candidate_speed(t) >= brake_speed).map(|(i, _)| i as i64).collect())
+}
+
+/// One epoch's frame order before shuffling: every frame once, then `copies` more of each of `extra`.
+fn epoch_order(frames: i64, extra: &[i64], copies: usize) -> Vec<i64> {
+    (0..frames).chain((0..copies).flat_map(|_| extra.iter().copied())).collect()
 }
 
 /// Colour augmentation on a float RGB batch (B, 3, H, W) in 0..255.
@@ -505,11 +523,17 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
     let metrics_path = cfg.out.join("metrics.jsonl");
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
-    let steps_per_epoch = (train_set.len() as usize).div_ceil(cfg.batch_size as usize);
+    let brake_speed = PlanningConfig::default().controller.brake_speed;
+    let pull_aways = pull_away_frames(&train_set.speeds.narrow(0, 0, train_set.frames), &train_set.waypoints.narrow(0, 0, train_set.frames), brake_speed)?;
+    if cfg.oversample_pull_away > 0 {
+        log::info!("{} pull-away frames, each {} more times per epoch", pull_aways.len(), cfg.oversample_pull_away);
+    }
+    let epoch_frames = epoch_order(train_set.len(), &pull_aways, cfg.oversample_pull_away);
+    let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
     let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
     while state.epoch < cfg.epochs {
-        let mut order: Vec<i64> = (0..train_set.len()).collect();
+        let mut order = epoch_frames.clone();
         order.shuffle(&mut rng);
         let bar = indicatif::ProgressBar::new(steps_per_epoch as u64);
         bar.set_style(indicatif::ProgressStyle::with_template(&format!("epoch {}/{} {{bar:40}} {{pos}}/{{len}} {{elapsed_precise}} eta {{eta}} {{msg}}", state.epoch + 1, cfg.epochs)).unwrap());
@@ -652,6 +676,19 @@ mod tests {
         bev_iou_counts(&logits, &t, &mut acc);
         assert_eq!(acc[1].0, acc[1].1);
         assert!(acc.iter().enumerate().all(|(c, a)| c == 1 || a.1 == 0.0), "{acc:?}");
+    }
+
+    #[test]
+    fn pull_away_frames_by_hand() {
+        // Three frames: standing with a label that drives off (wp1 → wp3 covers 1 m: 2 m/s), standing with a
+        // label that stays, moving with one that drives off.
+        let go: Vec<f32> = (0..8).flat_map(|w| [0.5 * w as f32, 0.0]).collect();
+        let stay = vec![0.0f32; 16];
+        let wps = Tensor::from_slice(&[go.clone(), stay, go].concat()).view([3, 8, 2]);
+        let speeds = Tensor::from_slice(&[0.0f32, 0.05, 3.0]).view([3, 1]);
+        assert_eq!(pull_away_frames(&speeds, &wps, 0.4).unwrap(), vec![0]);
+        assert_eq!(epoch_order(4, &[0, 2], 2), vec![0, 1, 2, 3, 0, 2, 0, 2]);
+        assert_eq!(epoch_order(4, &[0, 2], 0), vec![0, 1, 2, 3]);
     }
 
     #[test]
