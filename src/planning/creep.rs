@@ -6,6 +6,9 @@
 use super::VehicleControl;
 use serde::{Deserialize, Serialize};
 
+/// TF++'s standing-still speed (m/s): its stuck detector counts the ticks below it.
+pub const TFPP_STILL_SPEED: f64 = 0.1;
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CreepConfig {
@@ -26,7 +29,7 @@ pub struct CreepConfig {
 
 impl Default for CreepConfig {
     fn default() -> Self {
-        Self { enabled: true, stuck_s: 55.0, duration_s: 1.0, throttle: 0.4, still_speed: 0.1, reset_m: 0.0 }
+        Self { enabled: true, stuck_s: 55.0, duration_s: 1.0, throttle: 0.4, still_speed: TFPP_STILL_SPEED, reset_m: 0.0 }
     }
 }
 

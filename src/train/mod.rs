@@ -165,21 +165,24 @@ pub struct StopAgreement {
     pub stop_speed: Option<f64>,
     /// Share of the other frames where the selected candidate is at or above the threshold (the controller drives).
     pub go_recall: Option<f64>,
-    /// Frames where the car stands (ego speed under [`StopAgreement::STANDING`]) and the expert pulls away (label
-    /// at or above the threshold): the restarts a speed-conditioned planner tends to miss.
+    /// Frames where the car stands and the expert pulls away ([`is_pull_away`]): the restarts a speed-conditioned
+    /// planner tends to miss.
     pub pull_away_frames: usize,
     /// Share of those where the controller drives too.
     pub pull_away_recall: Option<f64>,
 }
 
-impl StopAgreement {
-    /// TF++'s standing-still speed (m/s), as in its creep override.
-    pub const STANDING: f64 = 0.1;
+/// A pull-away frame: the ego stands (under TF++'s standing-still speed) and the label's Algorithm 1 speed is at or
+/// above the brake threshold.
+pub fn is_pull_away(ego_speed: f64, label_speed: f64, brake_speed: f64) -> bool {
+    ego_speed < crate::planning::creep::TFPP_STILL_SPEED && label_speed >= brake_speed
+}
 
+impl StopAgreement {
     /// From the frames, with `desired` picking the speed the controller is given (selected, median, ...).
     pub fn of(frames: &[FrameSpeeds], desired: impl Fn(&FrameSpeeds) -> f64, brake_speed: f64) -> Self {
         let (stops, goes): (Vec<&FrameSpeeds>, Vec<&FrameSpeeds>) = frames.iter().partition(|f| f.label < brake_speed);
-        let pulls: Vec<&FrameSpeeds> = goes.iter().copied().filter(|f| f.ego < Self::STANDING).collect();
+        let pulls: Vec<&FrameSpeeds> = goes.iter().copied().filter(|f| is_pull_away(f.ego, f.label, brake_speed)).collect();
         let share = |v: &[&FrameSpeeds], f: &dyn Fn(&FrameSpeeds) -> f64| (!v.is_empty()).then(|| v.iter().map(|x| f(x)).sum::<f64>() / v.len() as f64);
         Self {
             stop_frames: stops.len(),
@@ -193,12 +196,11 @@ impl StopAgreement {
     }
 }
 
-/// The pull-away frames among `speeds` (N, 1) and `waypoints` (N, 8, 2): the ego stands (under
-/// [`StopAgreement::STANDING`]) and the label's Algorithm 1 speed is at or above `brake_speed`.
+/// The pull-away frames ([`is_pull_away`]) among `speeds` (N, 1) and label `waypoints` (N, 8, 2).
 pub fn pull_away_frames(speeds: &Tensor, waypoints: &Tensor, brake_speed: f64) -> Result<Vec<i64>> {
     let ego: Vec<f32> = Vec::try_from(speeds.flatten(0, -1))?;
     let wps: Vec<f32> = Vec::try_from(waypoints.flatten(0, -1))?;
-    Ok(trajectories(&wps).zip(ego).enumerate().filter(|(_, (t, v))| (*v as f64) < StopAgreement::STANDING && candidate_speed(t) >= brake_speed).map(|(i, _)| i as i64).collect())
+    Ok(trajectories(&wps).zip(ego).enumerate().filter(|(_, (t, v))| is_pull_away(*v as f64, candidate_speed(t), brake_speed)).map(|(i, _)| i as i64).collect())
 }
 
 /// One epoch's frame order before shuffling: every frame once, then `copies` more of each of `extra`.
@@ -523,11 +525,14 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
     let metrics_path = cfg.out.join("metrics.jsonl");
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
-    let brake_speed = PlanningConfig::default().controller.brake_speed;
-    let pull_aways = pull_away_frames(&train_set.speeds.narrow(0, 0, train_set.frames), &train_set.waypoints.narrow(0, 0, train_set.frames), brake_speed)?;
-    if cfg.oversample_pull_away > 0 {
-        log::info!("{} pull-away frames, each {} more times per epoch", pull_aways.len(), cfg.oversample_pull_away);
-    }
+    let pull_aways = if cfg.oversample_pull_away > 0 {
+        let brake_speed = PlanningConfig::default().controller.brake_speed;
+        let p = pull_away_frames(&train_set.speeds.narrow(0, 0, train_set.frames), &train_set.waypoints.narrow(0, 0, train_set.frames), brake_speed)?;
+        log::info!("{} pull-away frames, each {} more times per epoch", p.len(), cfg.oversample_pull_away);
+        p
+    } else {
+        vec![]
+    };
     let epoch_frames = epoch_order(train_set.len(), &pull_aways, cfg.oversample_pull_away);
     let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
