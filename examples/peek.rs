@@ -7,15 +7,13 @@
 //! The expert keeps to its lane, so a point the model reached off the lane may never come within 1 m.
 use anyhow::{bail, Context, Result};
 use endfuser::sim::episode::{dev_set, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs};
-use endfuser::sim::town::TownConfig;
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [route, x, y, out] = args.as_slice() else { bail!("usage: peek <route seed> <x> <y> <out.png>") };
     let (route, x, y): (u64, f64, f64) = (route.parse()?, x.parse()?, y.parse()?);
     let (town, route_seed, scenarios) = eval_set().into_iter().chain(dev_set()).find(|s| s.1 == route).with_context(|| format!("route {route} is in neither the evaluation nor the dev set"))?;
-    let cfg = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed, vehicles: 12, walkers: 6, max_seconds: 0.0, scenarios, noise: Default::default() };
-    let mut ep = Episode::new(cfg);
+    let mut ep = Episode::new(EpisodeConfig::evaluation(town, route_seed, scenarios));
     let mut expert = ExpertAgent::new(&ep);
     while !ep.finished() {
         let p = ep.pose();

@@ -11,7 +11,7 @@
 use anyhow::{bail, Result};
 use endfuser::model::Model;
 use endfuser::planning::ControllerConfig;
-use endfuser::train::{data, split_routes, validate, FrameSpeeds, StopAgreement, TrainConfig};
+use endfuser::train::{data, split_routes, validate, FrameSpeeds, TrainConfig};
 use std::path::{Path, PathBuf};
 use tch::Device;
 
@@ -38,6 +38,8 @@ fn main() -> Result<()> {
         let v = validate(&model, val, &cfg, max_hits)?;
         println!("{}", serde_json::json!({ "weights": w, "val": v }));
         stops_by_hazard(&val_routes, &v.frame_speeds, ControllerConfig::default().brake_speed)?;
+        let pct = |x: Option<f64>| x.map_or("-".into(), |x| format!("{:.0} %", 100.0 * x));
+        eprintln!("pull-away frames (standing, the expert drives off): {}; the controller drives off on {} (selected), {} (median)", v.stop.pull_away_frames, pct(v.stop.pull_away_recall), pct(v.stop_by_median.pull_away_recall));
     }
     Ok(())
 }
@@ -65,8 +67,5 @@ fn stops_by_hazard(routes: &[data::Route], speeds: &[FrameSpeeds], brake_speed: 
     for (h, [n, a, b]) in rows {
         eprintln!("| {h} | {n} | {:.0} % | {:.0} % |", 100.0 * a as f64 / n as f64, 100.0 * b as f64 / n as f64);
     }
-    let pct = |x: Option<f64>| x.map_or("-".into(), |x| format!("{:.0} %", 100.0 * x));
-    let (sel, med) = (StopAgreement::of(speeds, |f| f.selected, brake_speed), StopAgreement::of(speeds, |f| f.median, brake_speed));
-    eprintln!("pull-away frames (standing, the expert drives off): {}; the controller drives off on {} (selected), {} (median)", sel.pull_away_frames, pct(sel.pull_away_recall), pct(med.pull_away_recall));
     Ok(())
 }

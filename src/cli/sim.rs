@@ -98,9 +98,9 @@ pub struct EvalArgs {
     agent: String,
     #[arg(long, default_value = "results/eval_expert.json")]
     out: PathBuf,
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = EpisodeConfig::EVAL_VEHICLES)]
     vehicles: usize,
-    #[arg(long, default_value_t = 6)]
+    #[arg(long, default_value_t = EpisodeConfig::EVAL_WALKERS)]
     walkers: usize,
     #[command(flatten)]
     model: crate::ModelArgs,
@@ -265,7 +265,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let n = set.len();
     let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>))> {
         let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
-        let cfg = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: a.vehicles, walkers: a.walkers, max_seconds: 0.0, scenarios: kinds.clone(), noise: a.noise.noise() };
+        let cfg = EpisodeConfig { vehicles: a.vehicles, walkers: a.walkers, noise: a.noise.noise(), ..EpisodeConfig::evaluation(town, route, kinds.clone()) };
         let mut ep = Episode::new(cfg);
         let name = format!("town{town}_route{route}_rep{rep}");
         let none = |_: usize| Needs::default();

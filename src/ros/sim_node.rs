@@ -48,8 +48,8 @@ impl Default for SimNodeParams {
         Self {
             town_seed: 100,
             route_seed: 100_001,
-            vehicles: 12,
-            walkers: 6,
+            vehicles: EpisodeConfig::EVAL_VEHICLES as i64,
+            walkers: EpisodeConfig::EVAL_WALKERS as i64,
             scenarios: String::new(),
             max_seconds: 0.0,
             control_timeout_s: 5.0,

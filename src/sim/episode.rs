@@ -36,6 +36,18 @@ pub struct EpisodeConfig {
     pub noise: SensorNoise,
 }
 
+impl EpisodeConfig {
+    /// Background traffic of the evaluation and dev routes (and the defaults of `sim eval` and the world node).
+    pub const EVAL_VEHICLES: usize = 12;
+    pub const EVAL_WALKERS: usize = 6;
+
+    /// An evaluation or dev route as `sim eval` drives it by default: the standard traffic, the leaderboard's
+    /// route timeout, no sensor noise.
+    pub fn evaluation(town: u64, route_seed: u64, scenarios: Vec<ScenarioKind>) -> Self {
+        Self { town: TownConfig { seed: town, ..Default::default() }, route_seed, vehicles: Self::EVAL_VEHICLES, walkers: Self::EVAL_WALKERS, max_seconds: 0.0, scenarios, noise: SensorNoise::default() }
+    }
+}
+
 /// What an agent (or a data writer) wants sensed this tick.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Needs {
@@ -479,16 +491,12 @@ pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
 mod tests {
     use super::*;
 
-    fn eval_cfg(town: u64, route: u64, scenarios: Vec<ScenarioKind>) -> EpisodeConfig {
-        EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 0.0, scenarios, noise: SensorNoise::default() }
-    }
-
     /// Drive every evaluation route with the agent `make` builds for it; the routes' summaries.
     fn drive_eval_set(make: impl Fn(&Episode) -> Box<dyn Agent>) -> Vec<RouteSummary> {
         eval_set()
             .into_iter()
             .map(|(town, route, sc)| {
-                let mut ep = Episode::new(eval_cfg(town, route, sc));
+                let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
                 let mut agent = make(&ep);
                 drive(&mut ep, agent.as_mut(), &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
                 ep.summary(format!("{town}/{route}"), 0)
@@ -552,7 +560,7 @@ mod tests {
         let run = |late: Option<usize>| {
             let (mut free, mut total, mut restarts) = (0.0, 0.0, 0);
             for (town, route, sc) in &set {
-                let mut ep = Episode::new(eval_cfg(*town, *route, sc.clone()));
+                let mut ep = Episode::new(EpisodeConfig::evaluation(*town, *route, sc.clone()));
                 let mut expert = ExpertAgent::new(&ep);
                 let r = match late {
                     None => {
@@ -595,14 +603,14 @@ mod tests {
     fn leaving_the_route_ends_it_with_a_route_deviation() {
         // The first evaluation route that is 40 m off its start heading 150 m in.
         let (town, route, sc) = eval_set().into_iter().find(|(t, r, sc)| {
-            let ep = Episode::new(eval_cfg(*t, *r, sc.clone()));
+            let ep = Episode::new(EpisodeConfig::evaluation(*t, *r, sc.clone()));
             let rt = &ep.world.ego_route.route;
             let (a, b, c) = (rt[0], rt[1], rt[150.min(rt.len() - 1)]);
             let heading = (b[1] - a[1]).atan2(b[0] - a[0]);
             let (dx, dy) = (c[0] - a[0], c[1] - a[1]);
             (-heading.sin() * dx + heading.cos() * dy).abs() > 40.0
         }).expect("a route that turns early");
-        let mut ep = Episode::new(eval_cfg(town, route, sc));
+        let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
         drive(&mut ep, &mut StraightOn, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
         let r = ep.summary("straight on".into(), 0);
         assert!(r.route_deviation && !r.timeout, "{r:?}");

@@ -184,14 +184,15 @@ impl StopAgreement {
         let (stops, goes): (Vec<&FrameSpeeds>, Vec<&FrameSpeeds>) = frames.iter().partition(|f| f.label < brake_speed);
         let pulls: Vec<&FrameSpeeds> = goes.iter().copied().filter(|f| is_pull_away(f.ego, f.label, brake_speed)).collect();
         let share = |v: &[&FrameSpeeds], f: &dyn Fn(&FrameSpeeds) -> f64| (!v.is_empty()).then(|| v.iter().map(|x| f(x)).sum::<f64>() / v.len() as f64);
+        let drives = |f: &FrameSpeeds| (desired(f) >= brake_speed) as u8 as f64;
         Self {
             stop_frames: stops.len(),
             stop_recall: share(&stops, &|f| (desired(f) < brake_speed) as u8 as f64),
             stop_candidates: share(&stops, &|f| f.under),
             stop_speed: share(&stops, &desired),
-            go_recall: share(&goes, &|f| (desired(f) >= brake_speed) as u8 as f64),
+            go_recall: share(&goes, &drives),
             pull_away_frames: pulls.len(),
-            pull_away_recall: share(&pulls, &|f| (desired(f) >= brake_speed) as u8 as f64),
+            pull_away_recall: share(&pulls, &drives),
         }
     }
 }
