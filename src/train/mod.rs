@@ -435,6 +435,50 @@ pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, 
     Ok(out)
 }
 
+/// The recovery probe: how far the model's plan moves when the car is moved off its path. Each validation frame
+/// and its camera-shift twin (the same moment seen from a car shifted up to 1 m sideways and turned up to 5°, with
+/// the labels moved into that frame) give, at every waypoint, the label's lateral change `d_label` (CARLA y, twin
+/// minus plain) and the plan's `d_pred` (the mean of `candidates` DDIM candidates, twin minus plain). Returned per
+/// waypoint: the least-squares gain of `d_pred` on `d_label` through the origin. 1 means the plan steers back onto
+/// the path as the expert's label does; 0 means the plan ignores where the car is (it drifts with any offset).
+pub fn recovery_response(model: &Model, val: &Cache, frames: i64, candidates: i64, steps: i64, max_hits: f64) -> Result<[f64; 8]> {
+    if !val.has_shifted {
+        bail!("the recovery probe needs the camera-shift twins (a cache built with shifted = true)");
+    }
+    let n = val.frames.min(frames);
+    let sampler = DdimSampler::new(&model.net.schedule, steps, 0.0, model.net.config().diffusion.clip_sample)?;
+    let mut pairs: [Vec<(f64, f64)>; 8] = Default::default();
+    tch::manual_seed(13);
+    let lateral = |t: &Trajectory| -> [f64; 8] { std::array::from_fn(|w| t[w][1] as f64) };
+    for start in (0..n).step_by(4) {
+        let plain: Vec<i64> = (start..(start + 4).min(n)).collect();
+        let idx: Vec<i64> = plain.iter().copied().chain(plain.iter().map(|i| i + val.frames)).collect();
+        let b = batch(val, &idx, model.device, max_hits, None);
+        let c = tch::no_grad(|| {
+            let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
+            model.net.sample(&enc.memory, candidates, &sampler, None)
+        });
+        let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
+        let labels: Vec<f32> = Vec::try_from(b.wps.to_device(Device::Cpu).flatten(0, -1))?;
+        let labels: Vec<[f64; 8]> = trajectories(&labels).map(|t| lateral(&t)).collect();
+        let per = (candidates * 16) as usize;
+        let plans: Vec<[f64; 8]> = (0..idx.len()).map(|f| lateral(&mean_trajectory(&trajectories(&c[f * per..(f + 1) * per]).collect::<Vec<_>>()))).collect();
+        let k = plain.len();
+        for f in 0..k {
+            for w in 0..8 {
+                pairs[w].push((labels[f + k][w] - labels[f][w], plans[f + k][w] - plans[f][w]));
+            }
+        }
+    }
+    Ok(std::array::from_fn(|w| gain_through_origin(&pairs[w])))
+}
+
+/// Least-squares slope b of y = b·x (no intercept) over (x, y) pairs; NaN without any x ≠ 0.
+pub fn gain_through_origin(pairs: &[(f64, f64)]) -> f64 {
+    let (xy, xx) = pairs.iter().fold((0.0, 0.0), |(a, b), (x, y)| (a + x * y, b + x * x));
+    if xx > 0.0 { xy / xx } else { f64::NAN }
+}
+
 /// An exponential moving average of a VarStore's weights, `shadow ← decay · shadow + (1 − decay) · weights` after
 /// every optimiser step (Polyak averaging, as diffusion models are usually shipped). Starts as a copy.
 pub struct Ema {
@@ -631,6 +675,14 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn recovery_gain_by_hand() {
+        // y = 0.5·x exactly, then (1, 1) and (2, 0): (1·1 + 2·0) / (1 + 4) = 0.2. No x → NaN, not a fake 0.
+        assert!((gain_through_origin(&[(2.0, 1.0), (-4.0, -2.0)]) - 0.5).abs() < 1e-12);
+        assert!((gain_through_origin(&[(1.0, 1.0), (2.0, 0.0)]) - 0.2).abs() < 1e-12);
+        assert!(gain_through_origin(&[(0.0, 3.0)]).is_nan());
+    }
 
     #[test]
     fn ema_starts_as_a_copy_and_moves_by_one_minus_decay_per_step() {

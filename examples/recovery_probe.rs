@@ -1,0 +1,37 @@
+//! The recovery probe: does a model steer back onto its path when the car is off it?
+//!
+//!     cargo run --release --example recovery_probe -- <dataset dir> <weights.safetensors>...
+//!
+//! Uses the validation routes `endfuser train` holds out of that dataset (every 10th route) with their camera-shift
+//! twins (the car moved U[−1, 1] m sideways and turned U[−5, 5]°, the labels moved with it), up to 512 frames, the
+//! mean of 32 DDIM candidates (2 steps) per frame. Printed per waypoint (0.25 s apart): the gain of the plan's lateral
+//! change on the label's (`train::recovery_response`). Lane keeping closed loop needs gains near 1 at the waypoints
+//! the PID aims at (a few metres ahead); a gain well under 1 lets every offset grow into a drift.
+use anyhow::{bail, Result};
+use endfuser::model::Model;
+use endfuser::train::{data, recovery_response, split_routes, TrainConfig};
+use std::path::{Path, PathBuf};
+use tch::Device;
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let (data_dir, weights) = match args.as_slice() {
+        [data_dir, weights @ ..] if !weights.is_empty() => (data_dir, weights),
+        _ => bail!("usage: recovery_probe <dataset dir> <weights.safetensors>..."),
+    };
+    let models: Vec<Model> = weights.iter().map(|w| Model::load(Path::new(w), Device::Cpu)).collect::<Result<_, _>>()?;
+    let cfg = TrainConfig { data: vec![PathBuf::from(data_dir)], ..Default::default() };
+    let (_, val_routes) = split_routes(&cfg)?;
+    let hw = models[0].net.config().backbone.image_size;
+    let val = data::Cache::build_with(&val_routes, hw, 2, "validation", true)?;
+    let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
+    let frames = 512.min(val.frames);
+    println!("{frames} validation frames (and their camera-shift twins) from {} routes\n", val_routes.len());
+    println!("| weights | {} |", (0..8).map(|w| format!("gain wp{w} ({:.2} s)", 0.25 * (w + 1) as f64)).collect::<Vec<_>>().join(" | "));
+    println!("|---|{}", "---:|".repeat(8));
+    for (w, model) in weights.iter().zip(&models) {
+        let g = recovery_response(model, &val, frames, 32, 2, max_hits)?;
+        println!("| {w} | {} |", g.map(|x| format!("{x:.2}")).join(" | "));
+    }
+    Ok(())
+}
