@@ -181,6 +181,11 @@ struct TrainArgs {
     /// Extra copies per epoch of every frame where the car stands and the expert drives off (0 = off).
     #[arg(long, default_value_t = 0)]
     oversample_pull_away: usize,
+    /// Epochs (counted from 0) at whose start the learning rate is multiplied by --lr-gamma (TF++'s MultiStepLR).
+    #[arg(long, value_delimiter = ',', default_values_t = [30usize, 40])]
+    lr_milestones: Vec<usize>,
+    #[arg(long, default_value_t = 0.1)]
+    lr_gamma: f64,
     /// Initialise backbone.* from a TF++ checkpoint (safetensors with TF++ names).
     #[arg(long)]
     init_backbone: Option<PathBuf>,
@@ -237,6 +242,8 @@ fn train(a: TrainArgs) -> Result<()> {
         shift_augment: a.shift_augment,
         speed_noise: a.speed_noise,
         oversample_pull_away: a.oversample_pull_away,
+        lr_milestones: a.lr_milestones,
+        lr_gamma: a.lr_gamma,
         init_backbone: a.init_backbone,
         max_minutes: a.max_minutes,
         max_steps: a.max_steps,

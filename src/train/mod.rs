@@ -71,6 +71,27 @@ pub struct TrainConfig {
     /// the lights recipe's data), against the missed restarts of a model that learned to stop; 0 = off.
     #[serde(default)]
     pub oversample_pull_away: usize,
+    /// TF++'s MultiStepLR: the learning rate is multiplied by `lr_gamma` at the start of each of these epochs
+    /// (counted from 0, as PyTorch's scheduler counts them), [30, 40] and 0.1 as in TF++.
+    #[serde(default = "tfpp_lr_milestones")]
+    pub lr_milestones: Vec<usize>,
+    #[serde(default = "tfpp_lr_gamma")]
+    pub lr_gamma: f64,
+}
+
+fn tfpp_lr_milestones() -> Vec<usize> {
+    vec![30, 40]
+}
+
+fn tfpp_lr_gamma() -> f64 {
+    0.1
+}
+
+impl TrainConfig {
+    /// The learning rate of (0-based) `epoch` under the step schedule: lr · gamma^(milestones ≤ epoch).
+    pub fn lr_at_epoch(&self, epoch: usize) -> f64 {
+        self.lr * self.lr_gamma.powi(self.lr_milestones.iter().filter(|&&m| m <= epoch).count() as i32)
+    }
 }
 
 impl Default for TrainConfig {
@@ -101,6 +122,8 @@ impl Default for TrainConfig {
             ema_decay: 0.0,
             bev_semantic_weight: 0.0,
             oversample_pull_away: 0,
+            lr_milestones: tfpp_lr_milestones(),
+            lr_gamma: tfpp_lr_gamma(),
         }
     }
 }
@@ -583,6 +606,11 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let wall0 = state.wall_s;
     let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
     while state.epoch < cfg.epochs {
+        let lr = cfg.lr_at_epoch(state.epoch);
+        if lr != cfg.lr {
+            log::info!("epoch {}: learning rate {lr:.1e}", state.epoch + 1);
+        }
+        opt.set_lr(lr);
         let mut order = epoch_frames.clone();
         order.shuffle(&mut rng);
         let bar = indicatif::ProgressBar::new(steps_per_epoch as u64);
@@ -675,6 +703,18 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn step_schedule_by_hand() {
+        // TF++: 3e-4 for epochs 0-29, 3e-5 for 30-39, 3e-6 from 40 on.
+        let cfg = TrainConfig::default();
+        for (e, lr) in [(0, 3e-4), (29, 3e-4), (30, 3e-5), (39, 3e-5), (40, 3e-6), (45, 3e-6)] {
+            assert!((cfg.lr_at_epoch(e) - lr).abs() < 1e-12, "epoch {e}: {} vs {lr}", cfg.lr_at_epoch(e));
+        }
+        // Milestones in any order; a repeated milestone drops twice, as PyTorch's Counter of milestones does.
+        let cfg = TrainConfig { lr: 1.0, lr_milestones: vec![7, 2, 7], lr_gamma: 0.5, ..Default::default() };
+        assert_eq!([1, 2, 6, 7].map(|e| cfg.lr_at_epoch(e)), [1.0, 0.5, 0.5, 0.125]);
+    }
 
     #[test]
     fn recovery_gain_by_hand() {
