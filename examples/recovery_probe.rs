@@ -9,8 +9,8 @@
 //! the PID aims at (a few metres ahead); a gain well under 1 lets every offset grow into a drift.
 use anyhow::{bail, Result};
 use endfuser::model::Model;
-use endfuser::train::{data, recovery_response, split_routes, TrainConfig};
-use std::path::{Path, PathBuf};
+use endfuser::train::{recovery_response, HeldOut};
+use std::path::Path;
 use tch::Device;
 
 fn main() -> Result<()> {
@@ -20,11 +20,7 @@ fn main() -> Result<()> {
         _ => bail!("usage: recovery_probe <dataset dir> <weights.safetensors>..."),
     };
     let models: Vec<Model> = weights.iter().map(|w| Model::load(Path::new(w), Device::Cpu)).collect::<Result<_, _>>()?;
-    let cfg = TrainConfig { data: vec![PathBuf::from(data_dir)], ..Default::default() };
-    let (_, val_routes) = split_routes(&cfg)?;
-    let hw = models[0].net.config().backbone.image_size;
-    let val = data::Cache::build_with(&val_routes, hw, 2, "validation", true)?;
-    let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
+    let HeldOut { routes: val_routes, cache: val, max_hits } = HeldOut::load(Path::new(data_dir), models[0].net.config().backbone.image_size, true)?;
     let frames = 512.min(val.frames);
     println!("{frames} validation frames (and their camera-shift twins) from {} routes\n", val_routes.len());
     println!("| weights | {} |", (0..8).map(|w| format!("gain wp{w} ({:.2} s)", 0.25 * (w + 1) as f64)).collect::<Vec<_>>().join(" | "));

@@ -9,8 +9,8 @@
 use anyhow::{bail, Result};
 use endfuser::model::Model;
 use endfuser::planning::{candidate_speed, trajectories};
-use endfuser::train::{data, speed_response, split_routes, TrainConfig};
-use std::path::{Path, PathBuf};
+use endfuser::train::{speed_response, HeldOut};
+use std::path::Path;
 use tch::Device;
 
 const SPEEDS: [f64; 6] = [0.0, 2.0, 4.0, 8.0, 10.0, 12.0];
@@ -22,11 +22,7 @@ fn main() -> Result<()> {
         _ => bail!("usage: speed_probe <dataset dir> <weights.safetensors>..."),
     };
     let models: Vec<Model> = weights.iter().map(|w| Model::load(Path::new(w), Device::Cpu)).collect::<Result<_, _>>()?;
-    let cfg = TrainConfig { data: vec![PathBuf::from(data_dir)], ..Default::default() };
-    let (_, val_routes) = split_routes(&cfg)?;
-    let hw = models[0].net.config().backbone.image_size;
-    let val = data::Cache::build(&val_routes, hw, 2, "validation")?;
-    let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
+    let HeldOut { routes: val_routes, cache: val, max_hits } = HeldOut::load(Path::new(data_dir), models[0].net.config().backbone.image_size, false)?;
     let frames = 256.min(val.len());
     let labels: Vec<f32> = Vec::try_from(val.waypoints.narrow(0, 0, frames).flatten(0, -1))?;
     let label_speed = trajectories(&labels).map(|t| candidate_speed(&t)).sum::<f64>() / frames as f64;

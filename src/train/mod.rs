@@ -431,6 +431,34 @@ pub fn split_routes(cfg: &TrainConfig) -> Result<(Vec<data::Route>, Vec<data::Ro
     Ok((routes, val_routes))
 }
 
+/// `candidates` DDIM candidates for every frame of a batch, without gradients, as flat CPU values (frame-major,
+/// 16 per candidate): what the offline probes score.
+fn sample_flat(model: &Model, b: &Batch, candidates: i64, sampler: &DdimSampler) -> Result<Vec<f32>> {
+    let c = tch::no_grad(|| {
+        let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
+        model.net.sample(&enc.memory, candidates, sampler, None)
+    });
+    Ok(Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?)
+}
+
+/// What the offline probes (`examples/speed_probe`, `examples/recovery_probe`) score on: the validation routes
+/// `endfuser train` holds out of a dataset, preprocessed for a model's input size (with their camera-shift twins
+/// when `shifted`), and the LiDAR count that normalises their BEVs.
+pub struct HeldOut {
+    pub routes: Vec<data::Route>,
+    pub cache: Cache,
+    pub max_hits: f64,
+}
+
+impl HeldOut {
+    pub fn load(data_dir: &std::path::Path, image_hw: [i64; 2], shifted: bool) -> Result<Self> {
+        let cfg = TrainConfig { data: vec![data_dir.to_path_buf()], ..Default::default() };
+        let (_, routes) = split_routes(&cfg)?;
+        let cache = Cache::build_with(&routes, image_hw, cfg.jobs, "validation", shifted)?;
+        Ok(Self { routes, cache, max_hits: data::Preprocessor::new(image_hw).max_hits() as f64 })
+    }
+}
+
 /// The copycat probe: the mean Algorithm-1 speed of `candidates` DDIM candidates over the first `frames` validation
 /// frames with the ego-speed input set to each of `speeds` (m/s), whatever the frame's real speed. The expert
 /// (IDM towards ≤ 8 m/s, ≤ 2 m/s² up) plans to speed up from a standstill on a free road and to slow down above
@@ -446,11 +474,7 @@ pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, 
             let idx: Vec<i64> = (start..(start + 8).min(n)).collect();
             let mut b = batch(val, &idx, model.device, max_hits, None);
             b.speed = b.speed.full_like(v);
-            let c = tch::no_grad(|| {
-                let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
-                model.net.sample(&enc.memory, candidates, &sampler, None)
-            });
-            let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
+            let c = sample_flat(model, &b, candidates, &sampler)?;
             planned += trajectories(&c).map(|t| candidate_speed(&t)).sum::<f64>() / candidates as f64;
         }
         out.push((v, planned / n as f64));
@@ -477,11 +501,7 @@ pub fn recovery_response(model: &Model, val: &Cache, frames: i64, candidates: i6
         let plain: Vec<i64> = (start..(start + 4).min(n)).collect();
         let idx: Vec<i64> = plain.iter().copied().chain(plain.iter().map(|i| i + val.frames)).collect();
         let b = batch(val, &idx, model.device, max_hits, None);
-        let c = tch::no_grad(|| {
-            let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
-            model.net.sample(&enc.memory, candidates, &sampler, None)
-        });
-        let c: Vec<f32> = Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?;
+        let c = sample_flat(model, &b, candidates, &sampler)?;
         let labels: Vec<f32> = Vec::try_from(b.wps.to_device(Device::Cpu).flatten(0, -1))?;
         let labels: Vec<[f64; 8]> = trajectories(&labels).map(|t| lateral(&t)).collect();
         let per = (candidates * 16) as usize;
