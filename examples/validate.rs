@@ -2,8 +2,10 @@
 //! every epoch (same frames, candidates, DDIM steps and seed), and print the numbers as JSON, one line per weights
 //! file: minADE / minFDE, selected ADE, the σ²_s distribution, and the controller's stop agreement.
 //!
-//!     cargo run --release --example validate -- [--frames N] <dataset dir> <weights.safetensors>...
+//!     cargo run --release --example validate -- [--frames N] [--every-route] <dataset dir> <weights.safetensors>...
 //!
+//! `--every-route` scores every route of the directory instead of the trainer's held-out split: for a dataset the
+//! weights were not trained on, such as routes in towns outside their training data.
 //! `--frames` scores the first N validation frames instead of the trainer's 256 (which come from the first one or
 //! two validation routes only). On stderr: the stop agreement per hazard the expert's measurements name on the
 //! stop frames (a red light, a leading vehicle, a stop sign, a walker, or none of these), and how often the
@@ -18,15 +20,29 @@ use tch::Device;
 fn main() -> Result<()> {
     let mut args: Vec<String> = std::env::args().skip(1).collect();
     let mut cfg = TrainConfig::default();
-    if args.first().map(String::as_str) == Some("--frames") && args.len() > 1 {
-        cfg.val_frames = args[1].parse()?;
-        args.drain(..2);
+    let mut every_route = false;
+    loop {
+        match args.first().map(String::as_str) {
+            Some("--frames") if args.len() > 1 => {
+                cfg.val_frames = args[1].parse()?;
+                args.drain(..2);
+            }
+            Some("--every-route") => {
+                every_route = true;
+                args.remove(0);
+            }
+            _ => break,
+        }
     }
     let (data_dir, weights) = match args.as_slice() {
         [data_dir, weights @ ..] if !weights.is_empty() => (data_dir, weights),
-        _ => bail!("usage: validate [--frames N] <dataset dir> <weights.safetensors>..."),
+        _ => bail!("usage: validate [--frames N] [--every-route] <dataset dir> <weights.safetensors>..."),
     };
     cfg.data = vec![PathBuf::from(data_dir)];
+    if every_route {
+        // A dataset the model never trained on (e.g. routes in other towns): every route of it is validation.
+        cfg.val_data = cfg.data.clone();
+    }
     let (_, val_routes) = split_routes(&cfg)?;
     let mut cache = None;
     for w in weights {
