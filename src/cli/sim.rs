@@ -70,6 +70,20 @@ pub enum SimCmd {
         /// samples whose label window holds one.
         #[arg(long)]
         perturb: bool,
+        /// Who drives: `expert`, or `model` (DAgger: the EnDfuser weights of --weights drive without the safety
+        /// rule, and every saved frame is labelled by the expert's rollout from that state; implies
+        /// --rollout-labels).
+        #[arg(long, default_value = "expert")]
+        policy: String,
+        /// Label every saved frame with the expert's 2 s rollout from a copy of the world (`expert_waypoints`)
+        /// instead of the driven future.
+        #[arg(long)]
+        rollout_labels: bool,
+        /// `--policy model`: infer every this many 20 Hz ticks, holding the control in between.
+        #[arg(long, default_value_t = 2)]
+        infer_every: usize,
+        #[command(flatten)]
+        model: crate::ModelArgs,
         #[command(flatten)]
         noise: NoiseArgs,
     },
@@ -186,10 +200,24 @@ pub fn run(cmd: SimCmd) -> Result<()> {
             let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
             save(pictures::town_map(&town, &rs, 0.5), &out)
         }
-        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, perturb, noise } => {
-            use endfuser::sim::dataset::{collect_route, CollectConfig};
+        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, perturb, policy, rollout_labels, infer_every, model, noise } => {
+            use endfuser::sim::dataset::{collect_route_driven, CollectConfig};
             if towns > 100 {
                 bail!("--towns {towns}: town seeds 100 and up are the held-out evaluation towns");
+            }
+            let model_drives = match policy.as_str() {
+                "expert" => false,
+                "model" => true,
+                other => bail!("--policy {other}: expected `expert` or `model`"),
+            };
+            if model_drives && perturb {
+                bail!("--perturb disturbs the expert; with --policy model the model drives");
+            }
+            if model_drives {
+                crate::load_model(&model)?; // a bad weights file stops here, before any route starts
+                if jobs > 1 && model.threads.is_none() {
+                    tch::set_num_threads(1);
+                }
             }
             let t0 = std::time::Instant::now();
             let results = parallel(routes, jobs, "routes", |i| {
@@ -204,12 +232,25 @@ pub fn run(cmd: SimCmd) -> Result<()> {
                     scenarios: kinds,
                     noise: noise.noise(),
                 };
-                collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag, shift_camera: !no_shift_camera, perturb: perturb.then(Default::default) }, i)
+                let driver: Option<Box<dyn Agent>> = if model_drives {
+                    let (m, _) = crate::load_model(&model)?;
+                    // The policy as `sim eval --lambda none` drives it: the config's sampling, a random candidate and
+                    // its own speed, seeded per route.
+                    let args = crate::SamplingArgs { candidates: None, steps: None, eta: None, seed: seed as i64 * 1_000_003 + i as i64, lambda: "none".into(), selection: "random".into(), speed_from: "selected".into() };
+                    let sampling = crate::sampling_config(&m, &args);
+                    let planning = crate::planning_config(&args)?;
+                    let pipe = endfuser::pipeline::Pipeline::new(m, sampling, Default::default(), planning)?;
+                    Some(Box::new(ModelAgent::new(pipe, infer_every, format!("route{i}"))))
+                } else {
+                    None
+                };
+                let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag, shift_camera: !no_shift_camera, perturb: perturb.then(Default::default), rollout_labels: rollout_labels || model_drives };
+                collect_route_driven(&cfg, i, driver)
             })?;
             let frames: usize = results.iter().map(|r| r.frames).sum();
             let ds = results.iter().map(|r| r.driving_score).sum::<f64>() / results.len().max(1) as f64;
             let secs = t0.elapsed().as_secs_f64();
-            println!("{} routes, {frames} saved frames in {secs:.1} s ({:.2} saved frames/s, {:.1} simulated ticks/s); expert mean DS {ds:.1}",
+            println!("{} routes, {frames} saved frames in {secs:.1} s ({:.2} saved frames/s, {:.1} simulated ticks/s); {policy} mean DS {ds:.1}",
                 results.len(), frames as f64 / secs, results.iter().map(|r| r.seconds / 0.05).sum::<f64>() / secs);
             std::fs::create_dir_all(&out)?;
             std::fs::write(out.join("collect_summary.json"), serde_json::to_string_pretty(&results)?)?;

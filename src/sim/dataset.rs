@@ -4,7 +4,10 @@
 //! saved every 5th tick (4 Hz). Conversions into TF++'s CARLA conventions (y right, yaw clockwise-positive,
 //! left-handed world) happen here, once, for everything written.
 use super::dynamics::ExpertConfig;
-use super::episode::{drive, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary};
+use super::episode::{drive, expert_rollout, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary};
+
+/// `results.json.gz`'s `meta.labels` of a route whose waypoint labels are expert rollouts (`CollectConfig::rollout_labels`).
+pub const ROLLOUT_LABELS: &str = "expert_rollout";
 use super::perturb::{PerturbConfig, PerturbedExpert};
 use super::geometry::EgoPose;
 #[cfg(test)]
@@ -30,6 +33,10 @@ pub struct CollectConfig {
     /// DART-style steering bursts (`perturb.rs`); frames then carry `expert_perturbed` (the control after the frame
     /// was disturbed), and the trainer skips samples whose label window holds one.
     pub perturb: Option<PerturbConfig>,
+    /// DAgger labels: at every saved frame, roll the expert out from a copy of the world ([`expert_rollout`]) and
+    /// store its 8 future waypoints as `expert_waypoints` (CARLA ego frame; `null` when that rollout was not
+    /// clean), which the trainer prefers to the driven future. Needed whenever someone other than the expert drives.
+    pub rollout_labels: bool,
 }
 
 /// TF++ `camera_translation_augmentation_min/max` (m) and `camera_rotation_augmentation_min/max` (degrees).
@@ -97,6 +104,16 @@ pub fn route_dir(out: &Path, town_seed: u64, route_index: usize) -> PathBuf {
 
 /// Drive one route with the expert and write it; returns the summary (also written as results.json.gz).
 pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSummary> {
+    collect_route_driven(cfg, route_index, None)
+}
+
+/// [`collect_route`] with `driver` at the wheel instead of the expert (DAgger: the model drives, the expert labels
+/// through `rollout_labels`). The measurements' expert fields (target speed, brake, hazards) are then what the
+/// expert would do in the driver's state.
+pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Option<Box<dyn Agent>>) -> Result<RouteSummary> {
+    if driver.is_some() && !cfg.rollout_labels {
+        anyhow::bail!("a collection driven by another agent needs rollout labels (the driven future is not the expert's)");
+    }
     let mut ep = Episode::new(cfg.episode.clone());
     let town_seed = cfg.episode.town.seed;
     let dir = route_dir(&cfg.out, town_seed, route_index);
@@ -115,9 +132,10 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
         b.write("/carla/ego_vehicle/waypoints", "nav_msgs/msg/Path", BAG_T0, &M::Path { header: M::Header { stamp: stamp(0.0), frame_id: "map".into() }, poses })?;
     }
     let save_every = cfg.save_every;
-    let mut agent: Box<dyn Agent> = match cfg.perturb {
-        Some(p) => Box::new(PerturbedExpert::new(&ep, p, save_every, cfg.episode.route_seed)),
-        None => Box::new(ExpertAgent::new(&ep)),
+    let mut agent: Box<dyn Agent> = match (driver, cfg.perturb) {
+        (Some(d), _) => d,
+        (None, Some(p)) => Box::new(PerturbedExpert::new(&ep, p, save_every, cfg.episode.route_seed)),
+        (None, None) => Box::new(ExpertAgent::new(&ep)),
     };
     let mut frame = 0usize;
     // A saved frame needs this tick's half sweep and the previous tick's; no other tick is sensed.
@@ -133,8 +151,19 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             b.write("/carla/ego_vehicle/speedometer", "std_msgs/msg/Float32", t_ns, &M::Float32 { data: obs.speed as f32 })?;
             b.write("/carla/ego_vehicle/odometry", "nav_msgs/msg/Odometry", t_ns, &odometry(&pose, obs.speed, h("map")))?;
         }
+        // A driver may sense other ticks too; frames are saved only every `save_every`.
         let (Some(rgb), Some(sweep)) = (&obs.rgb, &obs.sweep) else { return Ok(()) };
-        let (sit, ctl) = d.expert.clone().expect("the expert drives data collection");
+        if ep.tick % save_every != 0 {
+            return Ok(());
+        }
+        let (sit, ctl) = match &d.expert {
+            Some(e) => e.clone(),
+            None => {
+                let sit = world.ego_situation();
+                let ctl = ExpertAgent::taking_over(world).expert.step(&world.ego, &sit);
+                (sit, ctl)
+            }
+        };
         let m = ep.lidar.pos;
         let pts: Vec<[f64; 3]> = sweep.iter().map(|p| [p[0] as f64 + m[0], -(p[1] as f64 + m[1]), p[2] as f64 + m[2]]).collect();
         write_laz(&dir.join(format!("lidar/{frame:04}.laz")), &pts)?;
@@ -192,6 +221,14 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
             "stop_sign_hazard": sit.stop_in.is_some_and(|d| d < 10.0), "stop_sign_close": sit.stop_in.is_some(), "walker_close": sit.pedestrian_close,
             "augmentation_translation": aug_t, "augmentation_rotation": aug_r
         });
+        if cfg.rollout_labels {
+            let r = expert_rollout(world, save_every, crate::train::data::PRED_LEN);
+            meas["expert_waypoints"] = if r.clean {
+                json!(r.positions.iter().map(|p| { let q = ego_carla(&pose, *p, 0.0); [q[0], q[1]] }).collect::<Vec<_>>())
+            } else {
+                serde_json::Value::Null
+            };
+        }
         if cfg.perturb.is_some() {
             // Only when perturbing, so that plain collections stay byte-identical to earlier ones.
             meas["expert_perturbed"] = json!(d.perturbed);
@@ -205,10 +242,15 @@ pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSum
         b.finish()?;
     }
     let summary = ep.summary(stem, frame);
-    write_gz(&dir.join("results.json.gz"), &json!({
+    let mut results = json!({
         "scores": {"score_composed": summary.driving_score, "score_route": summary.route_completion, "score_penalty": summary.infraction_score},
         "infractions": summary.infractions, "meta": {"duration_game": summary.seconds, "town_seed": town_seed, "route_seed": cfg.episode.route_seed, "scenarios": summary.scenarios},
-    }))?;
+    });
+    if cfg.rollout_labels {
+        // The score is the driver's, the labels the expert's: the trainer keeps such a route at any score.
+        results["meta"]["labels"] = json!(ROLLOUT_LABELS);
+    }
+    write_gz(&dir.join("results.json.gz"), &results)?;
     Ok(summary)
 }
 
@@ -319,11 +361,63 @@ mod tests {
         assert!((u0 - u).abs() > 20.0, "unshifted {u0:.1} vs shifted {u:.1}");
     }
 
+    /// The expert, steering hard right for 0.75 s every 4 s once moving: not the expert's drive.
+    struct Weaver(ExpertAgent);
+
+    impl Agent for Weaver {
+        fn needs(&self, _: usize) -> Needs {
+            Needs::default()
+        }
+        fn act(&mut self, ep: &Episode, obs: &super::super::episode::Observation) -> Result<super::super::episode::Decision> {
+            let mut d = self.0.act(ep, obs)?;
+            if ep.tick >= 60 && ep.tick % 80 < 15 {
+                d.control.steer = 0.3;
+            }
+            d.expert = None; // as a model agent reports it
+            Ok(d)
+        }
+    }
+
+    #[test]
+    fn rollout_labels_are_the_experts_future_and_keep_a_route_someone_else_drove() {
+        use crate::train::data::{find_routes, frame_labels, read_measurements, sample_indices, waypoint_labels};
+        let out = std::env::temp_dir().join(format!("endfuser_rollout_{}", std::process::id()));
+        let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 3003, vehicles: 6, walkers: 3, max_seconds: 16.0, scenarios: vec![], noise: Default::default() };
+        let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: false, perturb: None, rollout_labels: true };
+        // The expert drives: its stored rollouts are the driven future that TF++'s label computes from ego_matrix.
+        collect_route(&cfg, 0).unwrap();
+        let expert_route = crate::train::data::Route { dir: route_dir(&out, 3, 0), frames: 64 };
+        let ms = read_measurements(&expert_route).unwrap();
+        let idx = sample_indices(&ms);
+        assert_eq!(idx.len(), crate::train::data::sample_range(64).len(), "every rollout of the expert's own drive is clean");
+        for &i in &idx {
+            let (stored, driven) = (frame_labels(&ms, i, &expert_route.dir).unwrap(), waypoint_labels(&ms, i, &expert_route.dir).unwrap());
+            for (a, b) in stored.iter().zip(&driven) {
+                assert!((a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4, "frame {i}: rollout {stored:?}, driven {driven:?}");
+            }
+        }
+        // Someone else drives: the labels are the expert's, not the driven future, and the route is trained on
+        // although its score is not 100.
+        let probe = Episode::new(cfg.episode.clone());
+        let s = collect_route_driven(&cfg, 1, Some(Box::new(Weaver(ExpertAgent::new(&probe))))).unwrap();
+        assert!(s.driving_score < 100.0, "the weaving drive scores {}", s.driving_score);
+        let routes = find_routes(std::slice::from_ref(&out), false).unwrap();
+        assert_eq!(routes.len(), 2, "{routes:?}");
+        let weaved = &routes[1];
+        let ms = read_measurements(weaved).unwrap();
+        let apart = sample_indices(&ms).into_iter().filter(|&i| {
+            let (stored, driven) = (frame_labels(&ms, i, &weaved.dir).unwrap(), waypoint_labels(&ms, i, &weaved.dir).unwrap());
+            (stored[7][0] - driven[7][0]).hypot(stored[7][1] - driven[7][1]) > 0.5
+        });
+        assert!(apart.count() >= 5, "the expert's labels differ from the weaving drive");
+        std::fs::remove_dir_all(&out).ok();
+    }
+
     #[test]
     fn a_collected_route_has_consistent_frames_and_labels() {
         let out = std::env::temp_dir().join(format!("endfuser_collect_{}", std::process::id()));
         let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 6, walkers: 3, max_seconds: 6.0, scenarios: vec![ScenarioKind::CutIn], noise: Default::default() };
-        let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None }, 0).unwrap();
+        let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None, rollout_labels: false }, 0).unwrap();
         // 6 s at 20 Hz saved every 5th tick: 24 frames, each with all four files.
         assert_eq!(s.frames, 24);
         for sub in ["rgb", "rgb_augmented", "lidar", "measurements", "boxes", "bev_semantics", "bev_semantics_augmented"] {

@@ -182,6 +182,9 @@ impl EgoRoute {
     }
 }
 
+/// `Clone` so that a privileged look-ahead (the expert's rollout for DAgger labels, `episode::expert_rollout`) can
+/// run on a copy: `step` draws no random numbers, so a copy evolves exactly as the original would.
+#[derive(Clone)]
 pub struct World {
     pub town: Town,
     pub lights: LightCycle,

@@ -26,15 +26,19 @@ pub struct Route {
 }
 
 /// Every route folder under `roots` that TF++ would train on: `results.json.gz` present with
-/// `scores.score_composed` == 100 (unless `all` is set), sorted by path.
+/// `scores.score_composed` == 100 (unless `all` is set), or labelled by expert rollouts whatever its score; sorted
+/// by path.
 pub fn find_routes(roots: &[PathBuf], all: bool) -> Result<Vec<Route>> {
     let mut out = vec![];
     let mut stack: Vec<PathBuf> = roots.to_vec();
     while let Some(d) = stack.pop() {
         if d.join("measurements").is_dir() {
             let res = d.join("results.json.gz");
-            let perfect = res.exists() && read_gz_json(&res)?["scores"]["score_composed"].as_f64().is_some_and(|s| s >= 100.0 - 1e-9);
-            if perfect || all {
+            let results = if res.exists() { Some(read_gz_json(&res)?) } else { None };
+            let perfect = results.as_ref().is_some_and(|r| r["scores"]["score_composed"].as_f64().is_some_and(|s| s >= 100.0 - 1e-9));
+            // DAgger routes: the score is the driver's, every label the expert's (`sim collect --policy model`).
+            let expert_labelled = results.as_ref().is_some_and(|r| r["meta"]["labels"] == crate::sim::dataset::ROLLOUT_LABELS);
+            if perfect || expert_labelled || all {
                 let frames = std::fs::read_dir(d.join("measurements"))?.filter(|e| e.as_ref().is_ok_and(|e| e.file_name().to_string_lossy().ends_with(".json.gz"))).count();
                 out.push(Route { dir: d, frames });
             }
@@ -100,6 +104,20 @@ fn read_laz(path: &Path) -> Result<Vec<[f32; 3]>> {
     r.points().map(|p| p.map(|p| [p.x as f32, p.y as f32, p.z as f32]).with_context(|| format!("reading {}", path.display()))).collect()
 }
 
+/// Frame `i`'s waypoint label: the expert's rollout (`expert_waypoints`, DAgger data) when the frame has one,
+/// else TF++'s driven future ([`waypoint_labels`]).
+pub fn frame_labels(measurements: &[serde_json::Value], i: usize, dir: &Path) -> Result<[[f32; 2]; PRED_LEN]> {
+    let Some(wps) = measurements[i].get("expert_waypoints") else { return waypoint_labels(measurements, i, dir) };
+    let bad = || format!("{}: frame {i}'s expert_waypoints is not {PRED_LEN} [x, y] pairs", dir.display());
+    let rows = wps.as_array().filter(|r| r.len() == PRED_LEN).with_context(bad)?;
+    let mut out = [[0f32; 2]; PRED_LEN];
+    for (w, row) in out.iter_mut().zip(rows) {
+        let xy = row.as_array().filter(|a| a.len() == 2).with_context(bad)?;
+        *w = [xy[0].as_f64().with_context(bad)? as f32, xy[1].as_f64().with_context(bad)? as f32];
+    }
+    Ok(out)
+}
+
 /// TF++ `get_waypoints`: wp_k = R0ᵀ (t_k − t0) for the 8 frames after `i`, from the ego matrices.
 pub fn waypoint_labels(measurements: &[serde_json::Value], i: usize, dir: &Path) -> Result<[[f32; 2]; PRED_LEN]> {
     let m0 = ego_matrix(&measurements[i], dir)?;
@@ -120,10 +138,16 @@ pub fn sample_range(frames: usize) -> std::ops::Range<usize> {
 
 /// The samples trained on: `sample_range`, less those whose label window (the intervals after frames
 /// i..i+PRED_LEN) holds a disturbed control (`expert_perturbed`, recovery data), so every label is the expert's own
-/// driving. Datasets without the field (TF++'s, plain collections) keep every sample.
+/// driving. Datasets without the field (TF++'s, plain collections) keep every sample. A frame with its own expert
+/// rollout label (DAgger) is kept when that rollout was clean (`expert_waypoints` not null), whoever drove after it.
 pub fn sample_indices(ms: &[serde_json::Value]) -> Vec<usize> {
     let disturbed = |k: usize| ms[k]["expert_perturbed"].as_bool().unwrap_or(false);
-    sample_range(ms.len()).filter(|&i| !(i..i + PRED_LEN).any(disturbed)).collect()
+    sample_range(ms.len())
+        .filter(|&i| match ms[i].get("expert_waypoints") {
+            Some(w) => !w.is_null(),
+            None => !(i..i + PRED_LEN).any(disturbed),
+        })
+        .collect()
 }
 
 /// TF++'s camera-shift label transform (`tfpp.md` §7), CARLA ego frame: p' = R(rot)ᵀ · (p − [0, shift]), i.e. a
@@ -207,7 +231,7 @@ fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>>
                 points: read_laz(&dir.join(format!("lidar/{i:04}.laz")))?,
                 target_point: f2("target_point")?,
                 speed: m["speed"].as_f64().with_context(|| format!("{}: frame {i} has no speed", dir.display()))? as f32,
-                waypoints: waypoint_labels(ms, i, dir)?,
+                waypoints: frame_labels(ms, i, dir)?,
                 bev_semantics: read_bev_semantics(&dir.join(format!("bev_semantics/{i:04}.png")))?,
             })
         })
@@ -423,5 +447,22 @@ mod tests {
         // Without the field (TF++ data) nothing is skipped.
         let plain: Vec<serde_json::Value> = (0..40).map(|_| serde_json::json!({})).collect();
         assert_eq!(sample_indices(&plain), (10..31).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn rollout_labels_replace_the_driven_future_and_a_dirty_or_malformed_one_is_refused() {
+        // DAgger frames: the stored rollout is the label, whatever the driven future (here the car stands) or the
+        // disturbance flags say; a null rollout (it ended in an infraction) drops the sample.
+        let wps: Vec<[f64; 2]> = (1..=8).map(|k| [k as f64, -0.5 * k as f64]).collect();
+        let mut ms: Vec<serde_json::Value> = (0..40).map(|_| serde_json::json!({"ego_matrix": [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]], "expert_perturbed": true, "expert_waypoints": wps})).collect();
+        ms[15]["expert_waypoints"] = serde_json::Value::Null;
+        let want: Vec<usize> = (10..31).filter(|&i| i != 15).collect();
+        assert_eq!(sample_indices(&ms), want);
+        let w = frame_labels(&ms, 12, Path::new("t")).unwrap();
+        assert_eq!(w[7], [8.0, -4.0]);
+        assert_eq!(waypoint_labels(&ms, 12, Path::new("t")).unwrap()[7], [0.0, 0.0]);
+        ms[12]["expert_waypoints"] = serde_json::json!(wps[..7]);
+        let e = frame_labels(&ms, 12, Path::new("route_x")).unwrap_err().to_string();
+        assert!(e.contains("route_x") && e.contains("frame 12") && e.contains("expert_waypoints"), "{e}");
     }
 }
