@@ -298,6 +298,19 @@ impl Preprocessor {
     }
 }
 
+/// `Tensor::stack(rows, 0)`, freeing each row once it is copied: the peak is the stacked tensor plus one row, not
+/// twice the cache (a 19k-frame cache with camera-shift twins is 12 GB; `stack` needed 24 and was OOM-killed).
+/// `rows` must be non-empty and of one shape, kind and device.
+pub fn stack_draining(rows: Vec<Tensor>) -> Tensor {
+    let mut shape = vec![rows.len() as i64];
+    shape.extend(rows[0].size());
+    let out = Tensor::empty(shape.as_slice(), (rows[0].kind(), rows[0].device()));
+    for (i, r) in rows.into_iter().enumerate() {
+        out.get(i as i64).copy_(&r);
+    }
+    out
+}
+
 impl Cache {
     /// Load and preprocess every sample of `routes` on `jobs` threads, with a progress bar.
     pub fn build(routes: &[Route], image_hw: [i64; 2], jobs: usize, what: &str) -> Result<Self> {
@@ -374,13 +387,13 @@ impl Cache {
         }
         let n = imgs.len() as i64;
         Ok(Self {
-            images: Tensor::stack(&imgs, 0),
-            bevs: Tensor::stack(&bevs, 0),
+            images: stack_draining(imgs),
+            bevs: stack_draining(bevs),
             target_points: Tensor::from_slice(&tps).view([n, 2]),
             speeds: Tensor::from_slice(&sps).view([n, 1]),
             waypoints: Tensor::from_slice(&wps).view([n, PRED_LEN as i64, 2]),
             // All or nothing: a dataset with labels on only some frames cannot supervise every batch.
-            bev_labels: sem.iter().all(Option::is_some).then(|| Tensor::stack(&sem.into_iter().flatten().collect::<Vec<_>>(), 0)),
+            bev_labels: sem.iter().all(Option::is_some).then(|| stack_draining(sem.into_iter().flatten().collect())),
             frames,
             has_shifted: shifted,
         })
@@ -434,6 +447,16 @@ mod tests {
         assert!((w[0][0] - 3.0).abs() < 1e-6 && (w[0][1] - 2.0).abs() < 1e-6);
         assert_eq!(sample_range(40), 10..31);
         assert_eq!(sample_range(12), 10..10);
+    }
+
+    #[test]
+    fn draining_stack_is_torch_stack() {
+        let rows: Vec<Tensor> = (0..5).map(|i| Tensor::arange(24, (Kind::Uint8, tch::Device::Cpu)).view([2, 3, 4]) * (i + 1)).collect();
+        let want = Tensor::stack(&rows, 0);
+        let got = stack_draining(rows);
+        assert_eq!(got.size(), vec![5, 2, 3, 4]);
+        assert_eq!(got.kind(), Kind::Uint8);
+        assert!(got.equal(&want));
     }
 
     #[test]
