@@ -361,23 +361,6 @@ mod tests {
         assert!((u0 - u).abs() > 20.0, "unshifted {u0:.1} vs shifted {u:.1}");
     }
 
-    /// The expert, steering hard right for 0.75 s every 4 s once moving: not the expert's drive.
-    struct Weaver(ExpertAgent);
-
-    impl Agent for Weaver {
-        fn needs(&self, _: usize) -> Needs {
-            Needs::default()
-        }
-        fn act(&mut self, ep: &Episode, obs: &super::super::episode::Observation) -> Result<super::super::episode::Decision> {
-            let mut d = self.0.act(ep, obs)?;
-            if ep.tick >= 60 && ep.tick % 80 < 15 {
-                d.control.steer = 0.3;
-            }
-            d.expert = None; // as a model agent reports it
-            Ok(d)
-        }
-    }
-
     #[test]
     fn rollout_labels_are_the_experts_future_and_keep_a_route_someone_else_drove() {
         use crate::train::data::{find_routes, frame_labels, read_measurements, sample_indices, waypoint_labels};
@@ -399,7 +382,7 @@ mod tests {
         // Someone else drives: the labels are the expert's, not the driven future, and the route is trained on
         // although its score is not 100.
         let probe = Episode::new(cfg.episode.clone());
-        let s = collect_route_driven(&cfg, 1, Some(Box::new(Weaver(ExpertAgent::new(&probe))))).unwrap();
+        let s = collect_route_driven(&cfg, 1, Some(Box::new(super::super::episode::Weaver(ExpertAgent::new(&probe))))).unwrap();
         assert!(s.driving_score < 100.0, "the weaving drive scores {}", s.driving_score);
         let routes = find_routes(std::slice::from_ref(&out), false).unwrap();
         assert_eq!(routes.len(), 2, "{routes:?}");

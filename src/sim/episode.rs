@@ -521,6 +521,26 @@ pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
     })
 }
 
+/// The expert, steering hard right for 0.75 s every 4 s once moving (a DART-like burst), and reporting no expert
+/// labels, as a model agent does: someone else's drive, for the DAgger tests.
+#[cfg(test)]
+pub(crate) struct Weaver(pub ExpertAgent);
+
+#[cfg(test)]
+impl Agent for Weaver {
+    fn needs(&self, _: usize) -> Needs {
+        Needs::default()
+    }
+    fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
+        let mut d = self.0.act(ep, obs)?;
+        if ep.tick >= 60 && ep.tick % 80 < 15 {
+            d.control.steer = 0.3;
+        }
+        d.expert = None;
+        Ok(d)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -631,23 +651,6 @@ mod tests {
         route.windows(2).map(|w| seg(w[0], w[1])).fold(f64::INFINITY, f64::min)
     }
 
-    /// The expert, with 0.75 s of hard right steer every 4 s once moving (a DART-like burst).
-    struct Drifter(ExpertAgent);
-
-    impl Agent for Drifter {
-        fn needs(&self, _: usize) -> Needs {
-            Needs::default()
-        }
-        fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
-            let mut d = self.0.act(ep, obs)?;
-            if ep.tick >= 60 && ep.tick % 80 < 15 {
-                d.control.steer = 0.3;
-                d.perturbed = true;
-            }
-            Ok(d)
-        }
-    }
-
     #[test]
     fn the_experts_rollout_is_its_own_future_and_brings_a_drifted_car_back() {
         let cfg = EpisodeConfig { max_seconds: 40.0, ..EpisodeConfig::evaluation(3, 3003, vec![ScenarioKind::ALL[0], ScenarioKind::ALL[2]]) };
@@ -675,7 +678,7 @@ mod tests {
         // 2. Someone else drives and knocks the car off its lane: the expert's rollout from there steers back.
         let mut ep = Episode::new(cfg);
         let mut drifted = vec![];
-        let mut agent = Drifter(ExpertAgent::new(&ep));
+        let mut agent = Weaver(ExpertAgent::new(&ep));
         drive(&mut ep, &mut agent, &|_| Needs::default(), &mut |ep, _, _| {
             let route = &ep.world.ego_route.route;
             let off = off_route(route, [ep.world.ego.x, ep.world.ego.y]);
