@@ -643,12 +643,7 @@ mod tests {
 
     /// Distance from `p` to the route polyline.
     fn off_route(route: &[[f64; 2]], p: [f64; 2]) -> f64 {
-        let seg = |a: [f64; 2], b: [f64; 2]| {
-            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-            let t = (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / (dx * dx + dy * dy).max(1e-12)).clamp(0.0, 1.0);
-            (p[0] - a[0] - t * dx).hypot(p[1] - a[1] - t * dy)
-        };
-        route.windows(2).map(|w| seg(w[0], w[1])).fold(f64::INFINITY, f64::min)
+        route.windows(2).map(|w| super::super::town::seg_dist(p, w[0], w[1]).0).fold(f64::INFINITY, f64::min)
     }
 
     #[test]
