@@ -8,8 +8,15 @@ use endfuser::preprocess::{CloudView, Encoding, ImageView, LidarConfig, Preproce
 use endfuser::scene;
 use std::process::Command;
 
+/// Untrained weights from seed 0. `new_init` seeds libtorch's one global generator and draws from it, so two
+/// tests building a model at once on the harness's threads would interleave their draws and get different
+/// weights; `seeded_sampling_is_the_same_in_parallel_threads` compares three models built here.
 fn pipeline() -> Pipeline {
-    let model = Model::new_init(&Config::lite(), tch::Device::Cpu, 0).unwrap();
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let model = {
+        let _init = INIT.lock().unwrap_or_else(|e| e.into_inner());
+        Model::new_init(&Config::lite(), tch::Device::Cpu, 0).unwrap()
+    };
     Pipeline::new(model, SamplingConfig { num_candidates: 128, ddim_steps: 2, eta: 0.0, seed: Some(0) }, LidarConfig::default(), PlanningConfig::default()).unwrap()
 }
 

@@ -18,11 +18,15 @@ pub struct NoiseArgs {
     /// Std of Gaussian camera pixel noise, 8-bit levels (0: noiseless).
     #[arg(long, default_value_t = 0.0)]
     camera_noise: f64,
+    /// Render no traffic-light heads (an ablation: the sensors as they were before the lamps; the lights still
+    /// govern traffic and the expert).
+    #[arg(long)]
+    hide_light_heads: bool,
 }
 
 impl NoiseArgs {
     fn noise(&self) -> SensorNoise {
-        SensorNoise { lidar_range_m: self.lidar_noise, camera_levels: self.camera_noise }
+        SensorNoise { lidar_range_m: self.lidar_noise, camera_levels: self.camera_noise, hide_light_heads: self.hide_light_heads }
     }
 }
 

@@ -101,7 +101,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         walkers: p.walkers as usize,
         max_seconds: p.max_seconds,
         scenarios: p.scenario_kinds()?,
-        noise: SensorNoise { lidar_range_m: p.lidar_noise, camera_levels: p.camera_noise },
+        noise: SensorNoise { lidar_range_m: p.lidar_noise, camera_levels: p.camera_noise, ..Default::default() },
     };
     let mut ep = Episode::new(cfg);
 

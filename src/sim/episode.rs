@@ -15,13 +15,16 @@ use std::collections::VecDeque;
 
 pub const DT: f64 = 0.05;
 
-/// Sensor noise (the world is noiseless by default).
+/// Sensor noise and ablations (by default the world is noiseless and everything in it is sensed).
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
 pub struct SensorNoise {
     /// Std of Gaussian LiDAR range noise, m.
     pub lidar_range_m: f64,
     /// Std of Gaussian per-channel camera pixel noise, in 8-bit levels.
     pub camera_levels: f64,
+    /// Render no traffic-light heads: the world as it was sensed before stop 14, when a light's state was in no
+    /// sensor. For training-data ablations; driving and the expert are unchanged.
+    pub hide_light_heads: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -194,6 +197,7 @@ impl Episode {
         let town = Town::generate(cfg.town.clone());
         let j = town.random_route(cfg.route_seed, 3);
         let mut world = World::new(town, cfg.vehicles, cfg.walkers, &j, cfg.route_seed ^ 0x5eed);
+        world.light_heads_visible = !cfg.noise.hide_light_heads;
         let placed = scenarios::plan(&mut world, &cfg.scenarios);
         let targets = Town::target_points(&world.ego_route.route, 30.0);
         if cfg.max_seconds <= 0.0 {

@@ -201,6 +201,9 @@ pub struct World {
     pub static_hits: Vec<Class>,
     collisions: CollisionMemory,
     next_id: usize,
+    /// Whether the sensors see the traffic-light heads (true unless an ablation hides them; they are no collision
+    /// boxes either way).
+    pub light_heads_visible: bool,
 }
 
 /// What the ego touched: a traffic vehicle (by id), a walker or a town box (by index).
@@ -297,7 +300,7 @@ impl World {
         let n_entries = entries.len();
         let cum = arc_lengths(&route);
         let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries], cum, criteria: RouteCriteria::default() };
-        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], static_hits: vec![], collisions: CollisionMemory::default(), next_id: 1 };
+        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], static_hits: vec![], collisions: CollisionMemory::default(), next_id: 1, light_heads_visible: true };
         for k in 0..n_vehicles {
             let j = w.town.random_route(seed.wrapping_mul(7919).wrapping_add(k as u64), 3);
             let route = w.town.lane_route(&j);
@@ -626,8 +629,10 @@ impl World {
             s.boxes.push(Box3 { center: [p[0], p[1], WALKER_HALF[2]], half: WALKER_HALF, yaw: 0.0, color: [230, 120, 40], class: Class::Pedestrian });
         }
         // The light heads in their current state: the camera is the only way the model can tell red from green.
-        for (i, &(n, _, k)) in self.town.lights.iter().enumerate() {
-            s.boxes.extend(self.town.light_head(i, lamp_color(self.light(n, k))));
+        if self.light_heads_visible {
+            for (i, &(n, _, k)) in self.town.lights.iter().enumerate() {
+                s.boxes.extend(self.town.light_head(i, lamp_color(self.light(n, k))));
+            }
         }
         s.build_index();
         s
@@ -683,6 +688,9 @@ mod tests {
             let want = lamp_color(state);
             let rows: Vec<usize> = img.chunks_exact(3).enumerate().filter(|(_, p)| near(p, want)).map(|(i, _)| i / cam.width as usize).collect();
             assert!(rows.iter().all(|&r| r < cam.height as usize / 2), "{state:?} lamp below the horizon");
+            // The ablation that hides the heads leaves no lamp colour in view.
+            let hidden = World { light_heads_visible: false, ..w.clone() };
+            assert!(count(&cam.render(&hidden.scene(), &pose), want) < 5, "{state:?} lamp seen with the heads hidden");
         }
         assert_eq!(seen.len(), 3, "the cycle shows all three states");
         // The heads are for the sensors only: a car under one is no collision.
