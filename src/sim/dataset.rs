@@ -4,7 +4,7 @@
 //! saved every 5th tick (4 Hz). Conversions into TF++'s CARLA conventions (y right, yaw clockwise-positive,
 //! left-handed world) happen here, once, for everything written.
 use super::dynamics::ExpertConfig;
-use super::episode::{drive, expert_rollout, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary};
+use super::episode::{drive, expert_rollout, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
 
 /// `results.json.gz`'s `meta.labels` of a route whose waypoint labels are expert rollouts (`CollectConfig::rollout_labels`).
 pub const ROLLOUT_LABELS: &str = "expert_rollout";
@@ -250,6 +250,10 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
         // The score is the driver's, the labels the expert's: the trainer keeps such a route at any score.
         results["meta"]["labels"] = json!(ROLLOUT_LABELS);
     }
+    if cfg.episode.noise != SensorNoise::default() {
+        // Noise or hidden heads change only what the data shows, so the data says so itself.
+        results["meta"]["sensors"] = json!(cfg.episode.noise);
+    }
     write_gz(&dir.join("results.json.gz"), &results)?;
     Ok(summary)
 }
@@ -393,6 +397,23 @@ mod tests {
             (stored[7][0] - driven[7][0]).hypot(stored[7][1] - driven[7][1]) > 0.5
         });
         assert!(apart.count() >= 5, "the expert's labels differ from the weaving drive");
+        std::fs::remove_dir_all(&out).ok();
+    }
+
+    #[test]
+    fn results_record_sensor_settings_that_are_not_the_default() {
+        let out = std::env::temp_dir().join(format!("endfuser_sensors_{}", std::process::id()));
+        let meta = |noise: SensorNoise, i: usize| {
+            let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 0, walkers: 0, max_seconds: 0.5, scenarios: vec![], noise };
+            collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: false, perturb: None, rollout_labels: false }, i).unwrap();
+            let f = std::fs::File::open(route_dir(&out, 5, i).join("results.json.gz")).unwrap();
+            let r: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(f)).unwrap();
+            r["meta"].clone()
+        };
+        assert!(meta(SensorNoise::default(), 0).get("sensors").is_none(), "a plain collection is written as before");
+        let hidden = meta(SensorNoise { hide_light_heads: true, ..Default::default() }, 1);
+        assert_eq!(hidden["sensors"]["hide_light_heads"], true, "{hidden}");
+        assert_eq!(hidden["sensors"]["camera_levels"], 0.0);
         std::fs::remove_dir_all(&out).ok();
     }
 
