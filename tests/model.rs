@@ -4,13 +4,8 @@ use endfuser::model::{Config, DdimSampler, Model, WeightsError};
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
-/// libtorch's generator is process-global and the test harness runs tests in parallel threads: every test that
-/// seeds or draws from it holds this lock.
-static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
-    RNG.lock().unwrap_or_else(|e| e.into_inner())
-}
+mod common;
+use common::torch_rng_lock;
 
 /// (key, shape, dtype) rows of the TF++ backbone state dict (a copy of ../shared/reference's file).
 fn tfpp_keys() -> Vec<(String, Vec<i64>, Kind)> {
@@ -44,7 +39,7 @@ fn write_tfpp_file(path: &Path, skip: Option<&str>, extra: Option<&str>) {
 
 #[test]
 fn tfpp_backbone_names_shapes_and_parameter_count() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let model = Model::new_init(&Config::tfpp(), Device::Cpu, 0).unwrap();
     // tfpp.md: backbone total 106,262,148 trainable parameters (+ BatchNorm buffers).
     assert_eq!(model.num_params("backbone."), 106_262_148);
@@ -62,7 +57,7 @@ fn tfpp_backbone_names_shapes_and_parameter_count() {
 
 #[test]
 fn tfpp_backbone_file_loads_strictly_and_errors_name_tensors() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let dir = tempfile::tempdir().unwrap();
     let model = Model::new_init(&Config::tfpp(), Device::Cpu, 0).unwrap();
     let good = dir.path().join("tfpp_backbone.safetensors");
@@ -100,7 +95,7 @@ fn tfpp_backbone_file_loads_strictly_and_errors_name_tensors() {
 
 #[test]
 fn tfpp_forward_shapes() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let model = Model::new_init(&Config::tfpp(), Device::Cpu, 0).unwrap();
     let image = Tensor::rand([1, 3, 256, 1024], (Kind::Float, Device::Cpu)) * 255.0;
     let lidar = Tensor::rand([1, 1, 256, 256], (Kind::Float, Device::Cpu));
@@ -138,7 +133,7 @@ fn lite_inputs() -> (Tensor, Tensor, Tensor, Tensor) {
 
 #[test]
 fn same_seed_same_candidates_on_cpu() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let model = Model::new_init(&Config::lite(), Device::Cpu, 5).unwrap();
     let (img, lid, tp, sp) = lite_inputs();
     let sampler = DdimSampler::new(&model.net.schedule, 2, 0.0, true).unwrap();
@@ -161,7 +156,7 @@ fn same_seed_same_candidates_on_cpu() {
 
 #[test]
 fn candidates_share_one_memory_and_do_not_interact() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let model = Model::new_init(&Config::lite(), Device::Cpu, 5).unwrap();
     let (img, lid, tp, sp) = lite_inputs();
     let sampler = DdimSampler::new(&model.net.schedule, 4, 0.0, true).unwrap();
@@ -183,7 +178,7 @@ fn candidates_share_one_memory_and_do_not_interact() {
 
 #[test]
 fn weights_roundtrip_with_yaml_sidecar() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("lite.safetensors");
     let a = Model::new_init(&Config::lite(), Device::Cpu, 9).unwrap();

@@ -1,5 +1,7 @@
 //! End to end through the pipeline and the CLI: a frame of the generated scene in, a plan out; bad input is an
 //! error, never a panic, and the pipeline keeps working after it.
+mod common;
+use common::torch_rng_lock;
 use endfuser::frames::XyRos;
 use endfuser::model::{Config, Model};
 use endfuser::pipeline::{Pipeline, PipelineError, SamplingConfig, SensorFrame};
@@ -8,13 +10,11 @@ use endfuser::preprocess::{CloudView, Encoding, ImageView, LidarConfig, Preproce
 use endfuser::scene;
 use std::process::Command;
 
-/// Untrained weights from seed 0. `new_init` seeds libtorch's one global generator and draws from it, so two
-/// tests building a model at once on the harness's threads would interleave their draws and get different
-/// weights; `seeded_sampling_is_the_same_in_parallel_threads` compares three models built here.
+/// Untrained weights from seed 0, built under the generator lock: `seeded_sampling_is_the_same_in_parallel_threads`
+/// compares three models built here.
 fn pipeline() -> Pipeline {
-    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let model = {
-        let _init = INIT.lock().unwrap_or_else(|e| e.into_inner());
+        let _rng = torch_rng_lock();
         Model::new_init(&Config::lite(), tch::Device::Cpu, 0).unwrap()
     };
     Pipeline::new(model, SamplingConfig { num_candidates: 128, ddim_steps: 2, eta: 0.0, seed: Some(0) }, LidarConfig::default(), PlanningConfig::default()).unwrap()

@@ -3,13 +3,8 @@
 use endfuser::model::{DdimSampler, NoiseSchedule};
 use tch::{Kind, Tensor};
 
-/// libtorch's generator is process-global and the test harness runs tests in parallel threads: every test that
-/// seeds or draws from it holds this lock.
-static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
-    RNG.lock().unwrap_or_else(|e| e.into_inner())
-}
+mod common;
+use common::torch_rng_lock;
 
 const K: usize = 100;
 
@@ -20,7 +15,7 @@ fn abar(t: f64) -> f64 {
 
 #[test]
 fn squared_cosine_schedule_telescopes_to_the_closed_form() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let s = NoiseSchedule::squared_cosine(K);
     assert_eq!(s.alphas_cumprod.len(), K);
     // Without clipping, Π (1 − β_i) telescopes: ᾱ_k = ā((k+1)/K) / ā(0).
@@ -35,7 +30,7 @@ fn squared_cosine_schedule_telescopes_to_the_closed_form() {
 
 #[test]
 fn trailing_timesteps() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     assert_eq!(DdimSampler::trailing_timesteps(100, 1), vec![99]);
     assert_eq!(DdimSampler::trailing_timesteps(100, 2), vec![99, 49]);
     assert_eq!(DdimSampler::trailing_timesteps(100, 3), vec![99, 66, 32]);
@@ -48,7 +43,7 @@ fn trailing_timesteps() {
 
 #[test]
 fn ddim_coefficients_match_the_closed_form() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let s = NoiseSchedule::squared_cosine(K);
     for eta in [0.0, 0.5, 1.0] {
         for steps in [1, 2, 4, 16, 100] {
@@ -135,7 +130,7 @@ fn sample_mixture(steps: i64, mus: &[[f64; 2]], ws: &[f64], s: f64) -> (Vec<f64>
 ///   each recovered mean is closer to its own component than half the separation (0.61).
 #[test]
 fn ddim_reproduces_a_gaussian_mixture() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let mus = [[-0.5, 0.4], [0.5, -0.3]];
     let ws = [0.3, 0.7];
     for (steps, tol_w, tol_m) in [(100, 0.01, 0.015), (16, 0.02, 0.04), (2, 0.15, 0.5)] {
@@ -150,7 +145,7 @@ fn ddim_reproduces_a_gaussian_mixture() {
 
 #[test]
 fn eta_one_adds_fresh_noise_and_is_seeded() {
-    let _rng = rng_lock();
+    let _rng = torch_rng_lock();
     let sched = NoiseSchedule::squared_cosine(K);
     let mus = [[-0.5, 0.4], [0.5, -0.3]];
     let ws = [0.3, 0.7];

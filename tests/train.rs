@@ -1,5 +1,7 @@
 //! The trainer on our own data: the TF++-layout reader loads a collected drive through the inference
 //! preprocessing and its labels agree with the speedometer; collection and training are bit-for-bit reproducible.
+mod common;
+use common::torch_rng_lock;
 use endfuser::sim::dataset::{collect_route, CollectConfig};
 use endfuser::sim::episode::EpisodeConfig;
 use endfuser::sim::town::TownConfig;
@@ -64,14 +66,10 @@ fn tree(root: &std::path::Path) -> std::collections::BTreeMap<std::path::PathBuf
     out
 }
 
-/// libtorch has one global random generator, and the test harness runs this file's tests on parallel threads: a
-/// training that overlaps another draws from the same stream and is no longer a function of its seed. Every test
-/// that trains holds this lock.
-static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 #[test]
 fn collection_and_training_are_reproducible_from_the_seed() {
-    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let _rng = torch_rng_lock();
     // What `train_lite.sh` relies on for "retraining reproduces the shipped model": the same seeds give the same
     // dataset, byte for byte, and the same weights; another training seed gives other weights.
     let collect = |dir: &std::path::Path| {
@@ -113,7 +111,7 @@ fn collection_and_training_are_reproducible_from_the_seed() {
 
 #[test]
 fn the_bev_semantic_head_trains_on_collected_labels_and_bad_setups_are_errors() {
-    let _rng = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let _rng = torch_rng_lock();
     let dir = tempfile::tempdir().unwrap();
     for (i, (town, route)) in [(3u64, 9u64), (4, 10)].into_iter().enumerate() {
         let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default() };
