@@ -1,29 +1,36 @@
 #!/usr/bin/env bash
-# Train the lite model from scratch on a 2-core CPU in about 80 minutes (since stop 14's traffic-light lamps the world
-# renders differently, so this trains results/experiments/lights_final.safetensors' recipe, not the shipped weights):
+# Train the shipped lite model (weights/lite.safetensors) from scratch on a 2-core CPU in about 80 minutes:
 #   1. expert drives in 12 training towns (seeds 0-11; the evaluation towns are 100-103), TF++ layout with the
-#      camera-shift copy (rgb_augmented/), ~20 min (skipped when <workdir>/data is already there);
+#      camera-shift copy (rgb_augmented/), ~20 min (skipped when <workdir>/data is already there). With
+#      --hide-light-heads: the shipped weights were trained before stop 14 gave the traffic lights visible lamps, and
+#      this renders the sensors as they were then (the lights still govern traffic and the expert);
 #   2. `endfuser train` (DDPM x0 loss, AdamW amsgrad 3e-4, wd 0.01, camera-shift augmentation 0.5, colour jitter),
-#      ego-speed input noise 1 m/s, stopped after the epoch that passes 50 min;
+#      ego-speed input noise 1 m/s, 7 epochs (~7.5 min each here). A fixed epoch count, not a time budget, so that a
+#      slower machine trains the same weights, only later (the shipped run was `--epochs 40 --max-minutes 50`, which
+#      stopped after epoch 7);
 #   3. the final checkpoint + its YAML sidecar copied to weights/, the curves to weights/lite_curves.png.
 # Usage: launch_scripts/train_lite.sh [workdir]   (default: runs/train_lite; the data goes to <workdir>/data)
+# Environment: ROUTES (40), EPOCHS (7), SEED (0), LIGHT_HEADS=1 to train in today's world with lamps instead, and
+# MINUTES to stop after the epoch that passes a wall-time budget.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$ROOT"
 source launch_scripts/env.sh
 WORK="${1:-runs/train_lite}"
 ROUTES="${ROUTES:-40}"
-MINUTES="${MINUTES:-50}"
+EPOCHS="${EPOCHS:-7}"
+MINUTES="${MINUTES:-}"
+HEADS_FLAG=$( [ "${LIGHT_HEADS:-0}" = 1 ] || echo --hide-light-heads )
 SEED="${SEED:-0}"
 cargo build --release --quiet
 BIN=target/release/endfuser
 t0=$(date +%s)
 if [ ! -f "$WORK/data/collect_summary.json" ]; then
-  "$BIN" sim collect --out "$WORK/data" --routes "$ROUTES" --towns 12 --seed "$SEED" --seconds 200 --scenarios 2 --jobs 2
+  "$BIN" sim collect --out "$WORK/data" --routes "$ROUTES" --towns 12 --seed "$SEED" --seconds 200 --scenarios 2 --jobs 2 $HEADS_FLAG
 fi
 t1=$(date +%s)
-"$BIN" train --data "$WORK/data" --out "$WORK/run" --preset lite --epochs 40 --batch-size 16 --noises-per-frame 4 \
-  --seed "$SEED" --max-minutes "$MINUTES" $( [ -f "$WORK/run/checkpoint.safetensors" ] && echo --resume )
+"$BIN" train --data "$WORK/data" --out "$WORK/run" --preset lite --epochs "$EPOCHS" --batch-size 16 --noises-per-frame 4 \
+  --seed "$SEED" ${MINUTES:+--max-minutes "$MINUTES"} $( [ -f "$WORK/run/checkpoint.safetensors" ] && echo --resume )
 t2=$(date +%s)
 mkdir -p weights
 cp "$WORK/run/final.safetensors" weights/lite.safetensors

@@ -45,6 +45,7 @@ backbone:
   fusion_block_exp: 4
   normalize_imagenet: true
   bev_fpn: false
+  bev_channels: 64
 denoiser:
   d_model: 96
   n_layers: 2
@@ -65,6 +66,8 @@ diffusion:
   y_range:
   - -16.0
   - 16.0
+aux:
+  bev_semantic: false
 runtime:
   half_on_cuda: false
   cudnn_benchmark: false
