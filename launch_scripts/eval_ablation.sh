@@ -10,7 +10,11 @@
 # Repetitions can also be added later, one sampling seed at a time: SEED=1 launch_scripts/eval_ablation.sh 1 none
 # writes results/eval_lite_seed1.json (and so on per configuration), and ablation_table.py pools every repetition
 # it finds for a row.
-# Usage: [SEED=n] [BIN=path] launch_scripts/eval_ablation.sh [reps] [configs...]   configs ⊆ {none, l0.3, l0.4, naive1, medoid}
+# The Table 1 in the README was measured before stop 14 gave the traffic lights visible lamps, the world the shipped
+# weights were trained in; HIDE_LIGHT_HEADS=1 evaluates in that world (`sim eval --hide-light-heads`: the lights still govern
+# traffic, only the sensors lose the lamps); the default is today's world with lamps.
+# Usage: [SEED=n] [BIN=path] [HIDE_LIGHT_HEADS=1] launch_scripts/eval_ablation.sh [reps] [configs...]
+#        configs ⊆ {none, l0.3, l0.4, naive1, medoid}
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$ROOT"
@@ -21,6 +25,8 @@ CONFIGS=("${@:-none l0.3 l0.4 naive1}")
 read -r -a CONFIGS <<< "${CONFIGS[*]}"
 BIN="${BIN:-target/release/endfuser}"
 SEED="${SEED:-0}"
+WORLD=()
+[ "${HIDE_LIGHT_HEADS:-0}" = 1 ] && WORLD=(--hide-light-heads)
 mkdir -p results
 for c in "${CONFIGS[@]}"; do
   case "$c" in
@@ -35,7 +41,7 @@ for c in "${CONFIGS[@]}"; do
     out="${out%.json}_seed$SEED.json"
     extra=()
   fi
-  "$BIN" sim eval --agent model --weights weights/lite.safetensors --reps "$REPS" --seed "$SEED" --jobs 2 --infer-every 2 "${args[@]}" --out "$out" "${extra[@]}"
+  "$BIN" sim eval --agent model --weights weights/lite.safetensors --reps "$REPS" --seed "$SEED" --jobs 2 --infer-every 2 "${WORLD[@]}" "${args[@]}" --out "$out" "${extra[@]}"
 done
 .venv/bin/python launch_scripts/ablation_table.py results/ablation.md
 if [ -f results/uncertainty.csv ]; then
