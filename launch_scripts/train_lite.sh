@@ -1,16 +1,17 @@
 #!/usr/bin/env bash
-# Train the shipped lite model (weights/lite.safetensors) from scratch on a 2-core CPU in about 80 minutes:
+# Train the shipped lite model (weights/lite.safetensors) from scratch on a 2-core CPU in about 70 minutes:
 #   1. expert drives in 12 training towns (seeds 0-11; the evaluation towns are 100-103), TF++ layout with the
-#      camera-shift copy (rgb_augmented/), ~20 min (skipped when <workdir>/data is already there). With
+#      camera-shift copy (rgb_augmented/), ~14 min (skipped when <workdir>/data is already there). With
 #      --hide-light-heads: the shipped weights were trained before stop 14 gave the traffic lights visible lamps, and
 #      this renders the sensors as they were then (the lights still govern traffic and the expert);
 #   2. `endfuser train` (DDPM x0 loss, AdamW amsgrad 3e-4, wd 0.01, camera-shift augmentation 0.5, colour jitter),
-#      ego-speed input noise 1 m/s, 7 epochs (~7.5 min each here). A fixed epoch count, not a time budget, so that a
+#      ego-speed input noise 1 m/s, 7 epochs (~54 min here). A fixed epoch count, not a time budget, so that a
 #      slower machine trains the same weights, only later (the shipped run was `--epochs 40 --max-minutes 50`, which
 #      stopped after epoch 7);
 #   3. the final checkpoint + its YAML sidecar copied to weights/, the curves to weights/lite_curves.png.
 # Usage: launch_scripts/train_lite.sh [workdir]   (default: runs/train_lite; the data goes to <workdir>/data)
-# Environment: ROUTES (40), EPOCHS (7), SEED (0), LIGHT_HEADS=1 to train in today's world with lamps instead, and
+# Environment: ROUTES (40), EPOCHS (7), SEED (0), HIDE_LIGHT_HEADS (1; 0 trains in today's world with lamps, the
+# variable eval_ablation.sh reads with default 0), and
 # MINUTES to stop after the epoch that passes a wall-time budget.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
@@ -20,7 +21,7 @@ WORK="${1:-runs/train_lite}"
 ROUTES="${ROUTES:-40}"
 EPOCHS="${EPOCHS:-7}"
 MINUTES="${MINUTES:-}"
-HEADS_FLAG=$( [ "${LIGHT_HEADS:-0}" = 1 ] || echo --hide-light-heads )
+HEADS_FLAG=$( [ "${HIDE_LIGHT_HEADS:-1}" = 1 ] && echo --hide-light-heads || true )
 SEED="${SEED:-0}"
 cargo build --release --quiet
 BIN=target/release/endfuser

@@ -66,7 +66,6 @@ fn tree(root: &std::path::Path) -> std::collections::BTreeMap<std::path::PathBuf
     out
 }
 
-
 #[test]
 fn collection_and_training_are_reproducible_from_the_seed() {
     let _rng = torch_rng_lock();
