@@ -200,3 +200,51 @@ fn weights_roundtrip_with_yaml_sidecar() {
     let msg = Model::load(&path, Device::Cpu).unwrap_err().to_string();
     assert!(msg.contains("lite.yaml"), "{msg}");
 }
+
+#[test]
+fn per_waypoint_ranges_normalise_each_waypoint_by_its_own_range() {
+    let _rng = torch_rng_lock();
+    let cfg = Config::preset("lite_wpnorm").unwrap();
+    let model = Model::new_init(&cfg, Device::Cpu, 3).unwrap();
+    // By hand: waypoint k spans x ∈ [−1, 2(k+1)+1] and |y| ≤ 1.5 + 8.5k/7, so its x_max, y_min corner is (1, −1)
+    // for every k, and (3.5, 0.75) at k = 1 (x ∈ [−1, 5]) is ((3.5 − 2)/3, 0.75/(1.5 + 8.5/7)) = (0.5, 0.2763…).
+    let corners: Vec<f32> = (0..8).flat_map(|k| [2.0 * (k + 1) as f32 + 1.0, -(1.5 + 8.5 * k as f32 / 7.0)]).collect();
+    let t = Tensor::from_slice(&corners).view([1, 8, 2]);
+    let n = model.net.normalize(&t);
+    assert!((n.narrow(2, 0, 1) - 1.0).abs().max().double_value(&[]) < 1e-6, "{n}");
+    assert!((n.narrow(2, 1, 1) + 1.0).abs().max().double_value(&[]) < 1e-6, "{n}");
+    let mut pt = vec![0f32; 16];
+    pt[2] = 3.5;
+    pt[3] = 0.75;
+    let n = model.net.normalize(&Tensor::from_slice(&pt).view([1, 8, 2]));
+    let got = [n.double_value(&[0, 1, 0]), n.double_value(&[0, 1, 1])];
+    let want = [0.5, 0.75 / (1.5 + 8.5 / 7.0)];
+    assert!((got[0] - want[0]).abs() < 1e-6 && (got[1] - want[1]).abs() < 1e-6, "{got:?} vs {want:?}");
+    // The global range of `lite`: x ∈ [−4, 28], y ∈ [−16, 16], the same for all waypoints.
+    let lite = Model::new_init(&Config::lite(), Device::Cpu, 3).unwrap();
+    let n = lite.net.normalize(&Tensor::from_slice(&pt).view([1, 8, 2]));
+    assert!((n.double_value(&[0, 1, 0]) - (3.5 - 12.0) / 16.0).abs() < 1e-6 && (n.double_value(&[0, 1, 1]) - 0.75 / 16.0).abs() < 1e-6);
+    assert!((n.double_value(&[0, 5, 0]) + 0.75).abs() < 1e-6, "a zero waypoint is (0 − 12)/16 at every k");
+    // denormalize undoes it.
+    let back = model.net.denormalize(&model.net.normalize(&t));
+    assert!((back - &t).abs().max().double_value(&[]) < 1e-5);
+}
+
+#[test]
+fn per_waypoint_ranges_survive_the_sidecar_and_are_checked() {
+    let _rng = torch_rng_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("w.safetensors");
+    Model::new_init(&Config::lite_wpnorm(), Device::Cpu, 9).unwrap().save(&path).unwrap();
+    assert_eq!(Model::load(&path, Device::Cpu).unwrap().net.config(), &Config::lite_wpnorm());
+    // A sidecar without the field (every file written before it) loads with the global range.
+    let yaml = std::fs::read_to_string(dir.path().join("w.yaml")).unwrap();
+    assert!(yaml.contains("waypoint_ranges"));
+    assert!(!serde_yaml::to_string(&Config::lite()).unwrap().contains("waypoint_ranges"), "lite's sidecar is unchanged");
+    let mut cfg = Config::lite_wpnorm();
+    cfg.diffusion.waypoint_ranges.pop();
+    assert!(cfg.validate().unwrap_err().contains("7 rows but there are 8 waypoints"));
+    let mut cfg = Config::lite_wpnorm();
+    cfg.diffusion.waypoint_ranges[3] = [1.0, 1.0, -1.0, 1.0];
+    assert!(cfg.validate().unwrap_err().contains("waypoint_ranges[3]"));
+}

@@ -15,7 +15,6 @@ fn abar(t: f64) -> f64 {
 
 #[test]
 fn squared_cosine_schedule_telescopes_to_the_closed_form() {
-    let _rng = torch_rng_lock();
     let s = NoiseSchedule::squared_cosine(K);
     assert_eq!(s.alphas_cumprod.len(), K);
     // Without clipping, Π (1 − β_i) telescopes: ᾱ_k = ā((k+1)/K) / ā(0).
@@ -30,7 +29,6 @@ fn squared_cosine_schedule_telescopes_to_the_closed_form() {
 
 #[test]
 fn trailing_timesteps() {
-    let _rng = torch_rng_lock();
     assert_eq!(DdimSampler::trailing_timesteps(100, 1), vec![99]);
     assert_eq!(DdimSampler::trailing_timesteps(100, 2), vec![99, 49]);
     assert_eq!(DdimSampler::trailing_timesteps(100, 3), vec![99, 66, 32]);
@@ -43,7 +41,6 @@ fn trailing_timesteps() {
 
 #[test]
 fn ddim_coefficients_match_the_closed_form() {
-    let _rng = torch_rng_lock();
     let s = NoiseSchedule::squared_cosine(K);
     for eta in [0.0, 0.5, 1.0] {
         for steps in [1, 2, 4, 16, 100] {

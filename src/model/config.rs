@@ -99,6 +99,13 @@ pub struct DiffusionConfig {
     pub x_range: [f64; 2],
     /// Metric range of waypoint y (right, m) mapped linearly to [-1, 1]. CARLA ego frame.
     pub y_range: [f64; 2],
+    /// Per-waypoint ranges `[x_min, x_max, y_min, y_max]` (m, CARLA ego frame), one per waypoint; when given they
+    /// replace `x_range` / `y_range` (Diffusion Policy's per-dimension min-max normaliser). Why: under one global
+    /// range the near waypoints, which span a few metres, fill a sliver of [-1, 1], and at the 2-step sampler's
+    /// second step (ᾱ ≈ 0.5) the noise drowns the difference between their modes (stop or go), so even an exact
+    /// x0-predictor returns blends of the modes instead of the modes.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub waypoint_ranges: Vec<[f64; 4]>,
 }
 
 /// Runtime switches that do not change any weight.
@@ -221,16 +228,26 @@ impl Config {
         c
     }
 
+    /// `lite` with per-waypoint trajectory ranges ([`DiffusionConfig::per_waypoint_ranges`]) instead of one range
+    /// for all eight waypoints.
+    pub fn lite_wpnorm() -> Self {
+        let mut c = Self::lite();
+        c.name = "lite_wpnorm".into();
+        c.diffusion.waypoint_ranges = DiffusionConfig::per_waypoint_ranges();
+        c
+    }
+
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "tfpp" => Some(Self::tfpp()),
             "lite" => Some(Self::lite()),
             "lite_bev" => Some(Self::lite_bev()),
+            "lite_wpnorm" => Some(Self::lite_wpnorm()),
             _ => None,
         }
     }
 
-    pub const PRESETS: [&'static str; 3] = ["tfpp", "lite", "lite_bev"];
+    pub const PRESETS: [&'static str; 4] = ["tfpp", "lite", "lite_bev", "lite_wpnorm"];
 
     /// Structural checks that would otherwise surface as an obscure libtorch shape error.
     pub fn validate(&self) -> Result<(), String> {
@@ -273,11 +290,27 @@ impl Config {
         if df.x_range[1] <= df.x_range[0] || df.y_range[1] <= df.y_range[0] {
             return Err("diffusion.x_range / y_range must be [min, max] with min < max".into());
         }
+        if !df.waypoint_ranges.is_empty() && df.waypoint_ranges.len() != d.n_waypoints as usize {
+            return Err(format!("diffusion.waypoint_ranges has {} rows but there are {} waypoints", df.waypoint_ranges.len(), d.n_waypoints));
+        }
+        if let Some(i) = df.waypoint_ranges.iter().position(|r| !(r[1] > r[0] && r[3] > r[2])) {
+            return Err(format!("diffusion.waypoint_ranges[{i}] must be [x_min, x_max, y_min, y_max] with min < max"));
+        }
         Ok(())
     }
 }
 
 impl DiffusionConfig {
+    /// Ranges for waypoint k = 0..7 (0.25 s apart) that fit the expert's labels with their camera-shift twins:
+    /// x ∈ [−1, 2(k+1) + 1] m (the expert never exceeds 8 m/s) and |y| ≤ 1.5 + 8.5 k/7 m (the widest turn's lateral
+    /// offset, 7.5 m at 2 s, plus the twins' 1 m shift and 5° turn).
+    pub fn per_waypoint_ranges() -> Vec<[f64; 4]> {
+        (0..8).map(|k| {
+            let y = 1.5 + 8.5 * k as f64 / 7.0;
+            [-1.0, 2.0 * (k + 1) as f64 + 1.0, -y, y]
+        }).collect()
+    }
+
     /// K=100 squared-cosine DDPM, 2 DDIM steps, η=0, N=128.
     ///
     /// Trajectory normalisation: x ∈ [−4, 28] m and y ∈ [−16, 16] m (CARLA ego frame) map linearly to [−1, 1].
@@ -291,6 +324,7 @@ impl DiffusionConfig {
             clip_sample: true,
             x_range: [-4.0, 28.0],
             y_range: [-16.0, 16.0],
+            waypoint_ranges: vec![],
         }
     }
 }

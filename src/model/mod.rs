@@ -154,15 +154,17 @@ impl EnDfuser {
         self.denormalize(&x0)
     }
 
+    /// Centre and half-width of the normalisation: (2,) for the global range, (n_waypoints, 2) per waypoint.
     fn range_tensors(&self, dev: Device) -> (Tensor, Tensor) {
         let d = &self.cfg.diffusion;
-        let center = [(d.x_range[0] + d.x_range[1]) / 2.0, (d.y_range[0] + d.y_range[1]) / 2.0];
-        let half = [(d.x_range[1] - d.x_range[0]) / 2.0, (d.y_range[1] - d.y_range[0]) / 2.0];
-        let t = |v: [f64; 2]| Tensor::from_slice(&[v[0] as f32, v[1] as f32]).to_device(dev);
-        (t(center), t(half))
+        let rows: Vec<[f64; 4]> = if d.waypoint_ranges.is_empty() { vec![[d.x_range[0], d.x_range[1], d.y_range[0], d.y_range[1]]] } else { d.waypoint_ranges.clone() };
+        let center: Vec<f32> = rows.iter().flat_map(|r| [((r[0] + r[1]) / 2.0) as f32, ((r[2] + r[3]) / 2.0) as f32]).collect();
+        let half: Vec<f32> = rows.iter().flat_map(|r| [((r[1] - r[0]) / 2.0) as f32, ((r[3] - r[2]) / 2.0) as f32]).collect();
+        let shape: &[i64] = if d.waypoint_ranges.is_empty() { &[2] } else { &[rows.len() as i64, 2] };
+        (Tensor::from_slice(&center).view(shape).to_device(dev), Tensor::from_slice(&half).view(shape).to_device(dev))
     }
 
-    /// Metres (…, 2) → the normalised range [−1, 1] of `diffusion.x_range` / `y_range`.
+    /// Metres (…, 8, 2) → the normalised range [−1, 1] of `diffusion.x_range` / `y_range` (or `waypoint_ranges`).
     pub fn normalize(&self, traj_m: &Tensor) -> Tensor {
         let (c, h) = self.range_tensors(traj_m.device());
         (traj_m - c) / h
