@@ -155,3 +155,51 @@ fn eta_one_adds_fresh_noise_and_is_seeded() {
     assert!(run(1.0, 3).allclose(&run(1.0, 3), 0.0, 0.0, false), "same seed, same samples");
     assert!((run(1.0, 3) - run(0.0, 3)).abs().max().double_value(&[]) > 1e-3, "η = 1 differs from η = 0");
 }
+
+/// Exact E[x0 | x_t] for a mixture of diagonal Gaussians N(μ_j, diag(s²)) (x0 is (M, D); s per dimension).
+fn posterior_mean_diag(x: &Tensor, abar: f64, mus: &[Vec<f64>], ws: &[f64], s: &[f64]) -> Tensor {
+    let s2 = Tensor::from_slice(&s.iter().map(|v| (v * v) as f32).collect::<Vec<_>>());
+    let v = &s2 * abar + (1.0 - abar);
+    let (mut logr, mut means) = (vec![], vec![]);
+    for (mu, w) in mus.iter().zip(ws) {
+        let m = Tensor::from_slice(&mu.iter().map(|&v| v as f32).collect::<Vec<_>>());
+        let d = x - &m * abar.sqrt();
+        logr.push((d.square() / &v).sum_dim_intlist([1i64].as_slice(), false, Kind::Float) * -0.5 + w.ln());
+        means.push(m + d * (&s2 * abar.sqrt() / &v));
+    }
+    let r = Tensor::stack(&logr, 1).softmax(1, Kind::Float);
+    (Tensor::stack(&means, 1) * r.unsqueeze(-1)).sum_dim_intlist([1i64].as_slice(), false, Kind::Float)
+}
+
+/// Why `diffusion.waypoint_ranges` exists. Half the expert's futures stand, half drive at 5 m/s (8 waypoints' x,
+/// 0.25 s apart, 0.1 m std): Algorithm 1's speeds 0 and 5 m/s, variance 6.25. Two DDIM steps with the *exact*
+/// x0-predictor, in `lite`'s normalisation (x ∈ [−4, 28] for every waypoint) and in per-waypoint ranges
+/// (waypoint k: x ∈ [−1, 2(k+1)+1]), both written out here, clipped as the model clips. An independent numpy run
+/// of the same maths (4000 samples) keeps 1.23 and 3.14 of the 6.25: under the global range even a perfect model's
+/// 2-step candidates are mostly blends of the two modes, so σ²_s understates the ambiguity.
+#[test]
+fn two_ddim_steps_keep_more_of_a_stop_or_go_mixture_under_per_waypoint_ranges() {
+    let _rng = torch_rng_lock();
+    let sched = NoiseSchedule::squared_cosine(K);
+    let sampler = DdimSampler::new(&sched, 2, 0.0, true).unwrap();
+    let go: Vec<f64> = (0..8).map(|k| 1.25 * (k + 1) as f64).collect();
+    let var_kept = |centre: &dyn Fn(usize) -> f64, half: &dyn Fn(usize) -> f64| {
+        let mus: Vec<Vec<f64>> = [vec![0.0; 8], go.clone()].iter().map(|m| (0..8).map(|k| (m[k] - centre(k)) / half(k)).collect()).collect();
+        let s: Vec<f64> = (0..8).map(|k| 0.1 / half(k)).collect();
+        tch::manual_seed(5);
+        let x = Tensor::randn([8000, 8], (Kind::Float, tch::Device::Cpu));
+        let out = sampler.sample(x, |x, k| posterior_mean_diag(x, sched.alphas_cumprod[k as usize], &mus, &[0.5, 0.5], &s));
+        let v: Vec<f32> = Vec::try_from(out.flatten(0, -1)).unwrap();
+        let speeds: Vec<f64> = v.chunks_exact(8).map(|t| {
+            let m = |k: usize| t[k] as f64 * half(k) + centre(k);
+            (m(3) - m(1)).abs() * 2.0
+        }).collect();
+        let mean = speeds.iter().sum::<f64>() / speeds.len() as f64;
+        speeds.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / speeds.len() as f64
+    };
+    let global = var_kept(&|_| 12.0, &|_| 16.0);
+    let per_wp = var_kept(&|k| (k + 1) as f64, &|k| (k + 2) as f64);
+    eprintln!("speed variance kept of 6.25: global range {global:.2}, per-waypoint ranges {per_wp:.2}");
+    assert!((global - 1.23).abs() < 0.25, "global range: {global}");
+    assert!((per_wp - 3.14).abs() < 0.35, "per-waypoint ranges: {per_wp}");
+}
