@@ -212,6 +212,10 @@ struct TrainArgs {
     /// the labels.
     #[arg(long, default_value_t = 0.0)]
     bev_semantic_weight: f64,
+    /// Weigh each waypoint coordinate's x0 error by its range, so that the loss weighs metres as a model with the
+    /// global range does, whatever `diffusion.waypoint_ranges` (no effect without them).
+    #[arg(long)]
+    metric_loss: bool,
     /// cpu, cuda or cuda:N (default: cuda when available).
     #[arg(long)]
     device: Option<String>,
@@ -251,6 +255,7 @@ fn train(a: TrainArgs) -> Result<()> {
         all_routes: a.all_routes,
         ema_decay: a.ema_decay,
         bev_semantic_weight: a.bev_semantic_weight,
+        metric_loss: a.metric_loss,
         ..Default::default()
     };
     log::info!("training on {device:?}");

@@ -164,6 +164,18 @@ impl EnDfuser {
         (Tensor::from_slice(&center).view(shape).to_device(dev), Tensor::from_slice(&half).view(shape).to_device(dev))
     }
 
+    /// (n_waypoints, 2) weights (half-range / global half-range)² that turn a squared error in per-waypoint units
+    /// into one weighted as under the global range; `None` without per-waypoint ranges.
+    pub fn metric_loss_weights(&self, dev: Device) -> Option<Tensor> {
+        let d = &self.cfg.diffusion;
+        if d.waypoint_ranges.is_empty() {
+            return None;
+        }
+        let (hx, hy) = ((d.x_range[1] - d.x_range[0]) / 2.0, (d.y_range[1] - d.y_range[0]) / 2.0);
+        let w: Vec<f32> = d.waypoint_ranges.iter().flat_map(|r| [((r[1] - r[0]) / 2.0 / hx).powi(2) as f32, ((r[3] - r[2]) / 2.0 / hy).powi(2) as f32]).collect();
+        Some(Tensor::from_slice(&w).view([d.waypoint_ranges.len() as i64, 2]).to_device(dev))
+    }
+
     /// Metres (…, 8, 2) → the normalised range [−1, 1] of `diffusion.x_range` / `y_range` (or `waypoint_ranges`).
     pub fn normalize(&self, traj_m: &Tensor) -> Tensor {
         let (c, h) = self.range_tensors(traj_m.device());

@@ -77,6 +77,11 @@ pub struct TrainConfig {
     pub lr_milestones: Vec<usize>,
     #[serde(default = "tfpp_lr_gamma")]
     pub lr_gamma: f64,
+    /// With per-waypoint ranges (`diffusion.waypoint_ranges`), weigh each coordinate's squared x0 error by
+    /// (its half-range / the global half-range)², so that the loss weighs metres as `lite`'s does. Without it the
+    /// near waypoints, whose ranges are narrowest, dominate the loss. No effect without per-waypoint ranges.
+    #[serde(default)]
+    pub metric_loss: bool,
 }
 
 fn tfpp_lr_milestones() -> Vec<usize> {
@@ -124,6 +129,7 @@ impl Default for TrainConfig {
             oversample_pull_away: 0,
             lr_milestones: tfpp_lr_milestones(),
             lr_gamma: tfpp_lr_gamma(),
+            metric_loss: false,
         }
     }
 }
@@ -316,12 +322,12 @@ impl Losses {
     }
 }
 
-fn loss(model: &Model, b: &Batch, m: i64) -> Losses {
-    loss_on(model, &model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed), b, m)
+fn loss(model: &Model, b: &Batch, m: i64, metric: bool) -> Losses {
+    loss_on(model, &model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed), b, m, metric)
 }
 
 /// [`loss`] on a batch already encoded (validation samples candidates from the same encoding).
-fn loss_on(model: &Model, enc: &crate::model::FrameEncoding, b: &Batch, m: i64) -> Losses {
+fn loss_on(model: &Model, enc: &crate::model::FrameEncoding, b: &Batch, m: i64, metric: bool) -> Losses {
     let net = &model.net;
     let bsz = b.wps.size()[0];
     let dev = b.wps.device();
@@ -330,7 +336,11 @@ fn loss_on(model: &Model, enc: &crate::model::FrameEncoding, b: &Batch, m: i64) 
     let eps = Tensor::randn(x0.size(), (Kind::Float, dev));
     let x_t = net.schedule.add_noise(&x0, &eps, &k.repeat_interleave_self_int(m, Some(0), None));
     let pred = net.predict_x0(&enc.memory, &x_t, &k);
-    let x0_loss = (pred - x0).square().mean(Kind::Float);
+    let sq = (pred - x0).square();
+    let x0_loss = match net.metric_loss_weights(dev).filter(|_| metric) {
+        Some(w) => (sq * w).mean(Kind::Float),
+        None => sq.mean(Kind::Float),
+    };
     let bev_logits = b.bev.as_ref().and_then(|_| net.bev_semantic_logits(&enc.backbone.lidar_features));
     let bev = bev_logits.as_ref().zip(b.bev.as_ref()).map(|(l, t)| l.cross_entropy_loss::<Tensor>(t, None, tch::Reduction::Mean, IGNORE, 0.0));
     Losses { x0: x0_loss, bev, bev_logits }
@@ -373,7 +383,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
         let b = batch(val, &idx, dev, max_hits, Some(&visible));
         tch::no_grad(|| -> Result<()> {
             let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
-            let l = loss_on(model, &enc, &b, 1);
+            let l = loss_on(model, &enc, &b, 1, cfg.metric_loss);
             losses += f64::try_from(&l.x0)? * idx.len() as f64;
             if let (Some(bl), Some(logits), Some(labels)) = (&l.bev, &l.bev_logits, &b.bev) {
                 *bev_loss.get_or_insert(0.0) += f64::try_from(bl)? * idx.len() as f64;
@@ -642,7 +652,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             let mut b = batch(&train_set, &idx, device, max_hits, visible.as_ref());
             b.image = color_augment(&b.image, cfg.color_jitter);
             b.speed = noisy_speed(&b.speed, cfg.speed_noise);
-            let parts = loss(&model, &b, cfg.noises_per_frame);
+            let parts = loss(&model, &b, cfg.noises_per_frame, cfg.metric_loss);
             let l = parts.total(cfg.bev_semantic_weight);
             opt.backward_step(&l);
             if let Some((_, e)) = &ema {
