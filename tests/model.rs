@@ -244,7 +244,7 @@ fn per_waypoint_ranges_survive_the_sidecar_and_are_checked() {
     let path = dir.path().join("w.safetensors");
     Model::new_init(&Config::lite_wpnorm(), Device::Cpu, 9).unwrap().save(&path).unwrap();
     assert_eq!(Model::load(&path, Device::Cpu).unwrap().net.config(), &Config::lite_wpnorm());
-    // A sidecar without the field (every file written before it) loads with the global range.
+    // The field is written when set, and `lite`'s sidecar stays as every file before it (without the field).
     let yaml = std::fs::read_to_string(dir.path().join("w.yaml")).unwrap();
     assert!(yaml.contains("waypoint_ranges"));
     assert!(!serde_yaml::to_string(&Config::lite()).unwrap().contains("waypoint_ranges"), "lite's sidecar is unchanged");

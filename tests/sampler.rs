@@ -67,22 +67,10 @@ fn ddim_coefficients_match_the_closed_form() {
     }
 }
 
-/// Exact E[x0 | x_t] for a mixture of isotropic Gaussians N(μ_j, s²I) with weights w_j, under
-/// x_t = √ā x0 + √(1 − ā) ε: responsibilities from N(x_t; √ā μ_j, (ā s² + 1 − ā) I), then per-component
-/// linear-Gaussian posterior means μ_j + (√ā s² / v)(x_t − √ā μ_j).
+/// Exact E[x0 | x_t] for a mixture of isotropic 2-D Gaussians N(μ_j, s²I): [`posterior_mean_diag`] with one s.
 fn posterior_mean(x: &Tensor, abar: f64, mus: &[[f64; 2]], ws: &[f64], s: f64) -> Tensor {
-    let v = abar * s * s + 1.0 - abar;
-    let mut logr = vec![];
-    let mut means = vec![];
-    for (mu, w) in mus.iter().zip(ws) {
-        let m = Tensor::from_slice(&[mu[0] as f32, mu[1] as f32]);
-        let d = x - &m * abar.sqrt();
-        logr.push(d.square().sum_dim_intlist([1i64].as_slice(), false, Kind::Float) * (-0.5 / v) + w.ln());
-        means.push(m + d * (abar.sqrt() * s * s / v));
-    }
-    let r = Tensor::stack(&logr, 1).softmax(1, Kind::Float); // (M, J)
-    let means = Tensor::stack(&means, 1); // (M, J, 2)
-    (means * r.unsqueeze(-1)).sum_dim_intlist([1i64].as_slice(), false, Kind::Float)
+    let mus: Vec<Vec<f64>> = mus.iter().map(|m| m.to_vec()).collect();
+    posterior_mean_diag(x, abar, &mus, ws, &[s, s])
 }
 
 /// Sample with the exact predictor and report (weights, max |mean error|) after nearest-mean assignment.
@@ -156,7 +144,9 @@ fn eta_one_adds_fresh_noise_and_is_seeded() {
     assert!((run(1.0, 3) - run(0.0, 3)).abs().max().double_value(&[]) > 1e-3, "η = 1 differs from η = 0");
 }
 
-/// Exact E[x0 | x_t] for a mixture of diagonal Gaussians N(μ_j, diag(s²)) (x0 is (M, D); s per dimension).
+/// Exact E[x0 | x_t] for a mixture of diagonal Gaussians N(μ_j, diag(s²)) (x0 is (M, D); s per dimension), under
+/// x_t = √ā x0 + √(1 − ā) ε: responsibilities from N(x_t; √ā μ_j, diag(ā s² + 1 − ā)), then per-component
+/// linear-Gaussian posterior means μ_j + (√ā s² / v)(x_t − √ā μ_j).
 fn posterior_mean_diag(x: &Tensor, abar: f64, mus: &[Vec<f64>], ws: &[f64], s: &[f64]) -> Tensor {
     let s2 = Tensor::from_slice(&s.iter().map(|v| (v * v) as f32).collect::<Vec<_>>());
     let v = &s2 * abar + (1.0 - abar);

@@ -157,7 +157,8 @@ impl EnDfuser {
     /// Centre and half-width of the normalisation: (2,) for the global range, (n_waypoints, 2) per waypoint.
     fn range_tensors(&self, dev: Device) -> (Tensor, Tensor) {
         let d = &self.cfg.diffusion;
-        let rows: Vec<[f64; 4]> = if d.waypoint_ranges.is_empty() { vec![[d.x_range[0], d.x_range[1], d.y_range[0], d.y_range[1]]] } else { d.waypoint_ranges.clone() };
+        let global = [[d.x_range[0], d.x_range[1], d.y_range[0], d.y_range[1]]];
+        let rows: &[[f64; 4]] = if d.waypoint_ranges.is_empty() { &global } else { &d.waypoint_ranges };
         let center: Vec<f32> = rows.iter().flat_map(|r| [((r[0] + r[1]) / 2.0) as f32, ((r[2] + r[3]) / 2.0) as f32]).collect();
         let half: Vec<f32> = rows.iter().flat_map(|r| [((r[1] - r[0]) / 2.0) as f32, ((r[3] - r[2]) / 2.0) as f32]).collect();
         let shape: &[i64] = if d.waypoint_ranges.is_empty() { &[2] } else { &[rows.len() as i64, 2] };
@@ -171,9 +172,9 @@ impl EnDfuser {
         if d.waypoint_ranges.is_empty() {
             return None;
         }
-        let (hx, hy) = ((d.x_range[1] - d.x_range[0]) / 2.0, (d.y_range[1] - d.y_range[0]) / 2.0);
-        let w: Vec<f32> = d.waypoint_ranges.iter().flat_map(|r| [((r[1] - r[0]) / 2.0 / hx).powi(2) as f32, ((r[3] - r[2]) / 2.0 / hy).powi(2) as f32]).collect();
-        Some(Tensor::from_slice(&w).view([d.waypoint_ranges.len() as i64, 2]).to_device(dev))
+        let (_, half) = self.range_tensors(dev);
+        let global = Tensor::from_slice(&[((d.x_range[1] - d.x_range[0]) / 2.0) as f32, ((d.y_range[1] - d.y_range[0]) / 2.0) as f32]).to_device(dev);
+        Some((half / global).square())
     }
 
     /// Metres (…, 8, 2) → the normalised range [−1, 1] of `diffusion.x_range` / `y_range` (or `waypoint_ranges`).

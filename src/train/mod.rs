@@ -337,7 +337,7 @@ fn loss_on(model: &Model, enc: &crate::model::FrameEncoding, b: &Batch, m: i64, 
     let x_t = net.schedule.add_noise(&x0, &eps, &k.repeat_interleave_self_int(m, Some(0), None));
     let pred = net.predict_x0(&enc.memory, &x_t, &k);
     let sq = (pred - x0).square();
-    let x0_loss = match net.metric_loss_weights(dev).filter(|_| metric) {
+    let x0_loss = match if metric { net.metric_loss_weights(dev) } else { None } {
         Some(w) => (sq * w).mean(Kind::Float),
         None => sq.mean(Kind::Float),
     };
