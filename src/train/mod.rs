@@ -179,6 +179,8 @@ pub struct FrameSpeeds {
     pub median: f64,
     pub mean_trajectory: f64,
     pub under: f64,
+    /// Algorithm 1's σ²_s over the frame's candidates ((m/s)²).
+    pub sigma2_s: f64,
 }
 
 /// How often a selected candidate makes the controller brake where the expert stops, and drive where it drives.
@@ -370,7 +372,6 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     let sampler = DdimSampler::new(&model.net.schedule, cfg.val_steps, 0.0, model.net.config().diffusion.clip_sample)?;
     let mut planner = Planner::new(PlanningConfig { lambda: None, seed: cfg.seed, ..Default::default() });
     let (mut min_ade, mut min_fde, mut sel_ade, mut losses) = (0.0, 0.0, 0.0, 0.0);
-    let mut vars = vec![];
     let mut frame_speeds = vec![];
     let brake_speed = planner.cfg.controller.brake_speed;
     let visible = visible_mask(dev);
@@ -409,13 +410,14 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
                     median: median(&sp),
                     mean_trajectory: candidate_speed(&mean_trajectory(&cands)),
                     under: sp.iter().filter(|&&v| v < brake_speed).count() as f64 / sp.len() as f64,
+                    sigma2_s: sample_variance(&sp),
                 });
-                vars.push(sample_variance(&sp));
             }
             Ok(())
         })?;
         start += chunk;
     }
+    let mut vars: Vec<f64> = frame_speeds.iter().map(|f| f.sigma2_s).collect();
     vars.sort_by(f64::total_cmp);
     let q = |p: f64| vars[((vars.len() - 1) as f64 * p).round() as usize];
     let nf = n as f64;
@@ -824,7 +826,7 @@ mod tests {
         // (ego speed, label speed, selected speed, share of candidates under 0.4): two stops, one met; three goes,
         // two met, and two of them pull away from standing, one met.
         let f = [(0.0, 0.0, 0.1, 0.9), (1.0, 0.2, 1.5, 0.3), (0.0, 3.0, 2.8, 0.0), (5.0, 6.0, 0.5, 0.1), (0.05, 1.0, 0.2, 0.9)]
-            .map(|(ego, label, selected, under)| FrameSpeeds { ego, label, selected, median: 9.0, mean_trajectory: 9.0, under });
+            .map(|(ego, label, selected, under)| FrameSpeeds { ego, label, selected, median: 9.0, mean_trajectory: 9.0, under, sigma2_s: 0.0 });
         let s = StopAgreement::of(&f, |f| f.selected, 0.4);
         assert_eq!(s.stop_frames, 2);
         assert_eq!(s.stop_recall, Some(0.5));
