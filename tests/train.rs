@@ -67,7 +67,7 @@ fn tree(root: &std::path::Path) -> std::collections::BTreeMap<std::path::PathBuf
 }
 
 #[test]
-fn collection_and_training_are_reproducible_from_the_seed() {
+fn collection_training_and_resume_are_reproducible_from_the_seed() {
     let _rng = torch_rng_lock();
     // What `train_lite.sh` relies on for "retraining reproduces the shipped model": the same seeds give the same
     // dataset, byte for byte, and the same weights; another training seed gives other weights.
@@ -84,11 +84,11 @@ fn collection_and_training_are_reproducible_from_the_seed() {
     assert!(ta.len() > 3 * 4 * 30, "{} files", ta.len());
     assert!(ta == tb, "the two collections differ");
 
-    let train = |seed: u64, out: &std::path::Path| {
+    let train_for = |seed: u64, epochs: usize, out: &std::path::Path, resume: bool| {
         let cfg = endfuser::train::TrainConfig {
             data: vec![a.path().into()],
             out: out.into(),
-            epochs: 1,
+            epochs,
             batch_size: 8,
             noises_per_frame: 2,
             seed,
@@ -98,14 +98,30 @@ fn collection_and_training_are_reproducible_from_the_seed() {
             val_candidates: 8,
             ..Default::default()
         };
-        std::fs::read(endfuser::train::train(&cfg, tch::Device::Cpu, false).unwrap()).unwrap()
+        std::fs::read(endfuser::train::train(&cfg, tch::Device::Cpu, resume).unwrap()).unwrap()
     };
+    let train = |seed: u64, out: &std::path::Path| train_for(seed, 1, out, false);
     let runs = tempfile::tempdir().unwrap();
     let w0 = train(0, &runs.path().join("a"));
     let w0_again = train(0, &runs.path().join("b"));
     let w1 = train(1, &runs.path().join("c"));
     assert!(w0 == w0_again, "same seed, different weights");
     assert!(w0 != w1, "another seed gave the same weights");
+
+    // A run stopped after one of two epochs and resumed ends where the uninterrupted run does, byte for byte:
+    // the checkpoint holds the weights, AdamW's moments and the step count, and each epoch reseeds.
+    let straight = train_for(0, 2, &runs.path().join("d"), false);
+    let stopped = runs.path().join("e");
+    train_for(0, 1, &stopped, false);
+    assert!(stopped.join("optimizer.safetensors").exists());
+    let resumed = train_for(0, 2, &stopped, true);
+    assert!(straight != w0, "the second epoch changed nothing");
+    assert!(straight == resumed, "the resumed run differs from the uninterrupted one");
+    // Without the optimiser state (a checkpoint from before it was saved) the run goes on from zero moments.
+    let old_style = runs.path().join("f");
+    train_for(0, 1, &old_style, false);
+    std::fs::remove_file(old_style.join("optimizer.safetensors")).unwrap();
+    assert!(train_for(0, 2, &old_style, true) != straight, "zero moments gave the same weights");
 }
 
 #[test]

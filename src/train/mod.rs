@@ -4,6 +4,7 @@
 //!
 //! One forward of the backbone serves `noises_per_frame` noisy copies of the label (different k-independent noise,
 //! one k per frame, as the sampler uses one step per frame): the backbone is the expensive part on a CPU.
+pub mod adamw;
 pub mod data;
 
 use crate::model::{Config, DdimSampler, Model};
@@ -15,7 +16,7 @@ use rand::SeedableRng;
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
-use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+use tch::{nn, Device, Kind, Tensor};
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct TrainConfig {
@@ -581,7 +582,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let state_path = cfg.out.join("state.json");
     let (mut model, mut state) = if resume && ckpt.exists() {
         let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path).with_context(|| format!("reading {}", state_path.display()))?)?;
-        log::info!("resuming from {} (epoch {}, step {}); AdamW moments start afresh (tch cannot save them)", ckpt.display(), st.epoch, st.step);
+        log::info!("resuming from {} (epoch {}, step {})", ckpt.display(), st.epoch, st.step);
         (Model::load(&ckpt, device)?, st)
     } else {
         let mc = Config::preset(&cfg.preset).with_context(|| format!("unknown preset `{}` (have {:?})", cfg.preset, Config::PRESETS))?;
@@ -620,9 +621,15 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     }
     log::info!("{} training frames from {} routes, {} validation frames from {} routes", train_set.len(), routes.len(), val_set.len(), val_routes.len());
 
-    let mut opt = nn::AdamW { beta1: 0.9, beta2: 0.999, wd: cfg.weight_decay, eps: 1e-8, amsgrad: true }.build(&model.vs, cfg.lr)?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(state.epoch as u64));
-    tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
+    let mut opt = adamw::AdamW::new(&model.vs, cfg.lr, cfg.weight_decay);
+    let opt_path = cfg.out.join("optimizer.safetensors");
+    if state.step > 0 {
+        if opt_path.exists() {
+            opt.load(&opt_path)?;
+        } else {
+            log::warn!("{} is missing (a checkpoint from before it was saved): AdamW's moments start from zero", opt_path.display());
+        }
+    }
     let metrics_path = cfg.out.join("metrics.jsonl");
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     let pull_aways = if cfg.oversample_pull_away > 0 {
@@ -638,11 +645,15 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let wall0 = state.wall_s;
     let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
     while state.epoch < cfg.epochs {
+        // Both generators restart from (seed, epoch) every epoch, so that a resumed run (weights, AdamW's moments
+        // and this) continues bit for bit the run that stopped.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(state.epoch as u64));
+        tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
         let lr = cfg.lr_at_epoch(state.epoch);
         if lr != cfg.lr {
             log::info!("epoch {}: learning rate {lr:.1e}", state.epoch + 1);
         }
-        opt.set_lr(lr);
+        opt.lr = lr;
         let mut order = epoch_frames.clone();
         order.shuffle(&mut rng);
         let bar = indicatif::ProgressBar::new(steps_per_epoch as u64);
@@ -711,6 +722,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         }
         writeln!(metrics, "{row}")?;
         model.save(&ckpt)?;
+        opt.save(&opt_path)?;
         if let Some((m, _)) = &ema {
             m.save(&ema_ckpt)?;
         }
