@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Uncertainty maps like the paper's town maps: each inference frame's σ²_s at the ego position, downsampled to
 2 Hz, colour coded from 0 (white) to 0.6 (burgundy), over the town maps `sim eval --uncertainty-log` writes.
-Also compares σ²_s on junction / interaction frames with straight-road frames (neither), printed and saved as JSON.
+Also compares σ²_s on junction / interaction frames with straight-road frames (neither), overall and within ego-speed
+bins, printed and saved as JSON.
 Usage: uncertainty_map.py uncertainty.csv out.png [summary.json]"""
 import csv
 import json
@@ -60,6 +61,14 @@ for r in rows:
 summary = {k: {"frames": len(v), "mean": float(np.mean(v)) if v else None, "median": float(np.median(v)) if v else None} for k, v in groups.items()}
 s, j = summary["straight"]["mean"], summary["junction_or_interaction"]["mean"]
 summary["ratio_junction_or_interaction_to_straight"] = (j / s) if s and j is not None else None
+# σ²_s grows with speed and straight road is driven faster, so the same comparison within ego-speed bins (m/s).
+by_speed = {}
+for lo, hi in [(0, 1), (1, 3), (3, 5), (5, 99)]:
+    inb = [r for r in rows if lo <= r["speed"] < hi]
+    ji = [r["sigma2_s"] for r in inb if r["junction"] or r["interaction"]]
+    st = [r["sigma2_s"] for r in inb if not (r["junction"] or r["interaction"])]
+    by_speed[f"{lo}-{hi}"] = {"junction_or_interaction": {"frames": len(ji), "mean": float(np.mean(ji)) if ji else None}, "straight": {"frames": len(st), "mean": float(np.mean(st)) if st else None}, "ratio": float(np.mean(ji) / np.mean(st)) if ji and st and np.mean(st) > 0 else None}
+summary["by_ego_speed"] = by_speed
 print(json.dumps(summary, indent=2))
 if len(sys.argv) > 3:
     Path(sys.argv[3]).write_text(json.dumps(summary, indent=2))
