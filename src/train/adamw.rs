@@ -4,8 +4,9 @@
 //! weight whatever the gradient) and lost an epoch's progress (stop 23: minADE 0.376 → 0.511 m in the epoch after
 //! a resume).
 //!
-//! The update is libtorch's `AdamW::step` (torch/csrc/api/src/optim/adamw.cpp) op for op, so a run is the same as
-//! with `nn::AdamW`; `tests` checks the two against each other.
+//! The update is libtorch's `AdamW::step` (torch/csrc/api/src/optim/adamw.cpp), with the scalings folded into
+//! fewer in-place ops; it agrees with `nn::AdamW` to rounding (`tests` checks the two against each other), not bit
+//! for bit, since tch has no `add_(alpha)` / `addcdiv_(value)`.
 use anyhow::{bail, Context, Result};
 use std::path::Path;
 use tch::{nn, Kind, Tensor};
@@ -69,12 +70,15 @@ impl AdamW {
                 if !g.defined() {
                     continue;
                 }
+                // In place, with two temporaries per weight (g², the denominator); β m + (1 − β) g as a lerp.
                 let _ = s.param.g_mul_scalar_(1.0 - self.lr * self.weight_decay);
-                let _ = s.exp_avg.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
-                let _ = s.exp_avg_sq.g_mul_scalar_(self.beta2).addcmul_(&g, &(&g * (1.0 - self.beta2)));
+                let _ = s.exp_avg.lerp_(&g, 1.0 - self.beta1);
+                let _ = s.exp_avg_sq.lerp_(&g.square(), 1.0 - self.beta2);
                 let _ = s.max_exp_avg_sq.maximum_out(&s.max_exp_avg_sq, &s.exp_avg_sq);
-                let denom = (s.max_exp_avg_sq.sqrt() / bc2.sqrt()) + self.eps;
-                let _ = s.param.addcdiv_(&(&s.exp_avg * -step_size), &denom);
+                // p − step_size · m / d  =  p + m / (d / −step_size)
+                let mut denom = s.max_exp_avg_sq.sqrt();
+                let _ = denom.g_div_scalar_(bc2.sqrt()).g_add_scalar_(self.eps).g_div_scalar_(-step_size);
+                let _ = s.param.addcdiv_(&s.exp_avg, &denom);
             }
         });
     }
