@@ -5,7 +5,8 @@
 #      --hide-light-heads: the shipped weights were trained before stop 14 gave the traffic lights visible lamps, and
 #      this renders the sensors as they were then (the lights still govern traffic and the expert);
 #   2. `endfuser train` (DDPM x0 loss, AdamW amsgrad 3e-4, wd 0.01, camera-shift augmentation 0.5, colour jitter),
-#      ego-speed input noise 1 m/s, 7 epochs (~54 min here). A fixed epoch count, not a time budget, so that a
+#      ego-speed input noise 1 m/s, 7 epochs (~54 min here), with --libtorch-adamw: the optimiser and seeding that
+#      wrote the shipped weights, so that the script rewrites them bit for bit. A fixed epoch count, not a time budget, so that a
 #      slower machine trains the same weights, only later (the shipped run was `--epochs 40 --max-minutes 50`, which
 #      stopped after epoch 7);
 #   3. the final checkpoint + its YAML sidecar copied to weights/, the curves to weights/lite_curves.png.
@@ -31,7 +32,7 @@ if [ ! -f "$WORK/data/collect_summary.json" ]; then
 fi
 t1=$(date +%s)
 "$BIN" train --data "$WORK/data" --out "$WORK/run" --preset lite --epochs "$EPOCHS" --batch-size 16 --noises-per-frame 4 \
-  --seed "$SEED" ${MINUTES:+--max-minutes "$MINUTES"} $( [ -f "$WORK/run/checkpoint.safetensors" ] && echo --resume )
+  --libtorch-adamw --seed "$SEED" ${MINUTES:+--max-minutes "$MINUTES"} $( [ -f "$WORK/run/checkpoint.safetensors" ] && echo --resume )
 t2=$(date +%s)
 mkdir -p weights
 cp "$WORK/run/final.safetensors" weights/lite.safetensors

@@ -216,6 +216,11 @@ struct TrainArgs {
     /// global range does, whatever `diffusion.waypoint_ranges` (no effect without them).
     #[arg(long)]
     metric_loss: bool,
+    /// The trainer before stop 23, which wrote the shipped weights: libtorch's AdamW (moments not saved, so
+    /// --resume restarts them) and the generators seeded once per run. `train_lite.sh` uses it to rewrite
+    /// weights/lite.safetensors bit for bit; without it, --resume continues a run exactly.
+    #[arg(long)]
+    libtorch_adamw: bool,
     /// cpu, cuda or cuda:N (default: cuda when available).
     #[arg(long)]
     device: Option<String>,
@@ -256,6 +261,7 @@ fn train(a: TrainArgs) -> Result<()> {
         ema_decay: a.ema_decay,
         bev_semantic_weight: a.bev_semantic_weight,
         metric_loss: a.metric_loss,
+        libtorch_adamw: a.libtorch_adamw,
         ..Default::default()
     };
     log::info!("training on {device:?}");

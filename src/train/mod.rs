@@ -16,7 +16,7 @@ use rand::SeedableRng;
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
-use tch::{nn, Device, Kind, Tensor};
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct TrainConfig {
@@ -83,6 +83,11 @@ pub struct TrainConfig {
     /// near waypoints, whose ranges are narrowest, dominate the loss. No effect without per-waypoint ranges.
     #[serde(default)]
     pub metric_loss: bool,
+    /// The trainer as it was before stop 23, which wrote the shipped weights: libtorch's `nn::AdamW` (its moments
+    /// cannot be saved, so `--resume` restarts them from zero) and the generators seeded once per run instead of
+    /// once per epoch. `launch_scripts/train_lite.sh` uses it to rewrite `weights/lite.safetensors` bit for bit.
+    #[serde(default)]
+    pub libtorch_adamw: bool,
 }
 
 fn tfpp_lr_milestones() -> Vec<usize> {
@@ -131,6 +136,7 @@ impl Default for TrainConfig {
             lr_milestones: tfpp_lr_milestones(),
             lr_gamma: tfpp_lr_gamma(),
             metric_loss: false,
+            libtorch_adamw: false,
         }
     }
 }
@@ -574,6 +580,28 @@ impl Ema {
     }
 }
 
+/// The trainer's AdamW: ours, whose moments are saved with the checkpoint, or libtorch's (`--libtorch-adamw`).
+enum Optimizer {
+    Saved(adamw::AdamW),
+    Libtorch(nn::Optimizer),
+}
+
+impl Optimizer {
+    fn set_lr(&mut self, lr: f64) {
+        match self {
+            Self::Saved(o) => o.lr = lr,
+            Self::Libtorch(o) => o.set_lr(lr),
+        }
+    }
+
+    fn backward_step(&mut self, loss: &Tensor) {
+        match self {
+            Self::Saved(o) => o.backward_step(loss),
+            Self::Libtorch(o) => o.backward_step(loss),
+        }
+    }
+}
+
 /// Train; returns the path of the final weights.
 pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf> {
     let t0 = Instant::now();
@@ -621,15 +649,26 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     }
     log::info!("{} training frames from {} routes, {} validation frames from {} routes", train_set.len(), routes.len(), val_set.len(), val_routes.len());
 
-    let mut opt = adamw::AdamW::new(&model.vs, cfg.lr, cfg.weight_decay);
     let opt_path = cfg.out.join("optimizer.safetensors");
-    if state.step > 0 {
-        if opt_path.exists() {
-            opt.load(&opt_path)?;
-        } else {
-            log::warn!("{} is missing (a checkpoint from before it was saved): AdamW's moments start from zero", opt_path.display());
+    let mut opt = if cfg.libtorch_adamw {
+        if state.step > 0 {
+            log::warn!("--libtorch-adamw: AdamW's moments start from zero on resume");
         }
-    }
+        Optimizer::Libtorch(nn::AdamW { beta1: 0.9, beta2: 0.999, wd: cfg.weight_decay, eps: 1e-8, amsgrad: true }.build(&model.vs, cfg.lr)?)
+    } else {
+        let mut o = adamw::AdamW::new(&model.vs, cfg.lr, cfg.weight_decay);
+        if state.step > 0 {
+            if opt_path.exists() {
+                o.load(&opt_path)?;
+            } else {
+                log::warn!("{} is missing (a checkpoint from before it was saved): AdamW's moments start from zero", opt_path.display());
+            }
+        }
+        Optimizer::Saved(o)
+    };
+    // The pre-stop-23 stream (--libtorch-adamw): seeded once here, then drawn on across epochs.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(state.epoch as u64));
+    tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
     let metrics_path = cfg.out.join("metrics.jsonl");
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     let pull_aways = if cfg.oversample_pull_away > 0 {
@@ -647,13 +686,15 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     while state.epoch < cfg.epochs {
         // Both generators restart from (seed, epoch) every epoch, so that a resumed run (weights, AdamW's moments
         // and this) continues bit for bit the run that stopped.
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(state.epoch as u64));
-        tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
+        if !cfg.libtorch_adamw {
+            rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(state.epoch as u64));
+            tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
+        }
         let lr = cfg.lr_at_epoch(state.epoch);
         if lr != cfg.lr {
             log::info!("epoch {}: learning rate {lr:.1e}", state.epoch + 1);
         }
-        opt.lr = lr;
+        opt.set_lr(lr);
         let mut order = epoch_frames.clone();
         order.shuffle(&mut rng);
         let bar = indicatif::ProgressBar::new(steps_per_epoch as u64);
@@ -722,7 +763,9 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         }
         writeln!(metrics, "{row}")?;
         model.save(&ckpt)?;
-        opt.save(&opt_path)?;
+        if let Optimizer::Saved(o) = &opt {
+            o.save(&opt_path)?;
+        }
         if let Some((m, _)) = &ema {
             m.save(&ema_ckpt)?;
         }
