@@ -7,10 +7,9 @@
 //! training step of the `lite` model on this CPU is ~700 ms.
 use anyhow::Result;
 use endfuser::model::Model;
-use endfuser::train::adamw::AdamW;
+use endfuser::train::adamw::{self, AdamW};
 use std::path::Path;
 use std::time::Instant;
-use tch::nn::OptimizerConfig;
 use tch::{nn, Device, Kind, Tensor};
 
 fn quantiles(mut v: Vec<f64>) -> (f64, f64) {
@@ -30,7 +29,7 @@ fn main() -> Result<()> {
     let theirs_model = Model::load(Path::new(weights), Device::Cpu)?;
     let params: i64 = ours_model.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
     let mut ours = AdamW::new(&ours_model.vs, 1e-6, 0.01);
-    let mut theirs = nn::AdamW { beta1: 0.9, beta2: 0.999, wd: 0.01, eps: 1e-8, amsgrad: true }.build(&theirs_model.vs, 1e-6)?;
+    let mut theirs = adamw::libtorch(&theirs_model.vs, 1e-6, 0.01)?;
     let (mut t_ours, mut t_theirs) = (vec![], vec![]);
     for i in 0..runs + 5 {
         ours.zero_grad();

@@ -11,6 +11,17 @@ use anyhow::{bail, Context, Result};
 use std::path::Path;
 use tch::{nn, Kind, Tensor};
 
+const BETA1: f64 = 0.9;
+const BETA2: f64 = 0.999;
+const EPS: f64 = 1e-8;
+
+/// libtorch's `nn::AdamW` with the same settings as [`AdamW::new`] (the trainer's `--libtorch-adamw`, and what the
+/// tests and `examples/adamw_bench` compare against).
+pub fn libtorch(vs: &nn::VarStore, lr: f64, weight_decay: f64) -> Result<nn::Optimizer> {
+    use nn::OptimizerConfig;
+    Ok(nn::AdamW { beta1: BETA1, beta2: BETA2, wd: weight_decay, eps: EPS, amsgrad: true }.build(vs, lr)?)
+}
+
 /// One trainable weight and its moments.
 struct Slot {
     name: String,
@@ -45,7 +56,7 @@ impl AdamW {
                 Slot { exp_avg: z(), exp_avg_sq: z(), max_exp_avg_sq: z(), name, param }
             })
             .collect();
-        Self { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay, step: 0, slots }
+        Self { lr, beta1: BETA1, beta2: BETA2, eps: EPS, weight_decay, step: 0, slots }
     }
 
     pub fn zero_grad(&mut self) {
@@ -133,7 +144,7 @@ impl AdamW {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::nn::{Module, OptimizerConfig};
+    use tch::nn::Module;
     use tch::Device;
 
     /// A small net, with a variable that takes no gradient (as BatchNorm's running statistics), which AdamW must
@@ -169,7 +180,7 @@ mod tests {
         let (va, ma, vb, mb) = twins();
         let before = weights(&va);
         let mut ours = AdamW::new(&va, 3e-2, 0.01);
-        let mut theirs = nn::AdamW { beta1: 0.9, beta2: 0.999, wd: 0.01, eps: 1e-8, amsgrad: true }.build(&vb, 3e-2).unwrap();
+        let mut theirs = libtorch(&vb, 3e-2, 0.01).unwrap();
         for i in 0..30 {
             ours.backward_step(&loss(&ma, i));
             theirs.backward_step(&loss(&mb, i));

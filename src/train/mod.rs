@@ -16,7 +16,7 @@ use rand::SeedableRng;
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
-use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+use tch::{nn, Device, Kind, Tensor};
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct TrainConfig {
@@ -654,7 +654,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         if state.step > 0 {
             log::warn!("--libtorch-adamw: AdamW's moments start from zero on resume");
         }
-        Optimizer::Libtorch(nn::AdamW { beta1: 0.9, beta2: 0.999, wd: cfg.weight_decay, eps: 1e-8, amsgrad: true }.build(&model.vs, cfg.lr)?)
+        Optimizer::Libtorch(adamw::libtorch(&model.vs, cfg.lr, cfg.weight_decay)?)
     } else {
         let mut o = adamw::AdamW::new(&model.vs, cfg.lr, cfg.weight_decay);
         if state.step > 0 {
@@ -666,9 +666,13 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         }
         Optimizer::Saved(o)
     };
-    // The pre-stop-23 stream (--libtorch-adamw): seeded once here, then drawn on across epochs.
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(state.epoch as u64));
-    tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
+    // Both generators from (seed, epoch). The pre-stop-23 stream (--libtorch-adamw) seeds them once here and draws
+    // on across epochs.
+    let seed_epoch = |epoch: usize| {
+        tch::manual_seed(cfg.seed as i64 + epoch as i64);
+        rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(epoch as u64))
+    };
+    let mut rng = seed_epoch(state.epoch);
     let metrics_path = cfg.out.join("metrics.jsonl");
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     let pull_aways = if cfg.oversample_pull_away > 0 {
@@ -687,8 +691,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         // Both generators restart from (seed, epoch) every epoch, so that a resumed run (weights, AdamW's moments
         // and this) continues bit for bit the run that stopped.
         if !cfg.libtorch_adamw {
-            rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(state.epoch as u64));
-            tch::manual_seed(cfg.seed as i64 + state.epoch as i64);
+            rng = seed_epoch(state.epoch);
         }
         let lr = cfg.lr_at_epoch(state.epoch);
         if lr != cfg.lr {
