@@ -5,6 +5,7 @@
 //! One forward of the backbone serves `noises_per_frame` noisy copies of the label (different k-independent noise,
 //! one k per frame, as the sampler uses one step per frame): the backbone is the expensive part on a CPU.
 pub mod adamw;
+pub mod checkpoint;
 pub mod data;
 
 use crate::model::{Config, DdimSampler, Model};
@@ -14,7 +15,7 @@ use data::Cache;
 use rand::{seq::SliceRandom, Rng};
 use rand::SeedableRng;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -607,7 +608,10 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let t0 = Instant::now();
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     let ckpt = cfg.out.join("checkpoint.safetensors");
-    let state_path = cfg.out.join("state.json");
+    let state_path = cfg.out.join(checkpoint::STATE_FILE);
+    if let Some(what) = checkpoint::recover(&cfg.out)? {
+        log::warn!("{}: {what}", cfg.out.display());
+    }
     let (mut model, mut state) = if resume && ckpt.exists() {
         let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path).with_context(|| format!("reading {}", state_path.display()))?)?;
         log::info!("resuming from {} (epoch {}, step {})", ckpt.display(), st.epoch, st.step);
@@ -765,14 +769,17 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             row["val_raw"] = serde_json::json!(v);
         }
         writeln!(metrics, "{row}")?;
-        model.save(&ckpt)?;
-        if let Optimizer::Saved(o) = &opt {
-            o.save(&opt_path)?;
-        }
-        if let Some((m, _)) = &ema {
-            m.save(&ema_ckpt)?;
-        }
-        std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)?;
+        checkpoint::commit(&cfg.out, &state, |dir| {
+            let staged = |p: &Path| dir.join(p.file_name().expect("checkpoint paths name files"));
+            model.save(&staged(&ckpt))?;
+            if let Optimizer::Saved(o) = &opt {
+                o.save(&staged(&opt_path))?;
+            }
+            if let Some((m, _)) = &ema {
+                m.save(&staged(&ema_ckpt))?;
+            }
+            Ok(())
+        })?;
         if cfg.max_minutes.is_some_and(|m| t0.elapsed().as_secs_f64() > m * 60.0) {
             log::warn!("stopping after epoch {} at the {} min budget (resume with --resume)", state.epoch, cfg.max_minutes.unwrap());
             break;

@@ -1,0 +1,111 @@
+//! Crash-consistent checkpoints. A checkpoint is several files (weights and their sidecar, the optimiser's moments,
+//! the EMA copy, `state.json`); a kill while they are written must not leave a resume with the weights of one epoch
+//! and the state of another, or with a half-written file.
+//!
+//! The commit: every file is written into `<out>/.checkpoint.tmp/`, `state.json` last, so that its presence there
+//! means the set is whole. Then each file is renamed into `<out>/`, `state.json` last, and the folder removed. On
+//! start-up [`recover`] finishes a commit whose set is whole (roll forward) and drops one that is not (roll back to
+//! the previous checkpoint, still untouched in `<out>/`).
+use anyhow::{Context, Result};
+use std::path::{Path, PathBuf};
+
+pub const STATE_FILE: &str = "state.json";
+const STAGING: &str = ".checkpoint.tmp";
+
+fn staging(out: &Path) -> PathBuf {
+    out.join(STAGING)
+}
+
+/// Write one checkpoint: `write(dir)` puts every file but `state.json` into `dir`; `state` is then written and the
+/// whole set moved into `out`.
+pub fn commit(out: &Path, state: &impl serde::Serialize, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let dir = staging(out);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    write(&dir)?;
+    let state_tmp = dir.join(format!("{STATE_FILE}.part"));
+    std::fs::write(&state_tmp, serde_json::to_string_pretty(state)?).with_context(|| format!("writing {}", state_tmp.display()))?;
+    std::fs::rename(&state_tmp, dir.join(STATE_FILE))?;
+    move_into_place(out)
+}
+
+/// Rename the staged files into `out`, `state.json` last, and remove the staging folder.
+fn move_into_place(out: &Path) -> Result<()> {
+    let dir = staging(out);
+    let mut names: Vec<_> = std::fs::read_dir(&dir)?.map(|e| e.map(|e| e.file_name())).collect::<Result<_, _>>()?;
+    names.sort_by_key(|n| n == STATE_FILE);
+    for n in names {
+        std::fs::rename(dir.join(&n), out.join(&n)).with_context(|| format!("moving {} into {}", n.to_string_lossy(), out.display()))?;
+    }
+    std::fs::remove_dir(&dir).with_context(|| format!("removing {}", dir.display()))
+}
+
+/// Finish or drop a commit that a kill interrupted. Returns what it did, for the log.
+pub fn recover(out: &Path) -> Result<Option<&'static str>> {
+    let dir = staging(out);
+    if !dir.exists() {
+        return Ok(None);
+    }
+    if dir.join(STATE_FILE).exists() {
+        move_into_place(out)?;
+        Ok(Some("finished an interrupted checkpoint"))
+    } else {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+        Ok(Some("dropped a half-written checkpoint; resuming from the one before"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn read(p: &Path) -> String {
+        std::fs::read_to_string(p).unwrap()
+    }
+
+    #[test]
+    fn commit_replaces_the_whole_set() {
+        let out = tempfile::tempdir().unwrap();
+        for epoch in [1, 2] {
+            commit(out.path(), &serde_json::json!({"epoch": epoch}), |d| Ok(std::fs::write(d.join("w.bin"), format!("weights {epoch}"))?)).unwrap();
+        }
+        assert_eq!(read(&out.path().join("w.bin")), "weights 2");
+        assert!(read(&out.path().join(STATE_FILE)).contains("\"epoch\": 2"));
+        assert!(!staging(out.path()).exists());
+    }
+
+    #[test]
+    fn a_kill_before_the_state_is_staged_rolls_back() {
+        let out = tempfile::tempdir().unwrap();
+        commit(out.path(), &serde_json::json!({"epoch": 1}), |d| Ok(std::fs::write(d.join("w.bin"), "weights 1")?)).unwrap();
+        // Epoch 2's weights were staged, then the process died before its state.json.
+        std::fs::create_dir(staging(out.path())).unwrap();
+        std::fs::write(staging(out.path()).join("w.bin"), "weights 2, half").unwrap();
+        assert!(recover(out.path()).unwrap().is_some());
+        assert_eq!(read(&out.path().join("w.bin")), "weights 1");
+        assert!(read(&out.path().join(STATE_FILE)).contains("\"epoch\": 1"));
+        assert!(!staging(out.path()).exists());
+    }
+
+    #[test]
+    fn a_kill_between_the_renames_rolls_forward() {
+        let out = tempfile::tempdir().unwrap();
+        commit(out.path(), &serde_json::json!({"epoch": 1}), |d| {
+            std::fs::write(d.join("a.bin"), "a 1")?;
+            Ok(std::fs::write(d.join("b.bin"), "b 1")?)
+        })
+        .unwrap();
+        // Epoch 2 was staged whole, and only `a.bin` had been moved when the process died.
+        let s = staging(out.path());
+        std::fs::create_dir(&s).unwrap();
+        std::fs::write(out.path().join("a.bin"), "a 2").unwrap();
+        std::fs::write(s.join("b.bin"), "b 2").unwrap();
+        std::fs::write(s.join(STATE_FILE), "{\"epoch\": 2}").unwrap();
+        assert!(recover(out.path()).unwrap().is_some());
+        assert_eq!((read(&out.path().join("a.bin")), read(&out.path().join("b.bin"))), ("a 2".into(), "b 2".into()));
+        assert!(read(&out.path().join(STATE_FILE)).contains("\"epoch\": 2"));
+        assert_eq!(recover(out.path()).unwrap(), None);
+    }
+}
