@@ -127,6 +127,11 @@ pub struct EvalArgs {
     /// The naïve baseline: subtract this many km/h from every desired speed (the paper's Fig. 4 uses 0.5 and 1).
     #[arg(long, default_value_t = 0.0)]
     naive_kmh: f64,
+    /// The controller's stop threshold (m/s): full brake when the desired speed is below it. TF++'s 0.4 fits its
+    /// speed classes, where a stop is exactly 0; the Algorithm 1 speed of a waypoint plan that stops is a few
+    /// tenths of a m/s.
+    #[arg(long, default_value_t = endfuser::planning::ControllerConfig::default().brake_speed)]
+    brake_speed: f64,
     /// TF++'s creep override: after this many seconds standing still, 1 s at throttle ≥ 0.4 unless LiDAR points
     /// fill the box ahead (the leaderboard calls an agent blocked after 90 s); 0 = off.
     #[arg(long, default_value_t = 55.0)]
@@ -298,6 +303,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let reps = if model_agent { a.reps.max(1) } else { 1 };
     let mut planning = crate::planning_config(&a.sampling)?;
     planning.naive_speed_reduction = a.naive_kmh / 3.6;
+    planning.controller.brake_speed = a.brake_speed;
     planning.creep = endfuser::planning::CreepConfig { reset_m: a.creep_reset_m, ..endfuser::planning::CreepConfig::after(a.creep_after_s) };
     if model_agent && a.jobs > 1 && a.model.threads.is_none() {
         tch::set_num_threads(1);
@@ -357,6 +363,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     res["selection"] = json!(planning.selection);
     res["speed_from"] = json!(planning.speed_source);
     res["naive_kmh"] = json!(a.naive_kmh);
+    res["brake_speed"] = json!(a.brake_speed);
     res["creep_after_s"] = json!(a.creep_after_s);
     res["creep_reset_m"] = json!(a.creep_reset_m);
     res["repetitions"] = json!(reps);
