@@ -31,9 +31,9 @@ towns = sorted({r["town"] for r in rows})
 cols = min(2, len(towns))
 fig, axes = plt.subplots((len(towns) + cols - 1) // cols, cols, figsize=(7 * cols, 6.5 * ((len(towns) + cols - 1) // cols)), squeeze=False)
 for ax, town in zip(axes.flat, towns):
-    stem = log.with_name(f"{log.stem}_town{town}")
-    meta = json.loads(stem.with_suffix(".json").read_text())
-    ax.imshow(plt.imread(stem.with_suffix(".png")))
+    named = lambda ext: log.with_name(f"{log.stem}_town{town}.{ext}")  # not with_suffix: the stem may hold a dot
+    meta = json.loads(named("json").read_text())
+    ax.imshow(plt.imread(named("png")))
     # 2 Hz: the first frame of every half second of each route.
     seen, pts = set(), []
     for r in rows:

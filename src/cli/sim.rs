@@ -402,9 +402,10 @@ fn eval(a: EvalArgs) -> Result<()> {
             let town = Town::generate(TownConfig { seed: t, ..Default::default() });
             let routes: Vec<Vec<[f64; 2]>> = set.iter().filter(|s| s.0 == t).map(|s| town.lane_route(&town.random_route(s.1, 3))).collect();
             let (img, meta) = pictures::town_map_with_transform(&town, &routes, 0.5);
-            let stem = path.with_file_name(format!("{}_town{t}", path.file_stem().unwrap().to_string_lossy()));
-            img.save(stem.with_extension("png"))?;
-            std::fs::write(stem.with_extension("json"), serde_json::to_string(&meta)?)?;
+            // Appended, not `with_extension`: a stem with a dot in it (`brake0.7_unc`) would lose its tail.
+            let named = |ext: &str| path.with_file_name(format!("{}_town{t}.{ext}", path.file_stem().unwrap().to_string_lossy()));
+            img.save(named("png"))?;
+            std::fs::write(named("json"), serde_json::to_string(&meta)?)?;
         }
     }
     if let Some(path) = &a.gallery {
