@@ -7,6 +7,7 @@
 //! training step of the `lite` model on this CPU is ~700 ms.
 use anyhow::Result;
 use endfuser::model::Model;
+use endfuser::planning::quantile_sorted;
 use endfuser::train::adamw::{self, AdamW};
 use std::path::Path;
 use std::time::Instant;
@@ -14,7 +15,7 @@ use tch::{nn, Device, Kind, Tensor};
 
 fn quantiles(mut v: Vec<f64>) -> (f64, f64) {
     v.sort_by(f64::total_cmp);
-    (v[v.len() / 2], v[((v.len() - 1) as f64 * 0.9).round() as usize])
+    (quantile_sorted(&v, 0.5), quantile_sorted(&v, 0.9))
 }
 
 fn squares(vs: &nn::VarStore) -> Tensor {

@@ -4,7 +4,7 @@ use clap::{Args, Parser, Subcommand};
 use endfuser::frames::{yaw_carla_to_ros, XyRos};
 use endfuser::model::{Config, DdimSampler, Model};
 use endfuser::pipeline::{Pipeline, SamplingConfig, SensorFrame, StageTimes};
-use endfuser::planning::{PlanningConfig, Selection, SpeedSource, Trajectory};
+use endfuser::planning::{quantile_sorted, PlanningConfig, Selection, SpeedSource, Trajectory};
 use endfuser::preprocess::lidar::xyz_f32_fields;
 use endfuser::preprocess::{files, CloudView, Encoding, ImageView, LidarConfig};
 use endfuser::scene;
@@ -409,14 +409,9 @@ fn infer(a: InferArgs) -> Result<()> {
     Ok(())
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[i]
-}
-
 fn median_of(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
-    percentile(v, 0.5)
+    quantile_sorted(v, 0.5)
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
@@ -453,8 +448,8 @@ fn bench(a: BenchArgs) -> Result<()> {
         let times: Vec<StageTimes> = (0..a.runs).map(|_| pipe.run(&frame).map(|r| r.times)).collect::<Result<_, _>>()?;
         let mut total: Vec<f64> = times.iter().map(|t| t.total_ms()).collect();
         total.sort_by(f64::total_cmp);
-        let med = percentile(&total, 0.5);
-        let p90 = percentile(&total, 0.9);
+        let med = quantile_sorted(&total, 0.5);
+        let p90 = quantile_sorted(&total, 0.9);
         let stage = |f: fn(&StageTimes) -> f64| median_of(&mut times.iter().map(f).collect::<Vec<_>>());
         let (pre, bb, dec, post) = (stage(|t| t.preprocess_ms), stage(|t| t.backbone_ms), stage(|t| t.decoder_ms), stage(|t| t.postprocess_ms));
         println!("{steps:>5} {n:>5} | {med:>9.2} {p90:>9.2} {:>8.2} | {pre:>10.2} {bb:>9.2} {dec:>8.2} {post:>8.2}", 1000.0 / med);

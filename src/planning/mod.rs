@@ -109,6 +109,11 @@ impl std::str::FromStr for SpeedSource {
     }
 }
 
+/// The nearest-rank quantile of a non-empty ascending slice: the element at round((n − 1)·q).
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
 /// The median of a non-empty slice (the mean of the middle two for an even length).
 pub fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
@@ -320,6 +325,15 @@ mod tests {
 
     fn traj(v: f32, lat: f32) -> Trajectory {
         std::array::from_fn(|i| [v * 0.25 * (i + 1) as f32, lat * (i + 1) as f32])
+    }
+
+    #[test]
+    fn nearest_rank_quantiles_by_hand() {
+        let five = [1.0, 2.0, 3.0, 4.0, 5.0];
+        // round(4 · 0.5) = 2, round(4 · 0.9) = round(3.6) = 4, round(4 · 0.1) = 0.
+        assert_eq!([quantile_sorted(&five, 0.5), quantile_sorted(&five, 0.9), quantile_sorted(&five, 0.1)], [3.0, 5.0, 1.0]);
+        // Even length: round(1.5) = 2, the upper middle.
+        assert_eq!(quantile_sorted(&[1.0, 2.0, 3.0, 4.0], 0.5), 3.0);
     }
 
     #[test]

@@ -446,7 +446,7 @@ fn pct(v: &VecDeque<(f64, f64, f64)>, f: impl Fn(&(f64, f64, f64)) -> f64, q: f6
     }
     let mut x: Vec<f64> = v.iter().map(f).collect();
     x.sort_by(f64::total_cmp);
-    format!("{:.2}", x[((x.len() - 1) as f64 * q).round() as usize])
+    format!("{:.2}", crate::planning::quantile_sorted(&x, q))
 }
 
 #[cfg(test)]

@@ -9,7 +9,7 @@ pub mod checkpoint;
 pub mod data;
 
 use crate::model::{Config, DdimSampler, Model};
-use crate::planning::{candidate_speed, mean_trajectory, median, sample_variance, trajectories, Planner, PlanningConfig, Trajectory};
+use crate::planning::{candidate_speed, mean_trajectory, median, quantile_sorted, sample_variance, trajectories, Planner, PlanningConfig, Trajectory};
 use anyhow::{bail, Context, Result};
 use data::Cache;
 use rand::{seq::SliceRandom, Rng};
@@ -427,7 +427,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
     }
     let mut vars: Vec<f64> = frame_speeds.iter().map(|f| f.sigma2_s).collect();
     vars.sort_by(f64::total_cmp);
-    let q = |p: f64| vars[((vars.len() - 1) as f64 * p).round() as usize];
+    let q = |p: f64| quantile_sorted(&vars, p);
     let nf = n as f64;
     let present: Vec<f64> = iou.iter().filter(|a| a.1 > 0.0).map(|a| a.0 / a.1).collect();
     let bev_miou = bev_loss.map(|_| present.iter().sum::<f64>() / present.len().max(1) as f64);
