@@ -16,12 +16,16 @@ fn staging(out: &Path) -> PathBuf {
     out.join(STAGING)
 }
 
+fn drop_staging(dir: &Path) -> Result<()> {
+    std::fs::remove_dir_all(dir).with_context(|| format!("removing {}", dir.display()))
+}
+
 /// Write one checkpoint: `write(dir)` puts every file but `state.json` into `dir`; `state` is then written and the
 /// whole set moved into `out`.
 pub fn commit(out: &Path, state: &impl serde::Serialize, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let dir = staging(out);
     if dir.exists() {
-        std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+        drop_staging(&dir)?;
     }
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     write(&dir)?;
@@ -52,7 +56,7 @@ pub fn recover(out: &Path) -> Result<Option<&'static str>> {
         move_into_place(out)?;
         Ok(Some("finished an interrupted checkpoint"))
     } else {
-        std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+        drop_staging(&dir)?;
         Ok(Some("dropped a half-written checkpoint; resuming from the one before"))
     }
 }
@@ -65,12 +69,24 @@ mod tests {
         std::fs::read_to_string(p).unwrap()
     }
 
+    /// Commit `files` (name, contents) with `{"epoch": epoch}`.
+    fn commit_epoch(out: &Path, epoch: usize, files: &[(&str, &str)]) {
+        commit(out, &serde_json::json!({"epoch": epoch}), |d| files.iter().try_for_each(|(n, c)| Ok(std::fs::write(d.join(n), c)?))).unwrap();
+    }
+
+    /// Leave `files` in the staging folder, as a process killed mid-commit does.
+    fn stage_by_hand(out: &Path, files: &[(&str, &str)]) {
+        std::fs::create_dir(staging(out)).unwrap();
+        for (n, c) in files {
+            std::fs::write(staging(out).join(n), c).unwrap();
+        }
+    }
+
     #[test]
     fn commit_replaces_the_whole_set() {
         let out = tempfile::tempdir().unwrap();
-        for epoch in [1, 2] {
-            commit(out.path(), &serde_json::json!({"epoch": epoch}), |d| Ok(std::fs::write(d.join("w.bin"), format!("weights {epoch}"))?)).unwrap();
-        }
+        commit_epoch(out.path(), 1, &[("w.bin", "weights 1")]);
+        commit_epoch(out.path(), 2, &[("w.bin", "weights 2")]);
         assert_eq!(read(&out.path().join("w.bin")), "weights 2");
         assert!(read(&out.path().join(STATE_FILE)).contains("\"epoch\": 2"));
         assert!(!staging(out.path()).exists());
@@ -79,10 +95,9 @@ mod tests {
     #[test]
     fn a_kill_before_the_state_is_staged_rolls_back() {
         let out = tempfile::tempdir().unwrap();
-        commit(out.path(), &serde_json::json!({"epoch": 1}), |d| Ok(std::fs::write(d.join("w.bin"), "weights 1")?)).unwrap();
+        commit_epoch(out.path(), 1, &[("w.bin", "weights 1")]);
         // Epoch 2's weights were staged, then the process died before its state.json.
-        std::fs::create_dir(staging(out.path())).unwrap();
-        std::fs::write(staging(out.path()).join("w.bin"), "weights 2, half").unwrap();
+        stage_by_hand(out.path(), &[("w.bin", "weights 2, half")]);
         assert!(recover(out.path()).unwrap().is_some());
         assert_eq!(read(&out.path().join("w.bin")), "weights 1");
         assert!(read(&out.path().join(STATE_FILE)).contains("\"epoch\": 1"));
@@ -92,17 +107,10 @@ mod tests {
     #[test]
     fn a_kill_between_the_renames_rolls_forward() {
         let out = tempfile::tempdir().unwrap();
-        commit(out.path(), &serde_json::json!({"epoch": 1}), |d| {
-            std::fs::write(d.join("a.bin"), "a 1")?;
-            Ok(std::fs::write(d.join("b.bin"), "b 1")?)
-        })
-        .unwrap();
+        commit_epoch(out.path(), 1, &[("a.bin", "a 1"), ("b.bin", "b 1")]);
         // Epoch 2 was staged whole, and only `a.bin` had been moved when the process died.
-        let s = staging(out.path());
-        std::fs::create_dir(&s).unwrap();
+        stage_by_hand(out.path(), &[("b.bin", "b 2"), (STATE_FILE, "{\"epoch\": 2}")]);
         std::fs::write(out.path().join("a.bin"), "a 2").unwrap();
-        std::fs::write(s.join("b.bin"), "b 2").unwrap();
-        std::fs::write(s.join(STATE_FILE), "{\"epoch\": 2}").unwrap();
         assert!(recover(out.path()).unwrap().is_some());
         assert_eq!((read(&out.path().join("a.bin")), read(&out.path().join("b.bin"))), ("a 2".into(), "b 2".into()));
         assert!(read(&out.path().join(STATE_FILE)).contains("\"epoch\": 2"));
