@@ -6,6 +6,7 @@ use endfuser::sim::dataset::{collect_route, CollectConfig};
 use endfuser::sim::episode::EpisodeConfig;
 use endfuser::sim::town::TownConfig;
 use endfuser::train::data::{find_routes, load_route, Cache, SKIP_FIRST};
+use std::io::Write;
 
 #[test]
 fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
@@ -114,9 +115,21 @@ fn collection_training_and_resume_are_reproducible_from_the_seed() {
     let stopped = runs.path().join("e");
     train_for(0, 1, &stopped, false);
     assert!(stopped.join("optimizer.safetensors").exists());
+    // As a kill during epoch 2 leaves it: rows logged after the checkpoint, the last one torn.
+    let mut log = std::fs::OpenOptions::new().append(true).open(stopped.join("metrics.jsonl")).unwrap();
+    writeln!(log, "{{\"kind\":\"train\",\"epoch\":1,\"step\":100000,\"loss\":9.0}}\n{{\"kind\":\"val\",\"ep").unwrap();
+    drop(log);
     let resumed = train_for(0, 2, &stopped, true);
     assert!(straight != w0, "the second epoch changed nothing");
     assert!(straight == resumed, "the resumed run differs from the uninterrupted one");
+    // Its log is the uninterrupted run's, row for row, but for the wall times.
+    let rows = |dir: &std::path::Path| -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        text.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).map(|mut v| { v.as_object_mut().unwrap().remove("wall_s"); v }).collect()
+    };
+    let straight_rows = rows(&runs.path().join("d"));
+    assert_eq!(straight_rows.iter().filter(|r| r["kind"] == "val").count(), 2);
+    assert_eq!(rows(&stopped), straight_rows);
     // Without the optimiser state (a checkpoint from before it was saved) the run goes on from zero moments.
     let old_style = runs.path().join("f");
     train_for(0, 1, &old_style, false);

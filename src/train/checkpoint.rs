@@ -61,6 +61,25 @@ pub fn recover(out: &Path) -> Result<Option<&'static str>> {
     }
 }
 
+/// Cut the JSON-lines metrics log back to the checkpoint: keep the rows whose `step` is at most `through_step`.
+/// A run killed after its last checkpoint logged rows (the next epoch's training losses, maybe its validation,
+/// maybe a torn last line) that the resumed run logs again; they are dropped, so that each step appears once.
+/// Returns how many lines were dropped. The log is replaced by rename, so a kill here leaves the old one.
+pub fn trim_log(path: &Path, through_step: u64) -> Result<usize> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(0) };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= through_step))
+        .collect();
+    let dropped = text.lines().count() - kept.len();
+    if dropped > 0 {
+        let part = path.with_file_name(format!("{}.part", path.file_name().and_then(|n| n.to_str()).unwrap_or("log")));
+        std::fs::write(&part, kept.iter().map(|l| format!("{l}\n")).collect::<String>()).with_context(|| format!("writing {}", part.display()))?;
+        std::fs::rename(&part, path).with_context(|| format!("replacing {}", path.display()))?;
+    }
+    Ok(dropped)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -115,5 +134,18 @@ mod tests {
         assert_eq!((read(&out.path().join("a.bin")), read(&out.path().join("b.bin"))), ("a 2".into(), "b 2".into()));
         assert!(read(&out.path().join(STATE_FILE)).contains("\"epoch\": 2"));
         assert_eq!(recover(out.path()).unwrap(), None);
+    }
+
+    #[test]
+    fn the_log_is_cut_back_to_the_checkpoint() {
+        let out = tempfile::tempdir().unwrap();
+        let log = out.path().join("metrics.jsonl");
+        // Checkpoint at step 20; then epoch 2's rows up to step 35 and a line the kill tore.
+        let rows = ["{\"kind\":\"train\",\"step\":10}", "{\"kind\":\"val\",\"step\":20}", "{\"kind\":\"train\",\"step\":30}", "{\"kind\":\"val\",\"step\":35}", "{\"kind\":\"tr"];
+        std::fs::write(&log, rows.join("\n")).unwrap();
+        assert_eq!(trim_log(&log, 20).unwrap(), 3);
+        assert_eq!(read(&log), format!("{}\n{}\n", rows[0], rows[1]));
+        assert_eq!(trim_log(&log, 20).unwrap(), 0);
+        assert_eq!(trim_log(&out.path().join("absent.jsonl"), 20).unwrap(), 0);
     }
 }

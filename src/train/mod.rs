@@ -677,7 +677,16 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(epoch as u64))
     };
     let mut rng = seed_epoch(state.epoch);
+    // The log continues the checkpoint's (rows logged after it are logged again), or starts afresh.
     let metrics_path = cfg.out.join("metrics.jsonl");
+    if state.step > 0 {
+        let dropped = checkpoint::trim_log(&metrics_path, state.step)?;
+        if dropped > 0 {
+            log::info!("{}: dropped {dropped} rows logged after the checkpoint", metrics_path.display());
+        }
+    } else if metrics_path.exists() {
+        std::fs::remove_file(&metrics_path).with_context(|| format!("removing {}", metrics_path.display()))?;
+    }
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
     let pull_aways = if cfg.oversample_pull_away > 0 {
         let brake_speed = PlanningConfig::default().controller.brake_speed;
