@@ -8,6 +8,10 @@ use ros2_client::rcl_interfaces::{SetParametersRequest, SetParametersResponse};
 use ros2_client::{dds::ServiceMapping, Name, NodeName, NodeOptions, Parameter, ParameterValue, QosProfile, ServiceTypeName};
 use std::time::Duration;
 
+/// How long to wait for the node's service to be discovered. Each call is a fresh DDS participant; it usually
+/// matches within seconds, but once, during the full test suite, 10 s was not enough.
+const DISCOVERY_WAIT: Duration = Duration::from_secs(30);
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [node, name, value] = args.as_slice() else {
@@ -32,7 +36,7 @@ fn main() -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     rt.block_on(async move {
         tokio::spawn(me.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?.spin());
-        tokio::time::timeout(Duration::from_secs(10), client.wait_for_service(&me)).await.map_err(|_| anyhow::anyhow!("no set_parameters service on {node}"))?;
+        tokio::time::timeout(DISCOVERY_WAIT, client.wait_for_service(&me)).await.map_err(|_| anyhow::anyhow!("no set_parameters service on {node} after {} s", DISCOVERY_WAIT.as_secs()))?;
         let req = SetParametersRequest { parameter: vec![Parameter { name: name.clone(), value }.into()] };
         let id = client.async_send_request(req).await.map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let resp = tokio::time::timeout(Duration::from_secs(10), client.async_receive_response(id)).await?.map_err(|e| anyhow::anyhow!("{e:?}"))?;

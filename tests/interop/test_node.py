@@ -393,7 +393,7 @@ def test_malformed_messages_are_counted_and_survived(world):
 
 def set_param(name, value):
     exe = ROOT / "target" / "release" / "examples" / "set_param"
-    return subprocess.run([str(exe), "/endfuser", name, str(value)], env={**os.environ, **NODE_ENV}, capture_output=True, text=True, timeout=30)
+    return subprocess.run([str(exe), "/endfuser", name, str(value)], env={**os.environ, **NODE_ENV}, capture_output=True, text=True, timeout=60)
 
 
 def test_dynamic_parameters_through_parameter_services(world):
