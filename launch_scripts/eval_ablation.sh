@@ -47,4 +47,5 @@ done
 if [ -f results/uncertainty.csv ]; then
   .venv/bin/python launch_scripts/uncertainty_map.py results/uncertainty.csv results/uncertainty_map.png results/uncertainty_summary.json
   .venv/bin/python launch_scripts/gallery.py results/gallery.json results/gallery.png 6
+  .venv/bin/python launch_scripts/spike_categories.py results/uncertainty.csv results/spike_categories
 fi

@@ -295,12 +295,14 @@ impl Episode {
         self.tick += 1;
     }
 
-    /// Junction / interaction labels for the uncertainty analysis (privileged): in or near a junction box; a
-    /// leader within 15 m, a pedestrian near the route, a gap being judged, a forecast contact, or a stop sign.
+    /// Junction / interaction labels for the uncertainty analysis (privileged): in or near a junction box; an
+    /// interaction with another agent (a leader within 15 m, a pedestrian near the route, a gap being judged, a
+    /// forecast contact); and, apart from those, a red light or a stop sign ahead.
     pub fn context(&self) -> FrameContext {
         let sit = self.world.ego_situation();
-        let interaction = sit.leader.is_some_and(|l| l.0 < 15.0) || sit.pedestrian_close || sit.yield_in.is_some() || sit.hazard_in.is_some();
-        FrameContext { junction: self.world.ego_in_junction(8.0), interaction }
+        let near = |d: Option<f64>| d.is_some_and(|d| d < RULE_AHEAD_M);
+        let agents = Agents { leader: sit.leader.is_some_and(|l| l.0 < 15.0), pedestrian: sit.pedestrian_close, yield_gap: sit.yield_in.is_some(), hazard: sit.hazard_in.is_some() };
+        FrameContext { junction: self.world.ego_in_junction(8.0), interaction: agents.any(), agents, red_light: near(sit.red_light_in), stop_sign: near(sit.stop_in) }
     }
 
     pub fn summary(&self, name: String, frames: usize) -> RouteSummary {
@@ -356,10 +358,44 @@ impl Episode {
     }
 }
 
+/// A red light's or a stop sign's line this close along the route (m) counts as one ahead in [`FrameContext`].
+pub const RULE_AHEAD_M: f64 = 20.0;
+
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct FrameContext {
     pub junction: bool,
+    /// Any of `agents`.
     pub interaction: bool,
+    pub agents: Agents,
+    pub red_light: bool,
+    pub stop_sign: bool,
+}
+
+/// Which interactions with other agents a frame has (several can hold at once).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct Agents {
+    pub leader: bool,
+    pub pedestrian: bool,
+    pub yield_gap: bool,
+    pub hazard: bool,
+}
+
+impl Agents {
+    pub fn any(&self) -> bool {
+        self.leader || self.pedestrian || self.yield_gap || self.hazard
+    }
+}
+
+impl FrameContext {
+    /// The frame's situations joined by `+` (`leader+junction`), or `straight` when there is none.
+    pub fn label(&self) -> String {
+        let a = &self.agents;
+        let parts: Vec<&str> = [(a.leader, "leader"), (a.pedestrian, "pedestrian"), (a.yield_gap, "yield"), (a.hazard, "hazard"), (self.red_light, "red_light"), (self.stop_sign, "stop_sign"), (self.junction, "junction")]
+            .into_iter()
+            .filter_map(|(on, name)| on.then_some(name))
+            .collect();
+        if parts.is_empty() { "straight".into() } else { parts.join("+") }
+    }
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -643,6 +679,32 @@ mod tests {
         let added = late_free - free;
         assert!(restarts >= 6, "{restarts} restarts");
         assert!(added > 0.7 * 3.0 * restarts as f64 && added <= 3.0 * restarts as f64 + 1.0, "{added:.1} s free added over {restarts} late restarts");
+    }
+
+    #[test]
+    fn the_expert_stands_only_where_the_context_names_a_reason() {
+        // Where the expert waits, the uncertainty log's situation must say why (a leader, a light, a sign, a
+        // pedestrian, a gap); a stand labelled `straight` would be a reason the labels miss.
+        let (mut standing, mut unexplained) = (0usize, 0usize);
+        let mut seen = std::collections::BTreeSet::new();
+        for (town, route, sc) in eval_set().into_iter().take(6) {
+            let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
+            let mut expert = ExpertAgent::new(&ep);
+            drive(&mut ep, &mut expert, &|_| Needs::default(), &mut |ep, _, _| {
+                if ep.world.ego.v <= STILL_SPEED && ep.world.time > 2.0 {
+                    let label = ep.context().label();
+                    standing += 1;
+                    // Being in a junction is no reason to stand.
+                    unexplained += usize::from(label.split('+').all(|p| p == "straight" || p == "junction"));
+                    seen.extend(label.split('+').map(String::from));
+                }
+                Ok(())
+            })
+            .unwrap();
+        }
+        assert!(standing > 400, "{standing} standing ticks");
+        assert!((unexplained as f64) < 0.02 * standing as f64, "{unexplained} of {standing} standing ticks with no reason");
+        assert!(seen.contains("red_light") && seen.contains("leader"), "{seen:?}");
     }
 
     /// Distance from `p` to the route polyline.

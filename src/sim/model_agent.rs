@@ -21,6 +21,8 @@ pub struct UncertaintyRecord {
     pub safety_brake: bool,
     pub junction: bool,
     pub interaction: bool,
+    /// [`super::episode::FrameContext::label`]: every situation of the frame, agents and rules included.
+    pub situation: String,
 }
 
 /// A high-variance frame kept for the gallery: the BEV the model saw, its candidates and Algorithm 1's outputs.
@@ -105,6 +107,7 @@ impl Agent for ModelAgent {
                     safety_brake: r.plan.safety_brake,
                     junction: ctx.junction,
                     interaction: ctx.interaction,
+                    situation: ctx.label(),
                 });
                 let v = u.speed_var;
                 let weakest = self.gallery.iter().map(|g| g.sigma2_s).fold(f64::INFINITY, f64::min);
