@@ -2,7 +2,7 @@
 //! preprocessing and its labels agree with the speedometer; collection and training are bit-for-bit reproducible.
 mod common;
 use common::torch_rng_lock;
-use endfuser::sim::dataset::{collect_route, CollectConfig};
+use endfuser::sim::dataset::{collect_route, CameraShift, CollectConfig};
 use endfuser::sim::episode::EpisodeConfig;
 use endfuser::sim::town::TownConfig;
 use endfuser::train::data::{find_routes, load_route, Cache, SKIP_FIRST};
@@ -12,7 +12,7 @@ use std::io::Write;
 fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
     let dir = tempfile::tempdir().unwrap();
     let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 9, vehicles: 4, walkers: 0, max_seconds: 12.0, scenarios: vec![], noise: Default::default() };
-    collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None, rollout_labels: false }, 0).unwrap();
+    collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false, shift_camera: Some(CameraShift::TFPP), perturb: None, rollout_labels: false }, 0).unwrap();
     // 12 s is too short to finish the route: TF++'s score filter drops it, `all` keeps it.
     assert!(find_routes(&[dir.path().into()], false).unwrap().is_empty());
     let routes = find_routes(&[dir.path().into()], true).unwrap();
@@ -75,7 +75,7 @@ fn collection_training_and_resume_are_reproducible_from_the_seed() {
     let collect = |dir: &std::path::Path| {
         for (i, (town, route)) in [(3u64, 9u64), (4, 10), (5, 11)].into_iter().enumerate() {
             let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default() };
-            collect_route(&CollectConfig { out: dir.into(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None, rollout_labels: false }, i).unwrap();
+            collect_route(&CollectConfig { out: dir.into(), episode, save_every: 5, bag: false, shift_camera: Some(CameraShift::TFPP), perturb: None, rollout_labels: false }, i).unwrap();
         }
     };
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
@@ -143,7 +143,7 @@ fn the_bev_semantic_head_trains_on_collected_labels_and_bad_setups_are_errors() 
     let dir = tempfile::tempdir().unwrap();
     for (i, (town, route)) in [(3u64, 9u64), (4, 10)].into_iter().enumerate() {
         let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default() };
-        collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None, rollout_labels: false }, i).unwrap();
+        collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false, shift_camera: Some(CameraShift::TFPP), perturb: None, rollout_labels: false }, i).unwrap();
     }
     let runs = tempfile::tempdir().unwrap();
     let cfg = |preset: &str, out: &str| endfuser::train::TrainConfig {

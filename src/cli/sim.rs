@@ -1,6 +1,7 @@
 //! `endfuser sim ...`: towns, pictures, data collection, closed-loop evaluation and the ROS 2 world node.
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
+use endfuser::sim::dataset::CameraShift;
 use endfuser::sim::episode::{aggregate, dev_set, drive, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
 use endfuser::sim::model_agent::{GalleryFrame, ModelAgent, UncertaintyRecord};
 use endfuser::sim::oracle_agent::WaypointOracle;
@@ -69,6 +70,12 @@ pub enum SimCmd {
         /// Skip TF++'s camera-shift copy (`rgb_augmented/`, a second render per saved frame).
         #[arg(long)]
         no_shift_camera: bool,
+        /// The camera-shift copy's largest sideways move (m); TF++'s is 1.
+        #[arg(long, default_value_t = CameraShift::TFPP.max_m)]
+        shift_max_m: f64,
+        /// The camera-shift copy's largest turn (degrees); TF++'s is 5.
+        #[arg(long, default_value_t = CameraShift::TFPP.max_deg)]
+        shift_max_deg: f64,
         /// DART-style recovery data: short seeded steering bursts knock the expert off the lane centre and its
         /// correction is recorded; a frame followed by a burst is flagged `expert_perturbed`, and the trainer skips
         /// samples whose label window holds one.
@@ -209,7 +216,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
             let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
             save(pictures::town_map(&town, &rs, 0.5), &out)
         }
-        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, perturb, policy, rollout_labels, infer_every, model, noise } => {
+        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, shift_max_m, shift_max_deg, perturb, policy, rollout_labels, infer_every, model, noise } => {
             use endfuser::sim::dataset::{collect_route_driven, CollectConfig};
             if towns > 100 {
                 bail!("--towns {towns}: town seeds 100 and up are the held-out evaluation towns");
@@ -253,7 +260,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
                 } else {
                     None
                 };
-                let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag, shift_camera: !no_shift_camera, perturb: perturb.then(Default::default), rollout_labels: rollout_labels || model_drives };
+                let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag, shift_camera: (!no_shift_camera).then_some(CameraShift { max_m: shift_max_m, max_deg: shift_max_deg }), perturb: perturb.then(Default::default), rollout_labels: rollout_labels || model_drives };
                 collect_route_driven(&cfg, i, driver)
             })?;
             let frames: usize = results.iter().map(|r| r.frames).sum();

@@ -27,9 +27,10 @@ pub struct CollectConfig {
     pub save_every: usize,
     /// Also export the drive as a rosbag2 (MCAP) with carla-ros-bridge topics, in `<route>/bag/`.
     pub bag: bool,
-    /// TF++'s camera-shift augmentation: also render `rgb_augmented/` from a camera moved U[−1, 1] m sideways and
-    /// turned U[−5, 5]° (`tfpp.md` §7), recorded as `augmentation_translation` / `augmentation_rotation`.
-    pub shift_camera: bool,
+    /// TF++'s camera-shift augmentation: also render `rgb_augmented/` from a camera moved sideways and turned
+    /// ([`CameraShift::TFPP`]: U[−1, 1] m and U[−5, 5]°, `tfpp.md` §7), recorded as `augmentation_translation` /
+    /// `augmentation_rotation`.
+    pub shift_camera: Option<CameraShift>,
     /// DART-style steering bursts (`perturb.rs`); frames then carry `expert_perturbed` (the control after the frame
     /// was disturbed), and the trainer skips samples whose label window holds one.
     pub perturb: Option<PerturbConfig>,
@@ -39,9 +40,17 @@ pub struct CollectConfig {
     pub rollout_labels: bool,
 }
 
-/// TF++ `camera_translation_augmentation_min/max` (m) and `camera_rotation_augmentation_min/max` (degrees).
-pub const SHIFT_MAX_M: f64 = 1.0;
-pub const ROTATE_MAX_DEG: f64 = 5.0;
+/// The range of the camera-shift twin: a sideways move drawn from U[−max_m, max_m] and a turn from U[−max_deg, max_deg].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraShift {
+    pub max_m: f64,
+    pub max_deg: f64,
+}
+
+impl CameraShift {
+    /// TF++ `camera_translation_augmentation_min/max` (m) and `camera_rotation_augmentation_min/max` (degrees).
+    pub const TFPP: Self = Self { max_m: 1.0, max_deg: 5.0 };
+}
 
 /// The virtual ego of a camera-shift augmentation: moved `shift_m` to the right (CARLA y) and turned `rot_deg`
 /// clockwise (CARLA yaw), so that TF++'s label transform p' = R(rot)ᵀ · (p − [0, shift]) is exactly the move into
@@ -121,7 +130,7 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
     for sub in ["rgb", "lidar", "measurements", "boxes", "bev_semantics"] {
         std::fs::create_dir_all(dir.join(sub))?;
     }
-    if cfg.shift_camera {
+    if cfg.shift_camera.is_some() {
         std::fs::create_dir_all(dir.join("rgb_augmented"))?;
         std::fs::create_dir_all(dir.join("bev_semantics_augmented"))?;
     }
@@ -186,9 +195,9 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
         };
         save_bev(&pose, "bev_semantics")?;
         let (mut aug_t, mut aug_r) = (0.0, 0.0);
-        if cfg.shift_camera {
-            aug_t = aug_rng.gen_range(-SHIFT_MAX_M..=SHIFT_MAX_M);
-            aug_r = aug_rng.gen_range(-ROTATE_MAX_DEG..=ROTATE_MAX_DEG);
+        if let Some(range) = cfg.shift_camera {
+            aug_t = aug_rng.gen_range(-range.max_m..=range.max_m);
+            aug_r = aug_rng.gen_range(-range.max_deg..=range.max_deg);
             let shifted_ego = shifted_pose(&pose, aug_t, aug_r);
             let mut shifted = ep.camera.render(&world.scene(), &shifted_ego);
             super::episode::add_camera_noise(&mut shifted, ep.cfg.noise.camera_levels, &mut aug_rng);
@@ -370,7 +379,7 @@ mod tests {
         use crate::train::data::{find_routes, frame_labels, read_measurements, sample_indices, waypoint_labels};
         let out = std::env::temp_dir().join(format!("endfuser_rollout_{}", std::process::id()));
         let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 3003, vehicles: 6, walkers: 3, max_seconds: 16.0, scenarios: vec![], noise: Default::default() };
-        let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: false, perturb: None, rollout_labels: true };
+        let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: None, perturb: None, rollout_labels: true };
         // The expert drives: its stored rollouts are the driven future that TF++'s label computes from ego_matrix.
         collect_route(&cfg, 0).unwrap();
         let expert_route = crate::train::data::Route { dir: route_dir(&out, 3, 0), frames: 64 };
@@ -405,7 +414,7 @@ mod tests {
         let out = std::env::temp_dir().join(format!("endfuser_sensors_{}", std::process::id()));
         let meta = |noise: SensorNoise, i: usize| {
             let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 0, walkers: 0, max_seconds: 0.5, scenarios: vec![], noise };
-            collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: false, perturb: None, rollout_labels: false }, i).unwrap();
+            collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: None, perturb: None, rollout_labels: false }, i).unwrap();
             let f = std::fs::File::open(route_dir(&out, 5, i).join("results.json.gz")).unwrap();
             let r: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(f)).unwrap();
             r["meta"].clone()
@@ -421,7 +430,7 @@ mod tests {
     fn a_collected_route_has_consistent_frames_and_labels() {
         let out = std::env::temp_dir().join(format!("endfuser_collect_{}", std::process::id()));
         let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 6, walkers: 3, max_seconds: 6.0, scenarios: vec![ScenarioKind::CutIn], noise: Default::default() };
-        let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: true, perturb: None, rollout_labels: false }, 0).unwrap();
+        let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: Some(CameraShift::TFPP), perturb: None, rollout_labels: false }, 0).unwrap();
         // 6 s at 20 Hz saved every 5th tick: 24 frames, each with all four files.
         assert_eq!(s.frames, 24);
         for sub in ["rgb", "rgb_augmented", "lidar", "measurements", "boxes", "bev_semantics", "bev_semantics_augmented"] {
@@ -436,7 +445,7 @@ mod tests {
             let f = std::fs::File::open(route_dir(&out, 5, 0).join(format!("measurements/{i:04}.json.gz"))).unwrap();
             let m: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(f)).unwrap();
             let (t, r) = (m["augmentation_translation"].as_f64().unwrap(), m["augmentation_rotation"].as_f64().unwrap());
-            assert!(t.abs() <= SHIFT_MAX_M && r.abs() <= ROTATE_MAX_DEG, "frame {i}: {t} m, {r}°");
+            assert!(t.abs() <= CameraShift::TFPP.max_m && r.abs() <= CameraShift::TFPP.max_deg, "frame {i}: {t} m, {r}°");
             shifts.push(t);
         }
         assert!(shifts.windows(2).any(|w| w[0] != w[1]));
