@@ -14,8 +14,9 @@ spike is one event). Its situation is the union of the `situation` labels of `si
 The paper also says that at an unexplained spike the car "either slows down during the spike or, if already
 standing still, experiences the spike before accelerating": the ego speed at the peak and 1 s later is reported.
 
-Usage: spike_categories.py uncertainty.csv out_stem [events]   → out_stem.md, out_stem.json, out_stem.png"""
+Usage: spike_categories.py uncertainty.csv[.gz] out_stem [events]   → out_stem.md, out_stem.json, out_stem.png"""
 import csv
+import gzip
 import json
 import sys
 from collections import Counter, defaultdict
@@ -32,6 +33,10 @@ AFTER_S = 1.0
 CATEGORIES = ["agents + junction", "agents", "traffic rule", "junction", "none"]
 AGENTS = {"leader", "pedestrian", "yield", "hazard"}
 RULES = {"red_light", "stop_sign"}
+
+
+def open_log(path):
+    return gzip.open(path, "rt") if path.suffix == ".gz" else open(path)
 
 
 def parts_of(row):
@@ -63,7 +68,7 @@ def main():
     log, stem = Path(sys.argv[1]), Path(sys.argv[2])
     n_events = int(sys.argv[3]) if len(sys.argv) > 3 else 100
     routes = defaultdict(list)
-    for r in csv.DictReader(open(log)):
+    for r in csv.DictReader(open_log(log)):
         routes[r["route"]].append({"t": float(r["t"]), "speed": float(r["speed"]), "s2": float(r["sigma2_s"]), "parts": parts_of(r)})
     for frames in routes.values():
         frames.sort(key=lambda f: f["t"])
@@ -115,7 +120,7 @@ def main():
         "events": len(events),
         "gap_s": GAP_S,
         "window_s": WINDOW_S,
-        "has_situation_column": "situation" in next(csv.DictReader(open(log))),
+        "has_situation_column": "situation" in next(csv.DictReader(open_log(log))),
         "sigma2_s_of_events": {"max": events[0]["sigma2_s"], "min": events[-1]["sigma2_s"]} if events else None,
         "categories": {c: {"events": spikes[c], "share_of_events": spikes[c] / max(len(events), 1), "share_of_frames": base[c] / max(n_frames, 1)} for c in CATEGORIES},
         "behaviour": {c: dict(Counter(e["behaviour"] for e in events if e["category"] == c)) for c in CATEGORIES},
