@@ -503,12 +503,13 @@ pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, 
 }
 
 /// The recovery probe: how far the model's plan moves when the car is moved off its path. Each validation frame
-/// and its camera-shift twin (the same moment seen from a car shifted up to 1 m sideways and turned up to 5°, with
-/// the labels moved into that frame) give, at every waypoint, the label's lateral change `d_label` (CARLA y, twin
-/// minus plain) and the plan's `d_pred` (the mean of `candidates` DDIM candidates, twin minus plain). Returned per
-/// waypoint: the least-squares gain of `d_pred` on `d_label` through the origin. 1 means the plan steers back onto
-/// the path as the expert's label does; 0 means the plan ignores where the car is (it drifts with any offset).
-pub fn recovery_response(model: &Model, val: &Cache, frames: i64, candidates: i64, steps: i64, max_hits: f64) -> Result<[f64; 8]> {
+/// and its camera-shift twin (the same moment seen from a car shifted sideways and turned, by default up to 1 m and
+/// 5°, with the labels moved into that frame) give, at every waypoint, the label's lateral change `d_label` (CARLA
+/// y, twin minus plain) and the plan's `d_pred` (the mean of `candidates` DDIM candidates, twin minus plain).
+/// Returned per waypoint: the (d_label, d_pred) pairs. Their least-squares gain through the origin
+/// ([`gain_through_origin`]) is 1 when the plan steers back onto the path as the expert's label does, and 0 when the
+/// plan ignores where the car is (it drifts with any offset).
+pub fn recovery_pairs(model: &Model, val: &Cache, frames: i64, candidates: i64, steps: i64, max_hits: f64) -> Result<[Vec<(f64, f64)>; 8]> {
     if !val.has_shifted {
         bail!("the recovery probe needs the camera-shift twins (a cache built with shifted = true)");
     }
@@ -533,7 +534,7 @@ pub fn recovery_response(model: &Model, val: &Cache, frames: i64, candidates: i6
             }
         }
     }
-    Ok(std::array::from_fn(|w| gain_through_origin(&pairs[w])))
+    Ok(pairs)
 }
 
 /// Least-squares slope b of y = b·x (no intercept) over (x, y) pairs; NaN without any x ≠ 0.
