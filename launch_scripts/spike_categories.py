@@ -12,7 +12,9 @@ spike is one event). Its situation is the union of the `situation` labels of `si
   junction           in or near a junction, nothing else;
   none               straight road with nothing around (the paper's "no clear source").
 The paper also says that at an unexplained spike the car "either slows down during the spike or, if already
-standing still, experiences the spike before accelerating": the ego speed at the peak and 1 s later is reported.
+standing still, experiences the spike before accelerating": the ego speed at the peak and 1 s later is reported. Since σ²_s grows with
+speed, each category's share is also given at the events' speeds (every ego-speed band's shares, weighted by the
+events in it: 0–1, 1–3, 3–5, 5–7, 7+ m/s).
 
 Usage: spike_categories.py uncertainty.csv[.gz] out_stem [events]   → out_stem.md, out_stem.json, out_stem.png"""
 import csv
@@ -51,6 +53,13 @@ def parts_of(row):
     return p
 
 
+SPEED_BANDS = [0.0, 1.0, 3.0, 5.0, 7.0]
+
+
+def band(speed):
+    return max(i for i, lo in enumerate(SPEED_BANDS) if speed >= lo)
+
+
 def category(parts):
     agents = bool(parts & AGENTS)
     if agents and "junction" in parts:
@@ -76,8 +85,9 @@ def main():
     def around(frames, t, half):
         return [f for f in frames if abs(f["t"] - t) <= half]
 
-    # Every frame's windowed category: the base rate under the same window as the events.
-    base = Counter()
+    # Every frame's windowed category: the base rate under the same window as the events, overall and per ego-speed
+    # band (σ²_s grows with speed, so the events' speeds are over-represented in the fast categories).
+    base, base_by_band = Counter(), defaultdict(Counter)
     for frames in routes.values():
         # Two pointers over the time-sorted frames keep this linear.
         lo = hi = 0
@@ -86,7 +96,9 @@ def main():
                 lo += 1
             while hi < len(frames) and frames[hi]["t"] <= f["t"] + WINDOW_S:
                 hi += 1
-            base[category(set().union(*(g["parts"] for g in frames[lo:hi])))] += 1
+            c = category(set().union(*(g["parts"] for g in frames[lo:hi])))
+            base[c] += 1
+            base_by_band[band(f["speed"])][c] += 1
     n_frames = sum(base.values())
 
     ranked = sorted(((f["s2"], name, i) for name, frames in routes.items() for i, f in enumerate(frames)), reverse=True)
@@ -114,6 +126,13 @@ def main():
     for e in events:
         e["behaviour"] = behaviour(e)
     spikes = Counter(e["category"] for e in events)
+    # The base rate at the events' speeds: each band's category shares, weighted by how many events fall in it.
+    event_bands = Counter(band(e["speed"]) for e in events)
+    matched = Counter()
+    for b, n in event_bands.items():
+        total = sum(base_by_band[b].values())
+        for c in CATEGORIES:
+            matched[c] += n / len(events) * base_by_band[b][c] / total if total else 0.0
     out = {
         "log": str(log),
         "frames": n_frames,
@@ -122,12 +141,14 @@ def main():
         "window_s": WINDOW_S,
         "has_situation_column": "situation" in next(csv.DictReader(open_log(log))),
         "sigma2_s_of_events": {"max": events[0]["sigma2_s"], "min": events[-1]["sigma2_s"]} if events else None,
-        "categories": {c: {"events": spikes[c], "share_of_events": spikes[c] / max(len(events), 1), "share_of_frames": base[c] / max(n_frames, 1)} for c in CATEGORIES},
+        "categories": {c: {"events": spikes[c], "share_of_events": spikes[c] / max(len(events), 1), "share_of_frames": base[c] / max(n_frames, 1), "share_of_frames_at_event_speeds": matched[c]} for c in CATEGORIES},
+        "speed_bands_m_s": SPEED_BANDS,
         "behaviour": {c: dict(Counter(e["behaviour"] for e in events if e["category"] == c)) for c in CATEGORIES},
         "list": events,
     }
     agents = sum(spikes[c] for c in ("agents + junction", "agents"))
     agents_base = sum(base[c] for c in ("agents + junction", "agents")) / max(n_frames, 1)
+    out["agents_share_of_frames_at_event_speeds"] = matched["agents + junction"] + matched["agents"]
     out["agents_share_of_events"] = agents / max(len(events), 1)
     out["agents_share_of_frames"] = agents_base
     stem.parent.mkdir(parents=True, exist_ok=True)
@@ -135,14 +156,15 @@ def main():
 
     md = [f"The {len(events)} highest-σ²_s events of `{log}` ({n_frames} inference frames; events ≥ {GAP_S:g} s apart on a route, "
           f"situation within ±{WINDOW_S:g} s; σ²_s {out['sigma2_s_of_events']['min']:.3f}–{out['sigma2_s_of_events']['max']:.3f}):", "",
-          "| situation | events | share of events | share of all frames | ratio | after 1 s |", "|---|---:|---:|---:|---:|---|"]
+          "| situation | events | share of events | share of all frames | at the events' speeds | ratio (speed-matched) | after 1 s |", "|---|---:|---:|---:|---:|---:|---|"]
     for c in CATEGORIES:
         k = out["categories"][c]
-        ratio = k["share_of_events"] / k["share_of_frames"] if k["share_of_frames"] else float("nan")
+        ratio = k["share_of_events"] / k["share_of_frames_at_event_speeds"] if k["share_of_frames_at_event_speeds"] else float("nan")
         beh = ", ".join(f"{b} {n}" for b, n in sorted(out["behaviour"][c].items(), key=lambda x: -x[1]))
-        md.append(f"| {c} | {k['events']} | {k['share_of_events']:.0%} | {k['share_of_frames']:.0%} | {ratio:.2f} | {beh} |")
+        md.append(f"| {c} | {k['events']} | {k['share_of_events']:.0%} | {k['share_of_frames']:.0%} | {k['share_of_frames_at_event_speeds']:.0%} | {ratio:.2f} | {beh} |")
     md += ["", f"Interactions with other agents: {agents} of {len(events)} events ({out['agents_share_of_events']:.0%}) against "
-           f"{agents_base:.0%} of all frames. The paper: 83 of 100 (36 of them highly dynamic), 17 with no clear source."]
+           f"{agents_base:.0%} of all frames ({out['agents_share_of_frames_at_event_speeds']:.0%} at the events' speeds). "
+           "The paper: 83 of 100 (36 of them highly dynamic), 17 with no clear source."]
     Path(f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
