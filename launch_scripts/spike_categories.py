@@ -168,21 +168,23 @@ def main():
     Path(f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
-    fig, ax = plt.subplots(figsize=(8, 2.6))
+    fig, ax = plt.subplots(figsize=(8, 3.2))
     colours = ["#b2182b", "#ef8a62", "#fddbc7", "#67a9cf", "#bbbbbb"]
-    for row, (label, shares) in enumerate([(f"top {len(events)} σ²_s events", [out["categories"][c]["share_of_events"] for c in CATEGORIES]),
-                                           ("all frames", [out["categories"][c]["share_of_frames"] for c in CATEGORIES])]):
+    bars = [(f"top {len(events)} σ²_s events", "share_of_events"), ("all frames", "share_of_frames"), ("all frames at\nthe events' speeds", "share_of_frames_at_event_speeds")]
+    for row, (label, key) in enumerate(bars):
+        shares = [out["categories"][c][key] for c in CATEGORIES]
         left = 0.0
         for c, share, col in zip(CATEGORIES, shares, colours):
             ax.barh(row, share, left=left, color=col, edgecolor="white", label=c if row == 0 else None)
             if share > 0.05:
                 ax.text(left + share / 2, row, f"{share:.0%}", ha="center", va="center", fontsize=8)
             left += share
-    ax.set_yticks([0, 1], [f"top {len(events)} σ²_s events", "all frames"])
+    ax.set_yticks(range(len(bars)), [b[0] for b in bars])
     ax.invert_yaxis()
     ax.set_xlim(0, 1)
     ax.set_xlabel("share")
-    ax.legend(ncol=5, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 1.35), frameon=False)
+    ax.legend(ncol=5, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.3), frameon=False)
+    ax.set_title(f"situations around the {len(events)} highest-σ²_s events ({log.name})", fontsize=9)
     fig.tight_layout()
     fig.savefig(f"{stem}.png", dpi=130)
 
