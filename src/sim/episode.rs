@@ -302,7 +302,7 @@ impl Episode {
         let sit = self.world.ego_situation();
         let near = |d: Option<f64>| d.is_some_and(|d| d < RULE_AHEAD_M);
         let agents = Agents { leader: sit.leader.is_some_and(|l| l.0 < 15.0), pedestrian: sit.pedestrian_close, yield_gap: sit.yield_in.is_some(), hazard: sit.hazard_in.is_some() };
-        FrameContext { junction: self.world.ego_in_junction(8.0), interaction: agents.any(), agents, red_light: near(sit.red_light_in), stop_sign: near(sit.stop_in) }
+        FrameContext { junction: self.world.ego_in_junction(8.0), agents, red_light: near(sit.red_light_in), stop_sign: near(sit.stop_in) }
     }
 
     pub fn summary(&self, name: String, frames: usize) -> RouteSummary {
@@ -364,8 +364,6 @@ pub const RULE_AHEAD_M: f64 = 20.0;
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct FrameContext {
     pub junction: bool,
-    /// Any of `agents`.
-    pub interaction: bool,
     pub agents: Agents,
     pub red_light: bool,
     pub stop_sign: bool,
@@ -387,6 +385,11 @@ impl Agents {
 }
 
 impl FrameContext {
+    /// An interaction with another agent (the closed-loop σ²_s ratio's "interaction").
+    pub fn interaction(&self) -> bool {
+        self.agents.any()
+    }
+
     /// The frame's situations joined by `+` (`leader+junction`), or `straight` when there is none.
     pub fn label(&self) -> String {
         let a = &self.agents;

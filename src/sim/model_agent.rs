@@ -106,7 +106,7 @@ impl Agent for ModelAgent {
                     sigma2_yaw: u.yaw_var,
                     safety_brake: r.plan.safety_brake,
                     junction: ctx.junction,
-                    interaction: ctx.interaction,
+                    interaction: ctx.interaction(),
                     situation: ctx.label(),
                 });
                 let v = u.speed_var;
@@ -135,7 +135,7 @@ impl Agent for ModelAgent {
                         safety_brake: r.plan.safety_brake,
                         bev: super::sensors::bev_of_sweep(sweep),
                         junction: ctx.junction,
-                        interaction: ctx.interaction,
+                        interaction: ctx.interaction(),
                     });
                 }
                 let c = r.plan.control;
