@@ -399,7 +399,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     if let Some(path) = &a.uncertainty_log {
         let mut w = String::from("route,t,x,y,speed,sigma2_s,sigma2_yaw,safety_brake,junction,interaction,situation\n");
         for r in logs.iter().flatten() {
-            w += &format!("{},{:.2},{:.2},{:.2},{:.3},{:.5},{:.4},{},{},{},{}\n", r.route, r.t, r.x, r.y, r.speed, r.sigma2_s, r.sigma2_yaw, r.safety_brake, r.junction, r.interaction, r.situation);
+            w += &format!("{},{:.2},{:.2},{:.2},{:.3},{:.5},{:.4},{},{},{},{}\n", r.route, r.t, r.x, r.y, r.speed, r.sigma2_s, r.sigma2_yaw, r.safety_brake, r.context.junction, r.context.interaction(), r.context.label());
         }
         std::fs::write(path, w).with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {} inference frames to {}", logs.iter().map(Vec::len).sum::<usize>(), path.display());

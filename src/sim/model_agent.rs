@@ -1,7 +1,7 @@
 //! EnDfuser driving the synthetic world closed loop, in process: the rendered camera image and LiDAR sweep go
 //! through the same [`Pipeline`] (preprocessing, backbone, DDIM, Algorithm 1, safety rule, PID) as the ROS node.
 //! Each inference frame's σ²_s is logged with the ego position and the situation, for uncertainty maps.
-use super::episode::{Agent, Control, Decision, Episode, Needs, Observation};
+use super::episode::{Agent, Control, Decision, Episode, FrameContext, Needs, Observation};
 use crate::frames::XyRos;
 use crate::pipeline::{Pipeline, SensorFrame};
 use crate::preprocess::{CloudView, Encoding, ImageView};
@@ -19,10 +19,8 @@ pub struct UncertaintyRecord {
     pub sigma2_s: f64,
     pub sigma2_yaw: f64,
     pub safety_brake: bool,
-    pub junction: bool,
-    pub interaction: bool,
-    /// [`super::episode::FrameContext::label`]: every situation of the frame, agents and rules included.
-    pub situation: String,
+    /// The privileged situation (junction, agents, rules) the log's junction / interaction / situation columns show.
+    pub context: FrameContext,
 }
 
 /// A high-variance frame kept for the gallery: the BEV the model saw, its candidates and Algorithm 1's outputs.
@@ -105,9 +103,7 @@ impl Agent for ModelAgent {
                     sigma2_s: u.speed_var,
                     sigma2_yaw: u.yaw_var,
                     safety_brake: r.plan.safety_brake,
-                    junction: ctx.junction,
-                    interaction: ctx.interaction(),
-                    situation: ctx.label(),
+                    context: ctx,
                 });
                 let v = u.speed_var;
                 let weakest = self.gallery.iter().map(|g| g.sigma2_s).fold(f64::INFINITY, f64::min);
