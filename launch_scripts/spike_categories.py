@@ -77,7 +77,8 @@ def main():
     log, stem = Path(sys.argv[1]), Path(sys.argv[2])
     n_events = int(sys.argv[3]) if len(sys.argv) > 3 else 100
     routes = defaultdict(list)
-    for r in csv.DictReader(open_log(log)):
+    reader = csv.DictReader(open_log(log))
+    for r in reader:
         routes[r["route"]].append({"t": float(r["t"]), "speed": float(r["speed"]), "s2": float(r["sigma2_s"]), "parts": parts_of(r)})
     for frames in routes.values():
         frames.sort(key=lambda f: f["t"])
@@ -139,7 +140,7 @@ def main():
         "events": len(events),
         "gap_s": GAP_S,
         "window_s": WINDOW_S,
-        "has_situation_column": "situation" in next(csv.DictReader(open_log(log))),
+        "has_situation_column": "situation" in reader.fieldnames,
         "sigma2_s_of_events": {"max": events[0]["sigma2_s"], "min": events[-1]["sigma2_s"]} if events else None,
         "categories": {c: {"events": spikes[c], "share_of_events": spikes[c] / max(len(events), 1), "share_of_frames": base[c] / max(n_frames, 1), "share_of_frames_at_event_speeds": matched[c]} for c in CATEGORIES},
         "speed_bands_m_s": SPEED_BANDS,
