@@ -472,7 +472,18 @@ pub struct HeldOut {
 
 impl HeldOut {
     pub fn load(data_dir: &std::path::Path, image_hw: [i64; 2], shifted: bool) -> Result<Self> {
-        let cfg = TrainConfig { data: vec![data_dir.to_path_buf()], ..Default::default() };
+        Self::load_split(data_dir, image_hw, shifted, false)
+    }
+
+    /// Every route of `data_dir` (score 100), for a dataset no model trained on (e.g. a collection with a seed of
+    /// its own), instead of only the held-out tenth.
+    pub fn load_whole(data_dir: &std::path::Path, image_hw: [i64; 2], shifted: bool) -> Result<Self> {
+        Self::load_split(data_dir, image_hw, shifted, true)
+    }
+
+    fn load_split(data_dir: &std::path::Path, image_hw: [i64; 2], shifted: bool, whole: bool) -> Result<Self> {
+        let dirs = vec![data_dir.to_path_buf()];
+        let cfg = TrainConfig { data: dirs.clone(), val_data: if whole { dirs } else { vec![] }, ..Default::default() };
         let (_, routes) = split_routes(&cfg)?;
         let cache = Cache::build_with(&routes, image_hw, cfg.jobs, "validation", shifted)?;
         Ok(Self { routes, cache, max_hits: data::Preprocessor::new(image_hw).max_hits() as f64 })
@@ -522,11 +533,8 @@ pub fn recovery_pairs(model: &Model, val: &Cache, frames: i64, candidates: i64, 
         let plain: Vec<i64> = (start..(start + 4).min(n)).collect();
         let idx: Vec<i64> = plain.iter().copied().chain(plain.iter().map(|i| i + val.frames)).collect();
         let b = batch(val, &idx, model.device, max_hits, None);
-        let c = sample_flat(model, &b, candidates, &sampler)?;
-        let labels: Vec<f32> = Vec::try_from(b.wps.to_device(Device::Cpu).flatten(0, -1))?;
-        let labels: Vec<[f64; 8]> = trajectories(&labels).map(|t| lateral(&t)).collect();
-        let per = (candidates * 16) as usize;
-        let plans: Vec<[f64; 8]> = (0..idx.len()).map(|f| lateral(&mean_trajectory(&trajectories(&c[f * per..(f + 1) * per]).collect::<Vec<_>>()))).collect();
+        let labels: Vec<[f64; 8]> = label_trajectories(&b)?.iter().map(lateral).collect();
+        let plans: Vec<[f64; 8]> = mean_plans(model, &b, candidates, &sampler)?.iter().map(lateral).collect();
         let k = plain.len();
         for f in 0..k {
             for w in 0..8 {
@@ -535,6 +543,63 @@ pub fn recovery_pairs(model: &Model, val: &Cache, frames: i64, candidates: i64, 
         }
     }
     Ok(pairs)
+}
+
+/// Each frame's mean of `candidates` DDIM candidates (CARLA ego, m).
+fn mean_plans(model: &Model, b: &Batch, candidates: i64, sampler: &DdimSampler) -> Result<Vec<Trajectory>> {
+    let c = sample_flat(model, b, candidates, sampler)?;
+    Ok(c.chunks_exact((candidates * 16) as usize).map(|f| mean_trajectory(&trajectories(f).collect::<Vec<_>>())).collect())
+}
+
+/// A batch's waypoint labels (CARLA ego, m).
+fn label_trajectories(b: &Batch) -> Result<Vec<Trajectory>> {
+    let flat: Vec<f32> = Vec::try_from(b.wps.to_device(Device::Cpu).flatten(0, -1))?;
+    Ok(trajectories(&flat).collect())
+}
+
+/// The target point as the target probe rewrites it: as recorded, mirrored across the ego's heading (y → −y: a
+/// turn the other way), or moved straight ahead at the same distance (no lateral instruction at all).
+pub const TARGET_VARIANTS: [&str; 3] = ["as recorded", "mirrored", "straight ahead"];
+
+/// One frame of the target probe: the label's and the plans' lateral end (CARLA y of the 8th waypoint, 2 s ahead;
+/// positive = right) and the recorded target point (CARLA ego, m).
+#[derive(Debug, Clone, Copy)]
+pub struct TargetResponse {
+    pub label_y: f64,
+    pub target: [f64; 2],
+    /// One plan per [`TARGET_VARIANTS`] entry.
+    pub plan_y: [f64; 3],
+}
+
+/// The target probe: does the plan turn where the target point says, or where the road in the sensors goes? For
+/// each of `frames` (validation rows), the mean of `candidates` DDIM candidates with the target point in each of
+/// the [`TARGET_VARIANTS`]. The same starting noise serves all three variants of a batch, so the plans differ only
+/// by the target point. A planner that follows its instruction turns the other way with the mirrored target; one
+/// that reads the turn off the road keeps it.
+pub fn target_response(model: &Model, val: &Cache, frames: &[i64], candidates: i64, steps: i64, max_hits: f64) -> Result<Vec<TargetResponse>> {
+    let sampler = DdimSampler::new(&model.net.schedule, steps, 0.0, model.net.config().diffusion.clip_sample)?;
+    let mut out = vec![];
+    for (i, idx) in frames.chunks(8).enumerate() {
+        let mut b = batch(val, idx, model.device, max_hits, None);
+        let recorded = b.tp.shallow_clone();
+        let mirrored = &recorded * Tensor::from_slice(&[1.0f32, -1.0]).to_device(model.device);
+        let straight = Tensor::cat(&[recorded.norm_scalaropt_dim(2, [1], true), recorded.narrow(1, 1, 1).zeros_like()], 1);
+        let mut plans: Vec<Vec<Trajectory>> = vec![];
+        for tp in [recorded.shallow_clone(), mirrored, straight] {
+            b.tp = tp;
+            tch::manual_seed(17 + i as i64);
+            plans.push(mean_plans(model, &b, candidates, &sampler)?);
+        }
+        let targets: Vec<f32> = Vec::try_from(recorded.to_device(Device::Cpu).flatten(0, -1))?;
+        for (f, label) in label_trajectories(&b)?.iter().enumerate() {
+            out.push(TargetResponse {
+                label_y: label[7][1] as f64,
+                target: [targets[2 * f] as f64, targets[2 * f + 1] as f64],
+                plan_y: std::array::from_fn(|v| plans[v][f][7][1] as f64),
+            });
+        }
+    }
+    Ok(out)
 }
 
 /// Least-squares slope b of y = b·x (no intercept) over (x, y) pairs; NaN without any x ≠ 0.
