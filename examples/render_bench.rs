@@ -8,7 +8,7 @@ use std::hash::Hasher;
 fn main() -> anyhow::Result<()> {
     let frames: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(40);
     let (town, route, scenarios) = eval_set().remove(0);
-    let mut ep = Episode::new(EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 0.0, scenarios, noise: SensorNoise::default() });
+    let mut ep = Episode::new(EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 12, walkers: 6, max_seconds: 0.0, scenarios, noise: SensorNoise::default(), route_targets: Default::default() });
     let mut expert = ExpertAgent::new(&ep);
     let mut hash = std::collections::hash_map::DefaultHasher::new();
     let mut sensing = 0.0;

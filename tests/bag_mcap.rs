@@ -9,7 +9,7 @@ use endfuser::sim::town::TownConfig;
 #[test]
 fn every_message_of_an_exported_drive_decodes() {
     let dir = tempfile::tempdir().unwrap();
-    let episode = EpisodeConfig { town: TownConfig { seed: 0, ..Default::default() }, route_seed: 3, vehicles: 4, walkers: 2, max_seconds: 2.0, scenarios: vec![], noise: Default::default() };
+    let episode = EpisodeConfig { town: TownConfig { seed: 0, ..Default::default() }, route_seed: 3, vehicles: 4, walkers: 2, max_seconds: 2.0, scenarios: vec![], noise: Default::default(), route_targets: Default::default() };
     collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: true, shift_camera: None, perturb: None, rollout_labels: false }, 0).unwrap();
     let bytes = std::fs::read(route_dir(dir.path(), 0, 0).join("bag").join("bag.mcap")).unwrap();
     let mut n = 0;

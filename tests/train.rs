@@ -11,7 +11,7 @@ use std::io::Write;
 #[test]
 fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
     let dir = tempfile::tempdir().unwrap();
-    let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 9, vehicles: 4, walkers: 0, max_seconds: 12.0, scenarios: vec![], noise: Default::default() };
+    let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 9, vehicles: 4, walkers: 0, max_seconds: 12.0, scenarios: vec![], noise: Default::default(), route_targets: Default::default() };
     collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false, shift_camera: Some(CameraShift::TFPP), perturb: None, rollout_labels: false }, 0).unwrap();
     // 12 s is too short to finish the route: TF++'s score filter drops it, `all` keeps it.
     assert!(find_routes(&[dir.path().into()], false).unwrap().is_empty());
@@ -74,7 +74,7 @@ fn collection_training_and_resume_are_reproducible_from_the_seed() {
     // dataset, byte for byte, and the same weights; another training seed gives other weights.
     let collect = |dir: &std::path::Path| {
         for (i, (town, route)) in [(3u64, 9u64), (4, 10), (5, 11)].into_iter().enumerate() {
-            let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default() };
+            let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default(), route_targets: Default::default() };
             collect_route(&CollectConfig { out: dir.into(), episode, save_every: 5, bag: false, shift_camera: Some(CameraShift::TFPP), perturb: None, rollout_labels: false }, i).unwrap();
         }
     };
@@ -142,7 +142,7 @@ fn the_bev_semantic_head_trains_on_collected_labels_and_bad_setups_are_errors() 
     let _rng = torch_rng_lock();
     let dir = tempfile::tempdir().unwrap();
     for (i, (town, route)) in [(3u64, 9u64), (4, 10)].into_iter().enumerate() {
-        let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default() };
+        let episode = EpisodeConfig { town: TownConfig { seed: town, ..Default::default() }, route_seed: route, vehicles: 4, walkers: 2, max_seconds: 8.0, scenarios: vec![], noise: Default::default(), route_targets: Default::default() };
         collect_route(&CollectConfig { out: dir.path().into(), episode, save_every: 5, bag: false, shift_camera: Some(CameraShift::TFPP), perturb: None, rollout_labels: false }, i).unwrap();
     }
     let runs = tempfile::tempdir().unwrap();

@@ -2,7 +2,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use endfuser::sim::dataset::CameraShift;
-use endfuser::sim::episode::{aggregate, dev_set, drive, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
+use endfuser::sim::episode::{aggregate, dev_set, drive, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, RouteTargets, SensorNoise};
 use endfuser::sim::model_agent::{GalleryFrame, ModelAgent, UncertaintyRecord};
 use endfuser::sim::oracle_agent::WaypointOracle;
 use endfuser::sim::scenarios::ScenarioKind;
@@ -23,6 +23,10 @@ pub struct NoiseArgs {
     /// govern traffic and the expert).
     #[arg(long)]
     hide_light_heads: bool,
+    /// Where the route's target points go: `uniform` (about every 30 m, wherever that falls; the shipped data and
+    /// Table 1) or `junctions` (also at every junction's entry and exit, as the leaderboard's global plan keeps them).
+    #[arg(long, default_value = "uniform")]
+    route_targets: RouteTargets,
 }
 
 impl NoiseArgs {
@@ -247,6 +251,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
                     max_seconds: seconds,
                     scenarios: kinds,
                     noise: noise.noise(),
+                    route_targets: noise.route_targets,
                 };
                 let driver: Option<Box<dyn Agent>> = if model_drives {
                     let (m, _) = crate::load_model(&model)?;
@@ -323,7 +328,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let n = set.len();
     let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>))> {
         let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
-        let cfg = EpisodeConfig { vehicles: a.vehicles, walkers: a.walkers, noise: a.noise.noise(), ..EpisodeConfig::evaluation(town, route, kinds.clone()) };
+        let cfg = EpisodeConfig { vehicles: a.vehicles, walkers: a.walkers, noise: a.noise.noise(), route_targets: a.noise.route_targets, ..EpisodeConfig::evaluation(town, route, kinds.clone()) };
         let mut ep = Episode::new(cfg);
         let name = format!("town{town}_route{route}_rep{rep}");
         let none = |_: usize| Needs::default();
@@ -378,6 +383,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     res["set"] = json!(a.set);
     res["scenarios_per_route"] = json!(set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>());
     res["noise"] = json!(a.noise.noise());
+    res["route_targets"] = json!(a.noise.route_targets);
     res["wall_s"] = json!(t0.elapsed().as_secs_f64());
     if model_agent {
         // Where the time goes, per 20 Hz tick / per inference frame (summed over the parallel jobs).

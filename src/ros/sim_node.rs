@@ -102,6 +102,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         max_seconds: p.max_seconds,
         scenarios: p.scenario_kinds()?,
         noise: SensorNoise { lidar_range_m: p.lidar_noise, camera_levels: p.camera_noise, ..Default::default() },
+        route_targets: Default::default(),
     };
     let mut ep = Episode::new(cfg);
 

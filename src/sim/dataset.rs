@@ -378,7 +378,7 @@ mod tests {
     fn rollout_labels_are_the_experts_future_and_keep_a_route_someone_else_drove() {
         use crate::train::data::{find_routes, frame_labels, read_measurements, sample_indices, waypoint_labels};
         let out = std::env::temp_dir().join(format!("endfuser_rollout_{}", std::process::id()));
-        let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 3003, vehicles: 6, walkers: 3, max_seconds: 16.0, scenarios: vec![], noise: Default::default() };
+        let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 3003, vehicles: 6, walkers: 3, max_seconds: 16.0, scenarios: vec![], noise: Default::default(), route_targets: Default::default() };
         let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: None, perturb: None, rollout_labels: true };
         // The expert drives: its stored rollouts are the driven future that TF++'s label computes from ego_matrix.
         collect_route(&cfg, 0).unwrap();
@@ -413,7 +413,7 @@ mod tests {
     fn results_record_sensor_settings_that_are_not_the_default() {
         let out = std::env::temp_dir().join(format!("endfuser_sensors_{}", std::process::id()));
         let meta = |noise: SensorNoise, i: usize| {
-            let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 0, walkers: 0, max_seconds: 0.5, scenarios: vec![], noise };
+            let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 0, walkers: 0, max_seconds: 0.5, scenarios: vec![], noise, route_targets: Default::default() };
             collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: None, perturb: None, rollout_labels: false }, i).unwrap();
             let f = std::fs::File::open(route_dir(&out, 5, i).join("results.json.gz")).unwrap();
             let r: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(f)).unwrap();
@@ -429,7 +429,7 @@ mod tests {
     #[test]
     fn a_collected_route_has_consistent_frames_and_labels() {
         let out = std::env::temp_dir().join(format!("endfuser_collect_{}", std::process::id()));
-        let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 6, walkers: 3, max_seconds: 6.0, scenarios: vec![ScenarioKind::CutIn], noise: Default::default() };
+        let episode = EpisodeConfig { town: TownConfig { seed: 5, ..Default::default() }, route_seed: 77, vehicles: 6, walkers: 3, max_seconds: 6.0, scenarios: vec![ScenarioKind::CutIn], noise: Default::default(), route_targets: Default::default() };
         let s = collect_route(&CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: Some(CameraShift::TFPP), perturb: None, rollout_labels: false }, 0).unwrap();
         // 6 s at 20 Hz saved every 5th tick: 24 frames, each with all four files.
         assert_eq!(s.frames, 24);

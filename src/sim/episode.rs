@@ -27,6 +27,42 @@ pub struct SensorNoise {
     pub hide_light_heads: bool,
 }
 
+/// Where a route's target points (the model's driving instruction) are placed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RouteTargets {
+    /// About every 30 m along the route, wherever that falls (the shipped weights' data and Table 1).
+    #[default]
+    Uniform,
+    /// Also at every junction's entry and exit, the 30 m count restarting there, as the leaderboard's global plan
+    /// keeps the points where the road option changes: past the entry, a turn's target is its exit, to the side.
+    Junctions,
+}
+
+impl std::str::FromStr for RouteTargets {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "uniform" => Ok(Self::Uniform),
+            "junctions" => Ok(Self::Junctions),
+            other => anyhow::bail!("route targets `{other}`: expected `uniform` or `junctions`"),
+        }
+    }
+}
+
+/// A route's target points: about `TARGET_SPACING_M` apart, and with [`RouteTargets::Junctions`] also at every
+/// junction's entry and exit.
+pub fn route_targets(route: &super::world::EgoRoute, placement: RouteTargets) -> Vec<[f64; 2]> {
+    let keep: Vec<usize> = match placement {
+        RouteTargets::Uniform => vec![],
+        RouteTargets::Junctions => route.entries.iter().flat_map(|e| [e.line, e.exit]).collect(),
+    };
+    Town::target_points_keeping(&route.route, TARGET_SPACING_M, &keep)
+}
+
+/// The target points' spacing (the paper: "30 meters apart on average").
+pub const TARGET_SPACING_M: f64 = 30.0;
+
 #[derive(Debug, Clone)]
 pub struct EpisodeConfig {
     pub town: TownConfig,
@@ -37,6 +73,7 @@ pub struct EpisodeConfig {
     pub max_seconds: f64,
     pub scenarios: Vec<ScenarioKind>,
     pub noise: SensorNoise,
+    pub route_targets: RouteTargets,
 }
 
 impl EpisodeConfig {
@@ -47,7 +84,7 @@ impl EpisodeConfig {
     /// An evaluation or dev route as `sim eval` drives it by default: the standard traffic, the leaderboard's
     /// route timeout, no sensor noise.
     pub fn evaluation(town: u64, route_seed: u64, scenarios: Vec<ScenarioKind>) -> Self {
-        Self { town: TownConfig { seed: town, ..Default::default() }, route_seed, vehicles: Self::EVAL_VEHICLES, walkers: Self::EVAL_WALKERS, max_seconds: 0.0, scenarios, noise: SensorNoise::default() }
+        Self { town: TownConfig { seed: town, ..Default::default() }, route_seed, vehicles: Self::EVAL_VEHICLES, walkers: Self::EVAL_WALKERS, max_seconds: 0.0, scenarios, noise: SensorNoise::default(), route_targets: RouteTargets::Uniform }
     }
 }
 
@@ -199,7 +236,7 @@ impl Episode {
         let mut world = World::new(town, cfg.vehicles, cfg.walkers, &j, cfg.route_seed ^ 0x5eed);
         world.light_heads_visible = !cfg.noise.hide_light_heads;
         let placed = scenarios::plan(&mut world, &cfg.scenarios);
-        let targets = Town::target_points(&world.ego_route.route, 30.0);
+        let targets = route_targets(&world.ego_route, cfg.route_targets);
         if cfg.max_seconds <= 0.0 {
             cfg.max_seconds = world.ego_route.length_m() / 2.0 + 30.0;
         }
@@ -587,6 +624,57 @@ impl Agent for Weaver {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every turning junction (heading change over 30°) of the evaluation routes with the target points placed as
+    /// `placement`, walked 1 m at a time through TF++'s route planner up to the junction's entry: whether the target
+    /// there is the turn's exit or a point past it (on the new road), and its lateral offset from the car's heading.
+    fn targets_at_turn_entries(placement: RouteTargets) -> Vec<(bool, f64)> {
+        let heading = |r: &[[f64; 2]], i: usize| {
+            let i = i.min(r.len() - 2);
+            (r[i + 1][1] - r[i][1]).atan2(r[i + 1][0] - r[i][0])
+        };
+        let mut out = vec![];
+        for (town, route, sc) in eval_set() {
+            let ep = Episode::new(EpisodeConfig { vehicles: 0, walkers: 0, route_targets: placement, ..EpisodeConfig::evaluation(town, route, sc) });
+            let r = &ep.world.ego_route.route;
+            let mut planner: VecDeque<[f64; 2]> = ep.targets.iter().copied().collect();
+            let mut walked = 0;
+            for e in &ep.world.ego_route.entries {
+                let mut tp = r[0];
+                for p in &r[walked..=e.line] {
+                    tp = route_target(&mut planner, *p, 7.5, 50.0).unwrap();
+                }
+                walked = e.line + 1;
+                let h0 = heading(r, e.line);
+                let turn = (heading(r, e.exit) - h0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+                if turn.abs() < 30f64.to_radians() {
+                    continue;
+                }
+                let nearest = (0..r.len()).min_by(|&a, &b| (r[a][0] - tp[0]).hypot(r[a][1] - tp[1]).total_cmp(&(r[b][0] - tp[0]).hypot(r[b][1] - tp[1]))).unwrap();
+                let (dx, dy) = (tp[0] - r[e.line][0], tp[1] - r[e.line][1]);
+                out.push((nearest >= e.exit, (h0.cos() * dy - h0.sin() * dx).abs()));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn junction_targets_show_a_turns_exit_from_its_entry() {
+        let junctions = targets_at_turn_entries(RouteTargets::Junctions);
+        let uniform = targets_at_turn_entries(RouteTargets::Uniform);
+        assert_eq!(junctions.len(), uniform.len(), "the same routes and turns");
+        assert!(junctions.len() >= 20, "{} turns", junctions.len());
+        let short = |v: &[(bool, f64)]| v.iter().filter(|(past, _)| !past).count();
+        let weak = |v: &[(bool, f64)]| v.iter().filter(|(_, lat)| *lat < 2.0).count();
+        eprintln!(
+            "{} turns at the entry: target before the exit {} (uniform) / {} (junctions), lateral < 2 m {} / {}",
+            junctions.len(), short(&uniform), short(&junctions), weak(&uniform), weak(&junctions)
+        );
+        // At the stop line the car is told where the turn ends, as in CARLA; the 30 m grid leaves some turns'
+        // target inside the junction or still before it.
+        assert_eq!(short(&junctions), 0);
+        assert!(short(&uniform) > 0);
+    }
 
     /// Drive every evaluation route with the agent `make` builds for it; the routes' summaries.
     fn drive_eval_set(make: impl Fn(&Episode) -> Box<dyn Agent>) -> Vec<RouteSummary> {

@@ -110,7 +110,7 @@ mod tests {
     }
 
     fn episode() -> Episode {
-        Episode::new(EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 77, vehicles: 0, walkers: 0, max_seconds: 60.0, scenarios: vec![], noise: SensorNoise::default() })
+        Episode::new(EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 77, vehicles: 0, walkers: 0, max_seconds: 60.0, scenarios: vec![], noise: SensorNoise::default(), route_targets: Default::default() })
     }
 
     #[test]

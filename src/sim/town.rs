@@ -563,11 +563,23 @@ impl Town {
 
     /// Target points about `spacing` m apart along a dense route (the first is the route start).
     pub fn target_points(dense: &[[f64; 2]], spacing: f64) -> Vec<[f64; 2]> {
+        Self::target_points_keeping(dense, spacing, &[])
+    }
+
+    /// Target points about `spacing` m apart along a dense route, plus the dense points at the (sorted) indices
+    /// `keep`, where the count restarts: the leaderboard's `downsample_route`, which keeps every point where the road
+    /// option changes (a junction's entry and exit) and the points at most 50 m apart between them.
+    pub fn target_points_keeping(dense: &[[f64; 2]], spacing: f64, keep: &[usize]) -> Vec<[f64; 2]> {
         let mut out = vec![dense[0]];
         let mut acc = 0.0;
-        for w in dense.windows(2) {
+        let mut keep = keep.iter().copied().peekable();
+        for (i, w) in dense.windows(2).enumerate() {
             acc += (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
-            if acc >= spacing {
+            let mut kept = false;
+            while keep.peek().is_some_and(|&k| k <= i + 1) {
+                kept |= keep.next() == Some(i + 1);
+            }
+            if acc >= spacing || kept {
                 out.push(w[1]);
                 acc = 0.0;
             }
@@ -674,6 +686,15 @@ mod tests {
                 None => assert!(brute.0 > reach, "{p:?}: the grid missed a road {} m away", brute.0),
             }
         }
+    }
+
+    #[test]
+    fn kept_points_restart_the_target_spacing() {
+        let line: Vec<[f64; 2]> = (0..100).map(|i| [i as f64, 0.0]).collect();
+        let xs = |tps: Vec<[f64; 2]>| tps.iter().map(|p| p[0]).collect::<Vec<_>>();
+        assert_eq!(xs(Town::target_points(&line, 30.0)), [0.0, 30.0, 60.0, 90.0, 99.0]);
+        // Entry 45 and exit 50 (as a junction's), then 30 m on from the exit; 0 and the last are there anyway.
+        assert_eq!(xs(Town::target_points_keeping(&line, 30.0, &[0, 45, 50, 99])), [0.0, 30.0, 45.0, 50.0, 80.0, 99.0]);
     }
 
     #[test]
