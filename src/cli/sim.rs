@@ -403,9 +403,13 @@ fn eval(a: EvalArgs) -> Result<()> {
     std::fs::write(a.out.with_extension("md"), &md)?;
     print!("{md}");
     if let Some(path) = &a.uncertainty_log {
-        let mut w = String::from("route,t,x,y,speed,sigma2_s,sigma2_yaw,safety_brake,junction,interaction,situation\n");
+        let mut w = String::from("route,t,x,y,speed,sigma2_s,sigma2_yaw,safety_brake,junction,interaction,situation,tp_x,tp_y,plan_end_x,plan_end_y,steer\n");
         for r in logs.iter().flatten() {
-            w += &format!("{},{:.2},{:.2},{:.2},{:.3},{:.5},{:.4},{},{},{},{}\n", r.route, r.t, r.x, r.y, r.speed, r.sigma2_s, r.sigma2_yaw, r.safety_brake, r.context.junction, r.context.interaction(), r.context.label());
+            let ([tx, ty], [ex, ey]) = (r.target_rep103, r.plan_end_rep103);
+            w += &format!(
+                "{},{:.2},{:.2},{:.2},{:.3},{:.5},{:.4},{},{},{},{},{tx:.2},{ty:.2},{ex:.2},{ey:.2},{:.3}\n",
+                r.route, r.t, r.x, r.y, r.speed, r.sigma2_s, r.sigma2_yaw, r.safety_brake, r.context.junction, r.context.interaction(), r.context.label(), r.steer
+            );
         }
         std::fs::write(path, w).with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {} inference frames to {}", logs.iter().map(Vec::len).sum::<usize>(), path.display());

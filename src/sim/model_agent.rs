@@ -19,6 +19,13 @@ pub struct UncertaintyRecord {
     pub sigma2_s: f64,
     pub sigma2_yaw: f64,
     pub safety_brake: bool,
+    /// The target point the model was given and the chosen plan's last waypoint (2 s ahead), both in the ego frame,
+    /// REP-103 (x forward, y left), m: at a missed turn, whether the instruction pointed into the turn and the plan
+    /// did not follow it.
+    pub target_rep103: [f64; 2],
+    pub plan_end_rep103: [f64; 2],
+    /// The controller's steer, [-1, 1], CARLA sign (positive right).
+    pub steer: f64,
     /// The privileged situation (junction, agents, rules) the log's junction / interaction / situation columns show.
     pub context: FrameContext,
 }
@@ -103,6 +110,9 @@ impl Agent for ModelAgent {
                     sigma2_s: u.speed_var,
                     sigma2_yaw: u.yaw_var,
                     safety_brake: r.plan.safety_brake,
+                    target_rep103: [tp[0], tp[1]],
+                    plan_end_rep103: [r.plan.chosen[7][0] as f64, -r.plan.chosen[7][1] as f64],
+                    steer: r.plan.control.steer as f64,
                     context: ctx,
                 });
                 let v = u.speed_var;
