@@ -557,45 +557,66 @@ fn label_trajectories(b: &Batch) -> Result<Vec<Trajectory>> {
     Ok(trajectories(&flat).collect())
 }
 
-/// The target point as the target probe rewrites it: as recorded, mirrored across the ego's heading (y → −y: a
-/// turn the other way), or moved straight ahead at the same distance (no lateral instruction at all).
-pub const TARGET_VARIANTS: [&str; 3] = ["as recorded", "mirrored", "straight ahead"];
+/// How the target probe rewrites a frame's target point (CARLA ego frame, x forward, y right).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TargetRewrite {
+    Recorded,
+    /// Mirrored across the ego's heading (y → −y): a turn the other way.
+    Mirrored,
+    /// Straight ahead at the same distance: no lateral instruction at all.
+    StraightAhead,
+    /// At this distance and bearing (degrees, CARLA sign: positive right), whatever was recorded.
+    At { distance_m: f64, bearing_deg: f64 },
+}
 
-/// One frame of the target probe: the label's and the plans' lateral end (CARLA y of the 8th waypoint, 2 s ahead;
-/// positive = right) and the recorded target point (CARLA ego, m).
-#[derive(Debug, Clone, Copy)]
+impl TargetRewrite {
+    fn apply(self, recorded: &Tensor) -> Tensor {
+        match self {
+            Self::Recorded => recorded.shallow_clone(),
+            Self::Mirrored => recorded * Tensor::from_slice(&[1.0f32, -1.0]).to_device(recorded.device()),
+            Self::StraightAhead => Tensor::cat(&[recorded.norm_scalaropt_dim(2, [1], true), recorded.narrow(1, 1, 1).zeros_like()], 1),
+            Self::At { distance_m, bearing_deg } => {
+                let b = bearing_deg.to_radians();
+                let xy = Tensor::from_slice(&[(distance_m * b.cos()) as f32, (distance_m * b.sin()) as f32]).to_device(recorded.device());
+                xy.unsqueeze(0).expand_as(recorded).contiguous()
+            }
+        }
+    }
+}
+
+/// One frame of the target probe: the label's last waypoint, the recorded target point and the plans' last
+/// waypoints (2 s ahead), one per rewrite, all CARLA ego frame (x forward, y right), m.
+#[derive(Debug, Clone)]
 pub struct TargetResponse {
-    pub label_y: f64,
+    pub label_end: [f64; 2],
     pub target: [f64; 2],
-    /// One plan per [`TARGET_VARIANTS`] entry.
-    pub plan_y: [f64; 3],
+    pub plan_ends: Vec<[f64; 2]>,
 }
 
 /// The target probe: does the plan turn where the target point says, or where the road in the sensors goes? For
-/// each of `frames` (validation rows), the mean of `candidates` DDIM candidates with the target point in each of
-/// the [`TARGET_VARIANTS`]. The same starting noise serves all three variants of a batch, so the plans differ only
-/// by the target point. A planner that follows its instruction turns the other way with the mirrored target; one
-/// that reads the turn off the road keeps it.
-pub fn target_response(model: &Model, val: &Cache, frames: &[i64], candidates: i64, steps: i64, max_hits: f64) -> Result<Vec<TargetResponse>> {
+/// each of `frames` (validation rows), the mean of `candidates` DDIM candidates with the target point rewritten
+/// each of the ways in `rewrites`. The same starting noise serves every rewrite of a batch, so the plans differ
+/// only by the target point. A planner that follows its instruction turns the other way with the mirrored target;
+/// one that reads the turn off the road keeps it.
+pub fn target_response(model: &Model, val: &Cache, frames: &[i64], rewrites: &[TargetRewrite], candidates: i64, steps: i64, max_hits: f64) -> Result<Vec<TargetResponse>> {
     let sampler = DdimSampler::new(&model.net.schedule, steps, 0.0, model.net.config().diffusion.clip_sample)?;
+    let end = |t: &Trajectory| [t[7][0] as f64, t[7][1] as f64];
     let mut out = vec![];
     for (i, idx) in frames.chunks(8).enumerate() {
         let mut b = batch(val, idx, model.device, max_hits, None);
         let recorded = b.tp.shallow_clone();
-        let mirrored = &recorded * Tensor::from_slice(&[1.0f32, -1.0]).to_device(model.device);
-        let straight = Tensor::cat(&[recorded.norm_scalaropt_dim(2, [1], true), recorded.narrow(1, 1, 1).zeros_like()], 1);
         let mut plans: Vec<Vec<Trajectory>> = vec![];
-        for tp in [recorded.shallow_clone(), mirrored, straight] {
-            b.tp = tp;
+        for r in rewrites {
+            b.tp = r.apply(&recorded);
             tch::manual_seed(17 + i as i64);
             plans.push(mean_plans(model, &b, candidates, &sampler)?);
         }
         let targets: Vec<f32> = Vec::try_from(recorded.to_device(Device::Cpu).flatten(0, -1))?;
         for (f, label) in label_trajectories(&b)?.iter().enumerate() {
             out.push(TargetResponse {
-                label_y: label[7][1] as f64,
+                label_end: end(label),
                 target: [targets[2 * f] as f64, targets[2 * f + 1] as f64],
-                plan_y: std::array::from_fn(|v| plans[v][f][7][1] as f64),
+                plan_ends: plans.iter().map(|p| end(&p[f])).collect(),
             });
         }
     }
