@@ -11,8 +11,10 @@ use rand::{Rng, SeedableRng};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
+/// How the world is made and sensed, beyond the route and traffic: sensor noise and ablations, and where the
+/// route's target points go (`sim collect` and `sim eval` share these).
 #[derive(Args, Clone, Copy)]
-pub struct NoiseArgs {
+pub struct WorldArgs {
     /// Std of Gaussian LiDAR range noise, m (0: noiseless).
     #[arg(long, default_value_t = 0.0)]
     lidar_noise: f64,
@@ -29,7 +31,7 @@ pub struct NoiseArgs {
     route_targets: RouteTargets,
 }
 
-impl NoiseArgs {
+impl WorldArgs {
     fn noise(&self) -> SensorNoise {
         SensorNoise { lidar_range_m: self.lidar_noise, camera_levels: self.camera_noise, hide_light_heads: self.hide_light_heads }
     }
@@ -100,7 +102,7 @@ pub enum SimCmd {
         #[command(flatten)]
         model: crate::ModelArgs,
         #[command(flatten)]
-        noise: NoiseArgs,
+        world: WorldArgs,
     },
     /// Drive the standard evaluation routes (held-out towns) and write the results JSON + Markdown table.
     Eval(EvalArgs),
@@ -176,7 +178,7 @@ pub struct EvalArgs {
     #[arg(long)]
     gallery: Option<PathBuf>,
     #[command(flatten)]
-    noise: NoiseArgs,
+    world: WorldArgs,
 }
 
 fn save(img: image::RgbImage, out: &Path) -> Result<()> {
@@ -220,7 +222,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
             let rs: Vec<Vec<[f64; 2]>> = (0..routes as u64).map(|r| town.lane_route(&town.random_route(seed * 1000 + r, 3))).collect();
             save(pictures::town_map(&town, &rs, 0.5), &out)
         }
-        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, shift_max_m, shift_max_deg, perturb, policy, rollout_labels, infer_every, model, noise } => {
+        SimCmd::Collect { out, routes, towns, seed, seconds, vehicles, walkers, scenarios, jobs, bag, no_shift_camera, shift_max_m, shift_max_deg, perturb, policy, rollout_labels, infer_every, model, world } => {
             use endfuser::sim::dataset::{collect_route_driven, CollectConfig};
             if towns > 100 {
                 bail!("--towns {towns}: town seeds 100 and up are the held-out evaluation towns");
@@ -250,8 +252,8 @@ pub fn run(cmd: SimCmd) -> Result<()> {
                     walkers,
                     max_seconds: seconds,
                     scenarios: kinds,
-                    noise: noise.noise(),
-                    route_targets: noise.route_targets,
+                    noise: world.noise(),
+                    route_targets: world.route_targets,
                 };
                 let driver: Option<Box<dyn Agent>> = if model_drives {
                     let (m, _) = crate::load_model(&model)?;
@@ -328,7 +330,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let n = set.len();
     let results = parallel(n * reps, if model_agent { a.jobs } else { 2 }, "routes", |i| -> Result<(RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>))> {
         let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
-        let cfg = EpisodeConfig { vehicles: a.vehicles, walkers: a.walkers, noise: a.noise.noise(), route_targets: a.noise.route_targets, ..EpisodeConfig::evaluation(town, route, kinds.clone()) };
+        let cfg = EpisodeConfig { vehicles: a.vehicles, walkers: a.walkers, noise: a.world.noise(), route_targets: a.world.route_targets, ..EpisodeConfig::evaluation(town, route, kinds.clone()) };
         let mut ep = Episode::new(cfg);
         let name = format!("town{town}_route{route}_rep{rep}");
         let none = |_: usize| Needs::default();
@@ -382,8 +384,8 @@ fn eval(a: EvalArgs) -> Result<()> {
     res["routes"] = json!(n);
     res["set"] = json!(a.set);
     res["scenarios_per_route"] = json!(set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>());
-    res["noise"] = json!(a.noise.noise());
-    res["route_targets"] = json!(a.noise.route_targets);
+    res["noise"] = json!(a.world.noise());
+    res["route_targets"] = json!(a.world.route_targets);
     res["wall_s"] = json!(t0.elapsed().as_secs_f64());
     if model_agent {
         // Where the time goes, per 20 Hz tick / per inference frame (summed over the parallel jobs).

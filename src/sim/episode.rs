@@ -627,8 +627,8 @@ mod tests {
 
     /// Every turning junction (heading change over 30°) of the evaluation routes with the target points placed as
     /// `placement`, walked 1 m at a time through TF++'s route planner up to the junction's entry: whether the target
-    /// there is the turn's exit or a point past it (on the new road), and its lateral offset from the car's heading.
-    fn targets_at_turn_entries(placement: RouteTargets) -> Vec<(bool, f64)> {
+    /// there is the turn's exit or a point past it (on the new road).
+    fn targets_at_turn_entries(placement: RouteTargets) -> Vec<bool> {
         let heading = |r: &[[f64; 2]], i: usize| {
             let i = i.min(r.len() - 2);
             (r[i + 1][1] - r[i][1]).atan2(r[i + 1][0] - r[i][0])
@@ -651,8 +651,7 @@ mod tests {
                     continue;
                 }
                 let nearest = (0..r.len()).min_by(|&a, &b| (r[a][0] - tp[0]).hypot(r[a][1] - tp[1]).total_cmp(&(r[b][0] - tp[0]).hypot(r[b][1] - tp[1]))).unwrap();
-                let (dx, dy) = (tp[0] - r[e.line][0], tp[1] - r[e.line][1]);
-                out.push((nearest >= e.exit, (h0.cos() * dy - h0.sin() * dx).abs()));
+                out.push(nearest >= e.exit);
             }
         }
         out
@@ -664,12 +663,8 @@ mod tests {
         let uniform = targets_at_turn_entries(RouteTargets::Uniform);
         assert_eq!(junctions.len(), uniform.len(), "the same routes and turns");
         assert!(junctions.len() >= 20, "{} turns", junctions.len());
-        let short = |v: &[(bool, f64)]| v.iter().filter(|(past, _)| !past).count();
-        let weak = |v: &[(bool, f64)]| v.iter().filter(|(_, lat)| *lat < 2.0).count();
-        eprintln!(
-            "{} turns at the entry: target before the exit {} (uniform) / {} (junctions), lateral < 2 m {} / {}",
-            junctions.len(), short(&uniform), short(&junctions), weak(&uniform), weak(&junctions)
-        );
+        let short = |v: &[bool]| v.iter().filter(|past| !**past).count();
+        eprintln!("{} turns; at the entry the target is before the exit on {} (uniform) / {} (junctions)", junctions.len(), short(&uniform), short(&junctions));
         // At the stop line the car is told where the turn ends, as in CARLA; the 30 m grid leaves some turns'
         // target inside the junction or still before it.
         assert_eq!(short(&junctions), 0);
