@@ -898,6 +898,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn target_rewrites_by_hand() {
+        let recorded = Tensor::from_slice(&[10.0f32, 4.0, 3.0, -4.0]).view([2, 2]);
+        let rows = |r: TargetRewrite| -> Vec<f32> { Vec::try_from(r.apply(&recorded).view([-1])).unwrap() };
+        let close = |a: Vec<f32>, b: [f32; 4]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+        assert_eq!(rows(TargetRewrite::Recorded), [10.0, 4.0, 3.0, -4.0]);
+        assert_eq!(rows(TargetRewrite::Mirrored), [10.0, -4.0, 3.0, 4.0]);
+        assert!(close(rows(TargetRewrite::StraightAhead), [116f32.sqrt(), 0.0, 5.0, 0.0]));
+        // 90° CARLA = straight to the right (y right), for every frame of the batch.
+        assert!(close(rows(TargetRewrite::At { distance_m: 25.0, bearing_deg: 90.0 }), [0.0, 25.0, 0.0, 25.0]));
+        assert!(close(rows(TargetRewrite::At { distance_m: 2.0, bearing_deg: -60.0 }), [1.0, -3f32.sqrt(), 1.0, -3f32.sqrt()]));
+    }
+
+    #[test]
     fn step_schedule_by_hand() {
         // TF++: 3e-4 for epochs 0-29, 3e-5 for 30-39, 3e-6 from 40 on.
         let cfg = TrainConfig::default();
