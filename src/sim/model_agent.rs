@@ -157,3 +157,29 @@ impl Agent for ModelAgent {
         Ok(Decision { control: self.last, expert: None, perturbed: false })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Config, Model};
+    use crate::pipeline::SamplingConfig;
+    use crate::sim::episode::EpisodeConfig;
+
+    #[test]
+    fn the_log_gives_the_target_in_the_ego_frame_rep103() {
+        let mut ep = Episode::new(EpisodeConfig { vehicles: 0, walkers: 0, ..EpisodeConfig::evaluation(100, 100_001, vec![]) });
+        // Turn the car 30° to the left of its route: the target, ahead along the route, is now to its right.
+        ep.world.ego.yaw += 30f64.to_radians();
+        let model = Model::new_init(&Config::lite(), tch::Device::Cpu, 0).unwrap();
+        let sampling = SamplingConfig { num_candidates: 4, ddim_steps: 2, eta: 0.0, seed: Some(0) };
+        let mut agent = ModelAgent::new(Pipeline::new(model, sampling, Default::default(), Default::default()).unwrap(), 1, "r".into());
+        let obs = ep.observe(Needs { lidar: true, camera: true });
+        agent.act(&ep, &obs).unwrap();
+        let [x, y] = agent.log[0].target_rep103;
+        let d = (obs.target_world[0] - obs.pose.x).hypot(obs.target_world[1] - obs.pose.y);
+        assert!((x.hypot(y) - d).abs() < 1e-6, "a rotation keeps the distance: {x}, {y} against {d}");
+        // Ahead along the route is 30° to the right of the car: y = −d·sin 30° in REP-103 (y left).
+        let bearing = y.atan2(x).to_degrees();
+        assert!(x > 0.0 && (bearing + 30.0).abs() < 8.0, "target at {bearing:.1}° ({x:.1}, {y:.1})");
+    }
+}
