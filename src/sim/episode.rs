@@ -63,6 +63,12 @@ pub fn route_targets(route: &super::world::EgoRoute, placement: RouteTargets) ->
 /// The target points' spacing (the paper: "30 meters apart on average").
 pub const TARGET_SPACING_M: f64 = 30.0;
 
+/// TF++'s `RoutePlanner` on a route's remaining target points (`route_planner_min_distance` 7.5 m,
+/// `route_planner_max_distance` 50 m): the target for a car at `ego` (world frame).
+fn planner_target(planner: &mut VecDeque<[f64; 2]>, ego: [f64; 2]) -> Option<[f64; 2]> {
+    route_target(planner, ego, 7.5, 50.0)
+}
+
 #[derive(Debug, Clone)]
 pub struct EpisodeConfig {
     pub town: TownConfig,
@@ -283,7 +289,7 @@ impl Episode {
     pub fn observe(&mut self, needs: Needs) -> Observation {
         let pose = self.pose();
         let ego = [pose.x, pose.y];
-        let target_world = route_target(&mut self.planner, ego, 7.5, 50.0).unwrap_or(*self.targets.last().unwrap());
+        let target_world = planner_target(&mut self.planner, ego).unwrap_or(*self.targets.last().unwrap());
         let target_next_world = self.planner.get(2).copied().unwrap_or(target_world);
         let mut obs = Observation { pose, speed: self.world.ego.v, target_world, target_next_world, ..Default::default() };
         if !(needs.lidar || needs.camera) {
@@ -642,7 +648,7 @@ mod tests {
             for e in &ep.world.ego_route.entries {
                 let mut tp = r[0];
                 for p in &r[walked..=e.line] {
-                    tp = route_target(&mut planner, *p, 7.5, 50.0).unwrap();
+                    tp = planner_target(&mut planner, *p).unwrap();
                 }
                 walked = e.line + 1;
                 let h0 = heading(r, e.line);

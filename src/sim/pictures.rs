@@ -58,7 +58,7 @@ pub fn town_map_with_transform(town: &Town, routes: &[Vec<[f64; 2]>], m_per_px: 
         for p in r {
             dot(p[0], p[1], 1, c, &mut img);
         }
-        for p in Town::target_points(r, 30.0) {
+        for p in Town::target_points(r, super::episode::TARGET_SPACING_M) {
             dot(p[0], p[1], 3, c, &mut img);
         }
     }
