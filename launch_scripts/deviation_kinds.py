@@ -3,21 +3,17 @@
 uncertainty log's per-frame junction flag). A wrong turn shows up a few seconds after a junction, when the car is
 30 m from its route; a drift off the lane can end anywhere.
 
-usage: deviation_kinds.py STEM...   (reads STEM.json from `sim eval --out` and STEM.csv from `--uncertainty-log`)"""
-import csv, json, sys, re
-from collections import defaultdict
+usage: deviation_kinds.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
+ committed STEM_uncertainty.csv.gz)"""
+import sys
+
+from eval_logs import deviation_times, frames_by_route
+
 for stem in sys.argv[1:]:
-    d = json.load(open(stem + '.json'))
-    rows = defaultdict(list)
-    for r in csv.DictReader(open(stem + '.csv')):
-        rows[r['route']].append((float(r['t']), r['junction'] == 'true'))
+    routes = frames_by_route(stem)
     gaps = []
-    for pr in d['per_route']:
-        for inf in pr['infractions']:
-            m = re.match(r'RouteDeviation at ([\d.]+) s', inf)
-            if m:
-                t = float(m.group(1))
-                js = [tt for tt, j in rows[pr['name']] if j and tt <= t]
-                gaps.append(round(t - js[-1], 1) if js else None)
+    for name, t in deviation_times(stem).items():
+        js = [float(r['t']) for r in routes[name] if r['junction'] == 'true' and float(r['t']) <= t]
+        gaps.append(round(t - js[-1], 1) if js else None)
     near = sum(1 for g in gaps if g is not None and g <= 4.0)
     print(f"{stem}: {len(gaps)} deviations, {near} within 4 s of leaving a junction; gaps s: {sorted(g for g in gaps if g is not None)}")

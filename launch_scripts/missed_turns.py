@@ -12,13 +12,12 @@ still at 45° or more: the plan goes straight on although the instruction points
 Per turn: the ego speed at the junction entry, the largest target bearing before any drop, whether and at which
 target bearing the plan dropped the turn, and the largest target bearing of the window.
 
-usage: missed_turns.py STEM...   (reads STEM.json from `sim eval --out` and STEM.csv from `--uncertainty-log`)"""
-import csv
-import json
+usage: missed_turns.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
+ committed STEM_uncertainty.csv.gz)"""
 import math
-import re
 import sys
-from collections import defaultdict
+
+from eval_logs import deviation_times, frames_by_route
 
 TURN_DEG, DROP_DEG, BEFORE_S, AFTER_S, MISSED_WITHIN_S = 45.0, 5.0, 2.0, 4.0, 8.0
 
@@ -43,20 +42,14 @@ def junction_visits(frames):
 
 
 def turns(stem):
-    d = json.load(open(stem + ".json"))
-    deviation = {}
-    for pr in d["per_route"]:
-        for inf in pr["infractions"]:
-            m = re.match(r"RouteDeviation at ([\d.]+) s", inf)
-            if m:
-                deviation[pr["name"]] = float(m.group(1))
-    routes = defaultdict(list)
-    for r in csv.DictReader(open(stem + ".csv")):
-        if "tp_x" not in r:
-            sys.exit(f"{stem}.csv has no target-point columns (a log from before stop 26)")
-        routes[r["route"]].append({"t": float(r["t"]), "junction": r["junction"] == "true", "speed": float(r["speed"]),
-                                   "tp": bearing((float(r["tp_x"]), float(r["tp_y"]))),
-                                   "plan": bearing((float(r["plan_end_x"]), float(r["plan_end_y"])))})
+    deviation = deviation_times(stem)
+    routes = {}
+    for name, rows in frames_by_route(stem).items():
+        if "tp_x" not in rows[0]:
+            sys.exit(f"{stem}'s log has no target-point columns (a log from before stop 26)")
+        routes[name] = [{"t": float(r["t"]), "junction": r["junction"] == "true", "speed": float(r["speed"]),
+                         "tp": bearing((float(r["tp_x"]), float(r["tp_y"]))),
+                         "plan": bearing((float(r["plan_end_x"]), float(r["plan_end_y"])))} for r in rows]
     out = []
     for name, frames in routes.items():
         for entry, last in junction_visits(frames):

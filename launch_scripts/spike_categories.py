@@ -18,11 +18,12 @@ events in it: 0–1, 1–3, 3–5, 5–7, 7+ m/s).
 
 Usage: spike_categories.py uncertainty.csv[.gz] out_stem [events]   → out_stem.md, out_stem.json, out_stem.png"""
 import csv
-import gzip
 import json
 import sys
 from collections import Counter, defaultdict
 from pathlib import Path
+
+from eval_logs import open_log
 
 import matplotlib
 
@@ -35,10 +36,6 @@ AFTER_S = 1.0
 CATEGORIES = ["agents + junction", "agents", "traffic rule", "junction", "none"]
 AGENTS = {"leader", "pedestrian", "yield", "hazard"}
 RULES = {"red_light", "stop_sign"}
-
-
-def open_log(path):
-    return gzip.open(path, "rt") if path.suffix == ".gz" else open(path)
 
 
 def parts_of(row):
