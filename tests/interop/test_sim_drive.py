@@ -59,13 +59,17 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
     sim, log, result = start_sim(tmp_path, "max_seconds:=3.0", "vehicles:=2", "walkers:=0", "startup_timeout_s:=30.0")
     got = {k: [] for k in BRIDGE}
     answered = []
+
+    def take_all():
+        for k, r in readers.items():
+            for s in r.take(N=50):
+                if type(s).__name__ != "InvalidSample":
+                    got[k].append(s)
+
     try:
         deadline = time.monotonic() + 120
         while sim.poll() is None and time.monotonic() < deadline:
-            for k, r in readers.items():
-                for s in r.take(N=50):
-                    if type(s).__name__ != "InvalidSample":
-                        got[k].append(s)
+            take_all()
             # Answer each new tick once (odometry is reliable and comes first): full throttle, straight.
             for o in got["odometry"][len(answered):]:
                 answered.append(o.header.stamp)  # a repeated tick is answered again; the sim ignores stale answers
@@ -73,6 +77,10 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
                 ctrl_w.write(T.get("endfuser_msgs/msg/VehicleControl")(header=hdr, throttle=1.0, steer=0.0, brake=0.0, hand_brake=False, reverse=False, gear=1, manual_gear_shift=False))
             time.sleep(0.002)
         assert sim.wait(10) == 0, "".join(log)
+        # The last tick's samples (a 1 MB image among them) can still sit in the readers when the sim exits.
+        for _ in range(10):
+            take_all()
+            time.sleep(0.05)
         # The latched route reaches a late subscriber.
         route_r = DataReader(peer.dp, Topic(peer.dp, "rt/carla/ego_vehicle/waypoints", T.get("nav_msgs/msg/Path")),
                              Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.Durability.TransientLocal, Policy.History.KeepLast(1)))
