@@ -454,9 +454,16 @@ pub fn split_routes(cfg: &TrainConfig) -> Result<(Vec<data::Route>, Vec<data::Ro
 /// `candidates` DDIM candidates for every frame of a batch, without gradients, as flat CPU values (frame-major,
 /// 16 per candidate): what the offline probes score.
 fn sample_flat(model: &Model, b: &Batch, candidates: i64, sampler: &DdimSampler) -> Result<Vec<f32>> {
+    let lidar_features = tch::no_grad(|| model.net.backbone.forward(&b.image, &b.lidar).lidar_features);
+    sample_flat_from(model, &lidar_features, &b.tp, &b.speed, candidates, sampler)
+}
+
+/// [`sample_flat`] from the backbone's LiDAR features, computed once for a batch whose target point or speed a
+/// probe rewrites (the backbone sees neither).
+fn sample_flat_from(model: &Model, lidar_features: &Tensor, tp: &Tensor, speed: &Tensor, candidates: i64, sampler: &DdimSampler) -> Result<Vec<f32>> {
     let c = tch::no_grad(|| {
-        let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
-        model.net.sample(&enc.memory, candidates, sampler, None)
+        let memory = model.net.denoiser.frame_memory(model.net.memory_tokens(lidar_features, tp, speed));
+        model.net.sample(&memory, candidates, sampler, None)
     });
     Ok(Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?)
 }
@@ -547,8 +554,12 @@ pub fn recovery_pairs(model: &Model, val: &Cache, frames: i64, candidates: i64, 
 
 /// Each frame's mean of `candidates` DDIM candidates (CARLA ego, m).
 fn mean_plans(model: &Model, b: &Batch, candidates: i64, sampler: &DdimSampler) -> Result<Vec<Trajectory>> {
-    let c = sample_flat(model, b, candidates, sampler)?;
-    Ok(c.chunks_exact((candidates * 16) as usize).map(|f| mean_trajectory(&trajectories(f).collect::<Vec<_>>())).collect())
+    Ok(frame_means(&sample_flat(model, b, candidates, sampler)?, candidates))
+}
+
+/// Each frame's mean candidate from flat samples (frame-major, `candidates` × 16 values per frame).
+fn frame_means(flat: &[f32], candidates: i64) -> Vec<Trajectory> {
+    flat.chunks_exact((candidates * 16) as usize).map(|f| mean_trajectory(&trajectories(f).collect::<Vec<_>>())).collect()
 }
 
 /// A batch's waypoint labels (CARLA ego, m).
@@ -595,23 +606,22 @@ pub struct TargetResponse {
 
 /// The target probe: does the plan turn where the target point says, or where the road in the sensors goes? For
 /// each of `frames` (validation rows), the mean of `candidates` DDIM candidates with the target point rewritten
-/// each of the ways in `rewrites`. The same starting noise serves every rewrite of a batch, so the plans differ
-/// only by the target point. A planner that follows its instruction turns the other way with the mirrored target;
+/// each of the ways in `rewrites`. The backbone runs once per batch, and the same starting noise serves every
+/// rewrite, so the plans differ only by the target point. A planner that follows its instruction turns the other way with the mirrored target;
 /// one that reads the turn off the road keeps it.
 pub fn target_response(model: &Model, val: &Cache, frames: &[i64], rewrites: &[TargetRewrite], candidates: i64, steps: i64, max_hits: f64) -> Result<Vec<TargetResponse>> {
     let sampler = DdimSampler::new(&model.net.schedule, steps, 0.0, model.net.config().diffusion.clip_sample)?;
     let end = |t: &Trajectory| [t[7][0] as f64, t[7][1] as f64];
     let mut out = vec![];
     for (i, idx) in frames.chunks(8).enumerate() {
-        let mut b = batch(val, idx, model.device, max_hits, None);
-        let recorded = b.tp.shallow_clone();
+        let b = batch(val, idx, model.device, max_hits, None);
+        let lidar_features = tch::no_grad(|| model.net.backbone.forward(&b.image, &b.lidar).lidar_features);
         let mut plans: Vec<Vec<Trajectory>> = vec![];
         for r in rewrites {
-            b.tp = r.apply(&recorded);
             tch::manual_seed(17 + i as i64);
-            plans.push(mean_plans(model, &b, candidates, &sampler)?);
+            plans.push(frame_means(&sample_flat_from(model, &lidar_features, &r.apply(&b.tp), &b.speed, candidates, &sampler)?, candidates));
         }
-        let targets: Vec<f32> = Vec::try_from(recorded.to_device(Device::Cpu).flatten(0, -1))?;
+        let targets: Vec<f32> = Vec::try_from(b.tp.to_device(Device::Cpu).flatten(0, -1))?;
         for (f, label) in label_trajectories(&b)?.iter().enumerate() {
             out.push(TargetResponse {
                 label_end: end(label),
