@@ -181,6 +181,12 @@ struct TrainArgs {
     /// Extra copies per epoch of every frame where the car stands and the expert drives off (0 = off).
     #[arg(long, default_value_t = 0)]
     oversample_pull_away: usize,
+    /// Extra copies per epoch of every turning frame: the target point --turn-min-deg or more off the heading
+    /// (0 = off).
+    #[arg(long, default_value_t = 0)]
+    oversample_turns: usize,
+    #[arg(long, default_value_t = 30.0)]
+    turn_min_deg: f64,
     /// Epochs (counted from 0) at whose start the learning rate is multiplied by --lr-gamma (TF++'s MultiStepLR).
     #[arg(long, value_delimiter = ',', default_values_t = [30usize, 40])]
     lr_milestones: Vec<usize>,
@@ -251,6 +257,8 @@ fn train(a: TrainArgs) -> Result<()> {
         shift_augment: a.shift_augment,
         speed_noise: a.speed_noise,
         oversample_pull_away: a.oversample_pull_away,
+        oversample_turns: a.oversample_turns,
+        turn_min_deg: a.turn_min_deg,
         lr_milestones: a.lr_milestones,
         lr_gamma: a.lr_gamma,
         init_backbone: a.init_backbone,

@@ -73,6 +73,13 @@ pub struct TrainConfig {
     /// the lights recipe's data), against the missed restarts of a model that learned to stop; 0 = off.
     #[serde(default)]
     pub oversample_pull_away: usize,
+    /// Extra copies per epoch of every turning frame ([`turn_frames`]: the target point `turn_min_deg` or more off
+    /// the heading; 9 % of the wide-twin data at 30°), against the closed loop's missed turns, where the plan drops
+    /// a turn while the target is still 45–75° off; 0 = off.
+    #[serde(default)]
+    pub oversample_turns: usize,
+    #[serde(default = "default_turn_min_deg")]
+    pub turn_min_deg: f64,
     /// TF++'s MultiStepLR: the learning rate is multiplied by `lr_gamma` at the start of each of these epochs
     /// (counted from 0, as PyTorch's scheduler counts them), [30, 40] and 0.1 as in TF++.
     #[serde(default = "tfpp_lr_milestones")]
@@ -134,6 +141,8 @@ impl Default for TrainConfig {
             ema_decay: 0.0,
             bev_semantic_weight: 0.0,
             oversample_pull_away: 0,
+            oversample_turns: 0,
+            turn_min_deg: default_turn_min_deg(),
             lr_milestones: tfpp_lr_milestones(),
             lr_gamma: tfpp_lr_gamma(),
             metric_loss: false,
@@ -243,9 +252,23 @@ pub fn pull_away_frames(speeds: &Tensor, waypoints: &Tensor, brake_speed: f64) -
     Ok(trajectories(&wps).zip(ego).enumerate().filter(|(_, (t, v))| is_pull_away(*v as f64, candidate_speed(t), brake_speed)).map(|(i, _)| i as i64).collect())
 }
 
-/// One epoch's frame order before shuffling: every frame once, then `copies` more of each of `extra`.
-fn epoch_order(frames: i64, extra: &[i64], copies: usize) -> Vec<i64> {
-    (0..frames).chain((0..copies).flat_map(|_| extra.iter().copied())).collect()
+fn default_turn_min_deg() -> f64 {
+    30.0
+}
+
+/// The turning frames among `target_points` (N, 2; CARLA ego frame, x forward): those whose target bearing is
+/// `min_deg` or more to either side.
+pub fn turn_frames(target_points: &Tensor, min_deg: f64) -> Result<Vec<i64>> {
+    let tp: Vec<f32> = Vec::try_from(target_points.flatten(0, -1))?;
+    let min = min_deg.to_radians();
+    Ok(tp.chunks_exact(2).enumerate().filter(|(_, p)| (p[1] as f64).atan2(p[0] as f64).abs() >= min).map(|(i, _)| i as i64).collect())
+}
+
+/// One epoch's frame order before shuffling: every frame once, then for each `(frames, copies)` of `extras`,
+/// `copies` more of each of those frames.
+fn epoch_order(frames: i64, extras: &[(&[i64], usize)]) -> Vec<i64> {
+    let extra = extras.iter().flat_map(|(idx, copies)| (0..*copies).flat_map(move |_| idx.iter().copied()));
+    (0..frames).chain(extra).collect()
 }
 
 /// Colour augmentation on a float RGB batch (B, 3, H, W) in 0..255.
@@ -793,7 +816,14 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     } else {
         vec![]
     };
-    let epoch_frames = epoch_order(train_set.len(), &pull_aways, cfg.oversample_pull_away);
+    let turns = if cfg.oversample_turns > 0 {
+        let t = turn_frames(&train_set.target_points.narrow(0, 0, train_set.frames), cfg.turn_min_deg)?;
+        log::info!("{} turning frames (target {}° or more off), each {} more times per epoch", t.len(), cfg.turn_min_deg, cfg.oversample_turns);
+        t
+    } else {
+        vec![]
+    };
+    let epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns)]);
     let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
     let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
@@ -1001,8 +1031,18 @@ mod tests {
         let wps = Tensor::from_slice(&[go.clone(), stay, go].concat()).view([3, 8, 2]);
         let speeds = Tensor::from_slice(&[0.0f32, 0.05, 3.0]).view([3, 1]);
         assert_eq!(pull_away_frames(&speeds, &wps, 0.4).unwrap(), vec![0]);
-        assert_eq!(epoch_order(4, &[0, 2], 2), vec![0, 1, 2, 3, 0, 2, 0, 2]);
-        assert_eq!(epoch_order(4, &[0, 2], 0), vec![0, 1, 2, 3]);
+        assert_eq!(epoch_order(4, &[(&[0, 2], 2)]), vec![0, 1, 2, 3, 0, 2, 0, 2]);
+        assert_eq!(epoch_order(4, &[(&[0, 2], 0)]), vec![0, 1, 2, 3]);
+        assert_eq!(epoch_order(4, &[(&[0], 1), (&[3], 2)]), vec![0, 1, 2, 3, 0, 3, 3]);
+    }
+
+    #[test]
+    fn turn_frames_by_hand() {
+        // Bearings (CARLA, y right): 0°, 45° right, 29.7° left (atan(0.57)), 30.3° left (atan(0.585)), 120° left
+        // (behind), 90° right.
+        let tp = Tensor::from_slice(&[20.0f32, 0.0, 10.0, 10.0, 10.0, -5.7, 10.0, -5.85, -5.0, -8.66, 0.0, 3.0]).view([6, 2]);
+        assert_eq!(turn_frames(&tp, 30.0).unwrap(), vec![1, 3, 4, 5]);
+        assert_eq!(turn_frames(&tp, 50.0).unwrap(), vec![4, 5]);
     }
 
     #[test]
