@@ -30,12 +30,18 @@ def frames_by_route(stem):
     return routes
 
 
-def deviation_times(stem):
-    """Route name -> the time (s) of its route deviation, from STEM.json; routes without one are left out."""
-    out = {}
+def infraction_times(stem, kind):
+    """Route name -> the times (s) of its infractions of `kind` (e.g. "CollisionVehicle"), from STEM.json; routes
+    without one are left out."""
+    out = defaultdict(list)
     for pr in json.load(open(f"{stem}.json"))["per_route"]:
         for inf in pr["infractions"]:
-            m = re.match(r"RouteDeviation at ([\d.]+) s", inf)
+            m = re.match(rf"{kind} at ([\d.]+) s", inf)
             if m:
-                out[pr["name"]] = float(m.group(1))
-    return out
+                out[pr["name"]].append(float(m.group(1)))
+    return dict(out)
+
+
+def deviation_times(stem):
+    """Route name -> the time (s) of its route deviation, from STEM.json; routes without one are left out."""
+    return {name: ts[0] for name, ts in infraction_times(stem, "RouteDeviation").items()}
