@@ -74,7 +74,7 @@ pub struct TrainConfig {
     #[serde(default)]
     pub oversample_pull_away: usize,
     /// Extra copies per epoch of every turning frame ([`turn_frames`]: the target point `turn_min_deg` or more off
-    /// the heading; 9 % of the wide-twin data at 30°), against the closed loop's missed turns, where the plan drops
+    /// the heading; 10 % of the wide-twin training frames at 30°), against the closed loop's missed turns, where the plan drops
     /// a turn while the target is still 45–75° off; 0 = off.
     #[serde(default)]
     pub oversample_turns: usize,
