@@ -185,6 +185,7 @@ struct TrainArgs {
     /// (0 = off).
     #[arg(long, default_value_t = 0)]
     oversample_turns: usize,
+    /// The target bearing (°, to either side) from which --oversample-turns counts a frame as turning.
     #[arg(long, default_value_t = 30.0)]
     turn_min_deg: f64,
     /// Epochs (counted from 0) at whose start the learning rate is multiplied by --lr-gamma (TF++'s MultiStepLR).

@@ -74,8 +74,8 @@ pub struct TrainConfig {
     #[serde(default)]
     pub oversample_pull_away: usize,
     /// Extra copies per epoch of every turning frame ([`turn_frames`]: the target point `turn_min_deg` or more off
-    /// the heading; 10 % of the wide-twin training frames at 30°), against the closed loop's missed turns, where the plan drops
-    /// a turn while the target is still 45–75° off; 0 = off.
+    /// the heading; 10 % of the wide-twin training frames at 30°), against the closed loop's missed turns, where
+    /// the plan drops a turn while the target is still 45–75° off; 0 = off.
     #[serde(default)]
     pub oversample_turns: usize,
     #[serde(default = "default_turn_min_deg")]
@@ -725,6 +725,10 @@ impl Optimizer {
 
 /// Train; returns the path of the final weights.
 pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf> {
+    // Checked before the caches are built (minutes), not when the epoch order is made.
+    if cfg.oversample_turns > 0 && !(0.0..=180.0).contains(&cfg.turn_min_deg) {
+        bail!("turn_min_deg is {}°: a target bearing threshold must lie in 0..=180", cfg.turn_min_deg);
+    }
     let t0 = Instant::now();
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     let ckpt = cfg.out.join("checkpoint.safetensors");
