@@ -18,7 +18,7 @@
 //! frames (whose shares by bearing are printed) seldom put it.
 use anyhow::{bail, Result};
 use endfuser::model::Model;
-use endfuser::train::{gain_through_origin, target_response, HeldOut, TargetResponse, TargetRewrite};
+use endfuser::train::{gain_through_origin, target_bearings_deg, target_response, HeldOut, TargetResponse, TargetRewrite};
 use std::path::Path;
 use tch::Device;
 
@@ -64,8 +64,7 @@ fn main() -> Result<()> {
     // Mid-turn, a car that turns too little sees its target swing past 90°; what does the plan do there?
     let label_x: Vec<f32> = Vec::try_from(val.waypoints.narrow(0, 0, val.frames).select(1, 7).select(1, 0).contiguous())?;
     let straight: Vec<i64> = (0..val.frames).filter(|&i| label_y[i as usize].abs() < 0.5 && label_x[i as usize] > 4.0).take(SWEEP_FRAMES).collect();
-    let tps: Vec<f32> = Vec::try_from(val.target_points.narrow(0, 0, val.frames).contiguous().view([-1]))?;
-    let bearings: Vec<f64> = tps.chunks_exact(2).map(|p| (p[1] as f64).atan2(p[0] as f64).to_degrees().abs()).collect();
+    let bearings: Vec<f64> = target_bearings_deg(&val.target_points.narrow(0, 0, val.frames))?.iter().map(|b| b.abs()).collect();
     let share = |lo: f64, hi: f64| 100.0 * bearings.iter().filter(|b| **b >= lo && **b < hi).count() as f64 / bearings.len() as f64;
     println!("\nThe expert's own frames (all {} validation frames) have the target at a bearing of 0–30° on {:.1} %, 30–60° on {:.1} %, 60–90° on {:.1} %, 90° or more on {:.2} %.", bearings.len(), share(0.0, 30.0), share(30.0, 60.0), share(60.0, 90.0), share(90.0, 181.0));
     println!("\nBearing sweep: {} straight-road frames (label within 0.5 m of straight at 2 s, moving), the target {SWEEP_DISTANCE_M} m away at each bearing (positive = left, REP-103); the plan's bearing at 2 s, mean over frames, left / right:\n", straight.len());

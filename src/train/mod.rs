@@ -256,12 +256,17 @@ fn default_turn_min_deg() -> f64 {
     30.0
 }
 
-/// The turning frames among `target_points` (N, 2; CARLA ego frame, x forward): those whose target bearing is
-/// `min_deg` or more to either side.
-pub fn turn_frames(target_points: &Tensor, min_deg: f64) -> Result<Vec<i64>> {
+/// Each target point's bearing off the heading, degrees, CARLA sign (positive right), from `target_points` (N, 2;
+/// CARLA ego frame, x forward).
+pub fn target_bearings_deg(target_points: &Tensor) -> Result<Vec<f64>> {
     let tp: Vec<f32> = Vec::try_from(target_points.flatten(0, -1))?;
-    let min = min_deg.to_radians();
-    Ok(tp.chunks_exact(2).enumerate().filter(|(_, p)| (p[1] as f64).atan2(p[0] as f64).abs() >= min).map(|(i, _)| i as i64).collect())
+    Ok(tp.chunks_exact(2).map(|p| (p[1] as f64).atan2(p[0] as f64).to_degrees()).collect())
+}
+
+/// The turning frames among `target_points` (N, 2; CARLA ego frame): those whose target bearing is `min_deg` or
+/// more to either side.
+pub fn turn_frames(target_points: &Tensor, min_deg: f64) -> Result<Vec<i64>> {
+    Ok(target_bearings_deg(target_points)?.iter().enumerate().filter(|(_, b)| b.abs() >= min_deg).map(|(i, _)| i as i64).collect())
 }
 
 /// One epoch's frame order before shuffling: every frame once, then for each `(frames, copies)` of `extras`,
@@ -477,8 +482,12 @@ pub fn split_routes(cfg: &TrainConfig) -> Result<(Vec<data::Route>, Vec<data::Ro
 /// `candidates` DDIM candidates for every frame of a batch, without gradients, as flat CPU values (frame-major,
 /// 16 per candidate): what the offline probes score.
 fn sample_flat(model: &Model, b: &Batch, candidates: i64, sampler: &DdimSampler) -> Result<Vec<f32>> {
-    let lidar_features = tch::no_grad(|| model.net.backbone.forward(&b.image, &b.lidar).lidar_features);
-    sample_flat_from(model, &lidar_features, &b.tp, &b.speed, candidates, sampler)
+    sample_flat_from(model, &lidar_features(model, b), &b.tp, &b.speed, candidates, sampler)
+}
+
+/// The backbone's LiDAR features for a batch, without gradients: all the planner needs of the sensors.
+fn lidar_features(model: &Model, b: &Batch) -> Tensor {
+    tch::no_grad(|| model.net.backbone.forward(&b.image, &b.lidar).lidar_features)
 }
 
 /// [`sample_flat`] from the backbone's LiDAR features, computed once for a batch whose target point or speed a
@@ -638,11 +647,11 @@ pub fn target_response(model: &Model, val: &Cache, frames: &[i64], rewrites: &[T
     let mut out = vec![];
     for (i, idx) in frames.chunks(8).enumerate() {
         let b = batch(val, idx, model.device, max_hits, None);
-        let lidar_features = tch::no_grad(|| model.net.backbone.forward(&b.image, &b.lidar).lidar_features);
+        let features = lidar_features(model, &b);
         let mut plans: Vec<Vec<Trajectory>> = vec![];
         for r in rewrites {
             tch::manual_seed(17 + i as i64);
-            plans.push(frame_means(&sample_flat_from(model, &lidar_features, &r.apply(&b.tp), &b.speed, candidates, &sampler)?, candidates));
+            plans.push(frame_means(&sample_flat_from(model, &features, &r.apply(&b.tp), &b.speed, candidates, &sampler)?, candidates));
         }
         let targets: Vec<f32> = Vec::try_from(b.tp.to_device(Device::Cpu).flatten(0, -1))?;
         for (f, label) in label_trajectories(&b)?.iter().enumerate() {
