@@ -16,7 +16,8 @@
 use anyhow::{bail, Result};
 use endfuser::model::Model;
 use endfuser::planning::ControllerConfig;
-use endfuser::train::{data, split_routes, validate, FrameSpeeds, TrainConfig};
+use endfuser::train::data::{self, situations, Situation};
+use endfuser::train::{split_routes, validate, FrameSpeeds, TrainConfig};
 use std::path::{Path, PathBuf};
 use tch::Device;
 
@@ -66,27 +67,6 @@ fn main() -> Result<()> {
         eprintln!("pull-away frames (standing, the expert drives off): {}; the controller drives off on {} (selected), {} (median)", v.stop.pull_away_frames, pct(v.stop.pull_away_recall), pct(v.stop_by_median.pull_away_recall));
     }
     Ok(())
-}
-
-/// A validation frame's situation from the expert's measurements: the first hazard flag set (a red light, a leading
-/// vehicle, a stop sign, a walker), and whether the ego is in a junction.
-struct Situation {
-    hazard: Option<&'static str>,
-    junction: bool,
-}
-
-/// Every validation frame's [`Situation`], in the cache's order (routes in order, each route's sample indices).
-fn situations(routes: &[data::Route]) -> Result<Vec<Situation>> {
-    let mut out = vec![];
-    for r in routes {
-        let ms = data::read_measurements(r)?;
-        for i in data::sample_indices(&ms) {
-            let on = |k: &str| ms[i][k].as_bool().unwrap_or(false);
-            let hazard = ["light_hazard", "vehicle_hazard", "stop_sign_hazard", "walker_hazard"].into_iter().find(|k| on(k));
-            out.push(Situation { hazard, junction: on("junction") });
-        }
-    }
-    Ok(out)
 }
 
 /// Mean σ²_s (and mean ego speed, m/s) per situation group over the scored frames: each hazard, junction without a

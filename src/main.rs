@@ -188,6 +188,9 @@ struct TrainArgs {
     /// The target bearing (°, to either side) from which --oversample-turns counts a frame as turning.
     #[arg(long, default_value_t = 30.0)]
     turn_min_deg: f64,
+    /// Extra copies per epoch of every frame where the expert stops for the vehicle ahead (0 = off).
+    #[arg(long, default_value_t = 0)]
+    oversample_vehicle_stops: usize,
     /// Epochs (counted from 0) at whose start the learning rate is multiplied by --lr-gamma (TF++'s MultiStepLR).
     #[arg(long, value_delimiter = ',', default_values_t = [30usize, 40])]
     lr_milestones: Vec<usize>,
@@ -259,6 +262,7 @@ fn train(a: TrainArgs) -> Result<()> {
         speed_noise: a.speed_noise,
         oversample_pull_away: a.oversample_pull_away,
         oversample_turns: a.oversample_turns,
+        oversample_vehicle_stops: a.oversample_vehicle_stops,
         turn_min_deg: a.turn_min_deg,
         lr_milestones: a.lr_milestones,
         lr_gamma: a.lr_gamma,

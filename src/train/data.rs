@@ -213,6 +213,33 @@ pub fn read_measurements(route: &Route) -> Result<Vec<serde_json::Value>> {
     (0..route.frames).map(|i| read_gz_json(&route.dir.join(format!("measurements/{i:04}.json.gz")))).collect()
 }
 
+/// A frame's situation from the expert's measurements: the first hazard flag set (a red light, a leading vehicle, a
+/// stop sign, a walker), and whether the ego is in a junction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Situation {
+    pub hazard: Option<&'static str>,
+    pub junction: bool,
+}
+
+impl Situation {
+    pub const HAZARDS: [&'static str; 4] = ["light_hazard", "vehicle_hazard", "stop_sign_hazard", "walker_hazard"];
+
+    pub fn of(m: &serde_json::Value) -> Self {
+        let on = |k: &str| m[k].as_bool().unwrap_or(false);
+        Self { hazard: Self::HAZARDS.into_iter().find(|k| on(k)), junction: on("junction") }
+    }
+}
+
+/// Every usable frame's [`Situation`], in a [`Cache`]'s order (routes in order, each route's sample indices).
+pub fn situations(routes: &[Route]) -> Result<Vec<Situation>> {
+    let mut out = vec![];
+    for r in routes {
+        let ms = read_measurements(r)?;
+        out.extend(sample_indices(&ms).into_iter().map(|i| Situation::of(&ms[i])));
+    }
+    Ok(out)
+}
+
 /// The usable samples of a route, given its measurements.
 fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>> {
     let dir = &route.dir;

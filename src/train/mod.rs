@@ -80,6 +80,11 @@ pub struct TrainConfig {
     pub oversample_turns: usize,
     #[serde(default = "default_turn_min_deg")]
     pub turn_min_deg: f64,
+    /// Extra copies per epoch of every frame where the expert stops for the vehicle ahead
+    /// ([`vehicle_stop_frames`]), against the closed loop's vehicle collisions, most of which are the car creeping
+    /// into a slow or standing leader; 0 = off.
+    #[serde(default)]
+    pub oversample_vehicle_stops: usize,
     /// TF++'s MultiStepLR: the learning rate is multiplied by `lr_gamma` at the start of each of these epochs
     /// (counted from 0, as PyTorch's scheduler counts them), [30, 40] and 0.1 as in TF++.
     #[serde(default = "tfpp_lr_milestones")]
@@ -143,6 +148,7 @@ impl Default for TrainConfig {
             oversample_pull_away: 0,
             oversample_turns: 0,
             turn_min_deg: default_turn_min_deg(),
+            oversample_vehicle_stops: 0,
             lr_milestones: tfpp_lr_milestones(),
             lr_gamma: tfpp_lr_gamma(),
             metric_loss: false,
@@ -267,6 +273,22 @@ pub fn target_bearings_deg(target_points: &Tensor) -> Result<Vec<f64>> {
 /// more to either side.
 pub fn turn_frames(target_points: &Tensor, min_deg: f64) -> Result<Vec<i64>> {
     Ok(target_bearings_deg(target_points)?.iter().enumerate().filter(|(_, b)| b.abs() >= min_deg).map(|(i, _)| i as i64).collect())
+}
+
+/// The frames where the expert stops for the vehicle ahead: the label's Algorithm 1 speed is under `brake_speed` and
+/// the first hazard its measurements name ([`data::Situation`]) is `vehicle_hazard` (a red light, named first, wins).
+/// `situations` are the frames' in order, `waypoints` their labels (N, 8, 2).
+pub fn vehicle_stop_frames(situations: &[data::Situation], waypoints: &Tensor, brake_speed: f64) -> Result<Vec<i64>> {
+    let wps: Vec<f32> = Vec::try_from(waypoints.flatten(0, -1))?;
+    if wps.len() != situations.len() * 16 {
+        bail!("{} situations for {} label trajectories", situations.len(), wps.len() / 16);
+    }
+    Ok(trajectories(&wps)
+        .zip(situations)
+        .enumerate()
+        .filter(|(_, (t, s))| s.hazard == Some("vehicle_hazard") && candidate_speed(t) < brake_speed)
+        .map(|(i, _)| i as i64)
+        .collect())
 }
 
 /// One epoch's frame order before shuffling: every frame once, then for each `(frames, copies)` of `extras`,
@@ -836,7 +858,15 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     } else {
         vec![]
     };
-    let epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns)]);
+    let vehicle_stops = if cfg.oversample_vehicle_stops > 0 {
+        let brake_speed = PlanningConfig::default().controller.brake_speed;
+        let v = vehicle_stop_frames(&data::situations(&routes)?, &train_set.waypoints.narrow(0, 0, train_set.frames), brake_speed)?;
+        log::info!("{} frames where the expert stops for a vehicle, each {} more times per epoch", v.len(), cfg.oversample_vehicle_stops);
+        v
+    } else {
+        vec![]
+    };
+    let epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
     let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
     let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
@@ -1056,6 +1086,20 @@ mod tests {
         let tp = Tensor::from_slice(&[20.0f32, 0.0, 10.0, 10.0, 10.0, -5.7, 10.0, -5.85, -5.0, -8.66, 0.0, 3.0]).view([6, 2]);
         assert_eq!(turn_frames(&tp, 30.0).unwrap(), vec![1, 3, 4, 5]);
         assert_eq!(turn_frames(&tp, 50.0).unwrap(), vec![4, 5]);
+    }
+
+    #[test]
+    fn vehicle_stop_frames_by_hand() {
+        // Four frames: a stop for a vehicle, a stop for a red light with a vehicle ahead too (the light is named
+        // first), driving with a vehicle ahead (wp1 → wp3 covers 1 m: 2 m/s), a stop with no hazard.
+        let go: Vec<f32> = (0..8).flat_map(|w| [0.5 * w as f32, 0.0]).collect();
+        let stay = vec![0.0f32; 16];
+        let wps = Tensor::from_slice(&[stay.clone(), stay.clone(), go, stay].concat()).view([4, 8, 2]);
+        let m = |flags: &[&str]| data::Situation::of(&serde_json::Value::Object(flags.iter().map(|k| (k.to_string(), true.into())).collect()));
+        let sits = [m(&["vehicle_hazard"]), m(&["vehicle_hazard", "light_hazard"]), m(&["vehicle_hazard", "junction"]), m(&[])];
+        assert_eq!(sits[1].hazard, Some("light_hazard"));
+        assert_eq!(vehicle_stop_frames(&sits, &wps, 0.4).unwrap(), vec![0]);
+        assert!(vehicle_stop_frames(&sits[..3], &wps, 0.4).is_err());
     }
 
     #[test]
