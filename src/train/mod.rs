@@ -558,15 +558,21 @@ impl HeldOut {
 pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, steps: i64, speeds: &[f64], max_hits: f64) -> Result<Vec<(f64, f64)>> {
     let n = val.len().min(frames);
     let sampler = DdimSampler::new(&model.net.schedule, steps, 0.0, model.net.config().diffusion.clip_sample)?;
+    // The backbone does not see the speed: its features (and the target points) once per batch, for every speed.
+    let batches: Vec<(Tensor, Tensor, Tensor)> = (0..n)
+        .step_by(8)
+        .map(|start| {
+            let idx: Vec<i64> = (start..(start + 8).min(n)).collect();
+            let b = batch(val, &idx, model.device, max_hits, None);
+            (lidar_features(model, &b), b.tp.shallow_clone(), b.speed.shallow_clone())
+        })
+        .collect();
     let mut out = vec![];
     for &v in speeds {
         tch::manual_seed(11);
         let mut planned = 0.0;
-        for start in (0..n).step_by(8) {
-            let idx: Vec<i64> = (start..(start + 8).min(n)).collect();
-            let mut b = batch(val, &idx, model.device, max_hits, None);
-            b.speed = b.speed.full_like(v);
-            let c = sample_flat(model, &b, candidates, &sampler)?;
+        for (features, tp, speed) in &batches {
+            let c = sample_flat_from(model, features, tp, &speed.full_like(v), candidates, &sampler)?;
             planned += trajectories(&c).map(|t| candidate_speed(&t)).sum::<f64>() / candidates as f64;
         }
         out.push((v, planned / n as f64));
