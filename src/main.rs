@@ -185,7 +185,11 @@ struct TrainArgs {
     /// (0 = off).
     #[arg(long, default_value_t = 0)]
     oversample_turns: usize,
-    /// The target bearing (°, to either side) from which --oversample-turns counts a frame as turning.
+    /// Extra copies per epoch of the left-turning frames only, on top of --oversample-turns (0 = off).
+    #[arg(long, default_value_t = 0)]
+    oversample_left_turns: usize,
+    /// The target bearing (°, to either side) from which --oversample-turns (and --oversample-left-turns) counts a
+    /// frame as turning.
     #[arg(long, default_value_t = 30.0)]
     turn_min_deg: f64,
     /// Extra copies per epoch of every frame where the expert stops for the vehicle ahead (0 = off).
@@ -263,6 +267,7 @@ fn train(a: TrainArgs) -> Result<()> {
         oversample_pull_away: a.oversample_pull_away,
         oversample_turns: a.oversample_turns,
         oversample_vehicle_stops: a.oversample_vehicle_stops,
+        oversample_left_turns: a.oversample_left_turns,
         turn_min_deg: a.turn_min_deg,
         lr_milestones: a.lr_milestones,
         lr_gamma: a.lr_gamma,

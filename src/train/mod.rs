@@ -80,6 +80,11 @@ pub struct TrainConfig {
     pub oversample_turns: usize,
     #[serde(default = "default_turn_min_deg")]
     pub turn_min_deg: f64,
+    /// Extra copies per epoch of the left-turning frames only (target `turn_min_deg` or more to the left), on top
+    /// of `oversample_turns`: the data has about half as many left-turn frames as right-turn ones (210 / 402 at
+    /// 30°+ in the wide-twin collection), and the closed loop misses left turns first; 0 = off.
+    #[serde(default)]
+    pub oversample_left_turns: usize,
     /// Extra copies per epoch of every frame where the expert stops for the vehicle ahead
     /// ([`vehicle_stop_frames`]), against the closed loop's vehicle collisions, most of which are the car creeping
     /// into a slow or standing leader; 0 = off.
@@ -149,6 +154,7 @@ impl Default for TrainConfig {
             oversample_turns: 0,
             turn_min_deg: default_turn_min_deg(),
             oversample_vehicle_stops: 0,
+            oversample_left_turns: 0,
             lr_milestones: tfpp_lr_milestones(),
             lr_gamma: tfpp_lr_gamma(),
             metric_loss: false,
@@ -272,7 +278,16 @@ pub fn target_bearings_deg(target_points: &Tensor) -> Result<Vec<f64>> {
 /// The turning frames among `target_points` (N, 2; CARLA ego frame): those whose target bearing is `min_deg` or
 /// more to either side.
 pub fn turn_frames(target_points: &Tensor, min_deg: f64) -> Result<Vec<i64>> {
-    Ok(target_bearings_deg(target_points)?.iter().enumerate().filter(|(_, b)| b.abs() >= min_deg).map(|(i, _)| i as i64).collect())
+    frames_with_bearing(target_points, |b| b.abs() >= min_deg)
+}
+
+/// The left-turning frames: target bearing `min_deg` or more to the left (CARLA's negative y).
+pub fn left_turn_frames(target_points: &Tensor, min_deg: f64) -> Result<Vec<i64>> {
+    frames_with_bearing(target_points, |b| -b >= min_deg)
+}
+
+fn frames_with_bearing(target_points: &Tensor, keep: impl Fn(f64) -> bool) -> Result<Vec<i64>> {
+    Ok(target_bearings_deg(target_points)?.into_iter().enumerate().filter(|&(_, b)| keep(b)).map(|(i, _)| i as i64).collect())
 }
 
 /// The frames where the expert stops for the vehicle ahead: the label's Algorithm 1 speed is under `brake_speed` and
@@ -763,7 +778,7 @@ impl Optimizer {
 /// Train; returns the path of the final weights.
 pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf> {
     // Checked before the caches are built (minutes), not when the epoch order is made.
-    if cfg.oversample_turns > 0 && !(0.0..=180.0).contains(&cfg.turn_min_deg) {
+    if cfg.oversample_turns + cfg.oversample_left_turns > 0 && !(0.0..=180.0).contains(&cfg.turn_min_deg) {
         bail!("turn_min_deg is {}°: a target bearing threshold must lie in 0..=180", cfg.turn_min_deg);
     }
     let t0 = Instant::now();
@@ -864,6 +879,13 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     } else {
         vec![]
     };
+    let left_turns = if cfg.oversample_left_turns > 0 {
+        let t = left_turn_frames(&train_set.target_points.narrow(0, 0, train_set.frames), cfg.turn_min_deg)?;
+        log::info!("{} left-turning frames (target {}° or more to the left), each {} more times per epoch", t.len(), cfg.turn_min_deg, cfg.oversample_left_turns);
+        t
+    } else {
+        vec![]
+    };
     let vehicle_stops = if cfg.oversample_vehicle_stops > 0 {
         let brake_speed = PlanningConfig::default().controller.brake_speed;
         let v = vehicle_stop_frames(&data::situations(&routes)?, &train_set.waypoints.narrow(0, 0, train_set.frames), brake_speed)?;
@@ -872,7 +894,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     } else {
         vec![]
     };
-    let epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
+    let epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&left_turns, cfg.oversample_left_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
     let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
     let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
@@ -1092,6 +1114,8 @@ mod tests {
         let tp = Tensor::from_slice(&[20.0f32, 0.0, 10.0, 10.0, 10.0, -5.7, 10.0, -5.85, -5.0, -8.66, 0.0, 3.0]).view([6, 2]);
         assert_eq!(turn_frames(&tp, 30.0).unwrap(), vec![1, 3, 4, 5]);
         assert_eq!(turn_frames(&tp, 50.0).unwrap(), vec![4, 5]);
+        assert_eq!(left_turn_frames(&tp, 30.0).unwrap(), vec![3, 4]);
+        assert_eq!(left_turn_frames(&tp, 130.0).unwrap(), Vec::<i64>::new());
     }
 
     #[test]
