@@ -864,36 +864,20 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         std::fs::remove_file(&metrics_path).with_context(|| format!("removing {}", metrics_path.display()))?;
     }
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
-    let pull_aways = if cfg.oversample_pull_away > 0 {
-        let brake_speed = PlanningConfig::default().controller.brake_speed;
-        let p = pull_away_frames(&train_set.speeds.narrow(0, 0, train_set.frames), &train_set.waypoints.narrow(0, 0, train_set.frames), brake_speed)?;
-        log::info!("{} pull-away frames, each {} more times per epoch", p.len(), cfg.oversample_pull_away);
-        p
-    } else {
-        vec![]
+    // Each oversampled list is found only when its copies are asked for (the vehicle stops read every measurement).
+    let oversampled = |copies: usize, what: &str, find: &dyn Fn() -> Result<Vec<i64>>| -> Result<Vec<i64>> {
+        if copies == 0 {
+            return Ok(vec![]);
+        }
+        let frames = find()?;
+        log::info!("{} {what}, each {copies} more times per epoch", frames.len());
+        Ok(frames)
     };
-    let turns = if cfg.oversample_turns > 0 {
-        let t = turn_frames(&train_set.target_points.narrow(0, 0, train_set.frames), cfg.turn_min_deg)?;
-        log::info!("{} turning frames (target {}° or more off), each {} more times per epoch", t.len(), cfg.turn_min_deg, cfg.oversample_turns);
-        t
-    } else {
-        vec![]
-    };
-    let left_turns = if cfg.oversample_left_turns > 0 {
-        let t = left_turn_frames(&train_set.target_points.narrow(0, 0, train_set.frames), cfg.turn_min_deg)?;
-        log::info!("{} left-turning frames (target {}° or more to the left), each {} more times per epoch", t.len(), cfg.turn_min_deg, cfg.oversample_left_turns);
-        t
-    } else {
-        vec![]
-    };
-    let vehicle_stops = if cfg.oversample_vehicle_stops > 0 {
-        let brake_speed = PlanningConfig::default().controller.brake_speed;
-        let v = vehicle_stop_frames(&data::situations(&routes)?, &train_set.waypoints.narrow(0, 0, train_set.frames), brake_speed)?;
-        log::info!("{} frames where the expert stops for a vehicle, each {} more times per epoch", v.len(), cfg.oversample_vehicle_stops);
-        v
-    } else {
-        vec![]
-    };
+    let (plain, brake_speed) = (|t: &Tensor| t.narrow(0, 0, train_set.frames), PlanningConfig::default().controller.brake_speed);
+    let pull_aways = oversampled(cfg.oversample_pull_away, "pull-away frames", &|| pull_away_frames(&plain(&train_set.speeds), &plain(&train_set.waypoints), brake_speed))?;
+    let turns = oversampled(cfg.oversample_turns, &format!("turning frames (target {}° or more off)", cfg.turn_min_deg), &|| turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
+    let left_turns = oversampled(cfg.oversample_left_turns, &format!("left-turning frames (target {}° or more to the left)", cfg.turn_min_deg), &|| left_turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
+    let vehicle_stops = oversampled(cfg.oversample_vehicle_stops, "frames where the expert stops for a vehicle", &|| vehicle_stop_frames(&data::situations(&routes)?, &plain(&train_set.waypoints), brake_speed))?;
     let epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&left_turns, cfg.oversample_left_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
     let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
