@@ -8,8 +8,7 @@
 //! holds more than 8 m/s; a planner that copies its speed input plans ~0 at 0 and ≥ 12 at 12.
 use anyhow::{bail, Result};
 use endfuser::model::Model;
-use endfuser::planning::{candidate_speed, trajectories};
-use endfuser::train::{speed_response, HeldOut};
+use endfuser::train::{label_speeds, speed_response, HeldOut};
 use std::path::Path;
 use tch::Device;
 
@@ -24,8 +23,7 @@ fn main() -> Result<()> {
     let models: Vec<Model> = weights.iter().map(|w| Model::load(Path::new(w), Device::Cpu)).collect::<Result<_, _>>()?;
     let HeldOut { routes: val_routes, cache: val, max_hits } = HeldOut::load(Path::new(data_dir), models[0].net.config().backbone.image_size, false)?;
     let frames = 256.min(val.len());
-    let labels: Vec<f32> = Vec::try_from(val.waypoints.narrow(0, 0, frames).flatten(0, -1))?;
-    let label_speed = trajectories(&labels).map(|t| candidate_speed(&t)).sum::<f64>() / frames as f64;
+    let label_speed = label_speeds(&val.waypoints.narrow(0, 0, frames))?.iter().sum::<f64>() / frames as f64;
     println!("{frames} validation frames from {} routes; mean label speed (Algorithm 1) {label_speed:.2} m/s\n", val_routes.len());
     println!("| weights | {} |", SPEEDS.map(|v| format!("input {v} m/s")).join(" | "));
     println!("|---|{}", "---:|".repeat(SPEEDS.len()));

@@ -16,7 +16,7 @@
 use anyhow::{bail, Result};
 use endfuser::model::Model;
 use endfuser::planning::ControllerConfig;
-use endfuser::train::data::{self, situations, Situation};
+use endfuser::train::data::{self, Situation};
 use endfuser::train::{split_routes, validate, FrameSpeeds, TrainConfig};
 use std::path::{Path, PathBuf};
 use tch::Device;
@@ -52,7 +52,6 @@ fn main() -> Result<()> {
         cfg.val_data = cfg.data.clone();
     }
     let (_, val_routes) = split_routes(&cfg)?;
-    let situations = situations(&val_routes)?;
     let mut cache = None;
     for w in weights {
         let model = Model::load(Path::new(w), Device::Cpu)?;
@@ -61,8 +60,8 @@ fn main() -> Result<()> {
         let val = val.as_ref().map_err(|e| anyhow::anyhow!("{e:#}"))?;
         let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
         let v = validate(&model, val, &cfg, max_hits)?;
-        println!("{}", serde_json::json!({ "weights": w, "steps": cfg.val_steps, "val": v, "sigma2_s_by_situation": sigma2_by_situation(&situations, &v.frame_speeds) }));
-        stops_by_hazard(&situations, &v.frame_speeds, ControllerConfig::default().brake_speed);
+        println!("{}", serde_json::json!({ "weights": w, "steps": cfg.val_steps, "val": v, "sigma2_s_by_situation": sigma2_by_situation(&val.situations, &v.frame_speeds) }));
+        stops_by_hazard(&val.situations, &v.frame_speeds, ControllerConfig::default().brake_speed);
         let pct = |x: Option<f64>| x.map_or("-".into(), |x| format!("{:.0} %", 100.0 * x));
         eprintln!("pull-away frames (standing, the expert drives off): {}; the controller drives off on {} (selected), {} (median)", v.stop.pull_away_frames, pct(v.stop.pull_away_recall), pct(v.stop_by_median.pull_away_recall));
     }

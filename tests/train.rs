@@ -48,6 +48,15 @@ fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
         assert!((wp[2 * k] - p[0]).abs() < 1e-4 && (wp[2 * k + 1] - p[1]).abs() < 1e-4, "waypoint {k}");
     }
     assert!((twins.images.get(n).to_kind(tch::Kind::Float) - twins.images.get(0).to_kind(tch::Kind::Float)).abs().mean(tch::Kind::Float).double_value(&[]) > 1.0, "the twin image differs");
+    // One situation per frame (not per twin), frame k's from measurements/{SKIP_FIRST + k}: the flags read here by
+    // hand, in the stop probe's order (a red light first, then a vehicle, a stop sign, a walker).
+    assert_eq!((cache.situations.len(), twins.situations.len()), (n as usize, n as usize));
+    for (k, s) in twins.situations.iter().enumerate() {
+        let m: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(std::fs::File::open(routes[0].dir.join(format!("measurements/{:04}.json.gz", SKIP_FIRST + k))).unwrap())).unwrap();
+        let hazard = ["light_hazard", "vehicle_hazard", "stop_sign_hazard", "walker_hazard"].into_iter().find(|h| m[*h] == true);
+        assert_eq!((s.hazard, s.junction), (hazard, m["junction"] == true), "frame {k}");
+        assert_eq!(cache.situations[k], *s);
+    }
 }
 
 /// Every file of a collected dataset, relative path → bytes.

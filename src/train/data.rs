@@ -66,6 +66,8 @@ pub struct RawSample {
     /// TF++ BEV semantic label (`bev_semantics/%04d.png`, 256 × 256 class ids, LiDAR-histogram orientation), when the
     /// dataset has it.
     pub bev_semantics: Option<Vec<u8>>,
+    /// The expert's hazard flags and junction flag at this frame (for oversampling and per-situation scores).
+    pub situation: Situation,
 }
 
 use crate::sim::bev::SIDE as BEV_SIDE;
@@ -170,6 +172,7 @@ impl RawSample {
             speed: self.speed,
             waypoints: self.waypoints.map(mv),
             bev_semantics,
+            situation: self.situation,
         }
     }
 }
@@ -230,16 +233,6 @@ impl Situation {
     }
 }
 
-/// Every usable frame's [`Situation`], in a [`Cache`]'s order (routes in order, each route's sample indices).
-pub fn situations(routes: &[Route]) -> Result<Vec<Situation>> {
-    let mut out = vec![];
-    for r in routes {
-        let ms = read_measurements(r)?;
-        out.extend(sample_indices(&ms).into_iter().map(|i| Situation::of(&ms[i])));
-    }
-    Ok(out)
-}
-
 /// The usable samples of a route, given its measurements.
 fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>> {
     let dir = &route.dir;
@@ -260,6 +253,7 @@ fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>>
                 speed: m["speed"].as_f64().with_context(|| format!("{}: frame {i} has no speed", dir.display()))? as f32,
                 waypoints: frame_labels(ms, i, dir)?,
                 bev_semantics: read_bev_semantics(&dir.join(format!("bev_semantics/{i:04}.png")))?,
+                situation: Situation::of(m),
             })
         })
         .collect()
@@ -277,6 +271,8 @@ pub struct Cache {
     pub waypoints: Tensor,
     /// (N, 256, 256) u8 BEV semantic class ids, when every frame (and twin) has its label.
     pub bev_labels: Option<Tensor>,
+    /// Each frame's [`Situation`] (`frames` of them: a twin's is its frame's).
+    pub situations: Vec<Situation>,
     /// Frames; with camera-shift twins the tensors hold 2 × `frames` rows and row `i + frames` is frame `i`'s twin.
     pub frames: i64,
     pub has_shifted: bool,
@@ -352,7 +348,7 @@ impl Cache {
         let bar = indicatif::ProgressBar::new(routes.len() as u64);
         bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} routes {{elapsed_precise}} eta {{eta}}")).unwrap());
         let next = std::sync::atomic::AtomicUsize::new(0);
-        type Part = (Vec<Tensor>, Vec<Tensor>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<Option<Tensor>>);
+        type Part = (Vec<Tensor>, Vec<Tensor>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<Option<Tensor>>, Vec<Situation>);
         let parts: std::sync::Mutex<Vec<(usize, Result<(Part, Part)>)>> = Default::default();
         std::thread::scope(|sc| {
             for _ in 0..jobs.max(1) {
@@ -375,6 +371,7 @@ impl Cache {
                                     p.3.push(s.speed);
                                     p.4.extend(s.waypoints.iter().flatten());
                                     p.5.push(s.bev_semantics.as_ref().map(|b| Tensor::from_slice(b).view([BEV_SIDE as i64, BEV_SIDE as i64])));
+                                    p.6.push(s.situation);
                                 }
                             }
                             Ok((part, twins))
@@ -388,7 +385,7 @@ impl Cache {
         bar.finish();
         let mut parts = parts.into_inner().unwrap();
         parts.sort_by_key(|p| p.0);
-        let (mut imgs, mut bevs, mut tps, mut sps, mut wps, mut sem) = (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut imgs, mut bevs, mut tps, mut sps, mut wps, mut sem, mut sits) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
         let mut all_twins = vec![];
         for (_, p) in parts {
             let (p, twins) = p?;
@@ -398,6 +395,7 @@ impl Cache {
             sps.extend(p.3);
             wps.extend(p.4);
             sem.extend(p.5);
+            sits.extend(p.6);
             all_twins.push(twins);
         }
         if imgs.is_empty() {
@@ -421,6 +419,7 @@ impl Cache {
             waypoints: Tensor::from_slice(&wps).view([n, PRED_LEN as i64, 2]),
             // All or nothing: a dataset with labels on only some frames cannot supervise every batch.
             bev_labels: sem.iter().all(Option::is_some).then(|| stack_draining(sem.into_iter().flatten().collect())),
+            situations: sits,
             frames,
             has_shifted: shifted,
         })

@@ -257,11 +257,16 @@ impl StopAgreement {
     }
 }
 
+/// Algorithm 1's speed of each label trajectory in `waypoints` (N, 8, 2), m/s.
+pub fn label_speeds(waypoints: &Tensor) -> Result<Vec<f64>> {
+    let wps: Vec<f32> = Vec::try_from(waypoints.flatten(0, -1))?;
+    Ok(trajectories(&wps).map(|t| candidate_speed(&t)).collect())
+}
+
 /// The pull-away frames ([`is_pull_away`]) among `speeds` (N, 1) and label `waypoints` (N, 8, 2).
 pub fn pull_away_frames(speeds: &Tensor, waypoints: &Tensor, brake_speed: f64) -> Result<Vec<i64>> {
     let ego: Vec<f32> = Vec::try_from(speeds.flatten(0, -1))?;
-    let wps: Vec<f32> = Vec::try_from(waypoints.flatten(0, -1))?;
-    Ok(trajectories(&wps).zip(ego).enumerate().filter(|(_, (t, v))| is_pull_away(*v as f64, candidate_speed(t), brake_speed)).map(|(i, _)| i as i64).collect())
+    Ok(label_speeds(waypoints)?.into_iter().zip(ego).enumerate().filter(|(_, (l, v))| is_pull_away(*v as f64, *l, brake_speed)).map(|(i, _)| i as i64).collect())
 }
 
 fn default_turn_min_deg() -> f64 {
@@ -294,14 +299,15 @@ fn frames_with_bearing(target_points: &Tensor, keep: impl Fn(f64) -> bool) -> Re
 /// the first hazard its measurements name ([`data::Situation`]) is `vehicle_hazard` (a red light, named first, wins).
 /// `situations` are the frames' in order, `waypoints` their labels (N, 8, 2).
 pub fn vehicle_stop_frames(situations: &[data::Situation], waypoints: &Tensor, brake_speed: f64) -> Result<Vec<i64>> {
-    let wps: Vec<f32> = Vec::try_from(waypoints.flatten(0, -1))?;
-    if wps.len() != situations.len() * 16 {
-        bail!("{} situations for {} label trajectories", situations.len(), wps.len() / 16);
+    let speeds = label_speeds(waypoints)?;
+    if speeds.len() != situations.len() {
+        bail!("{} situations for {} label trajectories", situations.len(), speeds.len());
     }
-    Ok(trajectories(&wps)
+    Ok(speeds
+        .into_iter()
         .zip(situations)
         .enumerate()
-        .filter(|(_, (t, s))| s.hazard == Some("vehicle_hazard") && candidate_speed(t) < brake_speed)
+        .filter(|(_, (l, s))| s.hazard == Some("vehicle_hazard") && *l < brake_speed)
         .map(|(i, _)| i as i64)
         .collect())
 }
@@ -877,7 +883,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let pull_aways = oversampled(cfg.oversample_pull_away, "pull-away frames", &|| pull_away_frames(&plain(&train_set.speeds), &plain(&train_set.waypoints), brake_speed))?;
     let turns = oversampled(cfg.oversample_turns, &format!("turning frames (target {}° or more off)", cfg.turn_min_deg), &|| turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
     let left_turns = oversampled(cfg.oversample_left_turns, &format!("left-turning frames (target {}° or more to the left)", cfg.turn_min_deg), &|| left_turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
-    let vehicle_stops = oversampled(cfg.oversample_vehicle_stops, "frames where the expert stops for a vehicle", &|| vehicle_stop_frames(&data::situations(&routes)?, &plain(&train_set.waypoints), brake_speed))?;
+    let vehicle_stops = oversampled(cfg.oversample_vehicle_stops, "frames where the expert stops for a vehicle", &|| vehicle_stop_frames(&train_set.situations, &plain(&train_set.waypoints), brake_speed))?;
     let epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&left_turns, cfg.oversample_left_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
     let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
@@ -1114,6 +1120,7 @@ mod tests {
         assert_eq!(sits[1].hazard, Some("light_hazard"));
         assert_eq!(vehicle_stop_frames(&sits, &wps, 0.4).unwrap(), vec![0]);
         assert!(vehicle_stop_frames(&sits[..3], &wps, 0.4).is_err());
+        assert_eq!(label_speeds(&wps).unwrap(), vec![0.0, 0.0, 2.0, 0.0]);
     }
 
     #[test]
