@@ -12,7 +12,7 @@ still at 45° or more: the plan goes straight on although the instruction points
 Per turn: the ego speed at the junction entry, the largest target bearing before any drop, whether and at which
 target bearing the plan dropped the turn, and the largest target bearing of the window.
 
-usage: missed_turns.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
+usage: missed_turns.py STEM...   (with several, also a table of all their turns pooled by side and entry speed; reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
  committed STEM_uncertainty.csv.gz)"""
 import math
 import sys
@@ -75,17 +75,41 @@ def mean(v):
     return sum(v) / len(v) if v else float("nan")
 
 
-for stem in sys.argv[1:]:
-    rows, deviations = turns(stem)
-    print(f"\n{stem}: {len(rows)} turns (target ≥ {TURN_DEG:.0f}° off the heading at a junction), {deviations} route deviations\n")
-    print("| turns | count | left / right | entry speed m/s | plan dropped the turn | target bearing at the drop ° | largest target bearing before any drop ° |")
-    print("|---|---:|---|---:|---:|---:|---:|")
-    for label, group in (("made", [r for r in rows if not r["missed"]]), ("missed", [r for r in rows if r["missed"]])):
-        drops = [r["drop_at"] for r in group if r["drop_at"] is not None]
-        lefts = sum(r["side"] == "left" for r in group)
-        print(f"| {label} | {len(group)} | {lefts} / {len(group) - lefts} | {mean(r['entry_speed'] for r in group):.2f} | {len(drops)} | "
-              f"{mean(drops):.0f} | {mean(r['peak_before_drop'] for r in group):.0f} |")
+SLOW_ENTRY = 3.0  # m/s: the pooled table's split
+
+
+def by_entry_speed(rows):
+    """{(side, "slow" | "fast"): [made, missed]}: turns entered under SLOW_ENTRY m/s are slow."""
+    out = {(side, pace): [0, 0] for side in ("left", "right") for pace in ("slow", "fast")}
     for r in rows:
-        drop = f"dropped at {r['drop_at']:.0f}°" if r["drop_at"] is not None else "kept"
-        print(f"  {'MISSED' if r['missed'] else 'made  '} {r['route']} t {r['t']:6.1f} s {r['side']:5}: entry {r['entry_speed']:.1f} m/s, "
-              f"{drop}, peak before {r['peak_before_drop']:.0f}°, peak {r['peak']:.0f}°")
+        out[(r["side"], "slow" if r["entry_speed"] < SLOW_ENTRY else "fast")][r["missed"]] += 1
+    return out
+
+
+def main(stems):
+    pooled = []
+    for stem in stems:
+        rows, deviations = turns(stem)
+        print(f"\n{stem}: {len(rows)} turns (target ≥ {TURN_DEG:.0f}° off the heading at a junction), {deviations} route deviations\n")
+        print("| turns | count | left / right | entry speed m/s | plan dropped the turn | target bearing at the drop ° | largest target bearing before any drop ° |")
+        print("|---|---:|---|---:|---:|---:|---:|")
+        for label, group in (("made", [r for r in rows if not r["missed"]]), ("missed", [r for r in rows if r["missed"]])):
+            drops = [r["drop_at"] for r in group if r["drop_at"] is not None]
+            lefts = sum(r["side"] == "left" for r in group)
+            print(f"| {label} | {len(group)} | {lefts} / {len(group) - lefts} | {mean(r['entry_speed'] for r in group):.2f} | {len(drops)} | "
+                  f"{mean(drops):.0f} | {mean(r['peak_before_drop'] for r in group):.0f} |")
+        for r in rows:
+            drop = f"dropped at {r['drop_at']:.0f}°" if r["drop_at"] is not None else "kept"
+            print(f"  {'MISSED' if r['missed'] else 'made  '} {r['route']} t {r['t']:6.1f} s {r['side']:5}: entry {r['entry_speed']:.1f} m/s, "
+                  f"{drop}, peak before {r['peak_before_drop']:.0f}°, peak {r['peak']:.0f}°")
+        pooled += rows
+    if len(stems) > 1:
+        print(f"\nAll {len(stems)} runs pooled, by side and entry speed (slow: under {SLOW_ENTRY:.0f} m/s):\n")
+        print("| side | entry | turns | missed | missed % |\n|---|---|---:|---:|---:|")
+        for (side, pace), (made, missed) in by_entry_speed(pooled).items():
+            n = made + missed
+            print(f"| {side} | {pace} | {n} | {missed} | {100 * missed / n if n else float('nan'):.0f} % |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
