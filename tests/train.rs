@@ -40,7 +40,8 @@ fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
     let n = samples.len() as i64;
     let twins = Cache::build_with(&routes, [128, 512], 2, "test", true).unwrap();
     assert_eq!((twins.len(), twins.images.size()[0], twins.waypoints.size()[0]), (n, 2 * n, 2 * n));
-    let m: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(std::fs::File::open(routes[0].dir.join(format!("measurements/{SKIP_FIRST:04}.json.gz"))).unwrap())).unwrap();
+    let measurement = |i: usize| -> serde_json::Value { serde_json::from_reader(flate2::read::GzDecoder::new(std::fs::File::open(routes[0].dir.join(format!("measurements/{i:04}.json.gz"))).unwrap())).unwrap() };
+    let m = measurement(SKIP_FIRST);
     let (t, r) = (m["augmentation_translation"].as_f64().unwrap() as f32, m["augmentation_rotation"].as_f64().unwrap() as f32);
     let wp = Vec::<f32>::try_from(twins.waypoints.get(n).flatten(0, -1)).unwrap();
     for k in 0..8 {
@@ -52,7 +53,7 @@ fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
     // hand, in the stop probe's order (a red light first, then a vehicle, a stop sign, a walker).
     assert_eq!((cache.situations.len(), twins.situations.len()), (n as usize, n as usize));
     for (k, s) in twins.situations.iter().enumerate() {
-        let m: serde_json::Value = serde_json::from_reader(flate2::read::GzDecoder::new(std::fs::File::open(routes[0].dir.join(format!("measurements/{:04}.json.gz", SKIP_FIRST + k))).unwrap())).unwrap();
+        let m = measurement(SKIP_FIRST + k);
         let hazard = ["light_hazard", "vehicle_hazard", "stop_sign_hazard", "walker_hazard"].into_iter().find(|h| m[*h] == true);
         assert_eq!((s.hazard, s.junction), (hazard, m["junction"] == true), "frame {k}");
         assert_eq!(cache.situations[k], *s);

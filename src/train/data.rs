@@ -363,6 +363,8 @@ impl Cache {
                             // Plain frames in `part`, twins in `twins`, so each route's twins line up after concatenation.
                             let (mut part, mut twins): (Part, Part) = Default::default();
                             for (s, twin) in load_route_with(&routes[i], shifted)? {
+                                // One situation per frame: a twin's is its frame's, so the twins keep none.
+                                part.6.push(s.situation);
                                 for (s, p) in std::iter::once((s, &mut part)).chain(twin.map(|t| (t, &mut twins))) {
                                     let (img, bev) = pre.process(&s)?;
                                     p.0.push(img);
@@ -371,7 +373,6 @@ impl Cache {
                                     p.3.push(s.speed);
                                     p.4.extend(s.waypoints.iter().flatten());
                                     p.5.push(s.bev_semantics.as_ref().map(|b| Tensor::from_slice(b).view([BEV_SIDE as i64, BEV_SIDE as i64])));
-                                    p.6.push(s.situation);
                                 }
                             }
                             Ok((part, twins))

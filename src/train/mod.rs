@@ -870,7 +870,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         std::fs::remove_file(&metrics_path).with_context(|| format!("removing {}", metrics_path.display()))?;
     }
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
-    // Each oversampled list is found only when its copies are asked for (the vehicle stops read every measurement).
+    // Each oversampled list is found only when its copies are asked for.
     let oversampled = |copies: usize, what: &str, find: &dyn Fn() -> Result<Vec<i64>>| -> Result<Vec<i64>> {
         if copies == 0 {
             return Ok(vec![]);
