@@ -195,6 +195,10 @@ struct TrainArgs {
     /// Extra copies per epoch of every frame where the expert stops for the vehicle ahead (0 = off).
     #[arg(long, default_value_t = 0)]
     oversample_vehicle_stops: usize,
+    /// Train on every Nth sample of each training route (validation keeps all): the cache holds every training
+    /// frame (and its camera-shift twin) in memory.
+    #[arg(long, default_value_t = 1)]
+    frame_stride: usize,
     /// Epochs (counted from 0) at whose start the learning rate is multiplied by --lr-gamma (TF++'s MultiStepLR).
     #[arg(long, value_delimiter = ',', default_values_t = [30usize, 40])]
     lr_milestones: Vec<usize>,
@@ -267,6 +271,7 @@ fn train(a: TrainArgs) -> Result<()> {
         oversample_pull_away: a.oversample_pull_away,
         oversample_turns: a.oversample_turns,
         oversample_vehicle_stops: a.oversample_vehicle_stops,
+        frame_stride: a.frame_stride,
         oversample_left_turns: a.oversample_left_turns,
         turn_min_deg: a.turn_min_deg,
         lr_milestones: a.lr_milestones,

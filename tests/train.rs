@@ -58,6 +58,22 @@ fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
         assert_eq!((s.hazard, s.junction), (hazard, m["junction"] == true), "frame {k}");
         assert_eq!(cache.situations[k], *s);
     }
+    // `--frame-stride 2`: every other sample, each with the very image and labels of the full read (the labels
+    // still come from every saved frame), and each twin still after its own frame.
+    let strided = endfuser::train::data::Route { stride: 2, ..routes[0].clone() };
+    let half = load_route(&strided).unwrap();
+    assert_eq!(half.len(), samples.len().div_ceil(2));
+    for (h, s) in half.iter().zip(samples.iter().step_by(2)) {
+        assert_eq!((h.rgb.as_raw(), h.target_point, h.speed, h.waypoints), (s.rgb.as_raw(), s.target_point, s.speed, s.waypoints));
+    }
+    let half_twins = Cache::build_with(&[strided], [128, 512], 2, "test", true).unwrap();
+    let m = half.len() as i64;
+    assert_eq!((half_twins.len(), half_twins.images.size()[0]), (m, 2 * m));
+    for k in 0..m {
+        for (row, full_row) in [(k, 2 * k), (m + k, n + 2 * k)] {
+            assert!(half_twins.images.get(row).equal(&twins.images.get(full_row)) && half_twins.waypoints.get(row).equal(&twins.waypoints.get(full_row)), "row {row}");
+        }
+    }
 }
 
 /// Every file of a collected dataset, relative path → bytes.

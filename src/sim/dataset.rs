@@ -382,7 +382,7 @@ mod tests {
         let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: None, perturb: None, rollout_labels: true };
         // The expert drives: its stored rollouts are the driven future that TF++'s label computes from ego_matrix.
         collect_route(&cfg, 0).unwrap();
-        let expert_route = crate::train::data::Route { dir: route_dir(&out, 3, 0), frames: 64 };
+        let expert_route = crate::train::data::Route { dir: route_dir(&out, 3, 0), frames: 64, stride: 1 };
         let ms = read_measurements(&expert_route).unwrap();
         let idx = sample_indices(&ms);
         assert_eq!(idx.len(), crate::train::data::sample_range(64).len(), "every rollout of the expert's own drive is clean");
@@ -437,7 +437,7 @@ mod tests {
             assert_eq!(std::fs::read_dir(route_dir(&out, 5, 0).join(sub)).unwrap().count(), 24, "{sub}");
         }
         // Camera-shift draws within TF++'s ranges, different per frame; the trainer reads the twins.
-        let route = crate::train::data::Route { dir: route_dir(&out, 5, 0), frames: 24 };
+        let route = crate::train::data::Route { dir: route_dir(&out, 5, 0), frames: 24, stride: 1 };
         let twins = crate::train::data::load_route_with(&route, true).unwrap();
         assert!(!twins.is_empty());
         let mut shifts = vec![];

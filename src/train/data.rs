@@ -23,6 +23,9 @@ fn read_gz_json(path: &Path) -> Result<serde_json::Value> {
 pub struct Route {
     pub dir: PathBuf,
     pub frames: usize,
+    /// Keep every `stride`-th sample of the route (1 = all): consecutive frames are near copies, and the training
+    /// cache must fit in memory. Labels still come from every saved frame.
+    pub stride: usize,
 }
 
 /// Every route folder under `roots` that TF++ would train on: `results.json.gz` present with
@@ -40,7 +43,7 @@ pub fn find_routes(roots: &[PathBuf], all: bool) -> Result<Vec<Route>> {
             let expert_labelled = results.as_ref().is_some_and(|r| r["meta"]["labels"] == crate::sim::dataset::ROLLOUT_LABELS);
             if perfect || expert_labelled || all {
                 let frames = std::fs::read_dir(d.join("measurements"))?.filter(|e| e.as_ref().is_ok_and(|e| e.file_name().to_string_lossy().ends_with(".json.gz"))).count();
-                out.push(Route { dir: d, frames });
+                out.push(Route { dir: d, frames, stride: 1 });
             }
             continue;
         }
@@ -152,6 +155,11 @@ pub fn sample_indices(ms: &[serde_json::Value]) -> Vec<usize> {
         .collect()
 }
 
+/// [`sample_indices`], every `route.stride`-th of them.
+fn route_sample_indices(route: &Route, ms: &[serde_json::Value]) -> Vec<usize> {
+    sample_indices(ms).into_iter().step_by(route.stride.max(1)).collect()
+}
+
 /// TF++'s camera-shift label transform (`tfpp.md` §7), CARLA ego frame: p' = R(rot)ᵀ · (p − [0, shift]), i.e. a
 /// point seen from the virtual ego moved `shift_m` right and turned `rot_deg` clockwise.
 pub fn into_shifted_frame(p: [f32; 2], shift_m: f32, rot_deg: f32) -> [f32; 2] {
@@ -185,7 +193,7 @@ pub fn load_route_with(route: &Route, augmented: bool) -> Result<Vec<(RawSample,
     if !augmented {
         return Ok(plain.into_iter().map(|s| (s, None)).collect());
     }
-    sample_indices(&ms)
+    route_sample_indices(route, &ms)
         .into_iter()
         .zip(plain)
         .map(|(i, s)| {
@@ -236,7 +244,7 @@ impl Situation {
 /// The usable samples of a route, given its measurements.
 fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>> {
     let dir = &route.dir;
-    sample_indices(ms)
+    route_sample_indices(route, ms)
         .into_iter()
         .map(|i| {
             let m = &ms[i];

@@ -90,6 +90,10 @@ pub struct TrainConfig {
     /// into a slow or standing leader; 0 = off.
     #[serde(default)]
     pub oversample_vehicle_stops: usize,
+    /// Train on every `frame_stride`-th sample of each training route (1 = all; validation routes keep all): the
+    /// cache holds every training frame (and its camera-shift twin) in memory.
+    #[serde(default = "one")]
+    pub frame_stride: usize,
     /// TF++'s MultiStepLR: the learning rate is multiplied by `lr_gamma` at the start of each of these epochs
     /// (counted from 0, as PyTorch's scheduler counts them), [30, 40] and 0.1 as in TF++.
     #[serde(default = "tfpp_lr_milestones")]
@@ -110,6 +114,10 @@ pub struct TrainConfig {
 
 fn tfpp_lr_milestones() -> Vec<usize> {
     vec![30, 40]
+}
+
+fn one() -> usize {
+    1
 }
 
 fn tfpp_lr_gamma() -> f64 {
@@ -154,6 +162,7 @@ impl Default for TrainConfig {
             oversample_turns: 0,
             turn_min_deg: default_turn_min_deg(),
             oversample_vehicle_stops: 0,
+            frame_stride: 1,
             oversample_left_turns: 0,
             lr_milestones: tfpp_lr_milestones(),
             lr_gamma: tfpp_lr_gamma(),
@@ -516,6 +525,9 @@ pub fn split_routes(cfg: &TrainConfig) -> Result<(Vec<data::Route>, Vec<data::Ro
     } else {
         data::find_routes(&cfg.val_data, true)?
     };
+    for r in &mut routes {
+        r.stride = cfg.frame_stride.max(1);
+    }
     if routes.is_empty() {
         bail!("no training routes under {:?} (TF++ uses only routes with results.json.gz score_composed == 100; --all-routes to relax)", cfg.data);
     }
