@@ -199,6 +199,10 @@ struct TrainArgs {
     /// frame (and its camera-shift twin) in memory.
     #[arg(long, default_value_t = 1)]
     frame_stride: usize,
+    /// Leave out every frame whose first hazard is a red light within 10 m: with the lamps hidden from the sensors
+    /// (sim --hide-light-heads) those stops have no visible cause.
+    #[arg(long)]
+    drop_red_light_frames: bool,
     /// Epochs (counted from 0) at whose start the learning rate is multiplied by --lr-gamma (TF++'s MultiStepLR).
     #[arg(long, value_delimiter = ',', default_values_t = [30usize, 40])]
     lr_milestones: Vec<usize>,
@@ -272,6 +276,7 @@ fn train(a: TrainArgs) -> Result<()> {
         oversample_turns: a.oversample_turns,
         oversample_vehicle_stops: a.oversample_vehicle_stops,
         frame_stride: a.frame_stride,
+        drop_red_light_frames: a.drop_red_light_frames,
         oversample_left_turns: a.oversample_left_turns,
         turn_min_deg: a.turn_min_deg,
         lr_milestones: a.lr_milestones,

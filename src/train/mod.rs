@@ -94,6 +94,11 @@ pub struct TrainConfig {
     /// cache holds every training frame (and its camera-shift twin) in memory.
     #[serde(default = "one")]
     pub frame_stride: usize,
+    /// Leave out every frame whose first hazard is a red light within 10 m ([`red_light_frames`]). Where the
+    /// lamps are hidden from the sensors (`--hide-light-heads`, the Table 1 world), those stops have no visible
+    /// cause, and the closed loop creeps into junctions at 0.5–2 m/s under them and then misses the turn.
+    #[serde(default)]
+    pub drop_red_light_frames: bool,
     /// TF++'s MultiStepLR: the learning rate is multiplied by `lr_gamma` at the start of each of these epochs
     /// (counted from 0, as PyTorch's scheduler counts them), [30, 40] and 0.1 as in TF++.
     #[serde(default = "tfpp_lr_milestones")]
@@ -163,6 +168,7 @@ impl Default for TrainConfig {
             turn_min_deg: default_turn_min_deg(),
             oversample_vehicle_stops: 0,
             frame_stride: 1,
+            drop_red_light_frames: false,
             oversample_left_turns: 0,
             lr_milestones: tfpp_lr_milestones(),
             lr_gamma: tfpp_lr_gamma(),
@@ -319,6 +325,19 @@ pub fn vehicle_stop_frames(situations: &[data::Situation], waypoints: &Tensor, b
         .filter(|(_, (l, s))| s.hazard == Some("vehicle_hazard") && *l < brake_speed)
         .map(|(i, _)| i as i64)
         .collect())
+}
+
+/// The frames whose first hazard ([`data::Situation`]) is `light_hazard`: a red light within 10 m of the expert.
+pub fn red_light_frames(situations: &[data::Situation]) -> Vec<i64> {
+    situations.iter().enumerate().filter(|(_, s)| s.hazard == Some("light_hazard")).map(|(i, _)| i as i64).collect()
+}
+
+/// `order` (frame indices below `frames`, repeats allowed) with every copy of the `dropped` frames taken out.
+fn without_frames(mut order: Vec<i64>, dropped: &[i64], frames: i64) -> Vec<i64> {
+    let mut keep = vec![true; frames as usize];
+    dropped.iter().for_each(|&i| keep[i as usize] = false);
+    order.retain(|&i| keep[i as usize]);
+    order
 }
 
 /// One epoch's frame order before shuffling: every frame once, then for each `(frames, copies)` of `extras`,
@@ -896,7 +915,12 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let turns = oversampled(cfg.oversample_turns, &format!("turning frames (target {}° or more off)", cfg.turn_min_deg), &|| turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
     let left_turns = oversampled(cfg.oversample_left_turns, &format!("left-turning frames (target {}° or more to the left)", cfg.turn_min_deg), &|| left_turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
     let vehicle_stops = oversampled(cfg.oversample_vehicle_stops, "frames where the expert stops for a vehicle", &|| vehicle_stop_frames(&train_set.situations, &plain(&train_set.waypoints), brake_speed))?;
-    let epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&left_turns, cfg.oversample_left_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
+    let mut epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&left_turns, cfg.oversample_left_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
+    if cfg.drop_red_light_frames {
+        let dropped = red_light_frames(&train_set.situations);
+        log::info!("leaving out {} red-light frames (a red light within 10 m) of {}", dropped.len(), train_set.len());
+        epoch_frames = without_frames(epoch_frames, &dropped, train_set.len());
+    }
     let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
     let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
@@ -1107,6 +1131,8 @@ mod tests {
         assert_eq!(epoch_order(4, &[(&[0, 2], 2)]), vec![0, 1, 2, 3, 0, 2, 0, 2]);
         assert_eq!(epoch_order(4, &[(&[0, 2], 0)]), vec![0, 1, 2, 3]);
         assert_eq!(epoch_order(4, &[(&[0], 1), (&[3], 2)]), vec![0, 1, 2, 3, 0, 3, 3]);
+        assert_eq!(without_frames(vec![0, 1, 2, 3, 0, 3, 3], &[3, 1], 4), vec![0, 2, 0]);
+        assert_eq!(without_frames(vec![0, 1, 2], &[], 3), vec![0, 1, 2]);
     }
 
     #[test]
@@ -1133,6 +1159,9 @@ mod tests {
         assert_eq!(vehicle_stop_frames(&sits, &wps, 0.4).unwrap(), vec![0]);
         assert!(vehicle_stop_frames(&sits[..3], &wps, 0.4).is_err());
         assert_eq!(label_speeds(&wps).unwrap(), vec![0.0, 0.0, 2.0, 0.0]);
+        // Only frame 1 names a red light (first, ahead of its vehicle).
+        assert_eq!(red_light_frames(&sits), vec![1]);
+        assert_eq!(red_light_frames(&[m(&["light_hazard", "junction"]), m(&["junction"])]), vec![0]);
     }
 
     #[test]
