@@ -10,7 +10,9 @@ enters the junction where the plan's bearing at 2 s is under 5° towards the tar
 still at 45° or more: the plan goes straight on although the instruction points into the turn.
 
 Per turn: the ego speed at the junction entry, the largest target bearing before any drop, whether and at which
-target bearing the plan dropped the turn, and the largest target bearing of the window.
+target bearing the plan dropped the turn, and the largest target bearing of the window. Pooled over several runs,
+also whether a red light was within 10 m (the log's situation names `red_light`) in the RED_BEFORE_S before entry
+to 1 s after it: with the lamps hidden the model cannot see why the expert stopped there.
 
 usage: missed_turns.py STEM...   (with several, also a table of all their turns pooled by side and entry speed; reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
  committed STEM_uncertainty.csv.gz)"""
@@ -19,7 +21,7 @@ import sys
 
 from eval_logs import deviation_times, frames_by_route
 
-TURN_DEG, DROP_DEG, BEFORE_S, AFTER_S, MISSED_WITHIN_S = 45.0, 5.0, 2.0, 4.0, 8.0
+TURN_DEG, DROP_DEG, BEFORE_S, AFTER_S, MISSED_WITHIN_S, RED_BEFORE_S = 45.0, 5.0, 2.0, 4.0, 8.0, 5.0
 
 
 def bearing(p):
@@ -48,7 +50,7 @@ def turns(stem):
         if "tp_x" not in rows[0]:
             sys.exit(f"{stem}'s log has no target-point columns (a log from before stop 26)")
         routes[name] = [{"t": float(r["t"]), "junction": r["junction"] == "true", "speed": float(r["speed"]),
-                         "tp": bearing((float(r["tp_x"]), float(r["tp_y"]))),
+                         "tp": bearing((float(r["tp_x"]), float(r["tp_y"]))), "red": "red_light" in r.get("situation", ""),
                          "plan": bearing((float(r["plan_end_x"]), float(r["plan_end_y"])))} for r in rows]
     out = []
     for name, frames in routes.items():
@@ -66,7 +68,8 @@ def turns(stem):
             out.append({"route": name, "t": frames[entry]["t"], "side": "left" if side > 0 else "right",
                         "missed": dev is not None and frames[last]["t"] - 1.0 <= dev <= frames[last]["t"] + MISSED_WITHIN_S,
                         "entry_speed": frames[entry]["speed"], "peak_before_drop": max(side * f["tp"] for f in before) if before else float("nan"),
-                        "drop_at": side * drop["tp"] if drop else None, "peak": abs(peak["tp"])})
+                        "drop_at": side * drop["tp"] if drop else None, "peak": abs(peak["tp"]),
+                        "red_before": any(f["red"] for f in frames if frames[entry]["t"] - RED_BEFORE_S <= f["t"] <= frames[entry]["t"] + 1.0)})
     return out, len(deviation)
 
 
@@ -78,12 +81,30 @@ def mean(v):
 SLOW_ENTRY = 3.0  # m/s: the pooled table's split
 
 
+def by_side_and(rows, labels, label_of):
+    """{(side, label): [made, missed]} for each side and each of `labels`, a turn's label being label_of(turn)."""
+    out = {(side, label): [0, 0] for side in ("left", "right") for label in labels}
+    for r in rows:
+        out[(r["side"], label_of(r))][r["missed"]] += 1
+    return out
+
+
 def by_entry_speed(rows):
     """{(side, "slow" | "fast"): [made, missed]}: turns entered under SLOW_ENTRY m/s are slow."""
-    out = {(side, pace): [0, 0] for side in ("left", "right") for pace in ("slow", "fast")}
-    for r in rows:
-        out[(r["side"], "slow" if r["entry_speed"] < SLOW_ENTRY else "fast")][r["missed"]] += 1
-    return out
+    return by_side_and(rows, ("slow", "fast"), lambda r: "slow" if r["entry_speed"] < SLOW_ENTRY else "fast")
+
+
+def by_red_light(rows):
+    """{(side, "red light" | "no red light"): [made, missed]}, by a red light within 10 m just before the entry."""
+    return by_side_and(rows, ("red light", "no red light"), lambda r: "red light" if r["red_before"] else "no red light")
+
+
+def print_pooled(title, column, table):
+    print(f"\n{title}:\n")
+    print(f"| side | {column} | turns | missed | missed % |\n|---|---|---:|---:|---:|")
+    for (side, label), (made, missed) in table.items():
+        n = made + missed
+        print(f"| {side} | {label} | {n} | {missed} | {100 * missed / n if n else float('nan'):.0f} % |")
 
 
 def main(stems):
@@ -104,11 +125,8 @@ def main(stems):
                   f"{drop}, peak before {r['peak_before_drop']:.0f}°, peak {r['peak']:.0f}°")
         pooled += rows
     if len(stems) > 1:
-        print(f"\nAll {len(stems)} runs pooled, by side and entry speed (slow: under {SLOW_ENTRY:.0f} m/s):\n")
-        print("| side | entry | turns | missed | missed % |\n|---|---|---:|---:|---:|")
-        for (side, pace), (made, missed) in by_entry_speed(pooled).items():
-            n = made + missed
-            print(f"| {side} | {pace} | {n} | {missed} | {100 * missed / n if n else float('nan'):.0f} % |")
+        print_pooled(f"All {len(stems)} runs pooled, by side and entry speed (slow: under {SLOW_ENTRY:.0f} m/s)", "entry", by_entry_speed(pooled))
+        print_pooled(f"All {len(stems)} runs pooled, by side and a red light within 10 m from {RED_BEFORE_S:.0f} s before the entry to 1 s after", "before the junction", by_red_light(pooled))
 
 
 if __name__ == "__main__":
