@@ -96,7 +96,8 @@ pub struct TrainConfig {
     pub frame_stride: usize,
     /// Leave out every frame whose first hazard is a red light within 10 m ([`red_light_frames`]). Where the
     /// lamps are hidden from the sensors (`--hide-light-heads`, the Table 1 world), those stops have no visible
-    /// cause, and the closed loop creeps into junctions at 0.5–2 m/s under them and then misses the turn.
+    /// cause, and the closed loop creeps into junctions at 0.5–2 m/s under them and then misses the turn. Leaving
+    /// them out did not mend that (stop 30: DS 31.4 against 39.5 on held-out seed 0), so it is off by default.
     #[serde(default)]
     pub drop_red_light_frames: bool,
     /// TF++'s MultiStepLR: the learning rate is multiplied by `lr_gamma` at the start of each of these epochs
@@ -545,7 +546,7 @@ pub fn split_routes(cfg: &TrainConfig) -> Result<(Vec<data::Route>, Vec<data::Ro
         data::find_routes(&cfg.val_data, true)?
     };
     for r in &mut routes {
-        r.stride = cfg.frame_stride.max(1);
+        r.stride = cfg.frame_stride;
     }
     if routes.is_empty() {
         bail!("no training routes under {:?} (TF++ uses only routes with results.json.gz score_composed == 100; --all-routes to relax)", cfg.data);
