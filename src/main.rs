@@ -196,9 +196,9 @@ struct TrainArgs {
     #[arg(long, default_value_t = 0)]
     oversample_vehicle_stops: usize,
     /// Train on every Nth sample of each training route (validation keeps all): the cache holds every training
-    /// frame (and its camera-shift twin) in memory.
-    #[arg(long, default_value_t = 1)]
-    frame_stride: usize,
+    /// frame (and its camera-shift twin) in memory. 0 is refused.
+    #[arg(long, default_value = "1")]
+    frame_stride: std::num::NonZeroUsize,
     /// Leave out every frame whose first hazard is a red light within 10 m: with the lamps hidden from the sensors
     /// (sim --hide-light-heads) those stops have no visible cause.
     #[arg(long)]
@@ -275,7 +275,7 @@ fn train(a: TrainArgs) -> Result<()> {
         oversample_pull_away: a.oversample_pull_away,
         oversample_turns: a.oversample_turns,
         oversample_vehicle_stops: a.oversample_vehicle_stops,
-        frame_stride: a.frame_stride,
+        frame_stride: a.frame_stride.get(),
         drop_red_light_frames: a.drop_red_light_frames,
         oversample_left_turns: a.oversample_left_turns,
         turn_min_deg: a.turn_min_deg,
@@ -565,5 +565,26 @@ fn main() -> Result<()> {
             print!("{}", serde_yaml::to_string(&cfg)?);
             Ok(())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn train_args(extra: &[&str]) -> Result<TrainArgs, clap::Error> {
+        let argv = ["endfuser", "train", "--data", "d", "--out", "o"].iter().chain(extra).copied();
+        match Cli::try_parse_from(argv)?.cmd {
+            Cmd::Train(a) => Ok(a),
+            _ => unreachable!("parsed `train` as another command"),
+        }
+    }
+
+    #[test]
+    fn frame_stride_defaults_to_one_and_refuses_zero() {
+        assert_eq!(train_args(&[]).unwrap().frame_stride.get(), 1);
+        assert_eq!(train_args(&["--frame-stride", "3"]).unwrap().frame_stride.get(), 3);
+        let err = train_args(&["--frame-stride", "0"]).err().expect("a stride of 0 must be refused");
+        assert!(err.to_string().contains("--frame-stride"), "the error names the flag: {err}");
     }
 }
