@@ -11,8 +11,8 @@ still at 45° or more: the plan goes straight on although the instruction points
 
 Per turn: the ego speed at the junction entry, the largest target bearing before any drop, whether and at which
 target bearing the plan dropped the turn, and the largest target bearing of the window. Pooled over several runs,
-also whether a red light was within 10 m (the log's situation names `red_light`) from RED_BEFORE_S before entry
-to RED_AFTER_S after it: with the lamps hidden the model cannot see why the expert stopped there.
+also whether a red light was within LOG_RED_LIGHT_M (the log's situation names `red_light`) from RED_BEFORE_S
+before entry to RED_AFTER_S after it: with the lamps hidden the model cannot see why the expert stopped there.
 
 usage: missed_turns.py STEM...   (with several, also a table of all their turns pooled by side and entry speed; reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
  committed STEM_uncertainty.csv.gz)"""
@@ -22,6 +22,7 @@ import sys
 from eval_logs import deviation_times, frames_by_route
 
 TURN_DEG, DROP_DEG, BEFORE_S, AFTER_S, MISSED_WITHIN_S, RED_BEFORE_S, RED_AFTER_S = 45.0, 5.0, 2.0, 4.0, 8.0, 5.0, 1.0
+LOG_RED_LIGHT_M = 20.0  # m: how near a red light is when the log names `red_light` (src/sim/episode.rs RULE_AHEAD_M)
 
 
 def bearing(p):
@@ -95,7 +96,7 @@ def by_entry_speed(rows):
 
 
 def by_red_light(rows):
-    """{(side, "red light" | "no red light"): [made, missed]}, by a red light within 10 m just before the entry."""
+    """{(side, "red light" | "no red light"): [made, missed]}, by a red light within LOG_RED_LIGHT_M just before the entry."""
     return by_side_and(rows, ("red light", "no red light"), lambda r: "red light" if r["red_before"] else "no red light")
 
 
@@ -126,7 +127,7 @@ def main(stems):
         pooled += rows
     if len(stems) > 1:
         print_pooled(f"All {len(stems)} runs pooled, by side and entry speed (slow: under {SLOW_ENTRY:.0f} m/s)", "entry", by_entry_speed(pooled))
-        print_pooled(f"All {len(stems)} runs pooled, by side and a red light within 10 m from {RED_BEFORE_S:.0f} s before the entry to {RED_AFTER_S:.0f} s after", "before the junction", by_red_light(pooled))
+        print_pooled(f"All {len(stems)} runs pooled, by side and a red light within {LOG_RED_LIGHT_M:.0f} m from {RED_BEFORE_S:.0f} s before the entry to {RED_AFTER_S:.0f} s after", "before the junction", by_red_light(pooled))
 
 
 if __name__ == "__main__":
