@@ -47,6 +47,7 @@ ROWS = [
     ("dagger_turns_ft_lampworld_eval_lite", 31, "DAgger round 1, driven with lamps"),
     ("lamps_dagger_ft_eval_lite", 31, "DAgger round 1's recipe, lamp world"),
     ("lamps_ft2_eval_lite", 32, "lamp-world recipe, 3 more epochs"),
+    ("lamps_ft3_eval_lite", 32, "lamp-world recipe, 6 more epochs"),
 ]
 DEFAULTS = {"naive_kmh": 0.0, "selection": "random", "speed_from": "selected", "brake_speed": 0.4,
             "route_targets": "uniform"}
