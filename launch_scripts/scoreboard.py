@@ -9,6 +9,10 @@ safety rule, no naive slow-down and the default inference (2 DDIM steps, random 
 candidate, brake below 0.4 m/s, uniform target points): the rows that can be set against the issue's check. A row
 is one weights file in one world; its repetitions (seeds) are pooled as mean +- sample std. The sigma^2_s ratio is
 read from each run's `*_uncertainty_summary.json` where one was committed.
+
+Rows are picked by stem (ROWS); the settings check is a guard on top, as far as the JSONs record them: the oldest
+lack `selection`, and none records the DDIM steps, so stems such as `eval_lite_medoid` or `steps8_eval_lite` are
+kept out by not being listed.
 """
 import json
 import re
