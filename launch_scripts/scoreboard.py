@@ -20,6 +20,8 @@ import statistics
 import sys
 from pathlib import Path
 
+from ablation_table import cell, stats
+
 ROOT = Path(__file__).resolve().parent.parent
 RES = ROOT / "results"
 
@@ -92,11 +94,8 @@ def world_of(run, stop):
 
 
 def mean_std(xs):
-    if not xs:
-        return "—"
-    if len(xs) == 1:
-        return f"{xs[0]:.2f}"
-    return f"{statistics.mean(xs):.2f} ± {statistics.stdev(xs):.2f}"
+    """Table 1's cell format (ablation_table.py): mean ± sample std, the mean alone for one run, a dash for none."""
+    return cell(stats(xs)) if xs else "—"
 
 
 def collect(res=RES, row_labels=ROWS):
