@@ -54,6 +54,7 @@ ROWS = [
     ("lamps_dagger_ft_eval_lite", 31, "DAgger round 1's recipe, lamp world"),
     ("lamps_ft2_eval_lite", 32, "lamp-world recipe, 3 more epochs"),
     ("lamps_ft3_eval_lite", 32, "lamp-world recipe, 6 more epochs"),
+    ("lamps_dagger2_ft_eval_lite", 33, "`lamps_ft2` + DAgger round 2, lamp world"),
 ]
 DEFAULTS = {"naive_kmh": 0.0, "selection": "random", "speed_from": "selected", "brake_speed": 0.4,
             "route_targets": "uniform"}
