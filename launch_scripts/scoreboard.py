@@ -55,6 +55,7 @@ ROWS = [
     ("lamps_ft2_eval_lite", 32, "lamp-world recipe, 3 more epochs"),
     ("lamps_ft3_eval_lite", 32, "lamp-world recipe, 6 more epochs"),
     ("lamps_dagger2_ft_eval_lite", 33, "`lamps_ft2` + DAgger round 2, lamp world"),
+    ("soup_ft2_dagger2_eval_lite", 34, "soup of `lamps_ft2` and its DAgger round 2"),
 ]
 DEFAULTS = {"naive_kmh": 0.0, "selection": "random", "speed_from": "selected", "brake_speed": 0.4,
             "route_targets": "uniform"}
