@@ -1,7 +1,8 @@
 # endfuser node parameters (ROS 2 format). Pass with:
 #   endfuser_node --ros-args --params-file params/endfuser.yaml [-p name:=value ...]
-# These are the defaults; dynamic at run time: safety_rule, safety_lambda, selection, num_candidates,
-# ddim_steps, eta, input_timeout_s.
+# These are the defaults. Dynamic at run time: num_candidates, ddim_steps, eta, selection, and, only with
+# lock_safety_parameters: false, the safety parameters safety_rule, safety_lambda, input_timeout_s, plan_timeout_s.
+# Every parameter has a type and a range (`describe_parameters` reports them); sets outside them are refused.
 /**:
   ros__parameters:
     weights: weights/lite.safetensors
@@ -18,6 +19,8 @@
     creep_after_s: 55.0             # TF++ creep: standing this long (s) -> 1 s at throttle 0.4 unless blocked; 0 = off
     creep_reset_m: 0.0              # metres driven before that clock restarts; 0 = TF++ (any motion above 0.1 m/s)
     input_timeout_s: 0.5            # older inputs -> brake + ERROR
+    plan_timeout_s: 0.3             # a plan on sensor data older than this -> brake + ERROR (tfpp on CPU: ~2.5)
+    lock_safety_parameters: true    # the four safety parameters are read-only at run time
     sync_slop_s: 0.03               # camera/LiDAR approximate-time window
     sync_queue_size: 10
     expected_rate_hz: 20.0
@@ -33,6 +36,12 @@
     route:
       min_distance: 7.5
       max_distance: 50.0
+    limits:                         # larger messages are counted as malformed and dropped
+      camera_max_pixels: 4194304
+      lidar_max_points: 500000
+      route_max_points: 100000
+    test_only:
+      fault_injection: false        # TEST ONLY: ~/test_only/inject_fault (stall/error/panic); never in a vehicle
     topics:
       camera: /carla/ego_vehicle/rgb_front/image
       lidar: /carla/ego_vehicle/lidar

@@ -14,8 +14,13 @@ pub use uncertainty::Uncertainty;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-/// 8 waypoints (x, y), 0.25 s apart, metres, CARLA ego frame; wp[0] is at t + 0.25 s.
-pub type Trajectory = [[f32; 2]; 8];
+/// Waypoints per trajectory.
+pub const HORIZON: usize = 8;
+/// Seconds between waypoints.
+pub const WAYPOINT_DT: f64 = 0.25;
+
+/// HORIZON waypoints (x, y), WAYPOINT_DT apart, metres, CARLA ego frame; wp[0] is at t + WAYPOINT_DT.
+pub type Trajectory = [[f32; 2]; HORIZON];
 
 /// Which waypoint a yaw / steering angle aims at.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

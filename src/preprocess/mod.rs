@@ -28,3 +28,20 @@ pub enum PreprocessError {
     #[error("{0}")]
     File(String),
 }
+
+impl PreprocessError {
+    /// A short stable name for counters (the node's malformed-input classes).
+    pub fn class(&self) -> &'static str {
+        match self {
+            Self::UnknownEncoding(_) => "unknown_encoding",
+            Self::StepTooSmall { .. } => "step_too_small",
+            Self::DataTooShort { .. } => "data_too_short",
+            Self::ZeroSize => "zero_size",
+            Self::TooLarge { .. } => "too_large",
+            Self::MissingField(_) => "missing_field",
+            Self::UnsupportedFieldType { .. } => "unsupported_field_type",
+            Self::FieldOutOfBounds { .. } => "field_out_of_bounds",
+            Self::File(_) => "file",
+        }
+    }
+}

@@ -77,6 +77,12 @@ pub struct Float32 {
     pub data: f32,
 }
 
+/// std_msgs/String
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StringMsg {
+    pub data: String,
+}
+
 /// geometry_msgs/Point
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Point {

@@ -1,26 +1,40 @@
 //! The `endfuser` ROS 2 node: subscriptions → validation → approximate-time camera/LiDAR pairing → a latest-wins
-//! slot → the inference thread (owns the model; tch tensors are not `Sync`) → publishers. A watchdog brakes when an
-//! input goes stale; diagnostics go out at 1 Hz.
+//! slot → the inference thread (owns the model; tch tensors are not `Sync`) → the control gate, then the other
+//! outputs from their own thread. The 20 Hz control loop asks the gate every period, so a stale input, a stale or
+//! failed plan, or shutdown is a brake; diagnostics go out at 1 Hz; parameters are served under their contracts.
 use super::args::{resolve_topic, RosArgs};
 use super::msgs::*;
+use super::param_server::ParamServer;
 use super::params::NodeParams;
-use super::state::Shared;
-use crate::frames::carla_xy_to_ros;
+use super::safety::{Command, Gate, Planned};
+use super::state::{lock, DiagContext, Shared};
+use crate::frames::{carla_xy_to_ros, yaw_carla_to_ros};
 use crate::model::Model;
-use crate::pipeline::{Pipeline, SamplingConfig, SensorFrame};
+use crate::pipeline::{FrameResult, Pipeline, SamplingConfig, SensorFrame};
+use crate::planning::{HORIZON, WAYPOINT_DT};
 use crate::planning::{PlanningConfig, Selection};
 use crate::preprocess::lidar::Extrinsics;
 use crate::preprocess::{CloudView, ImageView, LidarConfig};
 use anyhow::{bail, Context as _, Result};
 use futures::StreamExt;
-use ros2_client::dds::{Context, Node, Publisher};
+use ros2_client::dds::{Context, Node, Publisher, ServiceMapping};
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
-use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions, ParameterValue, QosProfile};
+use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions, QosProfile, ServiceTypeName};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// Sensor subscriptions: best-effort (matches both reliable and best-effort publishers), keep-last 5 (SensorDataQoS).
 const SENSOR_QOS: QosProfile = QosProfile::subscription_default().history(History::KeepLast { depth: 5 });
+
+/// Control: reliable (carla-ros-bridge and rclpy subscribe reliably), keep-last 1 (only the newest command
+/// matters), and a short blocking bound so that a stalled control subscriber delays the control loop by at most
+/// that much.
+const CONTROL_QOS: QosProfile = QosProfile::publisher_default()
+    .reliability(Reliability::Reliable { when_full: WhenFull::Wait(Duration::from_millis(5)) })
+    .history(History::KeepLast { depth: 1 });
+
+/// How long the node keeps braking after SIGINT / SIGTERM before it exits.
+const SHUTDOWN_GRACE: Duration = Duration::from_millis(500);
 
 fn reliable(depth: usize) -> QosProfile {
     QosProfile::publisher_default().reliability(Reliability::Reliable { when_full: WhenFull::Wait(Duration::from_millis(20)) }).history(History::KeepLast { depth })
@@ -69,7 +83,8 @@ impl NodeClock {
     }
 }
 
-/// Parameters that can change at run time; the inference thread applies them between frames.
+/// Parameters that can change at run time; the inference thread applies them between frames, the control loop
+/// reads the timeouts every period.
 #[derive(Debug, Clone, PartialEq)]
 struct Dynamic {
     safety_rule: bool,
@@ -79,66 +94,244 @@ struct Dynamic {
     ddim_steps: i64,
     eta: f64,
     input_timeout_s: f64,
+    plan_timeout_s: f64,
 }
 
-fn apply_dynamic(d: &mut Dynamic, name: &str, v: &ParameterValue) -> Result<(), String> {
-    let f = |v: &ParameterValue| match v {
-        ParameterValue::Double(x) => Ok(*x),
-        ParameterValue::Integer(i) => Ok(*i as f64),
-        _ => Err(format!("{name} must be a number")),
-    };
-    let i = |v: &ParameterValue| match v {
-        ParameterValue::Integer(i) => Ok(*i),
-        _ => Err(format!("{name} must be an integer")),
-    };
-    match name {
-        "safety_rule" => match v {
-            ParameterValue::Boolean(b) => d.safety_rule = *b,
-            _ => return Err("safety_rule must be a bool".into()),
-        },
-        "safety_lambda" => d.safety_lambda = f(v).and_then(|x| if x >= 0.0 { Ok(x) } else { Err("safety_lambda must be ≥ 0".into()) })?,
-        "selection" => match v {
-            ParameterValue::String(s) => d.selection = s.parse()?,
-            _ => return Err("selection must be a string".into()),
-        },
-        "num_candidates" => d.num_candidates = i(v).and_then(|n| if n >= 2 { Ok(n) } else { Err("num_candidates must be ≥ 2".into()) })?,
-        "ddim_steps" => d.ddim_steps = i(v).and_then(|n| if (1..=100).contains(&n) { Ok(n) } else { Err("ddim_steps must be in 1..=100".into()) })?,
-        "eta" => d.eta = f(v).and_then(|x| if x >= 0.0 { Ok(x) } else { Err("eta must be ≥ 0".into()) })?,
-        "input_timeout_s" => d.input_timeout_s = f(v).and_then(|x| if x > 0.0 { Ok(x) } else { Err("input_timeout_s must be > 0".into()) })?,
-        _ => {} // static parameters: stored by ros2-client, read at start-up only
-    }
-    Ok(())
-}
-
-fn pv(v: &serde_yaml::Value) -> ParameterValue {
-    use serde_yaml::Value as Y;
-    match v {
-        Y::Bool(b) => ParameterValue::Boolean(*b),
-        Y::Number(n) if n.is_i64() => ParameterValue::Integer(n.as_i64().unwrap()),
-        Y::Number(n) => ParameterValue::Double(n.as_f64().unwrap_or(f64::NAN)),
-        Y::String(s) => ParameterValue::String(s.clone()),
-        Y::Sequence(s) if s.iter().all(|x| x.is_f64() || x.is_i64()) => ParameterValue::DoubleArray(s.iter().map(|x| x.as_f64().unwrap()).collect()),
-        Y::Sequence(s) => ParameterValue::StringArray(s.iter().map(|x| x.as_str().unwrap_or_default().to_string()).collect()),
-        _ => ParameterValue::NotSet,
+impl Dynamic {
+    /// From parameters that passed their contracts (so `selection` parses).
+    fn from_params(p: &NodeParams) -> Self {
+        Self {
+            safety_rule: p.safety_rule,
+            safety_lambda: p.safety_lambda,
+            selection: p.selection.parse().unwrap_or(Selection::Random),
+            num_candidates: p.num_candidates,
+            ddim_steps: p.ddim_steps,
+            eta: p.eta,
+            input_timeout_s: p.input_timeout_s,
+            plan_timeout_s: p.plan_timeout_s,
+        }
     }
 }
 
-/// Publishers of every output, shared by the inference thread and the watchdog.
-struct Outputs {
+/// The control outputs and the gate that decides them. Only this publishes VehicleControl and Twist.
+struct ControlOut {
+    gate: Mutex<Gate>,
+    vehicle_control: Publisher<VehicleControl>,
+    cmd_vel: Publisher<Twist>,
+    base: String,
+    clock: Arc<NodeClock>,
+}
+
+impl ControlOut {
+    fn publish(&self, c: &Command, stamp: Time) {
+        let header = Header { stamp, frame_id: self.base.clone() };
+        if let Err(e) = self.vehicle_control.publish(VehicleControl { header, throttle: c.throttle, steer: c.steer, brake: c.brake, ..Default::default() }) {
+            log::debug!("vehicle_control publish: {e:?}");
+        }
+        let _ = self.cmd_vel.publish(Twist { linear: Vector3 { x: c.linear_x, ..Default::default() }, angular: Vector3 { z: c.angular_z, ..Default::default() } });
+    }
+
+    /// Decide under the gate's lock and publish: the plan's command (stamped with its sensor stamp, as the
+    /// simulator bridge expects) or a brake (stamped now). Records the fault for diagnostics.
+    fn apply(&self, g: &Gate, sh: &Shared, dy: &Dynamic, plan_stamp: Option<Time>) {
+        let now = sh.now();
+        let stale = sh.stale_inputs(dy.input_timeout_s);
+        let verdict = g.decide(now, dy.plan_timeout_s, &stale, sh.activity());
+        match (&verdict, plan_stamp) {
+            (Ok(c), Some(stamp)) => self.publish(c, stamp),
+            (Ok(_), None) => {} // a fresh plan went out when it was made
+            (Err(_), _) => self.publish(&Command::BRAKE, self.clock.now()),
+        }
+        let mut s = lock(&sh.stats);
+        match verdict {
+            Ok(_) => s.fault = None,
+            Err(f) => {
+                if plan_stamp.is_none() {
+                    s.failsafe_ticks += 1;
+                    *s.brakes_by_fault.entry(f.kind()).or_default() += 1;
+                }
+                s.fault = Some(f.to_string());
+            }
+        }
+    }
+
+    fn on_plan(&self, sh: &Shared, dy: &Dynamic, p: Planned, stamp: Time) {
+        let mut g = lock(&self.gate);
+        g.on_plan(p);
+        self.apply(&g, sh, dy, Some(stamp));
+    }
+
+    fn on_failure(&self, sh: &Shared, dy: &Dynamic, why: String) {
+        let mut g = lock(&self.gate);
+        g.on_failure(why);
+        self.apply(&g, sh, dy, Some(self.clock.now()));
+    }
+
+    /// The control loop's check, every period.
+    fn tick(&self, sh: &Shared, dy: &Dynamic) {
+        let g = lock(&self.gate);
+        self.apply(&g, sh, dy, None);
+    }
+
+    fn shut_down(&self, sh: &Shared, dy: &Dynamic) {
+        let mut g = lock(&self.gate);
+        g.shut_down();
+        self.apply(&g, sh, dy, None);
+    }
+
+    fn plan_age(&self, now: f64) -> Option<f64> {
+        lock(&self.gate).newest_sensor_at().map(|t| now - t)
+    }
+}
+
+/// What one frame publishes besides control.
+struct FrameOut {
+    result: FrameResult,
+    header: Header,
+    lambda: Option<f64>,
+    lateral_arc_length: f64,
+    ddim_steps: i64,
+}
+
+/// Candidates, trajectory, speed variance and markers go out from their own thread, newest frame first: a slow
+/// or stalled reliable subscriber on any of them blocks this thread, never inference or control.
+struct SideOutputs {
     candidates: Publisher<TrajectoryCandidates>,
     trajectory: Publisher<Path>,
-    cmd_vel: Publisher<Twist>,
-    vehicle_control: Publisher<VehicleControl>,
     speed_variance: Publisher<Float32>,
     markers: Publisher<MarkerArray>,
-    diagnostics: Publisher<DiagnosticArray>,
+    slot: Mutex<(Option<FrameOut>, bool)>,
+    ready: std::sync::Condvar,
 }
 
-impl Outputs {
-    fn brake(&self, stamp: Time, frame: &str) {
-        let _ = self.vehicle_control.publish(VehicleControl { header: Header { stamp, frame_id: frame.into() }, brake: 1.0, ..Default::default() });
-        let _ = self.cmd_vel.publish(Twist::default());
+impl SideOutputs {
+    /// Latest wins; returns whether an unpublished frame was replaced.
+    fn offer(&self, f: FrameOut) -> bool {
+        let mut s = lock(&self.slot);
+        let dropped = s.0.replace(f).is_some();
+        self.ready.notify_one();
+        dropped
     }
+
+    fn stop(&self) {
+        lock(&self.slot).1 = true;
+        self.ready.notify_all();
+    }
+
+    fn run(&self) {
+        loop {
+            let f = {
+                let mut s = lock(&self.slot);
+                loop {
+                    if s.1 {
+                        return;
+                    }
+                    if let Some(f) = s.0.take() {
+                        break f;
+                    }
+                    s = self.ready.wait(s).unwrap_or_else(|e| e.into_inner());
+                }
+            };
+            self.publish(f);
+        }
+    }
+
+    fn publish(&self, f: FrameOut) {
+        let (r, header) = (&f.result, &f.header);
+        let p = &r.plan;
+        let n = r.candidates.len();
+        let mut wps = Vec::with_capacity(n * 2 * HORIZON);
+        for c in &r.candidates {
+            for w in c {
+                wps.extend(carla_xy_to_ros(*w));
+            }
+        }
+        let u = &p.uncertainty;
+        let _ = self.candidates.publish(TrajectoryCandidates {
+            header: header.clone(),
+            num_candidates: n as u32,
+            num_waypoints: HORIZON as u32,
+            waypoint_dt: WAYPOINT_DT as f32,
+            waypoints: wps,
+            speeds: p.speeds.iter().map(|&s| s as f32).collect(),
+            yaws: p.yaws_deg.iter().map(|&y| yaw_carla_to_ros(y) as f32).collect(),
+            selected_index: p.selected.map(|i| i as i32).unwrap_or(-1),
+            speed_variance: u.speed_var as f32,
+            yaw_variance: u.yaw_var as f32,
+            speed_entropy: u.speed_entropy as f32,
+            speed_modes: u.speed_modes as u32,
+            lateral_variance: u.lateral_var as f32,
+            lateral_arc_length: f.lateral_arc_length as f32,
+            safety_rule_enabled: f.lambda.is_some(),
+            safety_lambda: f.lambda.unwrap_or(f64::NAN) as f32,
+            safety_brake: p.safety_brake,
+            desired_speed: p.desired_speed as f32,
+            ddim_steps: f.ddim_steps as u32,
+            inference_time_ms: r.times.total_ms() as f32,
+        });
+        let chosen_ros = p.chosen.map(carla_xy_to_ros);
+        let poses = chosen_ros
+            .iter()
+            .enumerate()
+            .map(|(i, w)| {
+                let prev = if i == 0 { [0.0, 0.0] } else { chosen_ros[i - 1] };
+                let yaw = ((w[1] - prev[1]) as f64).atan2((w[0] - prev[0]) as f64);
+                PoseStamped { header: header.clone(), pose: Pose { position: Point { x: w[0] as f64, y: w[1] as f64, z: 0.0 }, orientation: Quaternion::from_yaw(yaw) } }
+            })
+            .collect();
+        let _ = self.trajectory.publish(Path { header: header.clone(), poses });
+        let _ = self.speed_variance.publish(Float32 { data: u.speed_var as f32 });
+        let _ = self.markers.publish(candidate_markers(header, &r.candidates, &p.speeds, p.selected, &p.chosen));
+    }
+}
+
+/// TEST ONLY faults for the inference thread, from `~/test_only/inject_fault` when `test_only.fault_injection`:
+/// `stall S` sleeps S seconds inside the next frame, `error N` fails the next N frames, `panic N` panics inside
+/// the next N frames.
+#[derive(Debug, Default)]
+struct Injected {
+    stall_s: f64,
+    errors: u32,
+    panics: u32,
+}
+
+impl Injected {
+    fn parse(cmd: &str) -> Option<Injected> {
+        let (what, n) = cmd.trim().split_once(' ')?;
+        let n: f64 = n.trim().parse().ok().filter(|x: &f64| x.is_finite() && *x >= 0.0 && *x <= 600.0)?;
+        match what {
+            "stall" => Some(Injected { stall_s: n, ..Default::default() }),
+            "error" => Some(Injected { errors: n as u32, ..Default::default() }),
+            "panic" => Some(Injected { panics: n as u32, ..Default::default() }),
+            _ => None,
+        }
+    }
+}
+
+/// The rcl_interfaces parameter services on `server`, each answered by `f`.
+fn serve<Req, Resp>(node: &mut Node, fq: &str, name: &str, ty: &str, ps: Arc<ParamServer>, sh: Arc<Shared>, f: fn(&ParamServer, Req) -> Resp) -> Result<()>
+where
+    Req: ros2_client::Message + Clone + Send + Sync + 'static,
+    Resp: ros2_client::Message + Send + Sync + 'static,
+{
+    let qos = reliable(10);
+    let n = Name::new(fq, name).map_err(|e| anyhow::anyhow!("service name {fq}/{name}: {e:?}"))?;
+    let server = node.create_server::<Req, Resp>(ServiceMapping::Enhanced, &n, &ServiceTypeName::new("rcl_interfaces", ty), qos.clone(), qos)?;
+    tokio::spawn(async move {
+        let mut st = std::pin::pin!(server.receive_request_stream());
+        while let Some(r) = st.next().await {
+            match r {
+                Ok((id, req)) => {
+                    let resp = f(&ps, req);
+                    if let Err(e) = server.async_send_response(id, resp).await {
+                        log::warn!("parameter service reply: {e:?}");
+                    }
+                }
+                Err(e) => sh.undecodable("parameter_services", &format!("{e:?}")),
+            }
+        }
+    });
+    Ok(())
 }
 
 pub fn run(argv: Vec<String>) -> Result<()> {
@@ -163,37 +356,22 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     };
     let e = &params.lidar_extrinsics;
     let lidar = LidarConfig { extrinsics: Extrinsics { translation: [e[0], e[1], e[2]], rpy: [e[3], e[4], e[5]] }, merge_previous_sweep: params.lidar_merge_previous_sweep, ..Default::default() };
-    let dynamic = Dynamic {
-        safety_rule: params.safety_rule,
-        safety_lambda: params.safety_lambda,
-        selection: params.selection.parse().map_err(anyhow::Error::msg)?,
-        num_candidates: params.num_candidates,
-        ddim_steps: params.ddim_steps,
-        eta: params.eta,
-        input_timeout_s: params.input_timeout_s,
-    };
+    let dynamic = Dynamic::from_params(&params);
     let sampling = SamplingConfig { num_candidates: dynamic.num_candidates, ddim_steps: dynamic.ddim_steps, eta: dynamic.eta, seed: Some(params.seed) };
     let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, creep: crate::planning::CreepConfig { reset_m: params.creep_reset_m, ..crate::planning::CreepConfig::after(params.creep_after_s) }, ..Default::default() };
     let pipeline = Pipeline::new(model, sampling, lidar, planning)?;
     let device_name = params.device.clone();
+    if params.lock_safety_parameters {
+        log::info!("safety parameters (safety_rule, safety_lambda, input_timeout_s, plan_timeout_s) are read-only at run time");
+    }
+    if params.test_fault_injection {
+        log::warn!("TEST ONLY fault injection is on (~/test_only/inject_fault): never use this in a vehicle");
+    }
 
     // ROS side.
     let ctx = ros_context()?;
     let dyn_shared = Arc::new(Mutex::new(dynamic));
-    let mut opts = NodeOptions::new().enable_rosout(true);
-    let flat = serde_yaml::to_value(&params)?;
-    for (k, v) in flat.as_mapping().unwrap() {
-        opts = opts.declare_parameter(k.as_str().unwrap(), pv(v));
-    }
-    let d2 = dyn_shared.clone();
-    opts = opts.parameter_validator(Box::new(|name, v| {
-        let mut probe = Dynamic { safety_rule: true, safety_lambda: 0.0, selection: Selection::Random, num_candidates: 2, ddim_steps: 1, eta: 0.0, input_timeout_s: 1.0 };
-        apply_dynamic(&mut probe, name, v)
-    }));
-    opts = opts.parameter_set_action(Box::new(move |name, v| {
-        let mut d = d2.lock().unwrap();
-        apply_dynamic(&mut d, name, v)
-    }));
+    let opts = NodeOptions::new().enable_rosout(true).start_parameter_services(false);
     let mut node = ctx.new_node(NodeName::new(&namespace, &node_name).map_err(|e| anyhow::anyhow!("node name: {e:?}"))?, opts).map_err(|e| anyhow::anyhow!("creating node: {e:?}"))?;
     let topic = |node: &Node, name: &str, pkg: &str, ty: &str, qos: &QosProfile| -> Result<ros2_client::dds::rustdds::Topic> {
         let full = resolve_topic(name, &namespace, &node_name, &ros.remaps);
@@ -203,40 +381,61 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     };
     let latched = reliable(1).durability(Durability::TransientLocal);
     let out_qos = reliable(10);
-    let outputs = Arc::new(Outputs {
+    let clock = Arc::new(NodeClock { sim: params.use_sim_time, sim_ns: Default::default() });
+    let control = Arc::new(ControlOut {
+        gate: Mutex::new(Gate::default()),
+        vehicle_control: node.create_publisher(&topic(&node, "~/vehicle_control", "endfuser_msgs", "VehicleControl", &CONTROL_QOS)?, None)?,
+        cmd_vel: node.create_publisher(&topic(&node, "~/cmd_vel", "geometry_msgs", "Twist", &CONTROL_QOS)?, None)?,
+        base: params.base_frame.clone(),
+        clock: clock.clone(),
+    });
+    let side = Arc::new(SideOutputs {
         candidates: node.create_publisher(&topic(&node, "~/candidates", "endfuser_msgs", "TrajectoryCandidates", &out_qos)?, None)?,
         trajectory: node.create_publisher(&topic(&node, "~/trajectory", "nav_msgs", "Path", &out_qos)?, None)?,
-        cmd_vel: node.create_publisher(&topic(&node, "~/cmd_vel", "geometry_msgs", "Twist", &out_qos)?, None)?,
-        vehicle_control: node.create_publisher(&topic(&node, "~/vehicle_control", "endfuser_msgs", "VehicleControl", &out_qos)?, None)?,
         speed_variance: node.create_publisher(&topic(&node, "~/speed_variance", "std_msgs", "Float32", &out_qos)?, None)?,
         markers: node.create_publisher(&topic(&node, "~/markers", "visualization_msgs", "MarkerArray", &out_qos)?, None)?,
-        diagnostics: node.create_publisher(&topic(&node, "/diagnostics", "diagnostic_msgs", "DiagnosticArray", &out_qos)?, None)?,
+        slot: Mutex::new((None, false)),
+        ready: std::sync::Condvar::new(),
     });
+    let diagnostics: Publisher<DiagnosticArray> = node.create_publisher(&topic(&node, "/diagnostics", "diagnostic_msgs", "DiagnosticArray", &out_qos)?, None)?;
     let cam_sub = node.create_subscription::<Image>(&topic(&node, &params.topic_camera, "sensor_msgs", "Image", &SENSOR_QOS)?, None)?;
     let lidar_sub = node.create_subscription::<PointCloud2>(&topic(&node, &params.topic_lidar, "sensor_msgs", "PointCloud2", &SENSOR_QOS)?, None)?;
     let tp_sub = node.create_subscription::<PointStamped>(&topic(&node, &params.topic_target_point, "geometry_msgs", "PointStamped", &reliable(5))?, None)?;
     let route_sub = node.create_subscription::<Path>(&topic(&node, &params.topic_route, "nav_msgs", "Path", &latched)?, None)?;
     let speed_sub = node.create_subscription::<Float32>(&topic(&node, &params.topic_speed, "std_msgs", "Float32", &SENSOR_QOS)?, None)?;
     let clock_sub = node.create_subscription::<Clock>(&topic(&node, "/clock", "rosgraph_msgs", "Clock", &SENSOR_QOS)?, None)?;
-    let clock = Arc::new(NodeClock { sim: params.use_sim_time, sim_ns: Default::default() });
     let odom_sub = node.create_subscription::<Odometry>(&topic(&node, &params.topic_odometry, "nav_msgs", "Odometry", &SENSOR_QOS)?, None)?;
+    let inject_sub = if params.test_fault_injection {
+        Some(node.create_subscription::<StringMsg>(&topic(&node, "~/test_only/inject_fault", "std_msgs", "String", &reliable(10))?, None)?)
+    } else {
+        None
+    };
 
     let shared = Arc::new(Shared::new(&params));
+    let injected = Arc::new(Mutex::new(Injected::default()));
+    let d2 = dyn_shared.clone();
+    let param_server = Arc::new(ParamServer::new(
+        params.clone(),
+        Box::new(move |p, changes| {
+            *lock(&d2) = Dynamic::from_params(p);
+            for (name, v) in changes {
+                log::info!("parameter {name} set to {v:?}");
+            }
+        }),
+    ));
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    rt.block_on(async move {
-        tokio::spawn(node.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?.spin());
+    let inference_done = rt.block_on(async {
         {
-            // Input ages on the node's clock: with use_sim_time they follow /clock.
-            let c = clock.clone();
-            shared.set_clock(Box::new(move || c.nanos() as f64 * 1e-9));
-            let c = clock.clone();
-            tokio::spawn(async move {
-                let mut stream = std::pin::pin!(clock_sub.async_stream());
-                while let Some(Ok((m, _))) = stream.next().await {
-                    c.sim_ns.store(m.clock.sec as i64 * 1_000_000_000 + m.clock.nanosec as i64, std::sync::atomic::Ordering::Relaxed);
-                }
-            });
+            let (ps, sh) = (param_server.clone(), shared.clone());
+            use ros2_client::rcl_interfaces::*;
+            serve::<ListParametersRequest, ListParametersResponse>(&mut node, &fq, "list_parameters", "ListParameters", ps.clone(), sh.clone(), |p, r| p.list_parameters(&r))?;
+            serve::<GetParametersRequest, GetParametersResponse>(&mut node, &fq, "get_parameters", "GetParameters", ps.clone(), sh.clone(), |p, r| p.get_parameters(&r))?;
+            serve::<GetParameterTypesRequest, GetParameterTypesResponse>(&mut node, &fq, "get_parameter_types", "GetParameterTypes", ps.clone(), sh.clone(), |p, r| p.get_parameter_types(&r))?;
+            serve::<SetParametersRequest, SetParametersResponse>(&mut node, &fq, "set_parameters", "SetParameters", ps.clone(), sh.clone(), |p, r| p.set_parameters(r))?;
+            serve::<SetParametersRequest, SetParametersAtomicallyResponse>(&mut node, &fq, "set_parameters_atomically", "SetParametersAtomically", ps.clone(), sh.clone(), |p, r| p.set_parameters_atomically(r))?;
+            serve::<DescribeParametersRequest, DescribeParametersResponse>(&mut node, &fq, "describe_parameters", "DescribeParameters", ps, sh, |p, r| p.describe_parameters(&r))?;
         }
+        tokio::spawn(node.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?.spin());
 
         macro_rules! subscribe {
             ($sub:expr, $topic:expr, |$msg:ident, $sh:ident| $body:expr) => {{
@@ -247,9 +446,10 @@ pub fn run(argv: Vec<String>) -> Result<()> {
                     while let Some(r) = stream.next().await {
                         match r {
                             Ok(($msg, _info)) => $body,
-                            Err(e) => $sh.malformed($topic, &format!("undecodable message: {e:?}")),
+                            Err(e) => $sh.undecodable($topic, &format!("{e:?}")),
                         }
                     }
+                    log::error!("{} subscription ended", $topic);
                 });
             }};
         }
@@ -259,39 +459,65 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         subscribe!(route_sub, "route", |m, sh| sh.on_route(m));
         subscribe!(speed_sub, "speed", |m, sh| sh.on_speed(m));
         subscribe!(odom_sub, "odometry", |m, sh| sh.on_odometry(m));
-
-        // Inference thread: owns the pipeline.
         {
-            let (sh, out, dy) = (shared.clone(), outputs.clone(), dyn_shared.clone());
+            // Stamps follow /clock under use_sim_time; the clock's health is an input of its own.
+            let c = clock.clone();
+            subscribe!(clock_sub, "clock", |m, sh| {
+                c.sim_ns.store(m.clock.sec as i64 * 1_000_000_000 + m.clock.nanosec as i64, std::sync::atomic::Ordering::Relaxed);
+                sh.on_clock(m)
+            });
+        }
+        if let Some(sub) = inject_sub {
+            let inj = injected.clone();
+            subscribe!(sub, "test_only/inject_fault", |m, sh| match Injected::parse(&m.data) {
+                Some(f) => {
+                    log::warn!("TEST ONLY: injecting {f:?}");
+                    *lock(&inj) = f;
+                }
+                None => sh.malformed("test_only/inject_fault", "unknown_command", &m.data),
+            });
+        }
+
+        {
+            let side = side.clone();
+            std::thread::Builder::new().name("side-outputs".into()).spawn(move || side.run())?;
+        }
+        // Inference thread: owns the pipeline.
+        let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
+        {
+            let (sh, ctl, side, dy, inj) = (shared.clone(), control.clone(), side.clone(), dyn_shared.clone(), injected.clone());
             let base = params.base_frame.clone();
             let threads = params.torch_threads;
             std::thread::Builder::new().name("inference".into()).spawn(move || {
                 if threads > 0 {
                     tch::set_num_threads(threads as i32); // OpenMP settings are per calling thread
                 }
-                inference_loop(pipeline, sh, out, dy, base)
+                let sh2 = sh.clone();
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| inference_loop(pipeline, &sh, &ctl, &side, &dy, &inj, base)));
+                if r.is_err() {
+                    log::error!("the inference thread panicked outside a frame; the control loop brakes from here on");
+                }
+                sh2.set_inference_exited();
+                let _ = done_tx.send(());
             })?;
         }
-        // Watchdog: brake within one control period of an input going stale.
+        // Control loop: brakes within one period of the plan or an input going stale.
         {
-            let (sh, out, dy, clock) = (shared.clone(), outputs.clone(), dyn_shared.clone(), clock.clone());
-            let base = params.base_frame.clone();
+            let (sh, ctl, dy) = (shared.clone(), control.clone(), dyn_shared.clone());
             let period = Duration::from_secs_f64(1.0 / params.control_rate_hz);
             tokio::spawn(async move {
                 let mut tick = tokio::time::interval(period);
+                tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
                 loop {
                     tick.tick().await;
-                    let timeout = dy.lock().unwrap().input_timeout_s;
-                    if !sh.stale_inputs(timeout).is_empty() {
-                        out.brake(clock.now(), &base);
-                        sh.stats.lock().unwrap().failsafe_ticks += 1;
-                    }
+                    let d = lock(&dy).clone();
+                    ctl.tick(&sh, &d);
                 }
             });
         }
         // Diagnostics at 1 Hz, named the diagnostic_updater way.
         {
-            let (sh, out, dy, clock) = (shared.clone(), outputs.clone(), dyn_shared.clone(), clock.clone());
+            let (sh, ctl, dy, clock, ps) = (shared.clone(), control.clone(), dyn_shared.clone(), clock.clone(), param_server.clone());
             let hw = params.hardware_id.clone();
             let fq = fq.trim_start_matches('/').to_string();
             let expected = params.expected_rate_hz;
@@ -299,26 +525,56 @@ pub fn run(argv: Vec<String>) -> Result<()> {
                 let mut tick = tokio::time::interval(Duration::from_secs(1));
                 loop {
                     tick.tick().await;
-                    let d = dy.lock().unwrap().clone();
-                    let status = sh.diagnostics(&fq, &hw, &device_name, expected, d.input_timeout_s, d.safety_rule.then_some(d.safety_lambda));
-                    let _ = out.diagnostics.publish(DiagnosticArray { header: Header { stamp: clock.now(), frame_id: String::new() }, status });
+                    let d = lock(&dy).clone();
+                    let ctx = DiagContext {
+                        node: &fq,
+                        hw: &hw,
+                        device: &device_name,
+                        expected_hz: expected,
+                        input_timeout_s: d.input_timeout_s,
+                        plan_timeout_s: d.plan_timeout_s,
+                        lambda: d.safety_rule.then_some(d.safety_lambda),
+                        plan_age_s: ctl.plan_age(sh.now()),
+                        params_accepted: ps.accepted.load(std::sync::atomic::Ordering::Relaxed),
+                        params_refused: ps.refused.load(std::sync::atomic::Ordering::Relaxed),
+                    };
+                    let status = sh.diagnostics(&ctx);
+                    let _ = diagnostics.publish(DiagnosticArray { header: Header { stamp: clock.now(), frame_id: String::new() }, status });
                 }
             });
         }
         log::info!("endfuser node `{fq}` running");
-        tokio::signal::ctrl_c().await?;
-        log::info!("shutting down");
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r?,
+            _ = term.recv() => {}
+        }
+        // Final brake: the gate answers only brakes from here; the control loop keeps sending them for the grace
+        // period so that reliable subscribers have it acknowledged before the participant goes.
+        log::info!("shutting down: braking");
+        let d = lock(&dyn_shared).clone();
+        control.shut_down(&shared, &d);
         shared.shutdown();
-        Ok::<(), anyhow::Error>(())
-    })
+        side.stop();
+        tokio::time::sleep(SHUTDOWN_GRACE).await;
+        Ok::<_, anyhow::Error>(done_rx)
+    })?;
+    // Leave without running libtorch's static destructors under a frame still in flight.
+    let finished = inference_done.recv_timeout(Duration::from_millis(500)).is_ok();
+    log::info!("endfuser node stopped");
+    if !finished {
+        // SAFETY: _exit ends the process at once; nothing after this point needs to run.
+        unsafe { libc::_exit(0) }
+    }
+    Ok(())
 }
 
-fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Arc<Mutex<Dynamic>>, base: String) {
+fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, side: &SideOutputs, dy: &Mutex<Dynamic>, inj: &Mutex<Injected>, base: String) {
     let mut applied: Option<Dynamic> = None;
     while let Some(pf) = sh.wait_frame() {
-        let taken = std::time::Instant::now();
+        sh.set_busy(true);
         let (img, cloud) = (&pf.image, &pf.cloud);
-        let d = dy.lock().unwrap().clone();
+        let d = lock(dy).clone();
         if applied.as_ref() != Some(&d) {
             let s = pipe.sampling().clone();
             if let Err(e) = pipe.set_sampling(SamplingConfig { num_candidates: d.num_candidates, ddim_steps: d.ddim_steps, eta: d.eta, ..s }) {
@@ -329,15 +585,16 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
             applied = Some(d.clone());
         }
         let stamp = img.header.stamp.max(cloud.header.stamp);
-        let stale = sh.stale_inputs(d.input_timeout_s);
         let (target, speed, pose) = sh.guidance();
         let (Some(target), Some(speed)) = (target, speed) else {
             sh.frame_failed("no target point or speed yet".into());
-            out.brake(stamp, &base);
+            ctl.on_failure(sh, &d, "no target point or speed yet".into());
+            sh.set_busy(false);
             continue;
         };
         let fields = super::state::fields(cloud);
         let Ok(encoding) = img.encoding.parse() else {
+            sh.set_busy(false);
             continue; // rejected at receive time already
         };
         let frame = SensorFrame {
@@ -348,80 +605,56 @@ fn inference_loop(mut pipe: Pipeline, sh: Arc<Shared>, out: Arc<Outputs>, dy: Ar
             speed,
             stamp_s: Some(stamp.as_secs_f64()),
         };
-        match pipe.run(&frame) {
-            Ok(r) => {
-                let p = &r.plan;
-                let header = Header { stamp, frame_id: base.clone() };
-                let n = r.candidates.len();
-                let mut wps = Vec::with_capacity(n * 16);
-                for c in &r.candidates {
-                    for w in c {
-                        wps.extend(carla_xy_to_ros(*w));
-                    }
-                }
-                let u = &p.uncertainty;
-                let ms = r.times.total_ms() as f32;
-                let lambda = pipe.planner.cfg.lambda;
-                let _ = out.candidates.publish(TrajectoryCandidates {
-                    header: header.clone(),
-                    num_candidates: n as u32,
-                    num_waypoints: 8,
-                    waypoint_dt: 0.25,
-                    waypoints: wps,
-                    speeds: p.speeds.iter().map(|&s| s as f32).collect(),
-                    yaws: p.yaws_deg.iter().map(|&y| -y as f32).collect(),
-                    selected_index: p.selected.map(|i| i as i32).unwrap_or(-1),
-                    speed_variance: u.speed_var as f32,
-                    yaw_variance: u.yaw_var as f32,
-                    speed_entropy: u.speed_entropy as f32,
-                    speed_modes: u.speed_modes as u32,
-                    lateral_variance: u.lateral_var as f32,
-                    lateral_arc_length: pipe.planner.cfg.lateral_arc_length as f32,
-                    safety_rule_enabled: lambda.is_some(),
-                    safety_lambda: lambda.unwrap_or(f64::NAN) as f32,
-                    safety_brake: p.safety_brake,
-                    desired_speed: p.desired_speed as f32,
-                    ddim_steps: pipe.sampling().ddim_steps as u32,
-                    inference_time_ms: ms,
-                });
-                let chosen_ros = p.chosen.map(carla_xy_to_ros);
-                let poses = chosen_ros
-                    .iter()
-                    .enumerate()
-                    .map(|(i, w)| {
-                        let prev = if i == 0 { [0.0, 0.0] } else { chosen_ros[i - 1] };
-                        let yaw = ((w[1] - prev[1]) as f64).atan2((w[0] - prev[0]) as f64);
-                        PoseStamped { header: header.clone(), pose: Pose { position: Point { x: w[0] as f64, y: w[1] as f64, z: 0.0 }, orientation: Quaternion::from_yaw(yaw) } }
-                    })
-                    .collect();
-                let _ = out.trajectory.publish(Path { header: header.clone(), poses });
-                let _ = out.speed_variance.publish(Float32 { data: u.speed_var as f32 });
-                let _ = out.markers.publish(candidate_markers(&header, &r.candidates, &p.speeds, p.selected, &p.chosen));
-                if stale.is_empty() {
-                    let _ = out.vehicle_control.publish(VehicleControl {
-                        header: header.clone(),
-                        throttle: p.control.throttle as f32,
-                        steer: p.control.steer as f32,
-                        brake: p.control.brake as f32,
-                        ..Default::default()
-                    });
-                    let _ = out.cmd_vel.publish(Twist { linear: Vector3 { x: p.twist.linear_x, ..Default::default() }, angular: Vector3 { z: p.twist.angular_z, ..Default::default() } });
-                } else {
-                    out.brake(stamp, &base);
-                }
-                let done = std::time::Instant::now();
-                let total = (done - pf.ready_at).as_secs_f64() * 1e3;
-                let wait = (taken - pf.ready_at).as_secs_f64() * 1e3;
-                sh.frame_done(ms as f64, u.speed_var, p.safety_brake, (total, wait, ms as f64));
+        let fault = std::mem::take(&mut *lock(inj));
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            if fault.stall_s > 0.0 {
+                std::thread::sleep(Duration::from_secs_f64(fault.stall_s));
             }
-            Err(e) => {
-                sh.frame_failed(e.to_string());
-                out.brake(stamp, &base);
+            if fault.panics > 0 {
+                panic!("TEST ONLY: injected panic");
+            }
+            if fault.errors > 0 {
+                return Err("TEST ONLY: injected inference error".to_string());
+            }
+            pipe.run(&frame).map_err(|e| e.to_string())
+        }));
+        // Leftover injected errors and panics apply to the following frames.
+        if fault.errors > 1 || fault.panics > 1 {
+            let mut i = lock(inj);
+            i.errors += fault.errors.saturating_sub(1);
+            i.panics += fault.panics.saturating_sub(1);
+        }
+        match outcome {
+            Ok(Ok(r)) => {
+                let p = &r.plan;
+                let command = Command { throttle: p.control.throttle as f32, steer: p.control.steer as f32, brake: p.control.brake as f32, linear_x: p.twist.linear_x, angular_z: p.twist.angular_z };
+                // Control first; everything else after, from its own thread.
+                ctl.on_plan(sh, &d, Planned { command, sensor_at: pf.ready_at }, stamp);
+                let ms = r.times.total_ms();
+                let (speed_var, brake) = (p.uncertainty.speed_var, p.safety_brake);
+                let header = Header { stamp, frame_id: base.clone() };
+                let out = FrameOut { result: r, header, lambda: pipe.planner.cfg.lambda, lateral_arc_length: pipe.planner.cfg.lateral_arc_length, ddim_steps: pipe.sampling().ddim_steps };
+                if side.offer(out) {
+                    lock(&sh.stats).output_drops += 1;
+                }
+                let total = (sh.now() - pf.ready_at) * 1e3;
+                let wait = (pf.taken_at - pf.ready_at) * 1e3;
+                sh.frame_done(ms, speed_var, brake, (total, wait, ms));
+            }
+            Ok(Err(e)) => {
+                sh.frame_failed(e.clone());
+                ctl.on_failure(sh, &d, e);
+            }
+            Err(panic) => {
+                let msg = panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_else(|| "unknown panic".into());
+                lock(&sh.stats).panics += 1;
+                sh.frame_failed(format!("panic in inference: {msg}"));
+                ctl.on_failure(sh, &d, format!("panic in inference: {msg}"));
             }
         }
+        sh.set_busy(false);
     }
 }
-
 
 /// Speed → colour, blue (0 m/s) to red (≥ 10 m/s).
 fn speed_color(v: f64) -> ColorRGBA {

@@ -1,7 +1,9 @@
 //! Node parameters: defaults in code, then ROS 2 params files (`<node>:` or `/**:` → `ros__parameters:`), then
 //! `-p name:=value` overrides. Nested YAML maps become dotted names (`topics.camera`), as in ROS 2.
 use super::args::RosArgs;
+use ros2_client::ParameterValue;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -24,6 +26,11 @@ pub struct NodeParams {
     pub selection: String,
     /// An input older than this (s) makes the node brake and report ERROR.
     pub input_timeout_s: f64,
+    /// A plan whose sensor data is older than this (s) is not applied: the control loop brakes and reports ERROR.
+    pub plan_timeout_s: f64,
+    /// Refuse run-time changes of the safety parameters (safety_rule, safety_lambda, input_timeout_s,
+    /// plan_timeout_s); they are then read-only after start-up.
+    pub lock_safety_parameters: bool,
     /// Approximate-time pairing of camera and LiDAR: max stamp difference (s) and queue size per topic.
     pub sync_slop_s: f64,
     pub sync_queue_size: i64,
@@ -54,6 +61,16 @@ pub struct NodeParams {
     pub route_min_distance: f64,
     #[serde(rename = "route.max_distance")]
     pub route_max_distance: f64,
+    /// Per-topic size caps: larger messages are counted as malformed and dropped before they are queued.
+    #[serde(rename = "limits.camera_max_pixels")]
+    pub camera_max_pixels: i64,
+    #[serde(rename = "limits.lidar_max_points")]
+    pub lidar_max_points: i64,
+    #[serde(rename = "limits.route_max_points")]
+    pub route_max_points: i64,
+    /// TEST ONLY: listen on `~/test_only/inject_fault` (std_msgs/String) for injected stalls, errors and panics.
+    #[serde(rename = "test_only.fault_injection")]
+    pub test_fault_injection: bool,
     #[serde(rename = "topics.camera")]
     pub topic_camera: String,
     #[serde(rename = "topics.lidar")]
@@ -83,6 +100,8 @@ impl Default for NodeParams {
             safety_lambda: 0.4,
             selection: "random".into(),
             input_timeout_s: 0.5,
+            plan_timeout_s: 0.3,
+            lock_safety_parameters: true,
             sync_slop_s: 0.03,
             sync_queue_size: 10,
             expected_rate_hz: 20.0,
@@ -98,6 +117,10 @@ impl Default for NodeParams {
             creep_reset_m: 0.0,
             route_min_distance: 7.5,
             route_max_distance: 50.0,
+            camera_max_pixels: 4_194_304,
+            lidar_max_points: 500_000,
+            route_max_points: 100_000,
+            test_fault_injection: false,
             topic_camera: "/carla/ego_vehicle/rgb_front/image".into(),
             topic_lidar: "/carla/ego_vehicle/lidar".into(),
             topic_target_point: "~/target_point".into(),
@@ -173,30 +196,260 @@ impl NodeParams {
         load_params(args, node_name, fq_name, Self::validate)
     }
 
+    /// Every contract in [`SPECS`], then the relations between parameters.
     pub fn validate(&self) -> Result<(), ParamsError> {
-        let bad = |m: String| Err(ParamsError::Invalid(m));
-        if self.num_candidates < 2 {
-            return bad(format!("num_candidates={} must be ≥ 2 (a variance needs two samples)", self.num_candidates));
+        let values = self.values();
+        for spec in SPECS {
+            let v = values.get(spec.name).ok_or_else(|| ParamsError::Invalid(format!("{} has no contract value", spec.name)))?;
+            spec.check(v).map_err(ParamsError::Invalid)?;
         }
-        if !(1..=100).contains(&self.ddim_steps) {
-            return bad(format!("ddim_steps={} must be in 1..=100", self.ddim_steps));
+        if values.len() != SPECS.len() {
+            let missing: Vec<&String> = values.keys().filter(|k| spec(k).is_none()).collect();
+            return Err(ParamsError::Invalid(format!("parameters without a contract: {missing:?}")));
         }
-        if self.selection.parse::<crate::planning::Selection>().is_err() {
-            return bad(format!("selection=`{}` must be random, medoid or mean", self.selection));
-        }
-        if !(self.input_timeout_s > 0.0) || !(self.control_rate_hz > 0.0) || !(self.expected_rate_hz > 0.0) {
-            return bad("input_timeout_s, control_rate_hz and expected_rate_hz must be > 0".into());
-        }
-        if !(self.safety_lambda >= 0.0) {
-            return bad(format!("safety_lambda={} must be ≥ 0", self.safety_lambda));
-        }
-        if self.lidar_extrinsics.len() != 6 {
-            return bad(format!("lidar.extrinsics has {} values; expected [x, y, z, roll, pitch, yaw]", self.lidar_extrinsics.len()));
-        }
-        if self.sync_queue_size < 1 || !(self.sync_slop_s >= 0.0) {
-            return bad("sync_queue_size must be ≥ 1 and sync_slop_s ≥ 0".into());
+        if self.route_min_distance >= self.route_max_distance {
+            return Err(ParamsError::Invalid(format!("route.min_distance={} must be below route.max_distance={}", self.route_min_distance, self.route_max_distance)));
         }
         Ok(())
+    }
+
+    /// Every parameter as a ROS value, by its dotted name.
+    pub fn values(&self) -> BTreeMap<String, ParameterValue> {
+        let mut flat = serde_yaml::Mapping::new();
+        flatten("", &serde_yaml::to_value(self).expect("NodeParams serialises"), &mut flat);
+        flat.iter().map(|(k, v)| (k.as_str().unwrap_or_default().to_string(), to_ros_value(v))).collect()
+    }
+
+    /// The parameters with `changes` applied, each checked against its contract, then all together; the first
+    /// refusal names the parameter. Nothing is changed on error.
+    pub fn with_changes(&self, changes: &[(String, ParameterValue)], lock_safety: bool) -> Result<Self, (usize, String)> {
+        let mut flat = serde_yaml::Mapping::new();
+        flatten("", &serde_yaml::to_value(self).expect("NodeParams serialises"), &mut flat);
+        for (i, (name, value)) in changes.iter().enumerate() {
+            let s = spec(name).ok_or_else(|| (i, format!("parameter `{name}` is not declared")))?;
+            if !s.dynamic {
+                return Err((i, format!("parameter `{name}` is read-only (read at start-up only)")));
+            }
+            if s.safety && lock_safety {
+                return Err((i, format!("parameter `{name}` is read-only: safety parameters are locked (start the node with lock_safety_parameters:=false to tune them)")));
+            }
+            s.check(value).map_err(|e| (i, e))?;
+            flat.insert(serde_yaml::Value::String(name.clone()), from_ros_value(value));
+        }
+        let p: Self = serde_yaml::from_value(serde_yaml::Value::Mapping(flat)).map_err(|e| (0, e.to_string()))?;
+        p.validate().map_err(|e| (0, e.to_string()))?;
+        Ok(p)
+    }
+}
+
+/// A parameter's type and range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Contract {
+    Bool,
+    Int { min: i64, max: i64 },
+    /// Finite, within [min, max].
+    Double { min: f64, max: f64 },
+    /// One of `choices` when given; non-empty unless `may_be_empty`.
+    Str { choices: &'static [&'static str], may_be_empty: bool },
+    /// Exactly `len` finite numbers.
+    Doubles { len: usize },
+    /// Non-empty names.
+    Strings,
+}
+
+/// One parameter's contract: `dynamic` ones may change at run time, `safety` ones only while unlocked.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParamSpec {
+    pub name: &'static str,
+    pub contract: Contract,
+    pub dynamic: bool,
+    pub safety: bool,
+    pub description: &'static str,
+}
+
+const fn p(name: &'static str, contract: Contract, description: &'static str) -> ParamSpec {
+    ParamSpec { name, contract, dynamic: false, safety: false, description }
+}
+const fn dynamic(name: &'static str, contract: Contract, description: &'static str) -> ParamSpec {
+    ParamSpec { name, contract, dynamic: true, safety: false, description }
+}
+const fn safety(name: &'static str, contract: Contract, description: &'static str) -> ParamSpec {
+    ParamSpec { name, contract, dynamic: true, safety: true, description }
+}
+const ANY_STR: Contract = Contract::Str { choices: &[], may_be_empty: false };
+const TOPIC: Contract = ANY_STR;
+
+/// The one table of parameter contracts: start-up validation, run-time sets and `describe_parameters` read it.
+/// The caps keep every allocation the parameters size (N candidates × S steps, image and cloud buffers) bounded.
+pub const SPECS: &[ParamSpec] = &[
+    p("weights", ANY_STR, "safetensors weights (with the YAML sidecar beside them)"),
+    p("init_random_preset", Contract::Str { choices: &["", "lite", "tfpp"], may_be_empty: true }, "non-empty: run this preset with UNTRAINED seeded weights (tests, demos)"),
+    p("device", ANY_STR, "cpu | cuda | cuda:N"),
+    p("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads; 0 = all cores"),
+    dynamic("num_candidates", Contract::Int { min: 2, max: 1024 }, "trajectory candidates N (the variance needs 2)"),
+    dynamic("ddim_steps", Contract::Int { min: 1, max: 100 }, "DDIM steps S"),
+    dynamic("eta", Contract::Double { min: 0.0, max: 1.0 }, "DDIM eta (0 = deterministic)"),
+    p("seed", Contract::Int { min: 0, max: i32::MAX as i64 }, "noise seed; frame i uses seed + i"),
+    safety("safety_rule", Contract::Bool, "brake when the speed variance exceeds safety_lambda"),
+    safety("safety_lambda", Contract::Double { min: 0.0, max: 100.0 }, "brake threshold on the speed variance, (m/s)^2"),
+    dynamic("selection", Contract::Str { choices: &["random", "medoid", "mean"], may_be_empty: false }, "which candidate is followed"),
+    safety("input_timeout_s", Contract::Double { min: 0.02, max: 10.0 }, "an input older than this (s) brakes and reports ERROR"),
+    safety("plan_timeout_s", Contract::Double { min: 0.02, max: 10.0 }, "a plan whose sensor data is older than this (s) brakes and reports ERROR"),
+    p("lock_safety_parameters", Contract::Bool, "safety parameters are read-only at run time"),
+    p("sync_slop_s", Contract::Double { min: 0.0, max: 1.0 }, "camera/LiDAR approximate-time window (s)"),
+    p("sync_queue_size", Contract::Int { min: 1, max: 100 }, "camera/LiDAR pairing queue per topic"),
+    p("expected_rate_hz", Contract::Double { min: 0.1, max: 1000.0 }, "sensor rate diagnostics compare against"),
+    p("control_rate_hz", Contract::Double { min: 1.0, max: 1000.0 }, "control loop (fail-safe) rate"),
+    p("base_frame", ANY_STR, "frame of the published trajectories (REP-103)"),
+    p("vehicle_frames", Contract::Strings, "target-point frames that need no transform"),
+    p("world_frames", Contract::Strings, "target-point / route frames transformed with odometry"),
+    p("hardware_id", ANY_STR, "diagnostics hardware_id"),
+    p("use_sim_time", Contract::Bool, "stamp outputs with /clock; a stopped or backwards /clock makes the inputs stale"),
+    p("lidar.extrinsics", Contract::Doubles { len: 6 }, "LiDAR -> base_link x, y, z, roll, pitch, yaw (m, rad)"),
+    p("lidar.merge_previous_sweep", Contract::Bool, "merge the previous half sweep, moved by odometry"),
+    p("creep_after_s", Contract::Double { min: 0.0, max: 3600.0 }, "TF++ creep after standing this long (s); 0 = off"),
+    p("creep_reset_m", Contract::Double { min: 0.0, max: 1000.0 }, "metres driven before the creep clock restarts"),
+    p("route.min_distance", Contract::Double { min: 0.0, max: 1000.0 }, "TF++ route planner min distance (m)"),
+    p("route.max_distance", Contract::Double { min: 0.0, max: 10000.0 }, "TF++ route planner max distance (m)"),
+    p("limits.camera_max_pixels", Contract::Int { min: 1, max: crate::preprocess::image::MAX_IMAGE_SIDE as i64 * crate::preprocess::image::MAX_IMAGE_SIDE as i64 }, "larger images are malformed"),
+    p("limits.lidar_max_points", Contract::Int { min: 1, max: crate::preprocess::lidar::MAX_POINTS as i64 }, "larger clouds are malformed"),
+    p("limits.route_max_points", Contract::Int { min: 1, max: 1_000_000 }, "longer routes are malformed"),
+    p("test_only.fault_injection", Contract::Bool, "TEST ONLY: accept injected stalls, errors and panics on ~/test_only/inject_fault"),
+    p("topics.camera", TOPIC, "sensor_msgs/Image"),
+    p("topics.lidar", TOPIC, "sensor_msgs/PointCloud2"),
+    p("topics.target_point", TOPIC, "geometry_msgs/PointStamped"),
+    p("topics.route", TOPIC, "nav_msgs/Path"),
+    p("topics.speed", TOPIC, "std_msgs/Float32"),
+    p("topics.odometry", TOPIC, "nav_msgs/Odometry"),
+];
+
+pub fn spec(name: &str) -> Option<&'static ParamSpec> {
+    SPECS.iter().find(|s| s.name == name)
+}
+
+fn type_name(v: &ParameterValue) -> &'static str {
+    match v {
+        ParameterValue::NotSet => "not set",
+        ParameterValue::Boolean(_) => "bool",
+        ParameterValue::Integer(_) => "integer",
+        ParameterValue::Double(_) => "double",
+        ParameterValue::String(_) => "string",
+        ParameterValue::ByteArray(_) => "byte array",
+        ParameterValue::BooleanArray(_) => "bool array",
+        ParameterValue::IntegerArray(_) => "integer array",
+        ParameterValue::DoubleArray(_) => "double array",
+        ParameterValue::StringArray(_) => "string array",
+    }
+}
+
+impl ParamSpec {
+    /// The value's type must be the contract's (as rclcpp: an integer is no double) and in range.
+    pub fn check(&self, v: &ParameterValue) -> Result<(), String> {
+        let n = self.name;
+        let wrong = |want: &str| Err(format!("parameter `{n}` is {want}, got {}", type_name(v)));
+        match (self.contract, v) {
+            (_, ParameterValue::NotSet) => Err(format!("parameter `{n}` cannot be unset")),
+            (Contract::Bool, ParameterValue::Boolean(_)) => Ok(()),
+            (Contract::Bool, _) => wrong("a bool"),
+            (Contract::Int { min, max }, ParameterValue::Integer(i)) => {
+                if (min..=max).contains(i) {
+                    Ok(())
+                } else {
+                    Err(format!("parameter `{n}`={i} is outside [{min}, {max}]"))
+                }
+            }
+            (Contract::Int { .. }, _) => wrong("an integer"),
+            (Contract::Double { min, max }, ParameterValue::Double(x)) => {
+                if x.is_finite() && *x >= min && *x <= max {
+                    Ok(())
+                } else {
+                    Err(format!("parameter `{n}`={x} is outside [{min}, {max}] or not finite"))
+                }
+            }
+            (Contract::Double { .. }, _) => wrong("a double"),
+            (Contract::Str { choices, may_be_empty }, ParameterValue::String(s)) => {
+                if s.is_empty() && !may_be_empty {
+                    Err(format!("parameter `{n}` cannot be empty"))
+                } else if !choices.is_empty() && !choices.contains(&s.as_str()) {
+                    Err(format!("parameter `{n}`=`{s}` must be one of {choices:?}"))
+                } else {
+                    Ok(())
+                }
+            }
+            (Contract::Str { .. }, _) => wrong("a string"),
+            (Contract::Doubles { len }, ParameterValue::DoubleArray(x)) => {
+                if x.len() == len && x.iter().all(|v| v.is_finite()) {
+                    Ok(())
+                } else {
+                    Err(format!("parameter `{n}` needs {len} finite numbers, got {x:?}"))
+                }
+            }
+            (Contract::Doubles { .. }, _) => wrong("a double array"),
+            (Contract::Strings, ParameterValue::StringArray(x)) => {
+                if !x.is_empty() && x.iter().all(|s| !s.is_empty()) {
+                    Ok(())
+                } else {
+                    Err(format!("parameter `{n}` needs one or more non-empty names"))
+                }
+            }
+            (Contract::Strings, _) => wrong("a string array"),
+        }
+    }
+
+    /// `ParameterDescriptor` with the type, the range, `read_only`, and the choices as additional constraints.
+    pub fn descriptor(&self, lock_safety: bool) -> ros2_client::parameters::raw::ParameterDescriptor {
+        use ros2_client::parameters::raw::{FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType as T};
+        let (ty, ints, floats, extra) = match self.contract {
+            Contract::Bool => (T::BOOL, vec![], vec![], String::new()),
+            Contract::Int { min, max } => (T::INTEGER, vec![IntegerRange { from_value: min, to_value: max, step: 0 }], vec![], String::new()),
+            Contract::Double { min, max } => (T::DOUBLE, vec![], vec![FloatingPointRange { from_value: min, to_value: max, step: 0.0 }], "finite".into()),
+            Contract::Str { choices, .. } if !choices.is_empty() => (T::STRING, vec![], vec![], format!("one of: {}", choices.join(", "))),
+            Contract::Str { .. } => (T::STRING, vec![], vec![], "non-empty".into()),
+            Contract::Doubles { len } => (T::DOUBLE_ARRAY, vec![], vec![], format!("{len} finite numbers")),
+            Contract::Strings => (T::STRING_ARRAY, vec![], vec![], "non-empty names".into()),
+        };
+        ParameterDescriptor {
+            name: self.name.into(),
+            r#type: ty,
+            description: self.description.into(),
+            additional_constraints: extra,
+            read_only: !self.dynamic || (self.safety && lock_safety),
+            dynamic_typing: false,
+            floating_point_range: floats,
+            integer_range: ints,
+        }
+    }
+}
+
+/// A YAML scalar or list as a ROS parameter value (ints stay integers, as ROS parses `-p` values).
+pub fn to_ros_value(v: &serde_yaml::Value) -> ParameterValue {
+    use serde_yaml::Value as Y;
+    match v {
+        Y::Bool(b) => ParameterValue::Boolean(*b),
+        Y::Number(n) => match n.as_i64() {
+            Some(i) => ParameterValue::Integer(i),
+            None => ParameterValue::Double(n.as_f64().unwrap_or(f64::NAN)),
+        },
+        Y::String(s) => ParameterValue::String(s.clone()),
+        Y::Sequence(s) if s.iter().all(|x| x.is_number()) => ParameterValue::DoubleArray(s.iter().filter_map(|x| x.as_f64()).collect()),
+        Y::Sequence(s) if s.iter().all(|x| x.is_string()) => ParameterValue::StringArray(s.iter().filter_map(|x| x.as_str().map(String::from)).collect()),
+        _ => ParameterValue::NotSet,
+    }
+}
+
+fn from_ros_value(v: &ParameterValue) -> serde_yaml::Value {
+    use serde_yaml::Value as Y;
+    match v {
+        ParameterValue::NotSet => Y::Null,
+        ParameterValue::Boolean(b) => Y::Bool(*b),
+        ParameterValue::Integer(i) => Y::from(*i),
+        ParameterValue::Double(x) => Y::from(*x),
+        ParameterValue::String(s) => Y::String(s.clone()),
+        ParameterValue::ByteArray(b) => Y::Sequence(b.iter().map(|x| Y::from(*x)).collect()),
+        ParameterValue::BooleanArray(b) => Y::Sequence(b.iter().map(|x| Y::Bool(*x)).collect()),
+        ParameterValue::IntegerArray(a) => Y::Sequence(a.iter().map(|x| Y::from(*x)).collect()),
+        ParameterValue::DoubleArray(a) => Y::Sequence(a.iter().map(|x| Y::from(*x)).collect()),
+        ParameterValue::StringArray(a) => Y::Sequence(a.iter().map(|x| Y::String(x.clone())).collect()),
     }
 }
 

@@ -1,16 +1,18 @@
-//! Node state shared by the subscription tasks, the inference thread, the watchdog and diagnostics:
+//! Node state shared by the subscription tasks, the inference thread, the control loop and diagnostics:
 //! latest inputs with their arrival times, the camera/LiDAR approximate-time pairing, the latest-wins frame slot,
-//! and the counters diagnostics report.
+//! and the counters diagnostics report. Every age is on a monotonic clock: a ROS clock (sim time) can stop or jump
+//! back, so under `use_sim_time` the `/clock` stream is itself an input that must stay fresh and move forward.
 use super::msgs::*;
 use super::params::NodeParams;
+use super::safety::InferenceActivity;
 use crate::frames::XyRos;
 use crate::planning::route_target;
-use crate::preprocess::{CloudView, Encoding, ImageView, PointField as PF, Pose2};
+use crate::preprocess::{CloudView, Encoding, ImageView, PointField as PF, Pose2, PreprocessError};
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-/// Arrival time in seconds on the node's clock: ROS time (sim time under `use_sim_time`) when set, else monotonic.
+/// Arrival time: monotonic seconds since the node started.
 pub type Arrival = f64;
 
 /// Latest guidance inputs and when they arrived.
@@ -26,15 +28,28 @@ pub struct Inputs {
     pub route: VecDeque<[f64; 2]>,
     pub route_at: Option<Arrival>,
     pub pose: Option<(Pose2, Arrival)>,
-    camera_q: VecDeque<(Image, Instant)>,
-    lidar_q: VecDeque<(PointCloud2, Instant)>,
+    /// Under `use_sim_time`: the newest /clock value and when it arrived.
+    pub clock: Option<(Time, Arrival)>,
+    /// Inputs that arrived before this are stale: set when /clock jumps back or cannot be decoded, so that nothing
+    /// stamped on the old timeline drives the car.
+    pub valid_since: Arrival,
+    camera_q: VecDeque<(Image, Arrival)>,
+    lidar_q: VecDeque<(PointCloud2, Arrival)>,
+}
+
+impl Inputs {
+    pub fn queued(&self) -> (usize, usize) {
+        (self.camera_q.len(), self.lidar_q.len())
+    }
 }
 
 /// A paired camera/LiDAR frame and when its later half arrived.
 pub struct PairedFrame {
     pub image: Image,
     pub cloud: PointCloud2,
-    pub ready_at: Instant,
+    pub ready_at: Arrival,
+    /// When the inference thread took it.
+    pub taken_at: Arrival,
 }
 
 #[derive(Debug, Default)]
@@ -45,7 +60,9 @@ pub struct Stats {
     pub sync_drops: u64,
     /// Paired frames replaced in the slot before inference took them (latest wins).
     pub stale_frame_drops: u64,
+    /// Malformed messages by topic, and by `topic.class`.
     pub malformed: BTreeMap<String, u64>,
+    pub malformed_by_class: BTreeMap<String, u64>,
     pub frames_done: u64,
     pub frames_failed: u64,
     pub last_error: Option<String>,
@@ -55,6 +72,12 @@ pub struct Stats {
     pub brake_active: bool,
     pub brake_fired: u64,
     pub failsafe_ticks: u64,
+    /// Control-loop brakes by fault kind, and the current fault (None while driving).
+    pub brakes_by_fault: BTreeMap<&'static str, u64>,
+    pub fault: Option<String>,
+    /// Outputs dropped because their publisher was still busy with the previous frame (latest wins).
+    pub output_drops: u64,
+    pub panics: u64,
     /// Last 200 frames: (sensor-in → candidates-out, of which waiting for the inference thread, pipeline) in ms.
     pub timing: VecDeque<(f64, f64, f64)>,
     last_log: BTreeMap<String, Instant>,
@@ -71,17 +94,52 @@ pub struct Shared {
     world_frames: Vec<String>,
     route_min: f64,
     route_max: f64,
+    caps: Caps,
+    sim_time: bool,
+    activity: Mutex<InferenceActivity>,
     clock: std::sync::OnceLock<Box<dyn Fn() -> f64 + Send + Sync>>,
     epoch: Instant,
 }
+
+/// Per-topic size limits (parameters `limits.*`).
+#[derive(Debug, Clone, Copy)]
+struct Caps {
+    camera_pixels: u64,
+    lidar_points: u64,
+    route_points: usize,
+}
+
+/// |v| above this (m/s) is no road vehicle's speed.
+pub const MAX_SPEED_MPS: f64 = 100.0;
+/// Target points farther than this (m) are refused: TF++'s target is the next route point, tens of metres away.
+pub const MAX_TARGET_DISTANCE_M: f64 = 10_000.0;
 
 fn stamp(h: &Header) -> f64 {
     h.stamp.as_secs_f64()
 }
 
+/// Lock, ignoring poison: a panic elsewhere must not take the control path down with it.
+pub fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// PointCloud2 field descriptions in the preprocessor's terms.
 pub fn fields(msg: &PointCloud2) -> Vec<PF> {
     msg.fields.iter().map(|f| PF { name: f.name.clone(), offset: f.offset, datatype: f.datatype, count: f.count }).collect()
+}
+
+/// The message as the preprocessor's borrowed view, for `f`.
+pub fn fields_view<R>(m: &PointCloud2, f: impl FnOnce(CloudView) -> R) -> R {
+    let fl = fields(m);
+    f(CloudView { width: m.width, height: m.height, point_step: m.point_step, row_step: m.row_step, fields: &fl, is_bigendian: m.is_bigendian, data: &m.data })
+}
+
+/// A stamp whose nanoseconds are not below one second is not a time.
+fn stamp_check(h: &Header) -> Result<(), (&'static str, String)> {
+    if h.stamp.nanosec >= 1_000_000_000 {
+        return Err(("bad_stamp", format!("stamp nanosec {} ≥ 1e9", h.stamp.nanosec)));
+    }
+    Ok(())
 }
 
 impl Shared {
@@ -97,12 +155,15 @@ impl Shared {
             world_frames: p.world_frames.clone(),
             route_min: p.route_min_distance,
             route_max: p.route_max_distance,
+            caps: Caps { camera_pixels: p.camera_max_pixels.max(0) as u64, lidar_points: p.lidar_max_points.max(0) as u64, route_points: p.route_max_points.max(0) as usize },
+            sim_time: p.use_sim_time,
+            activity: Mutex::default(),
             clock: std::sync::OnceLock::new(),
             epoch: Instant::now(),
         }
     }
 
-    /// Use this clock (seconds) for input ages, e.g. the node's ROS time so that `use_sim_time` follows `/clock`.
+    /// Replace the monotonic clock (seconds); for tests that drive time by hand.
     pub fn set_clock(&self, f: Box<dyn Fn() -> f64 + Send + Sync>) {
         let _ = self.clock.set(f);
     }
@@ -114,9 +175,10 @@ impl Shared {
         }
     }
 
-    /// Count a malformed message; log it at most once per second per topic.
-    pub fn malformed(&self, topic: &str, why: &str) {
-        let mut s = self.stats.lock().unwrap();
+    /// Count a malformed message under its topic and class; log it at most once per second per topic.
+    pub fn malformed(&self, topic: &str, class: &str, why: &str) {
+        let mut s = lock(&self.stats);
+        *s.malformed_by_class.entry(format!("{topic}.{class}")).or_default() += 1;
         let n = {
             let c = s.malformed.entry(topic.to_string()).or_default();
             *c += 1;
@@ -130,32 +192,80 @@ impl Shared {
         }
     }
 
-    pub fn on_camera(&self, m: Image) {
-        let enc: Result<Encoding, _> = m.encoding.parse();
-        let check = enc.map_err(|e| e.to_string()).and_then(|encoding| {
-            ImageView { width: m.width, height: m.height, step: m.step, encoding, data: &m.data }.validate().map_err(|e| e.to_string())
-        });
-        if let Err(e) = check {
-            return self.malformed("camera", &e);
+    /// The checks every camera message passes before it is queued: the size cap, then the preprocessor's own.
+    pub fn check_camera(&self, m: &Image) -> Result<(), (&'static str, String)> {
+        let pixels = m.width as u64 * m.height as u64;
+        if pixels > self.caps.camera_pixels {
+            return Err(("over_cap", format!("{}x{} image exceeds limits.camera_max_pixels={}", m.width, m.height, self.caps.camera_pixels)));
         }
-        self.stats.lock().unwrap().camera_msgs += 1;
-        let mut i = self.inputs.lock().unwrap();
-        i.camera_at = Some(self.now());
-        i.camera_q.push_back((m, Instant::now()));
+        let encoding: Encoding = m.encoding.parse().map_err(|e: PreprocessError| (e.class(), e.to_string()))?;
+        if m.is_bigendian > 1 {
+            return Err(("bad_flag", format!("is_bigendian={} is not 0 or 1", m.is_bigendian)));
+        }
+        ImageView { width: m.width, height: m.height, step: m.step, encoding, data: &m.data }.validate().map_err(|e| (e.class(), e.to_string()))?;
+        stamp_check(&m.header)
+    }
+
+    pub fn check_lidar(&self, m: &PointCloud2) -> Result<(), (&'static str, String)> {
+        let points = m.width as u64 * m.height as u64;
+        if points > self.caps.lidar_points {
+            return Err(("over_cap", format!("{points} points exceed limits.lidar_max_points={}", self.caps.lidar_points)));
+        }
+        if m.point_step == 0 {
+            return Err(("zero_point_step", "point_step is 0".into()));
+        }
+        fields_view(m, |view| view.validate()).map_err(|e| (e.class(), e.to_string()))?;
+        stamp_check(&m.header)
+    }
+
+    pub fn on_camera(&self, m: Image) {
+        if let Err((class, why)) = self.check_camera(&m) {
+            return self.malformed("camera", class, &why);
+        }
+        lock(&self.stats).camera_msgs += 1;
+        let now = self.now();
+        let mut i = lock(&self.inputs);
+        i.camera_at = Some(now);
+        i.camera_q.push_back((m, now));
         self.try_pair(&mut i);
     }
 
     pub fn on_lidar(&self, m: PointCloud2) {
-        let f = fields(&m);
-        let view = CloudView { width: m.width, height: m.height, point_step: m.point_step, row_step: m.row_step, fields: &f, is_bigendian: m.is_bigendian, data: &m.data };
-        if let Err(e) = view.validate() {
-            return self.malformed("lidar", &e.to_string());
+        if let Err((class, why)) = self.check_lidar(&m) {
+            return self.malformed("lidar", class, &why);
         }
-        self.stats.lock().unwrap().lidar_msgs += 1;
-        let mut i = self.inputs.lock().unwrap();
-        i.lidar_at = Some(self.now());
-        i.lidar_q.push_back((m, Instant::now()));
+        lock(&self.stats).lidar_msgs += 1;
+        let now = self.now();
+        let mut i = lock(&self.inputs);
+        i.lidar_at = Some(now);
+        i.lidar_q.push_back((m, now));
         self.try_pair(&mut i);
+    }
+
+    /// Under `use_sim_time`: a /clock that goes backwards restarts the timeline, so everything received before
+    /// it is stale until it arrives again.
+    pub fn on_clock(&self, m: Clock) {
+        let now = self.now();
+        let mut i = lock(&self.inputs);
+        if let Some((last, _)) = i.clock {
+            if m.clock < last {
+                i.valid_since = now;
+                i.clock = Some((m.clock, now));
+                drop(i);
+                return self.malformed("clock", "backwards", &format!("/clock went back from {:.3} s to {:.3} s", last.as_secs_f64(), m.clock.as_secs_f64()));
+            }
+        }
+        i.clock = Some((m.clock, now));
+    }
+
+    /// A message on any topic that could not be decoded. On /clock it also invalidates the inputs so far: the
+    /// node no longer knows what time it is.
+    pub fn undecodable(&self, topic: &str, why: &str) {
+        if topic == "clock" {
+            let now = self.now();
+            lock(&self.inputs).valid_since = now;
+        }
+        self.malformed(topic, "undecodable", why);
     }
 
     /// Approximate-time pairing: the camera/LiDAR pair with the smallest stamp difference within `slop`;
@@ -172,12 +282,13 @@ impl Shared {
         }
         let mut drops = 0;
         if let Some((a, b, _)) = best {
+            // The pair's data is `ready_at` old when planning starts: the arrival of its later half.
             drops += a + b;
             i.camera_q.drain(..a);
             i.lidar_q.drain(..b);
             let (image, tc) = i.camera_q.pop_front().unwrap();
             let (cloud, tl) = i.lidar_q.pop_front().unwrap();
-            self.put_frame(PairedFrame { image, cloud, ready_at: tc.max(tl) });
+            self.put_frame(PairedFrame { image, cloud, ready_at: tc.max(tl), taken_at: f64::NAN });
         }
         while i.camera_q.len() > self.queue {
             i.camera_q.pop_front();
@@ -188,15 +299,15 @@ impl Shared {
             drops += 1;
         }
         if drops > 0 {
-            self.stats.lock().unwrap().sync_drops += drops as u64;
+            lock(&self.stats).sync_drops += drops as u64;
         }
     }
 
     /// Latest wins: a frame not yet taken is replaced.
     fn put_frame(&self, f: PairedFrame) {
-        let mut s = self.slot.lock().unwrap();
+        let mut s = lock(&self.slot);
         if s.0.is_some() {
-            self.stats.lock().unwrap().stale_frame_drops += 1;
+            lock(&self.stats).stale_frame_drops += 1;
         }
         s.0 = Some(f);
         self.ready.notify_one();
@@ -204,78 +315,116 @@ impl Shared {
 
     /// Block until a frame is ready; `None` after shutdown.
     pub fn wait_frame(&self) -> Option<PairedFrame> {
-        let mut s = self.slot.lock().unwrap();
+        let mut s = lock(&self.slot);
         loop {
             if s.1 {
                 return None;
             }
-            if let Some(f) = s.0.take() {
+            if let Some(mut f) = s.0.take() {
+                f.taken_at = self.now();
                 return Some(f);
             }
             s = self.ready.wait(s).unwrap();
         }
     }
 
+    /// The inference thread enters (true) or leaves (false) a frame.
+    pub fn set_busy(&self, busy: bool) {
+        let now = self.now();
+        lock(&self.activity).busy_since = busy.then_some(now);
+    }
+
+    pub fn set_inference_exited(&self) {
+        let mut a = lock(&self.activity);
+        a.exited = true;
+        a.busy_since = None;
+    }
+
+    pub fn activity(&self) -> InferenceActivity {
+        *lock(&self.activity)
+    }
+
     pub fn shutdown(&self) {
-        self.slot.lock().unwrap().1 = true;
+        lock(&self.slot).1 = true;
         self.ready.notify_all();
     }
 
     pub fn on_target(&self, m: PointStamped) {
         let (x, y) = (m.point.x, m.point.y);
-        if !(x.is_finite() && y.is_finite()) {
-            return self.malformed("target_point", "non-finite coordinates");
+        if !(x.is_finite() && y.is_finite() && m.point.z.is_finite()) {
+            return self.malformed("target_point", "non_finite", "non-finite coordinates");
         }
         let f = m.header.frame_id.trim_start_matches('/');
         let now = self.now();
-        let mut i = self.inputs.lock().unwrap();
+        let mut i = lock(&self.inputs);
+        if self.vehicle_frames.iter().any(|v| v == f) && x.hypot(y) > MAX_TARGET_DISTANCE_M {
+            drop(i);
+            return self.malformed("target_point", "out_of_range", &format!("target ({x:.1}, {y:.1}) is more than {MAX_TARGET_DISTANCE_M} m away"));
+        }
         if self.vehicle_frames.iter().any(|v| v == f) {
             i.target_vehicle = Some((XyRos { x: x as f32, y: y as f32 }, now));
         } else if self.world_frames.iter().any(|v| v == f) {
             i.target_world = Some(([x, y], now));
         } else {
             drop(i);
-            self.malformed("target_point", &format!("frame `{f}` is neither a vehicle frame {:?} nor a world frame {:?}", self.vehicle_frames, self.world_frames));
+            self.malformed("target_point", "unknown_frame", &format!("frame `{f}` is neither a vehicle frame {:?} nor a world frame {:?}", self.vehicle_frames, self.world_frames));
         }
     }
 
     pub fn on_route(&self, m: Path) {
         let f = m.header.frame_id.trim_start_matches('/');
         if !self.world_frames.iter().any(|v| v == f) {
-            return self.malformed("route", &format!("frame `{f}` is not a world frame {:?}", self.world_frames));
+            return self.malformed("route", "unknown_frame", &format!("frame `{f}` is not a world frame {:?}", self.world_frames));
+        }
+        if m.poses.is_empty() {
+            return self.malformed("route", "empty", "empty route");
+        }
+        if m.poses.len() > self.caps.route_points {
+            return self.malformed("route", "over_cap", &format!("{} route points exceed limits.route_max_points={}", m.poses.len(), self.caps.route_points));
         }
         let pts: VecDeque<[f64; 2]> = m.poses.iter().map(|p| [p.pose.position.x, p.pose.position.y]).collect();
-        if pts.is_empty() || pts.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
-            return self.malformed("route", "empty or non-finite route");
+        if pts.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
+            return self.malformed("route", "non_finite", "non-finite route point");
         }
-        let mut i = self.inputs.lock().unwrap();
+        let mut i = lock(&self.inputs);
         i.route = pts;
         i.route_at = Some(self.now());
     }
 
     pub fn on_speed(&self, m: Float32) {
         if !m.data.is_finite() {
-            return self.malformed("speed", "non-finite speed");
+            return self.malformed("speed", "non_finite", "non-finite speed");
+        }
+        if (m.data as f64).abs() > MAX_SPEED_MPS {
+            return self.malformed("speed", "out_of_range", &format!("speed {} m/s is beyond ±{MAX_SPEED_MPS}", m.data));
         }
         let now = self.now();
-        self.inputs.lock().unwrap().speed = Some((m.data as f64, now));
+        lock(&self.inputs).speed = Some((m.data as f64, now));
     }
 
     pub fn on_odometry(&self, m: Odometry) {
         let p = &m.pose.pose;
         let v = m.twist.twist.linear.x;
-        if ![p.position.x, p.position.y, v, p.orientation.z, p.orientation.w].iter().all(|x| x.is_finite()) {
-            return self.malformed("odometry", "non-finite pose or twist");
+        if ![p.position.x, p.position.y, v, p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w].iter().all(|x| x.is_finite()) {
+            return self.malformed("odometry", "non_finite", "non-finite pose or twist");
+        }
+        let q = &p.orientation;
+        let norm = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+        if (norm - 1.0).abs() > 0.01 {
+            return self.malformed("odometry", "bad_quaternion", &format!("orientation has norm {norm:.3}, not 1"));
+        }
+        if v.abs() > MAX_SPEED_MPS {
+            return self.malformed("odometry", "out_of_range", &format!("speed {v} m/s is beyond ±{MAX_SPEED_MPS}"));
         }
         let now = self.now();
-        let mut i = self.inputs.lock().unwrap();
+        let mut i = lock(&self.inputs);
         i.pose = Some((Pose2 { x: p.position.x, y: p.position.y, yaw: p.orientation.yaw() }, now));
         i.speed = Some((v, now));
     }
 
     /// The target point in the vehicle frame, the speed, and the pose, for planning now.
     pub fn guidance(&self) -> (Option<XyRos>, Option<f64>, Option<Pose2>) {
-        let mut i = self.inputs.lock().unwrap();
+        let mut i = lock(&self.inputs);
         let pose = i.pose.map(|p| p.0);
         let to_vehicle = |w: [f64; 2], p: Pose2| {
             let (dx, dy) = (w[0] - p.x, w[1] - p.y);
@@ -296,12 +445,16 @@ impl Shared {
         (target, i.speed.map(|s| s.0), pose)
     }
 
-    /// Names of required inputs that are missing or older than `timeout` seconds.
+    /// Names of required inputs that are missing, older than `timeout` seconds, or from before a clock fault.
     pub fn stale_inputs(&self, timeout: f64) -> Vec<&'static str> {
         let now = self.now();
-        let i = self.inputs.lock().unwrap();
-        let old = |t: Option<Arrival>| t.is_none_or(|t| now - t > timeout);
+        let i = lock(&self.inputs);
+        // `!(age <= timeout)`, so that a NaN age is stale too.
+        let old = |t: Option<Arrival>| t.is_none_or(|t| t < i.valid_since || !(now - t <= timeout));
         let mut v = vec![];
+        if self.sim_time && old(i.clock.map(|c| c.1)) {
+            v.push("clock");
+        }
         if old(i.camera_at) {
             v.push("camera");
         }
@@ -322,7 +475,7 @@ impl Shared {
 
     /// `timing`: (sensor-in → out, waiting, pipeline) in ms.
     pub fn frame_done(&self, ms: f64, speed_var: f64, brake: bool, timing: (f64, f64, f64)) {
-        let mut s = self.stats.lock().unwrap();
+        let mut s = lock(&self.stats);
         s.timing.push_back(timing);
         if s.timing.len() > 200 {
             s.timing.pop_front();
@@ -343,7 +496,7 @@ impl Shared {
     }
 
     pub fn frame_failed(&self, e: String) {
-        let mut s = self.stats.lock().unwrap();
+        let mut s = lock(&self.stats);
         s.frames_failed += 1;
         let now = Instant::now();
         let due = s.last_log.get("__frame").is_none_or(|t| now - *t >= Duration::from_secs(1));
@@ -355,11 +508,12 @@ impl Shared {
     }
 
     /// The three diagnostic_updater-style statuses: inference, inputs, uncertainty.
-    pub fn diagnostics(&self, node: &str, hw: &str, device: &str, expected_hz: f64, timeout: f64, lambda: Option<f64>) -> Vec<DiagnosticStatus> {
-        let stale = self.stale_inputs(timeout);
+    pub fn diagnostics(&self, c: &DiagContext) -> Vec<DiagnosticStatus> {
+        let (node, hw, device, expected_hz, lambda) = (c.node, c.hw, c.device, c.expected_hz, c.lambda);
+        let stale = self.stale_inputs(c.input_timeout_s);
         let ages: Vec<(String, String)> = {
             let now = self.now();
-            let i = self.inputs.lock().unwrap();
+            let i = lock(&self.inputs);
             let age = |t: Option<Arrival>| t.map(|t| format!("{:.3}", now - t)).unwrap_or_else(|| "never".into());
             vec![
                 ("camera_age_s".into(), age(i.camera_at)),
@@ -370,11 +524,13 @@ impl Shared {
                 ("route_points".into(), i.route.len().to_string()),
             ]
         };
-        let s = self.stats.lock().unwrap();
+        let s = lock(&self.stats);
         let kv = |k: &str, v: String| KeyValue { key: k.into(), value: v };
         let now = Instant::now();
         let rate = s.done_times.iter().filter(|t| now - **t <= Duration::from_secs(1)).count() as f64;
-        let (lvl, msg) = if s.last_error.is_some() {
+        let (lvl, msg) = if let Some(f) = &s.fault {
+            (DiagnosticStatus::ERROR, format!("braking: {f}"))
+        } else if s.last_error.is_some() {
             (DiagnosticStatus::ERROR, format!("model failure: {}", s.last_error.as_deref().unwrap_or("")))
         } else if s.frames_done == 0 {
             (DiagnosticStatus::STALE, "no frame processed yet".to_string())
@@ -401,7 +557,16 @@ impl Shared {
                 kv("queue_wait_ms_p50", pct(&s.timing, |t| t.1, 0.5)),
                 kv("queue_wait_ms_p95", pct(&s.timing, |t| t.1, 0.95)),
                 kv("frames_failed", s.frames_failed.to_string()),
-            ],
+                kv("inference_panics", s.panics.to_string()),
+                kv("plan_age_s", c.plan_age_s.map(|a| format!("{a:.3}")).unwrap_or_else(|| "never".into())),
+                kv("plan_timeout_s", format!("{:.3}", c.plan_timeout_s)),
+                kv("output_drops", s.output_drops.to_string()),
+                kv("parameter_sets_accepted", c.params_accepted.to_string()),
+                kv("parameter_sets_refused", c.params_refused.to_string()),
+            ]
+            .into_iter()
+            .chain(s.brakes_by_fault.iter().map(|(k, n)| kv(&format!("brake_ticks_{k}"), n.to_string())))
+            .collect(),
         };
         let malformed_total: u64 = s.malformed.values().sum();
         let mut values: Vec<KeyValue> = ages.into_iter().map(|(k, v)| KeyValue { key: k, value: v }).collect();
@@ -412,6 +577,9 @@ impl Shared {
         values.push(kv("malformed_total", malformed_total.to_string()));
         for (t, n) in &s.malformed {
             values.push(kv(&format!("malformed_{t}"), n.to_string()));
+        }
+        for (t, n) in &s.malformed_by_class {
+            values.push(kv(&format!("malformed.{t}"), n.to_string()));
         }
         values.push(kv("failsafe_brake_ticks", s.failsafe_ticks.to_string()));
         let (lvl, msg) = if !stale.is_empty() {
@@ -437,6 +605,20 @@ impl Shared {
         };
         vec![inference, inputs, uncertainty]
     }
+}
+
+/// What diagnostics need from outside the shared state.
+pub struct DiagContext<'a> {
+    pub node: &'a str,
+    pub hw: &'a str,
+    pub device: &'a str,
+    pub expected_hz: f64,
+    pub input_timeout_s: f64,
+    pub plan_timeout_s: f64,
+    pub lambda: Option<f64>,
+    pub plan_age_s: Option<f64>,
+    pub params_accepted: u64,
+    pub params_refused: u64,
 }
 
 /// Percentile of a derived quantity over the timing window, as a string ("n/a" when empty).
@@ -511,5 +693,101 @@ mod tests {
         assert_eq!(sh.guidance().0, Some(XyRos { x: 4.0, y: 2.0 }));
         sh.on_target(PointStamped { header: Header { frame_id: "camera".into(), ..Default::default() }, point: Point::default() });
         assert_eq!(sh.stats.lock().unwrap().malformed.get("target_point"), Some(&1));
+    }
+
+    /// Property test of the input state machine with the control gate: random arrivals (with stamp jitter, some
+    /// unpairable), sim-clock steps forward, backwards and undecodable, time jumps, plans and failed frames. An
+    /// oracle kept here from the same events says when anything is stale; then the gate must brake, and
+    /// otherwise it must drive. The pairing queues never exceed their bound.
+    #[test]
+    fn property_stale_means_brake_and_queues_stay_bounded() {
+        use crate::ros::safety::{Command, Gate, Planned};
+        use rand::{Rng, SeedableRng};
+        use std::sync::atomic::{AtomicU64, Ordering};
+        use std::sync::Arc;
+        const DRIVE: Command = Command { throttle: 0.3, steer: 0.0, brake: 0.0, linear_x: 2.0, angular_z: 0.0 };
+        let (input_timeout, plan_timeout) = (0.5, 0.3);
+        let mut checked = [0usize; 2];
+        for seed in 0..200u64 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let sim = rng.gen_bool(0.5);
+            let p = NodeParams { sync_queue_size: 4, sync_slop_s: 0.03, use_sim_time: sim, ..Default::default() };
+            let sh = Shared::new(&p);
+            let t = Arc::new(AtomicU64::new(1.0f64.to_bits()));
+            let t2 = t.clone();
+            sh.set_clock(Box::new(move || f64::from_bits(t2.load(Ordering::Relaxed))));
+            let now = || f64::from_bits(t.load(Ordering::Relaxed));
+            let mut gate = Gate::default();
+            // Oracle: arrival of each required input, the last clock fault, the plan, the failure flag.
+            let (mut cam, mut lid, mut spd, mut tgt, mut clk): (Option<f64>, Option<f64>, Option<f64>, Option<f64>, Option<f64>) = (None, None, None, None, None);
+            let (mut valid_since, mut plan_at, mut failed) = (f64::NEG_INFINITY, None::<f64>, false);
+            let mut sim_t = Time { sec: 100, nanosec: 0 };
+            let mut stamp = 50.0;
+            for _ in 0..400 {
+                match rng.gen_range(0..100) {
+                    0..=19 => {
+                        stamp += 0.05;
+                        sh.on_camera(img(stamp + rng.gen_range(-0.01..0.01)));
+                        cam = Some(now());
+                    }
+                    20..=39 => {
+                        // Sometimes far off the camera stamps: never pairs, must be dropped by the bound.
+                        let off = if rng.gen_bool(0.2) { 5.0 } else { rng.gen_range(-0.01..0.01) };
+                        sh.on_lidar(cloud(stamp + off));
+                        lid = Some(now());
+                    }
+                    40..=47 => {
+                        sh.on_speed(Float32 { data: 3.0 });
+                        spd = Some(now());
+                    }
+                    48..=52 => {
+                        sh.on_target(PointStamped { header: Header { frame_id: "base_link".into(), ..Default::default() }, point: Point { x: 20.0, y: 1.0, z: 0.0 } });
+                        tgt = Some(now());
+                    }
+                    53..=64 => {
+                        let back = rng.gen_bool(0.1);
+                        let next = if back { Time { sec: sim_t.sec - 3, ..sim_t } } else { Time { sec: sim_t.sec, nanosec: (sim_t.nanosec + 50_000_000) % 1_000_000_000 } };
+                        let next = if !back && next.nanosec < sim_t.nanosec { Time { sec: sim_t.sec + 1, ..next } } else { next };
+                        sh.on_clock(Clock { clock: next });
+                        // The first /clock has nothing to go back from.
+                        if back && clk.is_some() {
+                            valid_since = now();
+                        }
+                        sim_t = next;
+                        clk = Some(now());
+                    }
+                    65..=66 => {
+                        sh.undecodable("clock", "test");
+                        valid_since = now();
+                    }
+                    67..=84 => {
+                        let dt = if rng.gen_bool(0.05) { rng.gen_range(0.5..3.0) } else { rng.gen_range(0.0..0.08) };
+                        t.store((now() + dt).to_bits(), Ordering::Relaxed);
+                    }
+                    85..=95 => {
+                        if let Some(f) = lock(&sh.slot).0.take() {
+                            gate.on_plan(Planned { command: DRIVE, sensor_at: f.ready_at });
+                            plan_at = Some(f.ready_at);
+                            failed = false;
+                        }
+                    }
+                    _ => {
+                        gate.on_failure("test".into());
+                        failed = true;
+                    }
+                }
+                let (qc, ql) = lock(&sh.inputs).queued();
+                assert!(qc <= 4 && ql <= 4, "queues bounded: {qc} {ql}");
+                let n = now();
+                let old = |a: Option<f64>| a.is_none_or(|a| a < valid_since || n - a > input_timeout);
+                let stale = old(cam) || old(lid) || old(spd) || old(tgt) || (sim && old(clk));
+                let plan_stale = plan_at.is_none_or(|a| n - a > plan_timeout);
+                let expect_brake = stale || plan_stale || failed;
+                let got = gate.decide(n, plan_timeout, &sh.stale_inputs(input_timeout), sh.activity());
+                assert_eq!(got.is_err(), expect_brake, "seed {seed}: stale={stale} plan_stale={plan_stale} failed={failed}: {got:?} {:?} {:?}", [old(cam), old(lid), old(spd), old(tgt), old(clk)], sh.stale_inputs(input_timeout));
+                checked[got.is_ok() as usize] += 1;
+            }
+        }
+        assert!(checked[0] > 1000 && checked[1] > 1000, "both outcomes exercised: {checked:?}");
     }
 }
