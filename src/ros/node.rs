@@ -136,7 +136,7 @@ impl ControlOut {
     fn apply(&self, g: &Gate, sh: &Shared, dy: &Dynamic, plan_stamp: Option<Time>) {
         let now = sh.now();
         let stale = sh.stale_inputs(dy.input_timeout_s);
-        let verdict = g.decide(now, dy.plan_timeout_s, &stale, sh.activity());
+        let verdict = g.decide(now, dy.plan_timeout_s, &stale, sh.activity(), sh.valid_since());
         match (&verdict, plan_stamp) {
             (Ok(c), Some(stamp)) => self.publish(c, stamp),
             (Ok(_), None) => {} // a fresh plan went out when it was made
@@ -218,7 +218,7 @@ impl SideOutputs {
         self.ready.notify_all();
     }
 
-    fn run(&self) {
+    fn run(&self, sh: &Shared) {
         loop {
             let f = {
                 let mut s = lock(&self.slot);
@@ -232,7 +232,14 @@ impl SideOutputs {
                     s = self.ready.wait(s).unwrap_or_else(|e| e.into_inner());
                 }
             };
+            let t = std::time::Instant::now();
             self.publish(f);
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let mut s = lock(&sh.stats);
+            s.side_publish_ms.push_back(ms);
+            if s.side_publish_ms.len() > 200 {
+                s.side_publish_ms.pop_front();
+            }
         }
     }
 
@@ -479,8 +486,8 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         }
 
         {
-            let side = side.clone();
-            std::thread::Builder::new().name("side-outputs".into()).spawn(move || side.run())?;
+            let (side, sh) = (side.clone(), shared.clone());
+            std::thread::Builder::new().name("side-outputs".into()).spawn(move || side.run(&sh))?;
         }
         // Inference thread: owns the pipeline.
         let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();

@@ -47,6 +47,8 @@ pub enum Fault {
     /// frame (None when it is idle, waiting for sensors), `alive` whether it still runs.
     PlanStale { age_s: f64, timeout_s: f64, busy_s: Option<f64>, alive: bool },
     InferenceFailed(String),
+    /// The plan was made on inputs from before a /clock reset (sim time went back or became unreadable).
+    PlanBeforeClockReset,
     InputsStale(Vec<&'static str>),
     ShuttingDown,
 }
@@ -64,6 +66,7 @@ impl fmt::Display for Fault {
                 }
             }
             Fault::InferenceFailed(e) => write!(f, "inference failed: {e}"),
+            Fault::PlanBeforeClockReset => write!(f, "the plan predates a /clock reset"),
             Fault::InputsStale(v) => write!(f, "stale or missing input: {}", v.join(", ")),
             Fault::ShuttingDown => write!(f, "shutting down"),
         }
@@ -77,6 +80,7 @@ impl Fault {
             Fault::NoPlanYet => "no_plan",
             Fault::PlanStale { .. } => "plan_stale",
             Fault::InferenceFailed(_) => "inference_failed",
+            Fault::PlanBeforeClockReset => "clock_reset",
             Fault::InputsStale(_) => "inputs_stale",
             Fault::ShuttingDown => "shutdown",
         }
@@ -119,8 +123,8 @@ impl Gate {
     }
 
     /// The command to apply at `now`: the newest plan's, or a brake and its cause. `stale_inputs` are the required
-    /// inputs that are missing or older than their timeout.
-    pub fn decide(&self, now: Mono, plan_timeout_s: f64, stale_inputs: &[&'static str], activity: InferenceActivity) -> Result<Command, Fault> {
+    /// inputs that are missing or older than their timeout; inputs from before `valid_since` do not count.
+    pub fn decide(&self, now: Mono, plan_timeout_s: f64, stale_inputs: &[&'static str], activity: InferenceActivity, valid_since: Mono) -> Result<Command, Fault> {
         if self.shutdown {
             return Err(Fault::ShuttingDown);
         }
@@ -135,6 +139,9 @@ impl Gate {
         if !(age_s <= plan_timeout_s) {
             let busy_s = activity.busy_since.map(|t| now - t);
             return Err(Fault::PlanStale { age_s, timeout_s: plan_timeout_s, busy_s, alive: !activity.exited });
+        }
+        if p.sensor_at < valid_since {
+            return Err(Fault::PlanBeforeClockReset);
         }
         if !stale_inputs.is_empty() {
             return Err(Fault::InputsStale(stale_inputs.to_vec()));
@@ -153,23 +160,23 @@ mod tests {
     #[test]
     fn brakes_before_the_first_plan_and_after_the_deadline() {
         let mut g = Gate::default();
-        assert_eq!(g.decide(0.0, 0.3, &[], IDLE), Err(Fault::NoPlanYet));
+        assert_eq!(g.decide(0.0, 0.3, &[], IDLE, f64::NEG_INFINITY), Err(Fault::NoPlanYet));
         // Binary fractions, so that the ages are exact.
         g.on_plan(Planned { command: DRIVE, sensor_at: 10.0 });
-        assert_eq!(g.decide(10.25, 0.25, &[], IDLE), Ok(DRIVE), "exactly at the deadline is still fresh");
+        assert_eq!(g.decide(10.25, 0.25, &[], IDLE, f64::NEG_INFINITY), Ok(DRIVE), "exactly at the deadline is still fresh");
         let busy = InferenceActivity { busy_since: Some(10.125), exited: false };
-        match g.decide(10.375, 0.25, &[], busy) {
+        match g.decide(10.375, 0.25, &[], busy, f64::NEG_INFINITY) {
             Err(Fault::PlanStale { age_s, busy_s: Some(b), alive: true, .. }) => {
                 assert_eq!((age_s, b), (0.375, 0.25));
             }
             other => panic!("{other:?}"),
         }
         let dead = InferenceActivity { busy_since: None, exited: true };
-        let e = g.decide(11.0, 0.3, &[], dead).unwrap_err();
+        let e = g.decide(11.0, 0.3, &[], dead, f64::NEG_INFINITY).unwrap_err();
         assert!(e.to_string().contains("exited"), "{e}");
         // A plan whose sensor data is already old when it is done is stale at once.
         g.on_plan(Planned { command: DRIVE, sensor_at: 9.0 });
-        assert_eq!(g.decide(11.0, 0.3, &[], IDLE).unwrap_err().kind(), "plan_stale");
+        assert_eq!(g.decide(11.0, 0.3, &[], IDLE, f64::NEG_INFINITY).unwrap_err().kind(), "plan_stale");
     }
 
     #[test]
@@ -177,13 +184,17 @@ mod tests {
         let mut g = Gate::default();
         g.on_plan(Planned { command: DRIVE, sensor_at: 1.0 });
         g.on_failure("boom".into());
-        assert_eq!(g.decide(1.0, 0.3, &[], IDLE), Err(Fault::InferenceFailed("boom".into())));
+        assert_eq!(g.decide(1.0, 0.3, &[], IDLE, f64::NEG_INFINITY), Err(Fault::InferenceFailed("boom".into())));
         g.on_plan(Planned { command: DRIVE, sensor_at: 1.1 });
-        assert_eq!(g.decide(1.1, 0.3, &[], IDLE), Ok(DRIVE));
-        assert_eq!(g.decide(1.1, 0.3, &["lidar"], IDLE), Err(Fault::InputsStale(vec!["lidar"])));
+        assert_eq!(g.decide(1.1, 0.3, &[], IDLE, f64::NEG_INFINITY), Ok(DRIVE));
+        assert_eq!(g.decide(1.1, 0.3, &["lidar"], IDLE, f64::NEG_INFINITY), Err(Fault::InputsStale(vec!["lidar"])));
         g.shut_down();
         g.on_plan(Planned { command: DRIVE, sensor_at: 1.2 });
-        assert_eq!(g.decide(1.2, 0.3, &[], IDLE), Err(Fault::ShuttingDown));
+        assert_eq!(g.decide(1.2, 0.3, &[], IDLE, f64::NEG_INFINITY), Err(Fault::ShuttingDown));
         assert!(Command::BRAKE.is_full_brake() && !DRIVE.is_full_brake());
+        let mut g = Gate::default();
+        g.on_plan(Planned { command: DRIVE, sensor_at: 5.0 });
+        assert_eq!(g.decide(5.1, 0.3, &[], IDLE, 5.05), Err(Fault::PlanBeforeClockReset));
+        assert_eq!(g.decide(5.1, 0.3, &[], IDLE, 5.0), Ok(DRIVE));
     }
 }

@@ -77,6 +77,8 @@ pub struct Stats {
     pub fault: Option<String>,
     /// Outputs dropped because their publisher was still busy with the previous frame (latest wins).
     pub output_drops: u64,
+    /// Last 200 publishes of the non-control outputs, ms (a slow subscriber shows here, not in control).
+    pub side_publish_ms: VecDeque<f64>,
     pub panics: u64,
     /// Last 200 frames: (sensor-in → candidates-out, of which waiting for the inference thread, pipeline) in ms.
     pub timing: VecDeque<(f64, f64, f64)>,
@@ -340,6 +342,11 @@ impl Shared {
         a.busy_since = None;
     }
 
+    /// Inputs (and plans on inputs) from before this are stale.
+    pub fn valid_since(&self) -> Arrival {
+        lock(&self.inputs).valid_since
+    }
+
     pub fn activity(&self) -> InferenceActivity {
         *lock(&self.activity)
     }
@@ -550,17 +557,19 @@ impl Shared {
                 kv("rate_hz", format!("{rate:.1}")),
                 kv("expected_rate_hz", format!("{expected_hz:.1}")),
                 kv("frames_done", s.frames_done.to_string()),
-                kv("sensor_to_output_ms_p50", pct(&s.timing, |t| t.0, 0.5)),
-                kv("sensor_to_output_ms_p95", pct(&s.timing, |t| t.0, 0.95)),
-                kv("overhead_ms_p50", pct(&s.timing, |t| t.0 - t.2, 0.5)),
-                kv("overhead_ms_p95", pct(&s.timing, |t| t.0 - t.2, 0.95)),
-                kv("queue_wait_ms_p50", pct(&s.timing, |t| t.1, 0.5)),
-                kv("queue_wait_ms_p95", pct(&s.timing, |t| t.1, 0.95)),
+                kv("sensor_to_output_ms_p50", pct(s.timing.iter().map(|t| t.0), 0.5)),
+                kv("sensor_to_output_ms_p95", pct(s.timing.iter().map(|t| t.0), 0.95)),
+                kv("overhead_ms_p50", pct(s.timing.iter().map(|t| t.0 - t.2), 0.5)),
+                kv("overhead_ms_p95", pct(s.timing.iter().map(|t| t.0 - t.2), 0.95)),
+                kv("queue_wait_ms_p50", pct(s.timing.iter().map(|t| t.1), 0.5)),
+                kv("queue_wait_ms_p95", pct(s.timing.iter().map(|t| t.1), 0.95)),
                 kv("frames_failed", s.frames_failed.to_string()),
                 kv("inference_panics", s.panics.to_string()),
                 kv("plan_age_s", c.plan_age_s.map(|a| format!("{a:.3}")).unwrap_or_else(|| "never".into())),
                 kv("plan_timeout_s", format!("{:.3}", c.plan_timeout_s)),
                 kv("output_drops", s.output_drops.to_string()),
+                kv("side_publish_ms_p50", pct(s.side_publish_ms.iter().copied(), 0.5)),
+                kv("side_publish_ms_p95", pct(s.side_publish_ms.iter().copied(), 0.95)),
                 kv("parameter_sets_accepted", c.params_accepted.to_string()),
                 kv("parameter_sets_refused", c.params_refused.to_string()),
             ]
@@ -621,12 +630,12 @@ pub struct DiagContext<'a> {
     pub params_refused: u64,
 }
 
-/// Percentile of a derived quantity over the timing window, as a string ("n/a" when empty).
-fn pct(v: &VecDeque<(f64, f64, f64)>, f: impl Fn(&(f64, f64, f64)) -> f64, q: f64) -> String {
-    if v.is_empty() {
+/// Percentile of a window of values, as a string ("n/a" when empty).
+fn pct(v: impl IntoIterator<Item = f64>, q: f64) -> String {
+    let mut x: Vec<f64> = v.into_iter().collect();
+    if x.is_empty() {
         return "n/a".into();
     }
-    let mut x: Vec<f64> = v.iter().map(f).collect();
     x.sort_by(f64::total_cmp);
     format!("{:.2}", crate::planning::quantile_sorted(&x, q))
 }
@@ -783,7 +792,9 @@ mod tests {
                 let stale = old(cam) || old(lid) || old(spd) || old(tgt) || (sim && old(clk));
                 let plan_stale = plan_at.is_none_or(|a| n - a > plan_timeout);
                 let expect_brake = stale || plan_stale || failed;
-                let got = gate.decide(n, plan_timeout, &sh.stale_inputs(input_timeout), sh.activity());
+                let plan_reset = plan_at.is_some_and(|a| a < valid_since);
+                let expect_brake = expect_brake || plan_reset;
+                let got = gate.decide(n, plan_timeout, &sh.stale_inputs(input_timeout), sh.activity(), sh.valid_since());
                 assert_eq!(got.is_err(), expect_brake, "seed {seed}: stale={stale} plan_stale={plan_stale} failed={failed}: {got:?} {:?} {:?}", [old(cam), old(lid), old(spd), old(tgt), old(clk)], sh.stale_inputs(input_timeout));
                 checked[got.is_ok() as usize] += 1;
             }

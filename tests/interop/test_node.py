@@ -4,6 +4,7 @@ message definitions (built from msg/*.msg), numpy for Algorithm 1.
 Run it only inside its own network namespace (launch_scripts/test.sh does `unshare -n`); both sides are also
 configured for loopback-only discovery.
 """
+import json
 import math
 import os
 import signal
@@ -227,7 +228,8 @@ def world(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("interop")
     peer = Peer(tmp)
     node, log = start_node("--params-file", str(ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite",
-                           "-p", "safety_rule:=false", "-p", "expected_rate_hz:=10.0", "-p", "torch_threads:=1")
+                           "-p", "safety_rule:=false", "-p", "expected_rate_hz:=10.0", "-p", "torch_threads:=1",
+                           "-p", "lock_safety_parameters:=false")
     deadline = time.monotonic() + 30
     while not peer.take("diagnostics") and time.monotonic() < deadline:
         assert node.poll() is None, "node exited:\n" + "".join(log)
@@ -391,19 +393,27 @@ def test_malformed_messages_are_counted_and_survived(world):
         assert n_after - n_before == len(ms), f"{k}: {n_after - n_before} counted of {len(ms)} sent ({after})"
 
 
+def ros2_param(verb, *args, node="/endfuser"):
+    """examples/ros2_param: the node's rcl_interfaces services as `ros2 param` calls them. Returns (ok, reply)."""
+    exe = ROOT / "target" / "release" / "examples" / "ros2_param"
+    r = subprocess.run([str(exe), verb, node, *map(str, args)], env={**os.environ, **NODE_ENV}, capture_output=True, text=True, timeout=60)
+    lines = [line for line in r.stdout.splitlines() if line.startswith("{")]
+    assert lines, f"no reply from ros2_param {verb} {args}: {r.stdout} {r.stderr}"
+    return r.returncode == 0, json.loads(lines[-1])
+
+
 def set_param(name, value):
-    exe = ROOT / "target" / "release" / "examples" / "set_param"
-    return subprocess.run([str(exe), "/endfuser", name, str(value)], env={**os.environ, **NODE_ENV}, capture_output=True, text=True, timeout=60)
+    return ros2_param("set", name, value)
 
 
 def test_dynamic_parameters_through_parameter_services(world):
     """rcl_interfaces/SetParameters (as `ros2 param set` sends it) changes N, λ and the rule while running."""
     peer, node, bag, log = world
     for name, value in [("num_candidates", 64), ("safety_rule", "true"), ("safety_lambda", 0.25)]:
-        r = set_param(name, value)
-        assert r.returncode == 0, r.stdout + r.stderr
-    r = set_param("ddim_steps", 0)
-    assert r.returncode != 0 and "ddim_steps" in (r.stdout + r.stderr), "invalid values are rejected with a reason"
+        ok, r = set_param(name, value)
+        assert ok, r
+    ok, r = set_param("ddim_steps", 0)
+    assert not ok and "ddim_steps" in r["results"][0]["reason"], "invalid values are rejected with a reason"
     t0 = time.monotonic()
     replay(peer, bag)
     cands = peer.take("candidates", t0)[5:]
@@ -412,4 +422,4 @@ def test_dynamic_parameters_through_parameter_services(world):
     assert all(c.safety_brake == (c.speed_variance > 0.25) for c in cands), "the rule fires exactly above λ"
     assert all(c.ddim_steps == 2 for c in cands)
     for name, value in [("num_candidates", 128), ("safety_rule", "false")]:
-        assert set_param(name, value).returncode == 0
+        assert set_param(name, value)[0]
