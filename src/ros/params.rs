@@ -283,7 +283,7 @@ const TOPIC: Contract = ANY_STR;
 /// The caps keep every allocation the parameters size (N candidates × S steps, image and cloud buffers) bounded.
 pub const SPECS: &[ParamSpec] = &[
     p("weights", ANY_STR, "safetensors weights (with the YAML sidecar beside them)"),
-    p("init_random_preset", Contract::Str { choices: &["", "lite", "tfpp"], may_be_empty: true }, "non-empty: run this preset with UNTRAINED seeded weights (tests, demos)"),
+    p("init_random_preset", Contract::Str { choices: &[], may_be_empty: true }, "a model preset (lite, tfpp, ...): run it with UNTRAINED seeded weights instead of `weights` (tests, demos)"),
     p("device", ANY_STR, "cpu | cuda | cuda:N"),
     p("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads; 0 = all cores"),
     dynamic("num_candidates", Contract::Int { min: 2, max: 1024 }, "trajectory candidates N (the variance needs 2)"),
@@ -322,6 +322,40 @@ pub const SPECS: &[ParamSpec] = &[
     p("topics.speed", TOPIC, "std_msgs/Float32"),
     p("topics.odometry", TOPIC, "nav_msgs/Odometry"),
 ];
+
+/// The parameter table of the README, from [`SPECS`] and the defaults (a test keeps the README equal to it).
+pub fn markdown_table() -> String {
+    let defaults = NodeParams::default().values();
+    let mut out = String::from("| parameter | type and range | default | run time | what it does |\n|---|---|---|---|---|\n");
+    for s in SPECS {
+        let range = match s.contract {
+            Contract::Bool => "bool".to_string(),
+            Contract::Int { min, max } => format!("int [{min}, {max}]"),
+            Contract::Double { min, max } => format!("double [{min}, {max}]"),
+            Contract::Str { choices, .. } if !choices.is_empty() => format!("string: {}", choices.iter().map(|c| if c.is_empty() { "\"\"".to_string() } else { c.to_string() }).collect::<Vec<_>>().join(" \\| ")),
+            Contract::Str { .. } => "string".to_string(),
+            Contract::Doubles { len } => format!("{len} doubles"),
+            Contract::Strings => "string list".to_string(),
+        };
+        let default = match &defaults[s.name] {
+            ParameterValue::String(v) if v.is_empty() => "\"\"".to_string(),
+            ParameterValue::String(v) => format!("`{v}`"),
+            ParameterValue::Boolean(b) => b.to_string(),
+            ParameterValue::Integer(i) => i.to_string(),
+            ParameterValue::Double(x) => format!("{x:?}"),
+            ParameterValue::DoubleArray(v) => format!("{v:?}"),
+            ParameterValue::StringArray(v) => format!("{v:?}").replace('"', ""),
+            other => format!("{other:?}"),
+        };
+        let when = match (s.dynamic, s.safety) {
+            (false, _) => "start-up",
+            (true, false) => "dynamic",
+            (true, true) => "safety (locked by default)",
+        };
+        out += &format!("| `{}` | {range} | {default} | {when} | {} |\n", s.name, s.description.replace('|', "\\|"));
+    }
+    out
+}
 
 pub fn spec(name: &str) -> Option<&'static ParamSpec> {
     SPECS.iter().find(|s| s.name == name)
@@ -479,6 +513,13 @@ mod tests {
         assert!(e.contains("p.yaml") && e.contains("safety_lamda"), "{e}");
         let args = RosArgs { params: vec![("ddim_steps".into(), 0.into())], ..Default::default() };
         assert!(NodeParams::load(&args, "endfuser", "/endfuser").unwrap_err().to_string().contains("ddim_steps"));
+    }
+
+    #[test]
+    fn readme_parameter_table_is_the_contract_table() {
+        let readme = std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
+        let table = markdown_table();
+        assert!(readme.contains(&table), "README.md's parameter table differs from params::SPECS; paste this:\n{table}");
     }
 
     #[test]

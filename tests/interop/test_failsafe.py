@@ -60,6 +60,8 @@ class Stream:
         self.sent = []
         self.running = False
         self.pause = threading.Event()
+        self.skip = set()  # topic keys withheld (e.g. a LiDAR dropout)
+        self.last_sent = {}
 
     def frame(self, ns):
         P, peer = self.peer.msg, self.peer
@@ -77,7 +79,9 @@ class Stream:
             if not self.pause.is_set():
                 ns = time.time_ns()
                 for k, m in self.frame(ns).items():
-                    self.peer.writers[k].write(m)
+                    if k not in self.skip:
+                        self.peer.writers[k].write(m)
+                        self.last_sent[k] = time.monotonic()
                 self.sent.append((time.monotonic(), (ns // 10**9, ns % 10**9)))
             t_next += 1.0 / self.hz
             time.sleep(max(0.0, t_next - time.monotonic()))

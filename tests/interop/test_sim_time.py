@@ -1,56 +1,102 @@
-"""use_sim_time: with /clock paused, silent inputs are not stale; once /clock moves past the timeout they are.
-Diagnostics are stamped with sim time. Runs in its own network namespace, like test_node.py."""
+"""use_sim_time: outputs are stamped with /clock; input ages stay monotonic, and the /clock stream is an input of
+its own. A /clock that stops, jumps back, or cannot be decoded brakes the node, and the clock task lives on: when
+/clock and the inputs come back, so does control. Runs in its own network namespace, like test_node.py."""
+import dataclasses
 import threading
 import time
+import types as pytypes
 
+import cyclonedds.idl.types as t
 import pytest
 from cyclonedds.core import Policy, Qos
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.idl import IdlStruct
 from cyclonedds.pub import DataWriter
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 
 import test_node as tn
+from test_failsafe import Stream, assert_only_brakes, controls, is_brake, key, latest_diag, planned, wait_for
 
 pytestmark = pytest.mark.skipif(not tn.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 
+INPUT_TIMEOUT = 0.5
 
-def test_input_ages_follow_sim_time(tmp_path):
-    peer = tn.Peer(tmp_path)
-    clock_w = DataWriter(peer.dp, Topic(peer.dp, "rt/clock", peer.T.get("rosgraph_msgs/msg/Clock")), Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1)))
-    sim = {"t": 100.0, "run": True}
 
-    def tick():
-        while sim["run"]:
-            ns = int(sim["t"] * 1e9)
-            clock_w.write(peer.msg("rosgraph_msgs/msg/Clock", clock=peer.msg("builtin_interfaces/msg/Time", sec=ns // 10**9, nanosec=ns % 10**9)))
+class SimClock:
+    """/clock at 50 Hz from a thread; `run` false stops it, `t` can be set to jump."""
+
+    def __init__(self, peer):
+        self.w = DataWriter(peer.dp, Topic(peer.dp, "rt/clock", peer.T.get("rosgraph_msgs/msg/Clock")), Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1)))
+        self.peer, self.t, self.run, self.alive = peer, 100.0, True, True
+        threading.Thread(target=self._loop, daemon=True).start()
+
+    def _loop(self):
+        while self.alive:
+            if self.run:
+                ns = int(self.t * 1e9)
+                self.w.write(self.peer.msg("rosgraph_msgs/msg/Clock", clock=self.peer.msg("builtin_interfaces/msg/Time", sec=ns // 10**9, nanosec=ns % 10**9)))
+                self.t += 0.02
             time.sleep(0.02)
 
-    threading.Thread(target=tick, daemon=True).start()
-    node, log = tn.start_node("-p", "init_random_preset:=lite", "-p", "use_sim_time:=true", "-p", "torch_threads:=1")
+
+def test_clock_faults_brake_and_the_clock_task_survives(tmp_path):
+    peer = tn.Peer(tmp_path)
+    clock = SimClock(peer)
+    node, log = tn.start_node("-p", "init_random_preset:=lite", "-p", "use_sim_time:=true", "-p", "torch_threads:=1", "-p", "safety_rule:=false")
+    # A Clock type name with a one-byte layout, from its own participant: undecodable as rosgraph_msgs/Clock.
+    rogue = DomainParticipant(0)
+    Short = dataclasses.dataclass(pytypes.new_class("Short", (IdlStruct,), {"typename": "rosgraph_msgs::msg::dds_::Clock_"}, lambda ns: ns.update({"__annotations__": {"b": t.uint8}})))
+    garbage = DataWriter(rogue, Topic(rogue, "rt/clock", Short), Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1)))
     try:
-        deadline = time.monotonic() + 30
-        while not peer.take("diagnostics") and time.monotonic() < deadline:
-            time.sleep(0.1)
-        # One full set of inputs at sim time 100 s (replayed from a one-second bag), then silence.
-        bag = tmp_path / "one"
-        tn.make_bag(peer.ts, bag, 1.0, int(100e9))
-        tn.replay(peer, bag)
-        t_quiet = time.monotonic()
-        time.sleep(2.0)  # 2 s of wall time, 0 s of sim time
-        paused = [a for t, a in tn.peer_items(peer, "diagnostics") if t > t_quiet + 0.8]
-        assert paused, "diagnostics while the clock is paused"
-        st, vals = tn.diag_values(paused[-1], ": inputs")
-        assert st.level != 2, f"paused clock: inputs must not be stale ({st.message}, {vals})"
-        assert paused[-1].header.stamp.sec == 100, "diagnostics are stamped with sim time"
-        sim["t"] = 101.5  # the simulator moves on; no new data
-        t_move = time.monotonic()
-        time.sleep(1.5)
-        moved = [a for t, a in tn.peer_items(peer, "diagnostics") if t > t_move + 0.3]
-        st, _ = tn.diag_values(moved[-1], ": inputs")
-        assert st.level == 2 and "camera" in st.message, (st.level, st.message)
-        brakes = [c for t, c in tn.peer_items(peer, "control") if t > t_move and c.brake == 1.0]
-        assert brakes, "brake once sim time passes the timeout"
+        wait_for(lambda: peer.take("diagnostics"), 30, "diagnostics")
+        with Stream(peer) as s:
+            time.sleep(2.5)
+            assert planned(s, controls(peer, time.monotonic() - 1.0)), "driving under sim time:\n" + "".join(log[-20:])
+            st = tn.diag_values(peer.take("diagnostics")[-1], ": inference")[0]
+            ns = peer.take("diagnostics")[-1].header.stamp
+            assert abs(ns.sec + ns.nanosec * 1e-9 - clock.t) < 2.0, "diagnostics are stamped with sim time"
+
+            # 1. /clock stops while every sensor keeps coming.
+            clock.run = False
+            t_stop = time.monotonic()
+            time.sleep(1.5)
+            gate = [(tt, c) for tt, c in controls(peer, t_stop) if is_brake(c) and (tt, c) not in planned(s, controls(peer, t_stop))]
+            assert gate, "brake when /clock stops"
+            first = gate[0][0]
+            assert first - t_stop <= INPUT_TIMEOUT + 0.05 + 0.3, f"first brake {first - t_stop:.3f} s after /clock stopped"
+            assert_only_brakes(controls(peer, first, t_stop + 1.5), "clock stopped")
+            st, vals = latest_diag(peer, ": inputs")
+            assert st.level == 2 and "clock" in st.message, (st.level, st.message)
+            clock.run = True
+            time.sleep(1.5)
+            assert planned(s, controls(peer, time.monotonic() - 0.8)), "control resumes with /clock"
+
+            # 2. /clock jumps back 10 s: everything received before is stale, and so is the plan made on it.
+            back0 = int(latest_diag(peer, ": inputs")[1].get("malformed.clock.backwards", 0))
+            i_jump = len(s.sent)
+            clock.t -= 10.0
+            t_jump = time.monotonic()
+            time.sleep(1.5)
+            gate = [tt for tt, c in controls(peer, t_jump) if is_brake(c) and key(c.header.stamp) not in {k for _, k in s.sent}]
+            assert gate and gate[0] - t_jump <= 0.05 + 0.1, "brake at once when /clock goes back"
+            index = {k: i for i, (_, k) in enumerate(s.sent)}
+            old = [c for tt, c in controls(peer, gate[0]) if index.get(key(c.header.stamp), len(s.sent)) < i_jump - 2]
+            assert not old, f"{len(old)} plans on pre-jump inputs drove after the jump"
+            assert planned(s, controls(peer, t_jump + 0.8)), "control resumes on inputs after the jump"
+            assert int(latest_diag(peer, ": inputs")[1]["malformed.clock.backwards"]) == back0 + 1
+
+            # 3. An undecodable /clock message: counted, a brake, and the clock task lives on.
+            und0 = int(latest_diag(peer, ": inputs")[1].get("malformed.clock.undecodable", 0))
+            garbage.write(Short(b=1))
+            t_bad = time.monotonic()
+            time.sleep(1.5)
+            stamps = {k for _, k in s.sent}
+            assert [c for tt, c in controls(peer, t_bad, t_bad + 0.3) if is_brake(c) and key(c.header.stamp) not in stamps], "brake on an undecodable /clock"
+            assert int(latest_diag(peer, ": inputs")[1]["malformed.clock.undecodable"]) == und0 + 1
+            assert planned(s, controls(peer, t_bad + 0.8)), "the clock task survived: control resumes"
+        assert node.poll() is None, "".join(log[-20:])
     finally:
-        sim["run"] = False
+        clock.alive = False
         tn.stop_node(node)
         peer.running = False

@@ -1,0 +1,198 @@
+"""Soak with faults (a benchmark, not a test): the node with the shipped `lite` weights (N=128, 2 DDIM steps) fed at
+20 Hz by an independent Cyclone DDS peer (bgra8 1024x256 camera, 30k-point cloud, speed, target point) while faults
+arrive on a schedule:
+- every 10 s a burst of malformed messages (one per class of a rotating set);
+- every 2 min a LiDAR dropout (2 s) and, a minute later, a planner stall (1.5 s, injected through the TEST ONLY
+  topic);
+- every minute a parameter abuse (a refused set through the parameter service).
+
+Reports the RSS slope (MB/h) and growth after warm-up, the worst brake latency per fault kind, the candidate and
+planned-control rates, and the crash count; writes JSON and a PNG of RSS and control over time.
+
+Must run in its own network namespace (tools/soak.sh does):
+    unshare -n bash -c 'ip link set lo up && .venv/bin/python tests/interop/soak_node.py --minutes 30'
+"""
+import argparse
+import json
+import os
+import platform
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from cyclonedds.core import Policy, Qos
+from cyclonedds.pub import DataWriter
+from cyclonedds.topic import Topic
+from cyclonedds.util import duration
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import test_failsafe as fs  # noqa: E402
+import test_node as tn  # noqa: E402
+
+ap = argparse.ArgumentParser()
+ap.add_argument("--minutes", type=float, default=30.0)
+ap.add_argument("--warmup", type=float, default=60.0, help="seconds excluded from the RSS baseline and the rates")
+ap.add_argument("--json", default=str(tn.ROOT / "results" / "soak_30min.json"))
+ap.add_argument("--png", default=str(tn.ROOT / "results" / "soak_30min.png"))
+a = ap.parse_args()
+assert tn.in_own_netns(), "run me inside my own network namespace (see the docstring)"
+
+PLAN_TIMEOUT, INPUT_TIMEOUT, PERIOD = 0.3, 0.5, 0.05
+tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"endfuser_soak_{os.getpid()}"
+tmp.mkdir(parents=True, exist_ok=True)
+peer = tn.Peer(tmp)
+rel = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10))
+peer.fault_writer = DataWriter(peer.dp, Topic(peer.dp, "rt/endfuser/test_only/inject_fault", peer.T.get("std_msgs/msg/String")), rel)
+node, log = tn.start_node("--params-file", str(tn.ROOT / "params" / "endfuser.yaml"), "-p", "test_only.fault_injection:=true",
+                          "-p", f"plan_timeout_s:={PLAN_TIMEOUT}")
+fs.wait_for(lambda: peer.take("diagnostics") or node.poll() is not None, 60, "the node's first diagnostics")
+assert node.poll() is None, "".join(log)
+cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+print(f"CPU: {cpu}; {os.cpu_count()} cores; {a.minutes:.0f} min at 20 Hz")
+
+P = peer.msg
+now_hdr = lambda f: peer.header(time.time_ns(), f)  # noqa: E731
+fld = lambda n, o, dt=7: P("sensor_msgs/msg/PointField", name=n, offset=o, datatype=dt, count=1)  # noqa: E731
+xyz = [fld("x", 0), fld("y", 4), fld("z", 8)]
+MALFORMED = [
+    ("camera", lambda: P("sensor_msgs/msg/Image", header=now_hdr("cam"), height=256, width=1024, encoding="bgra8", is_bigendian=0, step=100, data=bytes(100))),
+    ("camera", lambda: P("sensor_msgs/msg/Image", header=now_hdr("cam"), height=4, width=8, encoding="yuv422", is_bigendian=0, step=32, data=bytes(128))),
+    ("lidar", lambda: P("sensor_msgs/msg/PointCloud2", header=now_hdr("lidar"), height=1, width=100, fields=xyz[:2], is_bigendian=False, point_step=12, row_step=1200, data=bytes(1200), is_dense=True)),
+    ("lidar", lambda: P("sensor_msgs/msg/PointCloud2", header=now_hdr("lidar"), height=1, width=10**7, fields=xyz, is_bigendian=False, point_step=12, row_step=12 * 10**7, data=b"", is_dense=True)),
+    ("speed", lambda: P("std_msgs/msg/Float32", data=float("nan"))),
+    ("target", lambda: P("geometry_msgs/msg/PointStamped", header=now_hdr("camera_link"), point=P("geometry_msgs/msg/Point", x=1.0, y=0.0, z=0.0))),
+]
+ABUSE = [("num_candidates", 2000000000), ("num_candidates", 300000), ("eta", ".nan"), ("weights", "/tmp/x"), ("safety_lambda", "50.0"), ("selection", "best")]
+
+events = []  # (kind, monotonic time, detail)
+rss = []
+t0 = time.monotonic()
+end = t0 + a.minutes * 60
+with fs.Stream(peer, hz=20.0) as s:
+    next_burst, next_abuse, next_drop, next_stall = t0 + 10, t0 + 45, t0 + 90, t0 + 150
+    i_burst = i_abuse = 0
+    while time.monotonic() < end:
+        now = time.monotonic()
+        if node.poll() is not None:
+            events.append(("crash", now, node.returncode))
+            break
+        if len(rss) == 0 or now - rss[-1][0] >= 5.0:
+            kb = int(next(l for l in open(f"/proc/{node.pid}/status") if l.startswith("VmRSS")).split()[1])
+            rss.append((now, kb))
+        if now >= next_burst:
+            for k in range(len(MALFORMED)):
+                topic, make = MALFORMED[(i_burst + k) % len(MALFORMED)]
+                peer.writers[topic].write(make())
+            events.append(("malformed_burst", now, len(MALFORMED)))
+            i_burst += 1
+            next_burst += 10
+        if now >= next_abuse:
+            name, value = ABUSE[i_abuse % len(ABUSE)]
+            ok, r = tn.ros2_param("set", name, value)
+            events.append(("parameter_abuse", now, {"name": name, "value": str(value), "refused": not ok}))
+            i_abuse += 1
+            next_abuse += 60
+        if now >= next_drop:
+            s.skip.add("lidar")
+            last_lidar = s.last_sent.get("lidar", now)
+            events.append(("lidar_dropout", now, {"last_lidar_sent": last_lidar}))
+            time.sleep(2.0)
+            s.skip.discard("lidar")
+            next_drop += 120
+        if now >= next_stall:
+            fs.inject(peer, "stall 1.5")
+            events.append(("planner_stall", now, {}))
+            next_stall += 120
+        time.sleep(0.02)
+    time.sleep(1.5)
+alive = node.poll() is None
+diag = {kv.key: kv.value for st in peer.take("diagnostics")[-1].status for kv in st.values} if peer.take("diagnostics") else {}
+tn.stop_node(node)
+peer.running = False
+
+stamps = {k for _, k in s.sent}
+ctl = fs.controls(peer)
+gate_brakes = np.array([t for t, c in ctl if fs.is_brake(c) and fs.key(c.header.stamp) not in stamps])
+planned_t = np.array([t for t, c in ctl if fs.key(c.header.stamp) in stamps])
+
+
+def first_brake_after(t):
+    later = gate_brakes[gate_brakes >= t]
+    return float(later[0]) if len(later) else None
+
+
+lat = {"planner_stall": [], "lidar_dropout": []}
+for kind, t, d in events:
+    if kind == "planner_stall":
+        # From the last control planned before the stall: its data was fresh then, so the deadline counts from it.
+        prev = planned_t[planned_t <= t]
+        fb = first_brake_after(t)
+        if fb is not None and len(prev):
+            lat[kind].append({"from_injection_s": fb - t, "from_last_plan_s": fb - float(prev[-1])})
+    if kind == "lidar_dropout":
+        fb = first_brake_after(t)
+        if fb is not None:
+            lat[kind].append({"from_last_lidar_s": fb - d["last_lidar_sent"]})
+# Brakes outside any fault window: a plan deadline too tight for this machine would show here.
+windows = [(t, t + {"planner_stall": 1.5, "lidar_dropout": 2.0}.get(k, 0.0) + 1.0) for k, t, _ in events if k in ("planner_stall", "lidar_dropout")]
+spurious = [b for b in gate_brakes if b >= t0 + a.warmup and not any(lo <= b <= hi for lo, hi in windows)]
+warm = t0 + a.warmup
+r = np.array([(t - t0, kb / 1024) for t, kb in rss])
+rw = r[r[:, 0] >= a.warmup]
+slope_mb_h = float(np.polyfit(rw[:, 0] / 3600, rw[:, 1], 1)[0]) if len(rw) > 2 else float("nan")
+growth = float((rw[-1, 1] - rw[0, 1]) / rw[0, 1] * 100) if len(rw) else float("nan")
+dur = time.monotonic() - warm
+cands = peer.take("candidates", warm)
+out = {
+    "cpu": cpu, "minutes": a.minutes, "warmup_s": a.warmup, "plan_timeout_s": PLAN_TIMEOUT, "input_timeout_s": INPUT_TIMEOUT,
+    "crashes": 0 if alive else 1, "node_alive_at_end": alive,
+    "rss_mib_after_warmup": float(rw[0, 1]), "rss_mib_end": float(rw[-1, 1]), "rss_growth_pct": growth, "rss_slope_mb_per_h": slope_mb_h,
+    "candidate_rate_hz": len(cands) / dur, "planned_control_rate_hz": float(np.sum(planned_t >= warm)) / dur,
+    "faults": {k: sum(1 for e in events if e[0] == k) for k in ["malformed_burst", "parameter_abuse", "lidar_dropout", "planner_stall"]},
+    "abuse_refused": all(e[2]["refused"] for e in events if e[0] == "parameter_abuse"),
+    "worst_brake_s": {
+        "planner_stall_from_last_plan": max((x["from_last_plan_s"] for x in lat["planner_stall"]), default=None),
+        "planner_stall_from_injection": max((x["from_injection_s"] for x in lat["planner_stall"]), default=None),
+        "lidar_dropout_from_last_lidar": max((x["from_last_lidar_s"] for x in lat["lidar_dropout"]), default=None),
+    },
+    "brakes_outside_fault_windows": len(spurious),
+    "brake_goal_s": {"planner_stall": PLAN_TIMEOUT + PERIOD, "lidar_dropout": INPUT_TIMEOUT + PERIOD},
+    "node_counters": {k: v for k, v in diag.items() if k.startswith(("malformed_", "brake_ticks_", "frames_", "parameter_sets", "inference_panics", "output_drops"))},
+    "rss_mib": r.tolist(), "events": [(k, t - t0, d if not isinstance(d, dict) else {kk: (vv - t0 if kk == "last_lidar_sent" else vv) for kk, vv in d.items()}) for k, t, d in events],
+}
+print(f"| measure | value | goal |\n|---|---:|---|")
+print(f"| crashes | {out['crashes']} | 0 |")
+print(f"| RSS after warm-up → end | {out['rss_mib_after_warmup']:.1f} → {out['rss_mib_end']:.1f} MiB ({growth:+.2f} %) | < 5 % |")
+print(f"| RSS slope | {slope_mb_h:+.2f} MB/h | |")
+print(f"| candidate rate | {out['candidate_rate_hz']:.2f} Hz | |")
+print(f"| planned control rate | {out['planned_control_rate_hz']:.2f} Hz | |")
+w = out["worst_brake_s"]
+fmt = lambda v: "n/a" if v is None else f"{v * 1e3:.0f} ms"  # noqa: E731
+print(f"| worst brake, planner stall (from the last fresh plan) | {fmt(w['planner_stall_from_last_plan'])} | ≤ {1e3 * (PLAN_TIMEOUT + PERIOD):.0f} ms |")
+print(f"| worst brake, planner stall (from the injection) | {fmt(w['planner_stall_from_injection'])} | |")
+print(f"| worst brake, LiDAR dropout (from the last LiDAR sent) | {fmt(w['lidar_dropout_from_last_lidar'])} | ≤ {1e3 * (INPUT_TIMEOUT + PERIOD):.0f} ms |")
+print(f"| fail-safe brakes outside fault windows | {len(spurious)} | 0 |")
+print(f"| faults | {out['faults']} | |")
+Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+Path(a.json).write_text(json.dumps(out, indent=1))
+try:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    ax1.plot(r[:, 0] / 60, r[:, 1])
+    ax1.set_ylabel("node RSS (MiB)")
+    ax1.set_title(f"soak with faults, {a.minutes:.0f} min at 20 Hz ({cpu})")
+    ax2.hist((planned_t - t0) / 60, bins=int(a.minutes * 6), alpha=0.7, label="planned controls per 10 s")
+    ax2.hist((gate_brakes - t0) / 60, bins=int(a.minutes * 6), alpha=0.7, label="fail-safe brakes per 10 s")
+    for k, t, _ in events:
+        if k in ("planner_stall", "lidar_dropout"):
+            ax2.axvline((t - t0) / 60, color="red" if k == "planner_stall" else "purple", lw=0.5)
+    ax2.set_xlabel("minutes")
+    ax2.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(a.png, dpi=100)
+except ImportError:
+    pass

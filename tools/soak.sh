@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Soak with faults (a benchmark, not a test): the node at 20 Hz for --minutes (default 30) under malformed bursts,
+# LiDAR dropouts, planner stalls and parameter abuse, in its own network namespace. Writes results/soak_30min.{json,png}.
+#   tools/soak.sh [--minutes 30] [--json F] [--png F]
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+./launch_scripts/setup.sh >/dev/null
+cargo build --release --locked --examples 2>&1 | grep -E "^error" -A5 || true
+unshare -n bash -c 'ip link set lo up && exec "$0" tests/interop/soak_node.py "$@"' "$ROOT/.venv/bin/python" "$@"
