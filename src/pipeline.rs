@@ -19,6 +19,8 @@ pub enum PipelineError {
     ModelOutput,
     #[error(transparent)]
     Steps(#[from] crate::model::diffusion::StepsOutOfRange),
+    #[error("num_candidates={0} is outside 1..={MAX_CANDIDATES}")]
+    Candidates(i64),
     #[error("model failure: {0}")]
     Torch(#[from] tch::TchError),
 }
@@ -74,6 +76,18 @@ pub struct SamplingConfig {
     pub seed: Option<i64>,
 }
 
+/// The most candidates one frame may sample: the bound that keeps the noise and decoder buffers finite whatever a
+/// caller asks for (the node's parameter contract is tighter).
+pub const MAX_CANDIDATES: i64 = 4096;
+
+fn check_candidates(n: i64) -> Result<(), PipelineError> {
+    if (1..=MAX_CANDIDATES).contains(&n) {
+        Ok(())
+    } else {
+        Err(PipelineError::Candidates(n))
+    }
+}
+
 pub struct Pipeline {
     pub model: Model,
     sampler: DdimSampler,
@@ -96,6 +110,7 @@ fn seeded_normal(buf: &mut Vec<f32>, seed: u64, n: usize) {
 
 impl Pipeline {
     pub fn new(model: Model, sampling: SamplingConfig, lidar: LidarConfig, planning: PlanningConfig) -> Result<Self, PipelineError> {
+        check_candidates(sampling.num_candidates)?;
         let d = &model.net.config().diffusion;
         let sampler = DdimSampler::new(&model.net.schedule, sampling.ddim_steps, sampling.eta, d.clip_sample)?;
         Ok(Self { model, sampler, sampling, image_pre: ImagePreprocessor::default(), lidar_pre: LidarPreprocessor::new(lidar), creep: crate::planning::Creep::new(planning.creep), planner: Planner::new(planning), frame_index: 0, noise: vec![] })
@@ -107,6 +122,7 @@ impl Pipeline {
 
     /// Change N, S or η between frames (the node's dynamic parameters).
     pub fn set_sampling(&mut self, sampling: SamplingConfig) -> Result<(), PipelineError> {
+        check_candidates(sampling.num_candidates)?;
         let clip = self.model.net.config().diffusion.clip_sample;
         self.sampler = DdimSampler::new(&self.model.net.schedule, sampling.ddim_steps, sampling.eta, clip)?;
         self.sampling = sampling;

@@ -143,3 +143,14 @@ fn seeded_sampling_is_the_same_in_parallel_threads() {
         assert!(p == &serial, "bit-identical candidates in every thread");
     }
 }
+
+/// A candidate count past the bound is refused before anything is allocated, and the pipeline keeps its sampling.
+#[test]
+fn candidate_counts_past_the_bound_are_refused() {
+    let mut p = pipeline();
+    for n in [0, endfuser::pipeline::MAX_CANDIDATES + 1, 2_000_000_000] {
+        let e = p.set_sampling(SamplingConfig { num_candidates: n, ddim_steps: 2, eta: 0.0, seed: Some(0) }).unwrap_err();
+        assert!(matches!(e, PipelineError::Candidates(m) if m == n), "{e}");
+        assert_eq!(p.sampling().num_candidates, 128);
+    }
+}
