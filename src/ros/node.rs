@@ -131,22 +131,22 @@ impl ControlOut {
         let _ = self.cmd_vel.publish(Twist { linear: Vector3 { x: c.linear_x, ..Default::default() }, angular: Vector3 { z: c.angular_z, ..Default::default() } });
     }
 
-    /// Decide under the gate's lock and publish: the plan's command (stamped with its sensor stamp, as the
-    /// simulator bridge expects) or a brake (stamped now). Records the fault for diagnostics.
-    fn apply(&self, g: &Gate, sh: &Shared, dy: &Dynamic, plan_stamp: Option<Time>) {
+    /// Decide under the gate's lock and publish: a just-offered plan's command (stamped with its sensor stamp, as
+    /// the simulator bridge expects) or a brake (stamped now). Records the fault for diagnostics.
+    fn apply(&self, g: &Gate, sh: &Shared, dy: &Dynamic, trigger: Trigger) {
         let now = sh.now();
         let stale = sh.stale_inputs(dy.input_timeout_s);
         let verdict = g.decide(now, dy.plan_timeout_s, &stale, sh.activity(), sh.valid_since());
-        match (&verdict, plan_stamp) {
-            (Ok(c), Some(stamp)) => self.publish(c, stamp),
-            (Ok(_), None) => {} // a fresh plan went out when it was made
+        match (&verdict, trigger) {
+            (Ok(c), Trigger::Plan(stamp)) => self.publish(c, stamp),
+            (Ok(_), _) => {} // the control loop's check of a fresh plan: it went out when it was made
             (Err(_), _) => self.publish(&Command::BRAKE, self.clock.now()),
         }
         let mut s = lock(&sh.stats);
         match verdict {
             Ok(_) => s.fault = None,
             Err(f) => {
-                if plan_stamp.is_none() {
+                if trigger == Trigger::Tick {
                     s.failsafe_ticks += 1;
                     *s.brakes_by_fault.entry(f.kind()).or_default() += 1;
                 }
@@ -158,30 +158,38 @@ impl ControlOut {
     fn on_plan(&self, sh: &Shared, dy: &Dynamic, p: Planned, stamp: Time) {
         let mut g = lock(&self.gate);
         g.on_plan(p);
-        self.apply(&g, sh, dy, Some(stamp));
+        self.apply(&g, sh, dy, Trigger::Plan(stamp));
     }
 
     fn on_failure(&self, sh: &Shared, dy: &Dynamic, why: String) {
         let mut g = lock(&self.gate);
         g.on_failure(why);
-        self.apply(&g, sh, dy, Some(self.clock.now()));
+        self.apply(&g, sh, dy, Trigger::Failure);
     }
 
     /// The control loop's check, every period.
     fn tick(&self, sh: &Shared, dy: &Dynamic) {
         let g = lock(&self.gate);
-        self.apply(&g, sh, dy, None);
+        self.apply(&g, sh, dy, Trigger::Tick);
     }
 
     fn shut_down(&self, sh: &Shared, dy: &Dynamic) {
         let mut g = lock(&self.gate);
         g.shut_down();
-        self.apply(&g, sh, dy, None);
+        self.apply(&g, sh, dy, Trigger::Tick);
     }
 
     fn plan_age(&self, now: f64) -> Option<f64> {
         lock(&self.gate).newest_sensor_at().map(|t| now - t)
     }
+}
+
+/// Why the gate is asked: a finished plan (with its sensor stamp), a failed frame, or the control loop's period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Trigger {
+    Plan(Time),
+    Failure,
+    Tick,
 }
 
 /// What one frame publishes besides control.

@@ -43,11 +43,37 @@ PLAN_TIMEOUT, INPUT_TIMEOUT, PERIOD = 0.3, 0.5, 0.05
 tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"endfuser_soak_{os.getpid()}"
 tmp.mkdir(parents=True, exist_ok=True)
 peer = tn.Peer(tmp)
+# The peer keeps only what the soak reads, as small tuples: storing 30 minutes of candidate and marker objects
+# (millions of Python objects) made the garbage collector stall the sensor thread for seconds.
+peer.running = False
+peer.thread.join()
+got = {"control": [], "candidates": [], "diagnostics": []}
+
+
+def poll():
+    readers = {k: peer.readers[k] for k in got}
+    while peer_alive[0]:
+        for k, r in readers.items():
+            for smp in r.take(N=100):
+                if type(smp).__name__ == "InvalidSample":
+                    continue
+                t = time.monotonic()
+                if k == "control":
+                    got[k].append((t, fs.key(smp.header.stamp), fs.is_brake(smp)))
+                elif k == "candidates":
+                    got[k].append(t)
+                else:
+                    got[k][:] = [smp]
+        time.sleep(0.005)
+
+
+peer_alive = [True]
+threading.Thread(target=poll, daemon=True).start()
 rel = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10))
 peer.fault_writer = DataWriter(peer.dp, Topic(peer.dp, "rt/endfuser/test_only/inject_fault", peer.T.get("std_msgs/msg/String")), rel)
 node, log = tn.start_node("--params-file", str(tn.ROOT / "params" / "endfuser.yaml"), "-p", "test_only.fault_injection:=true",
                           "-p", f"plan_timeout_s:={PLAN_TIMEOUT}")
-fs.wait_for(lambda: peer.take("diagnostics") or node.poll() is not None, 60, "the node's first diagnostics")
+fs.wait_for(lambda: got["diagnostics"] or node.poll() is not None, 60, "the node's first diagnostics")
 assert node.poll() is None, "".join(log)
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
 print(f"CPU: {cpu}; {os.cpu_count()} cores; {a.minutes:.0f} min at 20 Hz")
@@ -66,6 +92,8 @@ MALFORMED = [
 ]
 ABUSE = [("num_candidates", 2000000000), ("num_candidates", 300000), ("eta", ".nan"), ("weights", "/tmp/x"), ("safety_lambda", "50.0"), ("selection", "best")]
 
+import resource  # noqa: E402
+cpu0 = resource.getrusage(resource.RUSAGE_SELF)
 events = []  # (kind, monotonic time, detail)
 rss = []
 t0 = time.monotonic()
@@ -108,14 +136,17 @@ with fs.Stream(peer, hz=20.0) as s:
         time.sleep(0.02)
     time.sleep(1.5)
 alive = node.poll() is None
-diag = {kv.key: kv.value for st in peer.take("diagnostics")[-1].status for kv in st.values} if peer.take("diagnostics") else {}
+cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+harness_cpu = (cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime) / (time.monotonic() - t0)
+diag = {kv.key: kv.value for st in got["diagnostics"][-1].status for kv in st.values} if got["diagnostics"] else {}
 tn.stop_node(node)
-peer.running = False
+peer_alive[0] = False
 
 stamps = {k for _, k in s.sent}
-ctl = fs.controls(peer)
-gate_brakes = np.array([t for t, c in ctl if fs.is_brake(c) and fs.key(c.header.stamp) not in stamps])
-planned_t = np.array([t for t, c in ctl if fs.key(c.header.stamp) in stamps])
+gate_brakes = np.array([t for t, k, brake in got["control"] if brake and k not in stamps])
+planned_t = np.array([t for t, k, _ in got["control"] if k in stamps])
+# Gaps in what the harness itself sent (it shares the two cores): a brake after such a gap is the node doing its job.
+send_t = np.array([t for t, _ in s.sent])
 
 
 def first_brake_after(t):
@@ -137,14 +168,24 @@ for kind, t, d in events:
             lat[kind].append({"from_last_lidar_s": fb - d["last_lidar_sent"]})
 # Brakes outside any fault window: a plan deadline too tight for this machine would show here.
 windows = [(t, t + {"planner_stall": 1.5, "lidar_dropout": 2.0}.get(k, 0.0) + 1.0) for k, t, _ in events if k in ("planner_stall", "lidar_dropout")]
-spurious = [b for b in gate_brakes if b >= t0 + a.warmup and not any(lo <= b <= hi for lo, hi in windows)]
+outside = [b for b in gate_brakes if b >= t0 + a.warmup and not any(lo <= b <= hi for lo, hi in windows)]
+
+
+def sensor_gap_before(b):
+    prev = send_t[send_t <= b]
+    return b - prev[-1] if len(prev) else float("inf")
+
+
+harness_gap = [b for b in outside if sensor_gap_before(b) > 0.2]
+spurious = [b for b in outside if sensor_gap_before(b) <= 0.2]
 warm = t0 + a.warmup
 r = np.array([(t - t0, kb / 1024) for t, kb in rss])
 rw = r[r[:, 0] >= a.warmup]
 slope_mb_h = float(np.polyfit(rw[:, 0] / 3600, rw[:, 1], 1)[0]) if len(rw) > 2 else float("nan")
 growth = float((rw[-1, 1] - rw[0, 1]) / rw[0, 1] * 100) if len(rw) else float("nan")
 dur = time.monotonic() - warm
-cands = peer.take("candidates", warm)
+cands = [t for t in got["candidates"] if t >= warm]
+gaps = np.diff(send_t[send_t >= warm])
 out = {
     "cpu": cpu, "minutes": a.minutes, "warmup_s": a.warmup, "plan_timeout_s": PLAN_TIMEOUT, "input_timeout_s": INPUT_TIMEOUT,
     "crashes": 0 if alive else 1, "node_alive_at_end": alive,
@@ -157,7 +198,12 @@ out = {
         "planner_stall_from_injection": max((x["from_injection_s"] for x in lat["planner_stall"]), default=None),
         "lidar_dropout_from_last_lidar": max((x["from_last_lidar_s"] for x in lat["lidar_dropout"]), default=None),
     },
-    "brakes_outside_fault_windows": len(spurious),
+    "brakes_outside_fault_windows": len(outside),
+    "brakes_outside_fault_windows_after_a_harness_send_gap": len(harness_gap),
+    "brakes_outside_fault_windows_with_inputs_flowing": len(spurious),
+    "harness_cpu_cores": harness_cpu,
+    "harness_send_gap_s": {"p50": float(np.median(gaps)), "p99": float(np.percentile(gaps, 99)), "max": float(gaps.max())},
+    "brake_times_outside_fault_windows_s": [float(b - t0) for b in outside],
     "brake_goal_s": {"planner_stall": PLAN_TIMEOUT + PERIOD, "lidar_dropout": INPUT_TIMEOUT + PERIOD},
     "node_counters": {k: v for k, v in diag.items() if k.startswith(("malformed_", "brake_ticks_", "frames_", "parameter_sets", "inference_panics", "output_drops"))},
     "rss_mib": r.tolist(), "events": [(k, t - t0, d if not isinstance(d, dict) else {kk: (vv - t0 if kk == "last_lidar_sent" else vv) for kk, vv in d.items()}) for k, t, d in events],
@@ -173,7 +219,10 @@ fmt = lambda v: "n/a" if v is None else f"{v * 1e3:.0f} ms"  # noqa: E731
 print(f"| worst brake, planner stall (from the last fresh plan) | {fmt(w['planner_stall_from_last_plan'])} | ≤ {1e3 * (PLAN_TIMEOUT + PERIOD):.0f} ms |")
 print(f"| worst brake, planner stall (from the injection) | {fmt(w['planner_stall_from_injection'])} | |")
 print(f"| worst brake, LiDAR dropout (from the last LiDAR sent) | {fmt(w['lidar_dropout_from_last_lidar'])} | ≤ {1e3 * (INPUT_TIMEOUT + PERIOD):.0f} ms |")
-print(f"| fail-safe brakes outside fault windows | {len(spurious)} | 0 |")
+print(f"| fail-safe brakes outside fault windows: after a > 0.2 s gap in the harness's own sending | {len(harness_gap)} | |")
+print(f"| fail-safe brakes outside fault windows, inputs flowing | {len(spurious)} | 0 |")
+print(f"| harness CPU use (the peer shares the two cores) | {harness_cpu:.2f} cores | |")
+print(f"| harness send interval p50 / p99 / max | {1e3 * np.median(gaps):.0f} / {1e3 * np.percentile(gaps, 99):.0f} / {1e3 * gaps.max():.0f} ms | 50 ms |")
 print(f"| faults | {out['faults']} | |")
 Path(a.json).parent.mkdir(parents=True, exist_ok=True)
 Path(a.json).write_text(json.dumps(out, indent=1))
@@ -183,6 +232,7 @@ try:
     import matplotlib.pyplot as plt
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     ax1.plot(r[:, 0] / 60, r[:, 1])
+    ax1.set_ylim(bottom=0)
     ax1.set_ylabel("node RSS (MiB)")
     ax1.set_title(f"soak with faults, {a.minutes:.0f} min at 20 Hz ({cpu})")
     ax2.hist((planned_t - t0) / 60, bins=int(a.minutes * 6), alpha=0.7, label="planned controls per 10 s")
