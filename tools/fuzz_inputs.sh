@@ -7,5 +7,5 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 ./launch_scripts/setup.sh >/dev/null
 source launch_scripts/env.sh
-cargo build --release --locked --examples 2>&1 | grep -E "^error" -A5 || true
+cargo build --release --locked --quiet --examples
 exec ./target/release/examples/fuzz_inputs --json results/fuzz_inputs.json "$@"

@@ -6,5 +6,6 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 ./launch_scripts/setup.sh >/dev/null
-cargo build --release --locked --examples 2>&1 | grep -E "^error" -A5 || true
+source launch_scripts/env.sh
+cargo build --release --locked --quiet --bins --examples
 unshare -n bash -c 'ip link set lo up && exec "$0" tests/interop/soak_node.py "$@"' "$ROOT/.venv/bin/python" "$@"

@@ -429,12 +429,26 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let shared = Arc::new(Shared::new(&params));
     let injected = Arc::new(Mutex::new(Injected::default()));
     let d2 = dyn_shared.clone();
+    // rclcpp's /parameter_events: one event per accepted request, with the changed values.
+    let param_events: Publisher<ros2_client::parameters::raw::ParameterEvent> = node.create_publisher(&ctx.get_parameter_events_topic(), None)?;
+    let (c2, fq2) = (clock.clone(), fq.clone());
     let param_server = Arc::new(ParamServer::new(
         params.clone(),
         Box::new(move |p, changes| {
             *lock(&d2) = Dynamic::from_params(p);
             for (name, v) in changes {
                 log::info!("parameter {name} set to {v:?}");
+            }
+            let changed = changes.iter().map(|(name, value)| ros2_client::Parameter { name: name.clone(), value: value.clone() }.into()).collect();
+            let event = ros2_client::parameters::raw::ParameterEvent {
+                stamp: ros2_client::builtin_interfaces::Time::from_nanos(c2.nanos()),
+                node: fq2.clone(),
+                new_parameters: vec![],
+                changed_parameters: changed,
+                deleted_parameters: vec![],
+            };
+            if let Err(e) = param_events.publish(event) {
+                log::warn!("parameter event: {e:?}");
             }
         }),
     ));

@@ -407,13 +407,21 @@ def set_param(name, value):
 
 
 def test_dynamic_parameters_through_parameter_services(world):
-    """rcl_interfaces/SetParameters (as `ros2 param set` sends it) changes N, λ and the rule while running."""
+    """rcl_interfaces/SetParameters (as `ros2 param set` sends it) changes N, λ and the rule while running, and each
+    accepted set is announced on /parameter_events."""
     peer, node, bag, log = world
+    events = DataReader(peer.dp, Topic(peer.dp, "rt/parameter_events", peer.T.get("rcl_interfaces/msg/ParameterEvent")),
+                        Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(100)))
+    time.sleep(1.0)
     for name, value in [("num_candidates", 64), ("safety_rule", "true"), ("safety_lambda", 0.25)]:
         ok, r = set_param(name, value)
         assert ok, r
     ok, r = set_param("ddim_steps", 0)
     assert not ok and "ddim_steps" in r["results"][0]["reason"], "invalid values are rejected with a reason"
+    got = [e for e in events.take(N=100) if type(e).__name__ != "InvalidSample"]
+    changed = [(p.name, p.value.integer_value, p.value.double_value) for e in got if e.node == "/endfuser" for p in e.changed_parameters]
+    assert [c[0] for c in changed] == ["num_candidates", "safety_rule", "safety_lambda"], changed
+    assert changed[0][1] == 64 and math.isclose(changed[2][2], 0.25), changed
     t0 = time.monotonic()
     replay(peer, bag)
     cands = peer.take("candidates", t0)[5:]
