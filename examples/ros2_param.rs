@@ -24,15 +24,10 @@ fn value(s: &str) -> Result<ParameterValue> {
     if s == "!notset" {
         return Ok(ParameterValue::NotSet);
     }
-    Ok(match serde_yaml::from_str::<serde_yaml::Value>(s)? {
-        serde_yaml::Value::Bool(b) => ParameterValue::Boolean(b),
-        serde_yaml::Value::Number(n) if n.is_i64() => ParameterValue::Integer(n.as_i64().unwrap()),
-        serde_yaml::Value::Number(n) => ParameterValue::Double(n.as_f64().unwrap()),
-        serde_yaml::Value::String(s) => ParameterValue::String(s),
-        serde_yaml::Value::Sequence(v) if v.iter().all(|x| x.is_number()) => ParameterValue::DoubleArray(v.iter().filter_map(|x| x.as_f64()).collect()),
-        serde_yaml::Value::Sequence(v) => ParameterValue::StringArray(v.iter().map(|x| x.as_str().unwrap_or_default().to_string()).collect()),
-        other => bail!("cannot send {other:?}"),
-    })
+    match endfuser::ros::params::to_ros_value(&serde_yaml::from_str(s)?) {
+        ParameterValue::NotSet => bail!("cannot send `{s}`"),
+        v => Ok(v),
+    }
 }
 
 fn pairs(rest: &[String]) -> Result<Vec<raw::Parameter>> {
