@@ -8,11 +8,11 @@
 # tick), more when a route runs to its timeout or the CPU is shared. A repetition is deterministic: the same seed
 # gives the same drives (the sampling noise comes from each route's own generator).
 # Repetitions can also be added later, one sampling seed at a time: SEED=1 launch_scripts/eval_ablation.sh 1 none
-# writes results/eval_lite_seed1.json (and so on per configuration), and ablation_table.py pools every repetition
+# writes results/eval_lite_seed1.json (and so on per configuration), and tools/ablation_table.py pools every repetition
 # it finds for a row.
-# The Table 1 in the README was measured before stop 14 gave the traffic lights visible lamps, the world the shipped
-# weights were trained in; HIDE_LIGHT_HEADS=1 evaluates in that world (`sim eval --hide-light-heads`: the lights still govern
-# traffic, only the sensors lose the lamps); the default is today's world with lamps.
+# The Table 1 in the README was measured in the world the shipped weights were trained in, where the traffic lights
+# show no lamps; HIDE_LIGHT_HEADS=1 evaluates in that world (`sim eval --hide-light-heads`: the lights still govern
+# traffic, only the sensors lose the lamps); the default is the world with lamps.
 # Usage: [SEED=n] [BIN=path] [HIDE_LIGHT_HEADS=1] launch_scripts/eval_ablation.sh [reps] [configs...]
 #        configs ⊆ {none, l0.3, l0.4, naive1, medoid}
 set -euo pipefail
@@ -43,9 +43,9 @@ for c in "${CONFIGS[@]}"; do
   fi
   "$BIN" sim eval --agent model --weights weights/lite.safetensors --reps "$REPS" --seed "$SEED" --jobs 2 --infer-every 2 "${WORLD[@]}" "${args[@]}" --out "$out" "${extra[@]}"
 done
-.venv/bin/python launch_scripts/ablation_table.py results/ablation.md
+.venv/bin/python tools/ablation_table.py results/ablation.md
 if [ -f results/uncertainty.csv ]; then
-  .venv/bin/python launch_scripts/uncertainty_map.py results/uncertainty.csv results/uncertainty_map.png results/uncertainty_summary.json
-  .venv/bin/python launch_scripts/gallery.py results/gallery.json results/gallery.png 6
-  .venv/bin/python launch_scripts/spike_categories.py results/uncertainty.csv results/spike_categories
+  .venv/bin/python tools/uncertainty_map.py results/uncertainty.csv results/uncertainty_map.png results/uncertainty_summary.json
+  .venv/bin/python tools/gallery.py results/gallery.json results/gallery.png 6
+  .venv/bin/python tools/spike_categories.py results/uncertainty.csv results/spike_categories
 fi

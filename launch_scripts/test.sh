@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Every test: setup (idempotent), Rust unit + integration tests in the release profile (one build), then the
-# Python parity tests against an independent PyTorch implementation.
+# Every test: setup (idempotent), Rust unit + integration tests in the release profile (one build), the Python
+# parity tests against an independent PyTorch implementation, the analysis tools' tests, then the ROS 2 interop
+# tests in their own network namespace.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -10,6 +11,8 @@ echo "[test] cargo test --release"
 cargo test --release --locked
 echo "[test] python parity tests"
 (cd tests/python && "$ROOT/.venv/bin/python" -m pytest -q -s)
+echo "[test] analysis tools tests"
+(cd tools/tests && "$ROOT/.venv/bin/python" -m pytest -q -s)
 echo "[test] ROS 2 interop tests (Cyclone DDS + rosbags) in their own network namespace"
 unshare -n bash -c 'ip link set lo up && cd tests/interop && "$0" -m pytest -q -s' "$ROOT/.venv/bin/python"
 echo "[test] all passed"

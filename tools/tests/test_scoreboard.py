@@ -1,12 +1,9 @@
-"""launch_scripts/scoreboard.py: which runs count against issue 5's check, and their pooling (worked out by hand)."""
+"""tools/scoreboard.py: which runs count against the closed-loop checks, and their pooling (worked out by hand)."""
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "launch_scripts"))
-import scoreboard  # noqa: E402
+import scoreboard
 
 
 def run(ds, **kw):

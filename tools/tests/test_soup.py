@@ -1,12 +1,8 @@
-"""launch_scripts/soup.py: the weight average worked out by hand, and the refusals that name the file."""
-import sys
-from pathlib import Path
-
+"""tools/soup.py: the weight average worked out by hand, and the refusals that name the file."""
 import torch
 from safetensors.torch import load_file, save_file
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "launch_scripts"))
-import soup  # noqa: E402
+import soup
 
 
 def write(dir, name, tensors, config="preset: lite\n"):

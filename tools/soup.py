@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Average the weights of fine-tunes that share one starting point (a uniform "model soup", Wortsman et al. 2022).
 
-    .venv/bin/python launch_scripts/soup.py OUT.safetensors A.safetensors B.safetensors [...]
+    .venv/bin/python tools/soup.py OUT.safetensors A.safetensors B.safetensors [...]
 
 Every floating tensor is the mean of the inputs' (BatchNorm running statistics too, as the soup paper does);
 integer tensors (BatchNorm's num_batches_tracked) must agree or are taken from the first file, with a note.

@@ -9,7 +9,7 @@ import numpy as np
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[2]
-S = ROOT / "launch_scripts"
+S = ROOT / "tools"
 
 
 def run(*args):

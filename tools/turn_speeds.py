@@ -1,11 +1,11 @@
 #!/usr/bin/env python3
 """How many saved frames of a TF++-layout dataset turn, by side and by ego speed.
 
-    python3 launch_scripts/turn_speeds.py [--min-deg 30] DATA_DIR [DATA_DIR ...]
+    python3 tools/turn_speeds.py [--min-deg 30] DATA_DIR [DATA_DIR ...]
 
 A frame turns when its target point lies `--min-deg` or more off the heading (the trainer's --turn-min-deg;
 target_point is CARLA ego frame, y right, so a negative bearing is a left turn). Why: closed loop, the turns the
-models miss are entered slower than the ones they make (missed_turns.py), and a model can only learn a slow turn
+models miss are entered slower than the ones they make (tools/missed_turns.py), and a model can only learn a slow turn
 from slow turning frames. Prints a Markdown table: one row per dataset, and a total row when there are several.
 """
 import argparse

@@ -16,7 +16,7 @@ standing still, experiences the spike before accelerating": the ego speed at the
 speed, each category's share is also given at the events' speeds (every ego-speed band's shares, weighted by the
 events in it: 0–1, 1–3, 3–5, 5–7, 7+ m/s).
 
-Usage: spike_categories.py uncertainty.csv[.gz] out_stem [events]   → out_stem.md, out_stem.json, out_stem.png"""
+Usage: tools/spike_categories.py uncertainty.csv[.gz] out_stem [events]   → out_stem.md, out_stem.json, out_stem.png"""
 import csv
 import json
 import sys

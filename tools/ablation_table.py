@@ -2,9 +2,9 @@
 """Table 1 of the paper for our evaluation JSONs: DS, RC, IS, the outside-lanes share and per-km infractions as
 mean ± std over the repetitions (rows: no rule, λ = 0.3, λ = 0.4, naïve speed reduction, then the privileged
 references). A row pools every repetition it finds: the repetitions inside `results/eval_lite.json` (`sim eval
---reps N`) and those of `results/eval_lite_seed<S>.json` files added later (`SEED=S eval_ablation.sh 1 none`).
+--reps N`) and those of `results/eval_lite_seed<S>.json` files added later (`SEED=S launch_scripts/eval_ablation.sh 1 none`).
 Writes the Markdown table and the pooled numbers as JSON next to it.
-Usage: ablation_table.py out.md"""
+Usage: tools/ablation_table.py out.md"""
 import json
 import statistics
 import sys

@@ -3,7 +3,7 @@
 2 s rollout label (`expert_waypoints`) against the future the model actually drove (TF++'s label, from the ego
 matrices), both in the CARLA ego frame. Prints the share of frames whose rollout was not clean (dropped by the
 trainer), how far the last waypoints are apart, and where the expert stops while the model drove on.
-Usage: dagger_labels.py DATA_DIR [summary.json]"""
+Usage: tools/dagger_labels.py DATA_DIR [summary.json]"""
 import gzip
 import json
 import sys

@@ -1,11 +1,8 @@
-"""launch_scripts/turn_speeds.py on four measurement files whose bearings and speeds are set by hand."""
+"""tools/turn_speeds.py on four measurement files whose bearings and speeds are set by hand."""
 import gzip
 import json
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "launch_scripts"))
-import turn_speeds  # noqa: E402
+import turn_speeds
 
 
 def test_counts_by_hand(tmp_path, capsys):

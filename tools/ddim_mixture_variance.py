@@ -5,7 +5,7 @@ trajectory range and under per-waypoint ranges (`diffusion.waypoint_ranges`). In
 
 Futures: 8 waypoints' x, 0.25 s apart, std 0.1 m; half stand (x = 0), half drive at 5 m/s. Algorithm 1's speed
 ‖wp1 − wp3‖·2 is 0 or 5 m/s, variance 6.25. K = 100 squared-cosine schedule, trailing DDIM steps, η = 0, x̂0 clipped
-to [−1, 1] as the model clips. usage: ddim_mixture_variance.py"""
+to [−1, 1] as the model clips. usage: .venv/bin/python tools/ddim_mixture_variance.py"""
 import numpy as np
 
 K = 100

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Gallery of the highest-variance frames from `sim eval --gallery`: the 128 candidates on the LiDAR BEV the model
 saw (forward up, ego at the centre, the selected candidate in magenta), and Gaussian KDEs (Scott's bandwidth) of
-the candidate speeds and yaws with the selected candidate marked. Usage: gallery.py gallery.json out.png [n]"""
+the candidate speeds and yaws with the selected candidate marked. Usage: tools/gallery.py gallery.json out.png [n]"""
 import json
 import sys
 

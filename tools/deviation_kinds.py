@@ -3,7 +3,7 @@
 uncertainty log's per-frame junction flag). A wrong turn shows up a few seconds after a junction, when the car is
 30 m from its route; a drift off the lane can end anywhere.
 
-usage: deviation_kinds.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
+usage: tools/deviation_kinds.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
  committed STEM_uncertainty.csv.gz)"""
 import sys
 

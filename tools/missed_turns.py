@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Missed turns against made ones: every junction visit of an evaluation where the target point told the car to
 turn, with what the plan did. Reads the uncertainty log's target point and plan columns (ego frame, REP-103:
-x forward, y left; written by `sim eval --uncertainty-log` since stop 26).
+x forward, y left; written by `sim eval --uncertainty-log`).
 
 A visit is a run of consecutive frames with the junction flag; its window runs from 2 s before it to 4 s after it.
 It is a turn when the target point's bearing reaches 45° on some frame of the window, and missed when the route
@@ -14,7 +14,7 @@ target bearing the plan dropped the turn, and the largest target bearing of the 
 also whether a red light was within LOG_RED_LIGHT_M (the log's situation names `red_light`) from RED_BEFORE_S
 before entry to RED_AFTER_S after it: with the lamps hidden the model cannot see why the expert stopped there.
 
-usage: missed_turns.py STEM...   (with several, also a table of all their turns pooled by side and entry speed; reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
+usage: tools/missed_turns.py STEM...   (with several, also a table of all their turns pooled by side and entry speed; reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
  committed STEM_uncertainty.csv.gz)"""
 import math
 import sys

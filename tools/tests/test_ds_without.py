@@ -1,12 +1,9 @@
-"""launch_scripts/ds_without.py against driving scores worked out by hand (CARLA's penalties)."""
+"""tools/ds_without.py against driving scores worked out by hand (CARLA's penalties)."""
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "launch_scripts"))
-import ds_without  # noqa: E402
+import ds_without
 
 
 def route(rc, vehicle=0, static=0, red=0, pedestrian=0, stop=0, outside=0.0):

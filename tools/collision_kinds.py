@@ -5,7 +5,7 @@ the route, a junction, ...). Collisions while a leader is near are the car drivi
 contact that lasts is counted again every 5 s, as CARLA's CollisionTest does, so slow pushing shows up as
 several at the same place.
 
-usage: collision_kinds.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or
+usage: tools/collision_kinds.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or
  the committed STEM_uncertainty.csv.gz; prints a Markdown table)"""
 import json
 import sys

@@ -3,7 +3,7 @@
 2 Hz, colour coded from 0 (white) to 0.6 (burgundy), over the town maps `sim eval --uncertainty-log` writes.
 Also compares σ²_s on junction / interaction frames with straight-road frames (neither), overall and within ego-speed
 bins, printed and saved as JSON.
-Usage: uncertainty_map.py uncertainty.csv out.png [summary.json]"""
+Usage: tools/uncertainty_map.py uncertainty.csv out.png [summary.json]"""
 import csv
 import json
 import sys

@@ -1,9 +1,5 @@
-"""launch_scripts/missed_turns.py's pooled table: turns counted by side and entry speed, by hand."""
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "launch_scripts"))
-import missed_turns  # noqa: E402
+"""tools/missed_turns.py's pooled table: turns counted by side and entry speed, by hand."""
+import missed_turns
 
 
 def test_by_entry_speed_by_hand():

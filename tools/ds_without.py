@@ -5,7 +5,7 @@ the outside-route-lanes share), then again with one kind (or several) left out. 
 driven, so a route that ended early at a collision or deviation keeps its RC. The recomputed DS must match the
 reported one, or the script stops.
 
-usage: ds_without.py STEM...   (reads STEM.json from `sim eval --out`; prints a Markdown table)"""
+usage: tools/ds_without.py STEM...   (reads STEM.json from `sim eval --out`; prints a Markdown table)"""
 import json
 import sys
 
