@@ -36,7 +36,7 @@ PY
 echo
 echo "== endfuser_node with a Cyclone DDS peer replaying a rosbag2 (own network namespace)"
 if unshare -n true 2>/dev/null; then
-  unshare -n bash -c 'ip link set lo up && "$0" tests/interop/demo_node.py' "$ROOT/.venv/bin/python"
+  unshare -n bash -c 'ip link set lo up && "$0" launch_scripts/demo_node.py' "$ROOT/.venv/bin/python"
 else
-  echo "(skipped: creating a network namespace needs root; see tests/interop/demo_node.py)"
+  echo "(skipped: creating a network namespace needs root; see launch_scripts/demo_node.py)"
 fi

@@ -14,8 +14,9 @@ if ! .venv/bin/python -c "import torch,sys; sys.exit(0 if torch.__version__.spli
   echo "[setup] installing torch==$TORCH_VERSION from PyPI (several GB with its CUDA libraries)"
   .venv/bin/pip install --quiet "torch==$TORCH_VERSION"
 fi
-# Test-only Python deps: the independent implementations the tests compare against.
-if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest, cyclonedds, rosbags, laspy, lazrs" 2>/dev/null; then
+# Python deps of the tests (the independent implementations they compare against), the analysis tools in tools/ and
+# the Cyclone DDS peer (tools/ros_peer.py) that the demo, the benchmarks and the interop tests share.
+if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest, cyclonedds, rosbags, laspy, lazrs, matplotlib" 2>/dev/null; then
   echo "[setup] installing Python test deps"
   .venv/bin/pip install --quiet -r tests/python/requirements.txt
 fi

@@ -8,4 +8,4 @@ cd "$ROOT"
 ./launch_scripts/setup.sh >/dev/null
 source launch_scripts/env.sh
 cargo build --release --locked --quiet --bins --examples
-unshare -n bash -c 'ip link set lo up && exec "$0" tests/interop/soak_node.py "$@"' "$ROOT/.venv/bin/python" "$@"
+unshare -n bash -c 'ip link set lo up && exec "$0" tools/soak_node.py "$@"' "$ROOT/.venv/bin/python" "$@"

@@ -10,145 +10,35 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
-from cyclonedds.core import Policy, Qos
 from cyclonedds.domain import DomainParticipant
-from cyclonedds.pub import DataWriter
-from cyclonedds.sub import DataReader
-from cyclonedds.topic import Topic
-from cyclonedds.util import duration
 
-import test_node as tn
+import ros_peer as rp
+from ros_peer import Stream, assert_only_brakes, controls, inference_diag, inject, is_brake, key, latest_diag, planned
 
-pytestmark = pytest.mark.skipif(not tn.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+pytestmark = pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 
 PLAN_TIMEOUT = 0.3
 CONTROL_PERIOD = 0.05
 
 
-def is_brake(c):
-    return c.brake == 1.0 and c.throttle == 0.0 and c.steer == 0.0
-
-
-def key(stamp):
-    return (stamp.sec, stamp.nanosec)
-
-
-class Stream:
-    """Camera (bgra8 1024x256), LiDAR (30k points), speed and target at `hz`, freshly stamped, from a thread.
-    `sent` holds (monotonic send time, stamp key) per camera frame."""
-
-    def __init__(self, peer, hz=10.0, image_hw=(256, 1024)):
-        self.peer, self.hz = peer, hz
-        P = peer.msg
-        h, w = image_hw
-        img = np.zeros((h, w, 4), np.uint8)
-        img[: h // 2] = (230, 170, 120, 255)
-        img[h // 2:] = (90, 90, 95, 255)
-        self.img = bytes(img.reshape(-1))
-        rng = np.random.default_rng(0)
-        n = 30000
-        ang, rad = rng.uniform(0, 2 * np.pi, n), rng.uniform(3, 40, n)
-        pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), np.full(n, -2.5), np.full(n, 0.3)], 1).astype(np.float32)
-        self.pts, self.n = bytes(pts.view(np.uint8).reshape(-1)), n
-        self.fields = [P("sensor_msgs/msg/PointField", name=c, offset=4 * i, datatype=7, count=1) for i, c in enumerate(["x", "y", "z", "intensity"])]
-        self.hw = (h, w)
-        self.sent = []
-        self.running = False
-        self.pause = threading.Event()
-        self.skip = set()  # topic keys withheld (e.g. a LiDAR dropout)
-        self.last_sent = {}
-
-    def frame(self, ns):
-        P, peer = self.peer.msg, self.peer
-        h, w = self.hw
-        return {
-            "camera": P("sensor_msgs/msg/Image", header=peer.header(ns, "ego_vehicle/rgb_front"), height=h, width=w, encoding="bgra8", is_bigendian=0, step=4 * w, data=self.img),
-            "lidar": P("sensor_msgs/msg/PointCloud2", header=peer.header(ns, "ego_vehicle/lidar"), height=1, width=self.n, fields=self.fields, is_bigendian=False, point_step=16, row_step=16 * self.n, data=self.pts, is_dense=True),
-            "speed": P("std_msgs/msg/Float32", data=4.0),
-            "target": P("geometry_msgs/msg/PointStamped", header=peer.header(ns, "base_link"), point=P("geometry_msgs/msg/Point", x=25.0, y=2.0, z=0.0)),
-        }
-
-    def _run(self):
-        t_next = time.monotonic()
-        while self.running:
-            if not self.pause.is_set():
-                ns = time.time_ns()
-                for k, m in self.frame(ns).items():
-                    if k not in self.skip:
-                        self.peer.writers[k].write(m)
-                        self.last_sent[k] = time.monotonic()
-                self.sent.append((time.monotonic(), (ns // 10**9, ns % 10**9)))
-            t_next += 1.0 / self.hz
-            time.sleep(max(0.0, t_next - time.monotonic()))
-
-    def __enter__(self):
-        self.running = True
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.running = False
-        self.thread.join()
-
-
-def controls(peer, t0=0.0, t1=float("inf")):
-    return [(t, c) for t, c in tn.peer_items(peer, "control") if t0 <= t <= t1]
-
-
-def planned(stream, cs):
-    stamps = {k for _, k in stream.sent}
-    return [(t, c) for t, c in cs if key(c.header.stamp) in stamps]
-
-
-def inference_diag(peer, t0, t1=float("inf")):
-    return [tn.diag_values(a, ": inference") for t, a in tn.peer_items(peer, "diagnostics") if t0 <= t <= t1]
-
-
-def latest_diag(peer, suffix):
-    return tn.diag_values(peer.take("diagnostics")[-1], suffix)
-
-
-def inject(peer, cmd):
-    peer.fault_writer.write(peer.msg("std_msgs/msg/String", data=cmd))
-
-
-def wait_for(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def start(peer, *args):
-    node, log = tn.start_node("-p", "init_random_preset:=lite", "-p", "safety_rule:=false", "-p", "torch_threads:=1",
-                              "-p", "expected_rate_hz:=10.0", "-p", f"plan_timeout_s:={PLAN_TIMEOUT}", *args)
-    wait_for(lambda: peer.take("diagnostics") or node.poll() is not None, 30, "the node's first diagnostics")
-    assert node.poll() is None, "node exited:\n" + "".join(log)
-    return node, log
+    return rp.start_node_ready(peer, "-p", "init_random_preset:=lite", "-p", "safety_rule:=false", "-p", "torch_threads:=1",
+                               "-p", "expected_rate_hz:=10.0", "-p", f"plan_timeout_s:={PLAN_TIMEOUT}", *args)
 
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    peer = tn.Peer(tmp_path_factory.mktemp("failsafe"))
-    rel = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10))
-    peer.fault_writer = DataWriter(peer.dp, Topic(peer.dp, "rt/endfuser/test_only/inject_fault", peer.T.get("std_msgs/msg/String")), rel)
+    peer = rp.Peer(tmp_path_factory.mktemp("failsafe"))
+    peer.add_fault_writer()
     node, log = start(peer, "-p", "test_only.fault_injection:=true", "-p", "limits.camera_max_pixels:=300000", "-p", "limits.lidar_max_points:=40000")
     yield peer, node, log
-    tn.stop_node(node)
+    rp.stop_node(node)
     peer.running = False
-
-
-def assert_only_brakes(cs, what):
-    bad = [(t, c) for t, c in cs if not is_brake(c)]
-    assert not bad, f"{what}: {len(bad)} non-brake controls while the fault lasted, first {bad[0][1]}"
 
 
 def test_a_stalled_planner_brakes_within_the_deadline_and_recovers(rig):
@@ -221,18 +111,18 @@ def test_parameter_abuse_is_refused_and_changes_nothing(rig):
         refused0 = int(latest_diag(peer, ": inference")[1]["parameter_sets_refused"])
         t0 = time.monotonic()
         for name, value in cases:
-            ok, r = tn.ros2_param("set", name, value)
+            ok, r = rp.ros2_param("set", name, value)
             assert not ok and name in r["results"][0]["reason"], (name, value, r)
-        ok, r = tn.ros2_param("set", "num_candidates", 64, "ddim_steps", 0)
+        ok, r = rp.ros2_param("set", "num_candidates", 64, "ddim_steps", 0)
         assert not ok and all(not x["successful"] for x in r["results"]), r
-        ok, r = tn.ros2_param("set-atomically", "num_candidates", 64, "ddim_steps", 0)
+        ok, r = rp.ros2_param("set-atomically", "num_candidates", 64, "ddim_steps", 0)
         assert not ok and "ddim_steps" in r["reason"], r
         t1 = time.monotonic()
         time.sleep(1.5)
     assert node.poll() is None
-    ok, r = tn.ros2_param("get", "num_candidates", "ddim_steps", "eta", "selection", "safety_lambda", "plan_timeout_s")
+    ok, r = rp.ros2_param("get", "num_candidates", "ddim_steps", "eta", "selection", "safety_lambda", "plan_timeout_s")
     assert r["values"] == ["Integer(128)", "Integer(2)", "Double(0.0)", 'String("random")', "Double(0.4)", f"Double({PLAN_TIMEOUT})"], r
-    ok, d = tn.ros2_param("describe", "num_candidates", "safety_lambda", "weights")
+    ok, d = rp.ros2_param("describe", "num_candidates", "safety_lambda", "weights")
     n, lam, w = d["descriptors"]
     assert n["integer_range"] == [[2, 1024]] and not n["read_only"]
     assert lam["floating_point_range"] == [[0.0, 100.0]] and lam["read_only"], "safety parameters are locked by default"
@@ -249,10 +139,10 @@ def test_parameter_abuse_is_refused_and_changes_nothing(rig):
 
 STALLED_READER = """
 import sys, time
-sys.path.insert(0, ".")
-import test_node as tn
+sys.path.insert(0, sys.argv[2])
+import ros_peer as rp
 from pathlib import Path
-peer = tn.Peer(Path(sys.argv[1]))
+peer = rp.Peer(Path(sys.argv[1]))
 while not peer.take("markers"):
     time.sleep(0.05)
 print("matched", flush=True)
@@ -279,7 +169,7 @@ def test_a_stalled_reliable_subscriber_does_not_delay_control(rig, tmp_path):
         side0 = float(latest_diag(peer, ": inference")[1]["side_publish_ms_p95"])
         # A reliable subscriber that hangs: a Cyclone peer in its own process, stopped (SIGSTOP) once it has
         # matched and received markers, so it never reads or acknowledges again.
-        stalled = subprocess.Popen([sys.executable, "-c", STALLED_READER, str(tmp_path)], stdout=subprocess.PIPE, text=True, env=os.environ.copy())
+        stalled = subprocess.Popen([sys.executable, "-c", STALLED_READER, str(tmp_path), str(Path(rp.__file__).parent)], stdout=subprocess.PIPE, text=True, env=os.environ.copy())
         try:
             assert stalled.stdout.readline().strip() == "matched"
             stalled.send_signal(signal.SIGSTOP)
@@ -324,35 +214,26 @@ def test_malformed_matrix_each_class_counted(rig, tmp_path):
         return P("nav_msgs/msg/Odometry", header=hdr("map"), child_frame_id="base_link", pose=P("geometry_msgs/msg/PoseWithCovariance", pose=pose, covariance=cov),
                  twist=P("geometry_msgs/msg/TwistWithCovariance", twist=tw, covariance=cov))
 
-    rel = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(50))
+    rel = rp.reliable(50)
     # The node's route subscription is transient-local (latched), which a volatile writer does not match.
-    latched = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(50), Policy.Durability.TransientLocal)
+    latched = rp.reliable(50, latched=True)
     extra = {
         "route": ("/carla/ego_vehicle/waypoints", "nav_msgs/msg/Path"),
         "odometry": ("/carla/ego_vehicle/odometry", "nav_msgs/msg/Odometry"),
     }
     writers = dict(peer.writers)
     for k, (n, ty) in extra.items():
-        writers[k] = DataWriter(peer.dp, Topic(peer.dp, "rt" + n, peer.T.get(ty)), latched if k == "route" else rel)
+        writers[k] = peer.writer(n, ty, latched if k == "route" else rel)
     # Undecodable: the same DDS type names with a truncated layout, from a second participant.
     rogue = DomainParticipant(0)
-    from cyclonedds.idl import IdlStruct
-    import cyclonedds.idl.types as t
-    import dataclasses
-    import types as pytypes
-
-    def short_type(typename):
-        cls = pytypes.new_class("Short", (IdlStruct,), {"typename": typename}, lambda ns: ns.update({"__annotations__": {"b": t.uint8}}))
-        return dataclasses.dataclass(cls)
-
     undecodable = {}
     # (A Float32 is 4 bytes, which Cyclone's padding of a 1-byte payload provides: speed cannot be made undecodable.)
-    for k, (n, ty) in {**tn.TOPICS, **extra}.items():
+    for k, (n, ty) in {**rp.TOPICS, **extra}.items():
         if k == "speed":
             continue
         pkg, _, name = ty.split("/")
-        cls = short_type(f"{pkg}::msg::dds_::{name}_")
-        undecodable[k] = (DataWriter(rogue, Topic(rogue, "rt" + n, cls), latched if k == "route" else rel), cls)
+        cls = rp.undecodable_type(f"{pkg}::msg::dds_::{name}_")
+        undecodable[k] = (rp.dds_writer(rogue, n, cls, latched if k == "route" else rel), cls)
 
     matrix = [
         ("camera", "unknown_encoding", img(encoding="yuv422")),

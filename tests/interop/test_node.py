@@ -1,185 +1,18 @@
 """The endfuser node against independent ROS 2 peers: Cyclone DDS for transport, rosbags for the bag and for the
-message definitions (built from msg/*.msg), numpy for Algorithm 1.
+message definitions (built from msg/*.msg), numpy for Algorithm 1. The peer side is tools/ros_peer.py.
 
 Run it only inside its own network namespace (launch_scripts/test.sh does `unshare -n`); both sides are also
 configured for loopback-only discovery.
 """
-import json
 import math
-import os
-import signal
-import subprocess
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from cyclonedds.core import Policy, Qos
-from cyclonedds.domain import DomainParticipant
-from cyclonedds.pub import DataWriter
-from cyclonedds.sub import DataReader
-from cyclonedds.topic import Topic
-from cyclonedds.util import duration
-from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import StoragePlugin, Writer
 
-import ros_types as rt
+import ros_peer as rp
 
-ROOT = Path(__file__).resolve().parents[2]
-NODE = ROOT / "target" / "release" / "endfuser_node"
-RATE_HZ = 10.0
-CYCLONE_XML = """<CycloneDDS xmlns="https://cdds.io/config"><Domain Id="any"><General>
-  <Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast>
-  <MaxMessageSize>{max_msg}B</MaxMessageSize><FragmentSize>{frag}B</FragmentSize></General>
-  <Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>32</MaxAutoParticipantIndex>
-  <Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"""
-
-TOPICS = {
-    "camera": ("/carla/ego_vehicle/rgb_front/image", "sensor_msgs/msg/Image"),
-    "lidar": ("/carla/ego_vehicle/lidar", "sensor_msgs/msg/PointCloud2"),
-    "speed": ("/carla/ego_vehicle/speedometer", "std_msgs/msg/Float32"),
-    "target": ("/endfuser/target_point", "geometry_msgs/msg/PointStamped"),
-}
-OUTPUTS = {
-    "candidates": ("/endfuser/candidates", "endfuser_msgs/msg/TrajectoryCandidates"),
-    "trajectory": ("/endfuser/trajectory", "nav_msgs/msg/Path"),
-    "cmd_vel": ("/endfuser/cmd_vel", "geometry_msgs/msg/Twist"),
-    "control": ("/endfuser/vehicle_control", "endfuser_msgs/msg/VehicleControl"),
-    "speed_variance": ("/endfuser/speed_variance", "std_msgs/msg/Float32"),
-    "markers": ("/endfuser/markers", "visualization_msgs/msg/MarkerArray"),
-    "diagnostics": ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
-}
-
-
-def in_own_netns():
-    """True when the only interface is loopback (the networking rule)."""
-    import socket
-
-    return [name for _, name in socket.if_nameindex()] == ["lo"]
-
-
-pytestmark = pytest.mark.skipif(not in_own_netns(), reason="DDS tests run only inside their own network namespace")
-
-
-class Peer:
-    """A Cyclone DDS participant with writers for the node's inputs and readers collecting every output."""
-
-    def __init__(self, tmp):
-        # Cyclone's defaults (1344-byte fragments) for the tests; the benchmark can raise them.
-        frag = int(os.environ.get("ENDFUSER_BENCH_FRAGMENT", "1344"))
-        (tmp / "cyclone.xml").write_text(CYCLONE_XML.format(frag=frag, max_msg=max(14720, frag + 256)))
-        os.environ["CYCLONEDDS_URI"] = f"file://{tmp / 'cyclone.xml'}"
-        self.ts = rt.typestore()
-        self.T = rt.IdlTypes(self.ts)
-        self.dp = DomainParticipant(0)
-        rel = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10))
-        self.writers = {k: DataWriter(self.dp, Topic(self.dp, "rt" + n, self.T.get(ty)), rel) for k, (n, ty) in TOPICS.items()}
-        self.got = {k: [] for k in OUTPUTS}
-        self.lock = threading.Lock()
-        rel_in = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(100))
-        self.readers = {k: DataReader(self.dp, Topic(self.dp, "rt" + n, self.T.get(ty)), rel_in) for k, (n, ty) in OUTPUTS.items()}
-        self.running = True
-        self.thread = threading.Thread(target=self._poll, daemon=True)
-        self.thread.start()
-
-    def _poll(self):
-        while self.running:
-            for k, r in self.readers.items():
-                for s in r.take(N=100):
-                    if type(s).__name__ == "InvalidSample":
-                        continue
-                    with self.lock:
-                        self.got[k].append((time.monotonic(), s))
-            time.sleep(0.005)
-
-    def take(self, key, since=0.0):
-        with self.lock:
-            return [s for t, s in self.got[key] if t >= since]
-
-    def msg(self, typename, **kw):
-        return self.T.get(typename)(**kw)
-
-    def header(self, stamp_ns, frame):
-        return self.msg("std_msgs/msg/Header", stamp=self.msg("builtin_interfaces/msg/Time", sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9), frame_id=frame)
-
-
-def to_idl(T, typename, obj):
-    """A rosbags message object → the generated Cyclone class, field by field."""
-    _, fields = T.ts.fielddefs[typename]
-    kw = {}
-    for name, (kind, arg) in fields:
-        v = getattr(obj, name)
-        if kind == rt.Nodetype.NAME:
-            v = to_idl(T, arg, v)
-        elif kind in (rt.Nodetype.SEQUENCE, rt.Nodetype.ARRAY):
-            sub = arg[0]
-            if sub == (rt.Nodetype.BASE, ("uint8", 0)):
-                v = bytes(np.asarray(v, dtype=np.uint8))
-            elif sub[0] == rt.Nodetype.NAME:
-                v = [to_idl(T, sub[1], x) for x in v]
-            else:
-                v = [x.item() if hasattr(x, "item") else x for x in v]
-        kw[name] = v
-    return T.get(typename)(**kw)
-
-
-def make_bag(ts, path, seconds, t0_ns):
-    """A rosbag2 (MCAP) of carla-ros-bridge-shaped sensor streams: bgra8 camera, 16-byte-point LiDAR, speed, target."""
-    M = ts.types
-    rng = np.random.default_rng(0)
-    h, w = 256, 1024
-    img = np.zeros((h, w, 4), np.uint8)
-    img[: h // 2] = (230, 170, 120, 255)
-    img[h // 2:] = (90, 90, 95, 255)
-    img[h // 2 - 14: h // 2 + 10, 282:392] = (30, 30, 200, 255)  # a car, left of centre
-    n = 30000
-    ang = rng.uniform(0, 2 * np.pi, n)
-    rad = rng.uniform(3, 40, n)
-    pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), np.full(n, -2.5), np.full(n, 0.3)], 1).astype(np.float32)
-    pts[:1500, :3] = np.stack([np.full(1500, 9.8), rng.uniform(1.6, 3.4, 1500), rng.uniform(-2.4, -0.9, 1500)], 1)
-    fields = [M["sensor_msgs/msg/PointField"](name=c, offset=4 * i, datatype=7, count=1) for i, c in enumerate("xyz")]
-    fields.append(M["sensor_msgs/msg/PointField"](name="intensity", offset=12, datatype=7, count=1))
-    T_ = M["builtin_interfaces/msg/Time"]
-    Hd = M["std_msgs/msg/Header"]
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as wr:
-        conns = {k: wr.add_connection(TOPICS[k][0], TOPICS[k][1], typestore=ts) for k in TOPICS}
-        for i in range(int(seconds * RATE_HZ)):
-            t = t0_ns + int(i * 1e9 / RATE_HZ)
-            hdr = lambda f: Hd(stamp=T_(sec=t // 10**9, nanosec=t % 10**9), frame_id=f)  # noqa: E731
-            msgs = {
-                "camera": M["sensor_msgs/msg/Image"](header=hdr("ego_vehicle/rgb_front"), height=h, width=w, encoding="bgra8", is_bigendian=0, step=4 * w, data=img.reshape(-1)),
-                "lidar": M["sensor_msgs/msg/PointCloud2"](header=hdr("ego_vehicle/lidar"), height=1, width=n, fields=fields, is_bigendian=False, point_step=16, row_step=16 * n, data=pts.view(np.uint8).reshape(-1), is_dense=True),
-                "speed": M["std_msgs/msg/Float32"](data=4.0),
-                "target": M["geometry_msgs/msg/PointStamped"](header=hdr("base_link"), point=M["geometry_msgs/msg/Point"](x=25.0, y=2.0, z=0.0)),
-            }
-            for k, m in msgs.items():
-                wr.write(conns[k], t, ts.serialize_cdr(m, TOPICS[k][1]))
-
-
-def replay(peer, bag, inject=None, drop=None):
-    """Publish the bag at its recorded rate, the way an rclpy replay harness would. Returns camera stamps sent.
-    `inject(n)` runs after the n-th camera frame; `drop(topic_key, seconds_into_bag)` returning True withholds a message."""
-    sent = []
-    with AnyReader([bag], default_typestore=peer.ts) as r:
-        start_wall, start_bag = time.monotonic(), None
-        topic_key = {v[0]: k for k, v in TOPICS.items()}
-        for conn, t, raw in r.messages():
-            start_bag = start_bag or t
-            rel = (t - start_bag) / 1e9
-            delay = rel - (time.monotonic() - start_wall)
-            if delay > 0:
-                time.sleep(delay)
-            k = topic_key[conn.topic]
-            if drop and drop(k, rel):
-                continue
-            m = to_idl(peer.T, conn.msgtype, r.deserialize(raw, conn.msgtype))
-            peer.writers[k].write(m)
-            if k == "camera":
-                sent.append((m.header.stamp.sec, m.header.stamp.nanosec))
-                if inject:
-                    inject(len(sent))
-    return sent
+pytestmark = pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 
 
 def alg1(wps, n):
@@ -196,56 +29,24 @@ def alg1(wps, n):
     return speed, yaw, speed.var(ddof=1), yaw.var(ddof=1)
 
 
-def diag_values(arr, suffix):
-    for s in arr.status:
-        if s.name.endswith(suffix):
-            return s, {kv.key: kv.value for kv in s.values}
-    raise AssertionError(f"no status *{suffix}")
-
-
-NODE_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "RUST_LOG": "warn,rustdds=error", "ROS_DISTRO": "jazzy"}
-
-
-def start_node(*ros_args):
-    """The node binary with loopback-only discovery; returns the process and its (growing) log lines."""
-    proc = subprocess.Popen([str(NODE), "--ros-args", *ros_args], env={**os.environ, **NODE_ENV},
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    log = []
-    threading.Thread(target=lambda: [log.append(line) for line in proc.stdout], daemon=True).start()
-    return proc, log
-
-
-def stop_node(proc):
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-
-
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("interop")
-    peer = Peer(tmp)
-    node, log = start_node("--params-file", str(ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite",
-                           "-p", "safety_rule:=false", "-p", "expected_rate_hz:=10.0", "-p", "torch_threads:=1",
-                           "-p", "lock_safety_parameters:=false")
-    deadline = time.monotonic() + 30
-    while not peer.take("diagnostics") and time.monotonic() < deadline:
-        assert node.poll() is None, "node exited:\n" + "".join(log)
-        time.sleep(0.1)
-    assert peer.take("diagnostics"), "no diagnostics from the node within 30 s:\n" + "".join(log)
+    peer = rp.Peer(tmp)
+    node, log = rp.start_node_ready(peer, "--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite",
+                                    "-p", "safety_rule:=false", "-p", "expected_rate_hz:=10.0", "-p", "torch_threads:=1",
+                                    "-p", "lock_safety_parameters:=false")
     bag = tmp / "sensors"
-    make_bag(peer.ts, bag, 6.0, time.time_ns())
+    rp.make_bag(peer.ts, bag, 6.0, time.time_ns())
     yield peer, node, bag, log
-    stop_node(node)
+    rp.stop_node(node)
     peer.running = False
 
 
 def test_candidates_rate_stamps_and_speed_variance(world):
     peer, node, bag, log = world
     t0 = time.monotonic()
-    sent = replay(peer, bag)
+    sent = rp.replay(peer, bag)
     time.sleep(0.5)
     cands = peer.take("candidates", t0)
     n_in = len(sent)
@@ -297,7 +98,7 @@ def test_diagnostics_at_1hz(world):
     names = {s.name for s in arrs[-1].status}
     assert names == {"endfuser: inference", "endfuser: inputs", "endfuser: uncertainty"}, names
     assert {s.hardware_id for a in arrs for s in a.status} == {"endfuser"}
-    inf, vals = diag_values(arrs[-1], ": inference")
+    inf, vals = rp.diag_values(arrs[-1], ": inference")
     assert vals["device"] == "cpu" and "latency_ms" in vals and "rate_hz" in vals
 
 
@@ -312,31 +113,26 @@ def test_brakes_when_lidar_goes_silent_and_recovers(world):
             return True
         return False
 
-    replay(peer, bag, drop=lidar_off_after_1s)
+    rp.replay(peer, bag, drop=lidar_off_after_1s)
     t_stop = stop[0]
-    controls = [(t, s) for t, s in peer_items(peer, "control") if t > t_stop]
+    controls = [(t, s) for t, s in peer.items("control") if t > t_stop]
     brakes = [t for t, s in controls if s.brake == 1.0 and s.throttle == 0.0]
     assert brakes, "no brake command after the LiDAR went silent"
     # timeout 0.5 s + one 20 Hz control period, plus scheduling slack.
     assert brakes[0] - t_stop <= 0.5 + 0.05 + 0.35, f"first brake {brakes[0] - t_stop:.3f} s after silence"
-    diags = [s for t, s in peer_items(peer, "diagnostics") if t > t_stop + 1.0]
-    st, vals = diag_values(diags[-1], ": inputs")
+    diags = [s for t, s in peer.items("diagnostics") if t > t_stop + 1.0]
+    st, vals = rp.diag_values(diags[-1], ": inputs")
     assert st.level == 2 and "lidar" in st.message, (st.level, st.message)
     # Recovery: full data again → candidates flow and the inputs status leaves ERROR.
     t1 = time.monotonic()
-    replay(peer, bag)
+    rp.replay(peer, bag)
     t_end = time.monotonic()
     time.sleep(0.3)
     assert len(peer.take("candidates", t1)) >= 0.6 * 60
-    during = [s for t, s in peer_items(peer, "diagnostics") if t1 + 1.5 < t < t_end]
+    during = [s for t, s in peer.items("diagnostics") if t1 + 1.5 < t < t_end]
     assert during, "diagnostics while data flowed again"
-    st, _ = diag_values(during[-1], ": inputs")
+    st, _ = rp.diag_values(during[-1], ": inputs")
     assert st.level in (0, 1), (st.level, st.message)
-
-
-def peer_items(peer, key):
-    with peer.lock:
-        return list(peer.got[key])
 
 
 def test_malformed_messages_are_counted_and_survived(world):
@@ -369,7 +165,7 @@ def test_malformed_messages_are_counted_and_survived(world):
             P("geometry_msgs/msg/PointStamped", header=hdr("base_link"), point=P("geometry_msgs/msg/Point", x=float("nan"), y=0.0, z=0.0)),
         ],
     }
-    before = diag_values(peer.take("diagnostics")[-1], ": inputs")[1]
+    before = rp.diag_values(peer.take("diagnostics")[-1], ": inputs")[1]
     queue = [(k, m) for k, ms in bad.items() for m in ms]
 
     def inject(i):
@@ -378,14 +174,14 @@ def test_malformed_messages_are_counted_and_survived(world):
             peer.writers[k].write(m)
 
     t0 = time.monotonic()
-    replay(peer, bag, inject=inject)
+    rp.replay(peer, bag, inject=inject)
     while queue:
         k, m = queue.pop(0)
         peer.writers[k].write(m)
     time.sleep(2.2)
     assert node.poll() is None, "the node died:\n" + "".join(log[-30:])
     assert len(peer.take("candidates", t0)) >= 0.6 * 60, "kept publishing during the malformed matrix"
-    after = diag_values(peer.take("diagnostics")[-1], ": inputs")[1]
+    after = rp.diag_values(peer.take("diagnostics")[-1], ": inputs")[1]
     key = {"camera": "camera", "lidar": "lidar", "speed": "speed", "target": "target_point"}
     for k, ms in bad.items():
         n_before = int(before.get(f"malformed_{key[k]}", 0))
@@ -393,37 +189,27 @@ def test_malformed_messages_are_counted_and_survived(world):
         assert n_after - n_before == len(ms), f"{k}: {n_after - n_before} counted of {len(ms)} sent ({after})"
 
 
-def ros2_param(verb, *args, node="/endfuser"):
-    """examples/ros2_param: the node's rcl_interfaces services as `ros2 param` calls them. Returns (ok, reply)."""
-    exe = ROOT / "target" / "release" / "examples" / "ros2_param"
-    r = subprocess.run([str(exe), verb, node, *map(str, args)], env={**os.environ, **NODE_ENV}, capture_output=True, text=True, timeout=60)
-    lines = [line for line in r.stdout.splitlines() if line.startswith("{")]
-    assert lines, f"no reply from ros2_param {verb} {args}: {r.stdout} {r.stderr}"
-    return r.returncode == 0, json.loads(lines[-1])
-
-
 def set_param(name, value):
-    return ros2_param("set", name, value)
+    return rp.ros2_param("set", name, value)
 
 
 def test_dynamic_parameters_through_parameter_services(world):
     """rcl_interfaces/SetParameters (as `ros2 param set` sends it) changes N, λ and the rule while running, and each
     accepted set is announced on /parameter_events."""
     peer, node, bag, log = world
-    events = DataReader(peer.dp, Topic(peer.dp, "rt/parameter_events", peer.T.get("rcl_interfaces/msg/ParameterEvent")),
-                        Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(100)))
+    events = peer.reader("/parameter_events", "rcl_interfaces/msg/ParameterEvent", rp.reliable(100))
     time.sleep(1.0)
     for name, value in [("num_candidates", 64), ("safety_rule", "true"), ("safety_lambda", 0.25)]:
         ok, r = set_param(name, value)
         assert ok, r
     ok, r = set_param("ddim_steps", 0)
     assert not ok and "ddim_steps" in r["results"][0]["reason"], "invalid values are rejected with a reason"
-    got = [e for e in events.take(N=100) if type(e).__name__ != "InvalidSample"]
+    got = rp.valid(events.take(N=100))
     changed = [(p.name, p.value.integer_value, p.value.double_value) for e in got if e.node == "/endfuser" for p in e.changed_parameters]
     assert [c[0] for c in changed] == ["num_candidates", "safety_rule", "safety_lambda"], changed
     assert changed[0][1] == 64 and math.isclose(changed[2][2], 0.25), changed
     t0 = time.monotonic()
-    replay(peer, bag)
+    rp.replay(peer, bag)
     cands = peer.take("candidates", t0)[5:]
     assert cands and all(c.num_candidates == 64 and len(c.waypoints) == 64 * 16 for c in cands)
     assert all(c.safety_rule_enabled and math.isclose(c.safety_lambda, 0.25, rel_tol=1e-6) for c in cands)

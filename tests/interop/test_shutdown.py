@@ -5,15 +5,17 @@ import time
 
 import pytest
 
-import test_node as tn
-from test_failsafe import Stream, controls, is_brake, key, planned, start, assert_only_brakes
+import ros_peer as rp
+from ros_peer import Stream, assert_only_brakes, controls, is_brake, key, planned
 
-pytestmark = pytest.mark.skipif(not tn.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+pytestmark = pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 
 
 def test_sigterm_publishes_a_final_brake_and_exits_zero(tmp_path):
-    peer = tn.Peer(tmp_path)
-    node, log = start(peer)
+    peer = rp.Peer(tmp_path)
+    # test_failsafe.py's node: the lite preset with seeded weights, rule off, a 0.3 s plan deadline.
+    node, log = rp.start_node_ready(peer, "-p", "init_random_preset:=lite", "-p", "safety_rule:=false", "-p", "torch_threads:=1",
+                                    "-p", "expected_rate_hz:=10.0", "-p", "plan_timeout_s:=0.3")
     try:
         with Stream(peer) as s:
             time.sleep(2.5)

@@ -8,24 +8,17 @@
    tick gets its control.
 Runs in its own network namespace, like test_node.py."""
 import json
-import os
-import subprocess
-import threading
 import time
 
 import numpy as np
 import pytest
 from cyclonedds.core import Policy, Qos
-from cyclonedds.pub import DataWriter
-from cyclonedds.sub import DataReader
-from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 
-import test_node as tn
+import ros_peer as rp
 
-pytestmark = pytest.mark.skipif(not tn.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+pytestmark = pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 
-SIM = tn.ROOT / "target" / "release" / "endfuser"
 BRIDGE = {
     "clock": ("/clock", "rosgraph_msgs/msg/Clock"),
     "camera": ("/carla/ego_vehicle/rgb_front/image", "sensor_msgs/msg/Image"),
@@ -37,10 +30,7 @@ BRIDGE = {
 
 def start_sim(tmp_path, *params):
     result = tmp_path / "sim_result.json"
-    args = [str(SIM), "sim", "drive", "--ros-args", "-p", f"result_file:={result}", *[x for p in params for x in ("-p", p)]]
-    proc = subprocess.Popen(args, env={**os.environ, **tn.NODE_ENV}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    log = []
-    threading.Thread(target=lambda: [log.append(line) for line in proc.stdout], daemon=True).start()
+    proc, log = rp.start_process([rp.ENDFUSER, "sim", "drive", "--ros-args", "-p", f"result_file:={result}", *[x for p in params for x in ("-p", p)]])
     return proc, log, result
 
 
@@ -49,12 +39,12 @@ def stamp_s(h):
 
 
 def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
-    peer = tn.Peer(tmp_path)
+    peer = rp.Peer(tmp_path)
     T = peer.T
-    best = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(10))
-    rel = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(50))
-    readers = {k: DataReader(peer.dp, Topic(peer.dp, "rt" + n, T.get(ty)), best if k == "clock" else rel) for k, (n, ty) in BRIDGE.items()}
-    ctrl_w = DataWriter(peer.dp, Topic(peer.dp, "rt/carla/ego_vehicle/vehicle_control_cmd", T.get("endfuser_msgs/msg/VehicleControl")), rel)
+    best = rp.best_effort(10)
+    rel = rp.reliable(50)
+    readers = {k: peer.reader(n, ty, best if k == "clock" else rel) for k, (n, ty) in BRIDGE.items()}
+    ctrl_w = peer.writer("/carla/ego_vehicle/vehicle_control_cmd", "endfuser_msgs/msg/VehicleControl", rel)
     ticks, seconds = 60, 3.0
     sim, log, result = start_sim(tmp_path, "max_seconds:=3.0", "vehicles:=2", "walkers:=0", "startup_timeout_s:=30.0")
     got = {k: [] for k in BRIDGE}
@@ -62,9 +52,7 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
 
     def take_all():
         for k, r in readers.items():
-            for s in r.take(N=50):
-                if type(s).__name__ != "InvalidSample":
-                    got[k].append(s)
+            got[k].extend(rp.valid(r.take(N=50)))
 
     try:
         deadline = time.monotonic() + 120
@@ -82,8 +70,8 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
             take_all()
             time.sleep(0.05)
         # The latched route reaches a late subscriber.
-        route_r = DataReader(peer.dp, Topic(peer.dp, "rt/carla/ego_vehicle/waypoints", T.get("nav_msgs/msg/Path")),
-                             Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.Durability.TransientLocal, Policy.History.KeepLast(1)))
+        route_r = peer.reader("/carla/ego_vehicle/waypoints", "nav_msgs/msg/Path",
+                              Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.Durability.TransientLocal, Policy.History.KeepLast(1)))
     finally:
         if sim.poll() is None:
             sim.kill()
@@ -122,7 +110,7 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
     deadline = time.monotonic() + 3
     routes = []
     while not routes and time.monotonic() < deadline:
-        routes = [s for s in route_r.take(N=5) if type(s).__name__ != "InvalidSample"]
+        routes = rp.valid(route_r.take(N=5))
         time.sleep(0.05)
     peer.running = False
     assert not routes or len(routes[0].poses) >= 2  # the sim has exited; a late join may find no writer
@@ -130,12 +118,12 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
 
 def test_the_endfuser_node_drives_the_world_closed_loop(tmp_path):
     sim, slog, result = start_sim(tmp_path, "max_seconds:=2.0", "vehicles:=2", "walkers:=0", "startup_timeout_s:=60.0", "control_timeout_s:=10.0")
-    node, nlog = tn.start_node("-p", "init_random_preset:=lite", "-p", "use_sim_time:=true", "-p", "torch_threads:=1",
+    node, nlog = rp.start_node("-p", "init_random_preset:=lite", "-p", "use_sim_time:=true", "-p", "torch_threads:=1",
                                "-r", "~/vehicle_control:=/carla/ego_vehicle/vehicle_control_cmd")
     try:
         assert sim.wait(240) == 0, "".join(slog[-30:])
     finally:
-        tn.stop_node(node)
+        rp.stop_node(node)
         if sim.poll() is None:
             sim.kill()
     res = json.loads(result.read_text())

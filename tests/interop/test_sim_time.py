@@ -1,24 +1,16 @@
 """use_sim_time: outputs are stamped with /clock; input ages stay monotonic, and the /clock stream is an input of
 its own. A /clock that stops, jumps back, or cannot be decoded brakes the node, and the clock task lives on: when
 /clock and the inputs come back, so does control. Runs in its own network namespace, like test_node.py."""
-import dataclasses
 import threading
 import time
-import types as pytypes
 
-import cyclonedds.idl.types as t
 import pytest
-from cyclonedds.core import Policy, Qos
 from cyclonedds.domain import DomainParticipant
-from cyclonedds.idl import IdlStruct
-from cyclonedds.pub import DataWriter
-from cyclonedds.topic import Topic
-from cyclonedds.util import duration
 
-import test_node as tn
-from test_failsafe import Stream, assert_only_brakes, controls, is_brake, key, latest_diag, planned, wait_for
+import ros_peer as rp
+from ros_peer import Stream, assert_only_brakes, controls, is_brake, key, latest_diag, planned, wait_for
 
-pytestmark = pytest.mark.skipif(not tn.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+pytestmark = pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 
 INPUT_TIMEOUT = 0.5
 
@@ -27,7 +19,7 @@ class SimClock:
     """/clock at 50 Hz from a thread; `run` false stops it, `t` can be set to jump."""
 
     def __init__(self, peer):
-        self.w = DataWriter(peer.dp, Topic(peer.dp, "rt/clock", peer.T.get("rosgraph_msgs/msg/Clock")), Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1)))
+        self.w = peer.writer("/clock", "rosgraph_msgs/msg/Clock", rp.best_effort(1))
         self.peer, self.t, self.run, self.alive = peer, 100.0, True, True
         threading.Thread(target=self._loop, daemon=True).start()
 
@@ -41,19 +33,19 @@ class SimClock:
 
 
 def test_clock_faults_brake_and_the_clock_task_survives(tmp_path):
-    peer = tn.Peer(tmp_path)
+    peer = rp.Peer(tmp_path)
     clock = SimClock(peer)
-    node, log = tn.start_node("-p", "init_random_preset:=lite", "-p", "use_sim_time:=true", "-p", "torch_threads:=1", "-p", "safety_rule:=false")
+    node, log = rp.start_node("-p", "init_random_preset:=lite", "-p", "use_sim_time:=true", "-p", "torch_threads:=1", "-p", "safety_rule:=false")
     # A Clock type name with a one-byte layout, from its own participant: undecodable as rosgraph_msgs/Clock.
     rogue = DomainParticipant(0)
-    Short = dataclasses.dataclass(pytypes.new_class("Short", (IdlStruct,), {"typename": "rosgraph_msgs::msg::dds_::Clock_"}, lambda ns: ns.update({"__annotations__": {"b": t.uint8}})))
-    garbage = DataWriter(rogue, Topic(rogue, "rt/clock", Short), Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1)))
+    Short = rp.undecodable_type("rosgraph_msgs::msg::dds_::Clock_")
+    garbage = rp.dds_writer(rogue, "/clock", Short, rp.best_effort(1))
     try:
         wait_for(lambda: peer.take("diagnostics"), 30, "diagnostics")
         with Stream(peer) as s:
             time.sleep(2.5)
             assert planned(s, controls(peer, time.monotonic() - 1.0)), "driving under sim time:\n" + "".join(log[-20:])
-            st = tn.diag_values(peer.take("diagnostics")[-1], ": inference")[0]
+            st = rp.diag_values(peer.take("diagnostics")[-1], ": inference")[0]
             ns = peer.take("diagnostics")[-1].header.stamp
             assert abs(ns.sec + ns.nanosec * 1e-9 - clock.t) < 2.0, "diagnostics are stamped with sim time"
 
@@ -98,5 +90,5 @@ def test_clock_faults_brake_and_the_clock_task_survives(tmp_path):
         assert node.poll() is None, "".join(log[-20:])
     finally:
         clock.alive = False
-        tn.stop_node(node)
+        rp.stop_node(node)
         peer.running = False

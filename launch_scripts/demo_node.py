@@ -1,6 +1,6 @@
 """Demo of the node as other ROS 2 stacks see it: start endfuser_node, replay a 5 s rosbag2 (MCAP) of
 carla-ros-bridge-shaped sensor streams into it from a Cyclone DDS peer, and summarise what comes back.
-Run inside its own network namespace (launch_scripts/demo.sh does that)."""
+Run inside its own network namespace (launch_scripts/demo.sh does that); the peer side is tools/ros_peer.py."""
 import sys
 import tempfile
 import time
@@ -8,28 +8,28 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import test_node as tn  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import ros_peer as rp  # noqa: E402
 
-assert tn.in_own_netns(), "run me inside my own network namespace (launch_scripts/demo.sh)"
+assert rp.in_own_netns(), "run me inside my own network namespace (launch_scripts/demo.sh)"
 tmp = Path(tempfile.mkdtemp(prefix="endfuser_demo_"))
-peer = tn.Peer(tmp)
-weights = tn.ROOT / "weights" / "lite.safetensors"
+peer = rp.Peer(tmp)
+weights = rp.ROOT / "weights" / "lite.safetensors"
 model = [] if weights.exists() else ["-p", "init_random_preset:=lite"]
-node, log = tn.start_node("--params-file", str(tn.ROOT / "params" / "endfuser.yaml"), *model, "-p", "expected_rate_hz:=10.0")
+node, log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), *model, "-p", "expected_rate_hz:=10.0")
 deadline = time.monotonic() + 30
 while not peer.take("diagnostics") and time.monotonic() < deadline:
     time.sleep(0.1)
 bag = tmp / "sensors"
-tn.make_bag(peer.ts, bag, 5.0, time.time_ns())
+rp.make_bag(peer.ts, bag, 5.0, time.time_ns())
 print(f"replaying {bag} (MCAP, 10 Hz camera + LiDAR + speed + target point) into the node ...")
 t0 = time.monotonic()
-sent = tn.replay(peer, bag)
+sent = rp.replay(peer, bag)
 time.sleep(0.5)
 c = peer.take("candidates", t0)
 ctl = peer.take("control", t0)
 d = peer.take("diagnostics", t0)
-tn.stop_node(node)
+rp.stop_node(node)
 peer.running = False
 if not weights.exists():
     print("weights/lite.safetensors not found: the node ran the lite preset with UNTRAINED seeded weights")

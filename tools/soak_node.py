@@ -10,39 +10,32 @@ Reports the RSS slope (MB/h) and growth after warm-up, the worst brake latency p
 planned-control rates, and the crash count; writes JSON and a PNG of RSS and control over time.
 
 Must run in its own network namespace (tools/soak.sh does):
-    unshare -n bash -c 'ip link set lo up && .venv/bin/python tests/interop/soak_node.py --minutes 30'
+    unshare -n bash -c 'ip link set lo up && .venv/bin/python tools/soak_node.py --minutes 30'
 """
 import argparse
 import json
 import os
 import platform
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
-from cyclonedds.core import Policy, Qos
-from cyclonedds.pub import DataWriter
-from cyclonedds.topic import Topic
-from cyclonedds.util import duration
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import test_failsafe as fs  # noqa: E402
-import test_node as tn  # noqa: E402
+import ros_peer as rp
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--minutes", type=float, default=30.0)
 ap.add_argument("--warmup", type=float, default=60.0, help="seconds excluded from the RSS baseline and the rates")
-ap.add_argument("--json", default=str(tn.ROOT / "results" / "soak_30min.json"))
-ap.add_argument("--png", default=str(tn.ROOT / "results" / "soak_30min.png"))
+ap.add_argument("--json", default=str(rp.ROOT / "results" / "soak_30min.json"))
+ap.add_argument("--png", default=str(rp.ROOT / "results" / "soak_30min.png"))
 a = ap.parse_args()
-assert tn.in_own_netns(), "run me inside my own network namespace (see the docstring)"
+assert rp.in_own_netns(), "run me inside my own network namespace (see the docstring)"
 
 PLAN_TIMEOUT, INPUT_TIMEOUT, PERIOD = 0.3, 0.5, 0.05
 tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"endfuser_soak_{os.getpid()}"
 tmp.mkdir(parents=True, exist_ok=True)
-peer = tn.Peer(tmp)
+peer = rp.Peer(tmp)
 # The peer keeps only what the soak reads, as small tuples: storing 30 minutes of candidate and marker objects
 # (millions of Python objects) made the garbage collector stall the sensor thread for seconds.
 peer.running = False
@@ -54,12 +47,10 @@ def poll():
     readers = {k: peer.readers[k] for k in got}
     while peer_alive[0]:
         for k, r in readers.items():
-            for smp in r.take(N=100):
-                if type(smp).__name__ == "InvalidSample":
-                    continue
+            for smp in rp.valid(r.take(N=100)):
                 t = time.monotonic()
                 if k == "control":
-                    got[k].append((t, fs.key(smp.header.stamp), fs.is_brake(smp)))
+                    got[k].append((t, rp.key(smp.header.stamp), rp.is_brake(smp)))
                 elif k == "candidates":
                     got[k].append(t)
                 else:
@@ -69,11 +60,10 @@ def poll():
 
 peer_alive = [True]
 threading.Thread(target=poll, daemon=True).start()
-rel = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10))
-peer.fault_writer = DataWriter(peer.dp, Topic(peer.dp, "rt/endfuser/test_only/inject_fault", peer.T.get("std_msgs/msg/String")), rel)
-node, log = tn.start_node("--params-file", str(tn.ROOT / "params" / "endfuser.yaml"), "-p", "test_only.fault_injection:=true",
+peer.add_fault_writer()
+node, log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), "-p", "test_only.fault_injection:=true",
                           "-p", f"plan_timeout_s:={PLAN_TIMEOUT}")
-fs.wait_for(lambda: got["diagnostics"] or node.poll() is not None, 60, "the node's first diagnostics")
+rp.wait_for(lambda: got["diagnostics"] or node.poll() is not None, 60, "the node's first diagnostics")
 assert node.poll() is None, "".join(log)
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
 print(f"CPU: {cpu}; {os.cpu_count()} cores; {a.minutes:.0f} min at 20 Hz")
@@ -98,7 +88,7 @@ events = []  # (kind, monotonic time, detail)
 rss = []
 t0 = time.monotonic()
 end = t0 + a.minutes * 60
-with fs.Stream(peer, hz=20.0) as s:
+with rp.Stream(peer, hz=20.0) as s:
     next_burst, next_abuse, next_drop, next_stall = t0 + 10, t0 + 45, t0 + 90, t0 + 150
     i_burst = i_abuse = 0
     while time.monotonic() < end:
@@ -118,7 +108,7 @@ with fs.Stream(peer, hz=20.0) as s:
             next_burst += 10
         if now >= next_abuse:
             name, value = ABUSE[i_abuse % len(ABUSE)]
-            ok, r = tn.ros2_param("set", name, value)
+            ok, r = rp.ros2_param("set", name, value)
             events.append(("parameter_abuse", now, {"name": name, "value": str(value), "refused": not ok}))
             i_abuse += 1
             next_abuse += 60
@@ -130,7 +120,7 @@ with fs.Stream(peer, hz=20.0) as s:
             s.skip.discard("lidar")
             next_drop += 120
         if now >= next_stall:
-            fs.inject(peer, "stall 1.5")
+            rp.inject(peer, "stall 1.5")
             events.append(("planner_stall", now, {}))
             next_stall += 120
         time.sleep(0.02)
@@ -139,7 +129,7 @@ alive = node.poll() is None
 cpu1 = resource.getrusage(resource.RUSAGE_SELF)
 harness_cpu = (cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime) / (time.monotonic() - t0)
 diag = {kv.key: kv.value for st in got["diagnostics"][-1].status for kv in st.values} if got["diagnostics"] else {}
-tn.stop_node(node)
+rp.stop_node(node)
 peer_alive[0] = False
 
 stamps = {k for _, k in s.sent}

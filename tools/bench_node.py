@@ -6,40 +6,35 @@ the node's own pipeline time (`inference_time_ms`: preprocessing + model + plann
 ROS-side overhead (DDS transport both ways, decoding, sync, queueing, message building). Samples the node's RSS.
 
 Must run in its own network namespace:
-    unshare -n bash -c 'ip link set lo up && .venv/bin/python tests/interop/bench_node.py --seconds 600'
+    unshare -n bash -c 'ip link set lo up && .venv/bin/python tools/bench_node.py --seconds 600'
 """
 import argparse
 import json
 import os
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
-from cyclonedds.core import Listener, Policy, Qos
-from cyclonedds.sub import DataReader
-from cyclonedds.topic import Topic
-from cyclonedds.util import duration
+from cyclonedds.core import Listener
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import test_node as tn  # noqa: E402
+import ros_peer as rp
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--rate", type=float, default=20.0)
 ap.add_argument("--seconds", type=float, default=60.0)
 ap.add_argument("--warmup", type=float, default=10.0, help="seconds excluded from the statistics and the RSS baseline")
 ap.add_argument("--torch-threads", type=int, default=1)
-ap.add_argument("--json", default=str(tn.ROOT / "results" / "bench_node.json"))
+ap.add_argument("--json", default=str(rp.ROOT / "results" / "bench_node.json"))
 a = ap.parse_args()
-assert tn.in_own_netns(), "run me inside my own network namespace (see the docstring)"
+assert rp.in_own_netns(), "run me inside my own network namespace (see the docstring)"
 
 tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"endfuser_bench_{os.getpid()}"
 tmp.mkdir(parents=True, exist_ok=True)
-peer = tn.Peer(tmp)
+peer = rp.Peer(tmp)
 peer.running = False  # this script reads candidates through a listener instead of the polling thread
 P = peer.msg
-node, _log = tn.start_node("--params-file", str(tn.ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite",
+node, _log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite",
                            "-p", f"expected_rate_hz:={a.rate}", "-p", f"torch_threads:={a.torch_threads}")
 
 sent = {}  # camera stamp → publish monotonic time
@@ -50,10 +45,8 @@ lock = threading.Lock()
 class OnCandidates(Listener):
     def on_data_available(self, reader):
         now = time.monotonic()
-        for s in reader.take(N=10):
-            if type(s).__name__ == "InvalidSample":
-                continue
-            key = (s.header.stamp.sec, s.header.stamp.nanosec)
+        for s in rp.valid(reader.take(N=10)):
+            key = rp.key(s.header.stamp)
             with lock:
                 t_pub = sent.get(key)
                 if t_pub is not None:
@@ -65,14 +58,13 @@ last_diag = []
 
 class OnDiag(Listener):
     def on_data_available(self, reader):
-        for s in reader.take(N=10):
-            if type(s).__name__ != "InvalidSample":
-                last_diag[:] = [s]
+        for s in rp.valid(reader.take(N=10)):
+            last_diag[:] = [s]
 
 
-qos = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(50))
-diag_reader = DataReader(peer.dp, Topic(peer.dp, "rt/diagnostics", peer.T.get("diagnostic_msgs/msg/DiagnosticArray")), qos, listener=OnDiag())
-reader = DataReader(peer.dp, Topic(peer.dp, "rt/endfuser/candidates", peer.T.get("endfuser_msgs/msg/TrajectoryCandidates")), qos, listener=OnCandidates())
+qos = rp.reliable(50)
+diag_reader = peer.reader("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", qos, listener=OnDiag())
+reader = peer.reader("/endfuser/candidates", "endfuser_msgs/msg/TrajectoryCandidates", qos, listener=OnCandidates())
 
 h, w, n = 256, 1024, 30000
 rng = np.random.default_rng(0)
@@ -110,7 +102,7 @@ while True:
     i += 1
 time.sleep(1.0)
 inference = {kv.key: kv.value for st in last_diag[0].status if st.name.endswith(": inference") for kv in st.values}
-tn.stop_node(node)
+rp.stop_node(node)
 
 warm = t_start + a.warmup
 r = np.array([x[1:] for x in rows if x[0] >= warm])
