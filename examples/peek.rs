@@ -6,7 +6,9 @@
 //!
 //! The expert keeps to its lane, so a point the model reached off the lane may never come within 1 m.
 use anyhow::{bail, Context, Result};
-use endfuser::sim::episode::{dev_set, eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs};
+use endfuser::sim::agents::ExpertAgent;
+use endfuser::sim::episode::{Agent, Episode, EpisodeConfig, Needs};
+use endfuser::sim::eval::{dev_set, eval_set};
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();

@@ -10,7 +10,11 @@
 //! over all pairs and within two bands of the label's offset (≤ 1 m, > 1 m), with the number of pairs.
 use anyhow::{bail, Result};
 use endfuser::model::Model;
-use endfuser::train::{gain_through_origin, recovery_pairs, HeldOut};
+use endfuser::train::HeldOut;
+use probes::{gain_through_origin, recovery_pairs};
+
+#[path = "common/probes.rs"]
+mod probes;
 use std::path::Path;
 use tch::Device;
 

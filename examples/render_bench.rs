@@ -1,7 +1,9 @@
 //! Camera and LiDAR cost per frame along the first evaluation route, driven by the expert (single thread), and a
 //! checksum of every image and sweep, so that a renderer optimisation can show that it changed no pixel:
 //!     cargo run --release --example render_bench [frames]
-use endfuser::sim::episode::{eval_set, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, SensorNoise};
+use endfuser::sim::agents::ExpertAgent;
+use endfuser::sim::episode::{Agent, Episode, EpisodeConfig, Needs, SensorNoise};
+use endfuser::sim::eval::eval_set;
 use endfuser::sim::town::TownConfig;
 use std::hash::Hasher;
 

@@ -8,7 +8,12 @@
 //! holds more than 8 m/s; a planner that copies its speed input plans ~0 at 0 and ≥ 12 at 12.
 use anyhow::{bail, Result};
 use endfuser::model::Model;
-use endfuser::train::{label_speeds, speed_response, HeldOut};
+use endfuser::train::sampling::label_speeds;
+use endfuser::train::HeldOut;
+use probes::speed_response;
+
+#[path = "common/probes.rs"]
+mod probes;
 use std::path::Path;
 use tch::Device;
 

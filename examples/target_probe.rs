@@ -18,7 +18,12 @@
 //! frames (whose shares by bearing are printed) seldom put it.
 use anyhow::{bail, Result};
 use endfuser::model::Model;
-use endfuser::train::{gain_through_origin, target_bearings_deg, target_response, HeldOut, TargetResponse, TargetRewrite};
+use endfuser::train::sampling::target_bearings_deg;
+use endfuser::train::HeldOut;
+use probes::{gain_through_origin, target_response, TargetResponse, TargetRewrite};
+
+#[path = "common/probes.rs"]
+mod probes;
 use std::path::Path;
 use tch::Device;
 

@@ -16,8 +16,10 @@
 use anyhow::{bail, Result};
 use endfuser::model::Model;
 use endfuser::planning::ControllerConfig;
-use endfuser::train::data::{self, Situation};
-use endfuser::train::{split_routes, validate, FrameSpeeds, TrainConfig};
+use endfuser::dataset::reader::Situation;
+use endfuser::train::cache::{Cache, Preprocessor};
+use endfuser::train::validate::{split_routes, validate, FrameSpeeds};
+use endfuser::train::TrainConfig;
 use std::path::{Path, PathBuf};
 use tch::Device;
 
@@ -56,9 +58,9 @@ fn main() -> Result<()> {
     for w in weights {
         let model = Model::load(Path::new(w), Device::Cpu)?;
         let hw = model.net.config().backbone.image_size;
-        let val = cache.get_or_insert_with(|| data::Cache::build(&val_routes, hw, 2, "validation"));
+        let val = cache.get_or_insert_with(|| Cache::build(&val_routes, hw, 2, "validation"));
         let val = val.as_ref().map_err(|e| anyhow::anyhow!("{e:#}"))?;
-        let max_hits = data::Preprocessor::new(hw).max_hits() as f64;
+        let max_hits = Preprocessor::new(hw).max_hits() as f64;
         let v = validate(&model, val, &cfg, max_hits)?;
         println!("{}", serde_json::json!({ "weights": w, "steps": cfg.val_steps, "val": v, "sigma2_s_by_situation": sigma2_by_situation(&val.situations, &v.frame_speeds) }));
         stops_by_hazard(&val.situations, &v.frame_speeds, ControllerConfig::default().brake_speed);

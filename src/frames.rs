@@ -64,6 +64,31 @@ pub fn ros_to_carla_point(x: f32, y: f32, z: f32) -> PointCarla {
     PointCarla { x, y: -y, z }
 }
 
+/// A CARLA ego-frame (x, y, z) point as REP-103 (x, y, z): the training cache hands points to the node's LiDAR
+/// preprocessing in the frame a PointCloud2 carries.
+#[inline]
+pub fn carla_xyz_to_ros(p: [f32; 3]) -> [f32; 3] {
+    [p[0], -p[1], p[2]]
+}
+
+/// A point of the simulator's right-handed (REP-103-like) world or ego frame in TF++'s CARLA convention (y
+/// mirrored): what the dataset writer stores.
+#[inline]
+pub fn ros_xy_to_carla_f64(p: [f64; 2]) -> [f64; 2] {
+    [p[0], -p[1]]
+}
+
+/// [`ros_xy_to_carla_f64`] for (x, y, z).
+#[inline]
+pub fn ros_xyz_to_carla_f64(p: [f64; 3]) -> [f64; 3] {
+    [p[0], -p[1], p[2]]
+}
+
+/// Yaw / heading angles flip sign between the frames, REP-103 → CARLA.
+pub fn yaw_ros_to_carla(yaw: f64) -> f64 {
+    -yaw
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,7 +1,6 @@
 //! A static, generated test scene (a straight road, a car ahead on the left, a row of poles on the right) for the
 //! demo and the benchmarks. It is deliberately asymmetric so that a frame mix-up shows. It is not the driving
 //! simulator: it has no dynamics and no traffic, only one camera image and one LiDAR sweep.
-use crate::preprocess::lidar::{PointField, FLOAT32};
 
 pub const WIDTH: u32 = 1024;
 pub const HEIGHT: u32 = 256;
@@ -84,11 +83,3 @@ pub fn lidar_xyzi(n_ground: usize) -> Vec<[f32; 4]> {
     pts
 }
 
-/// PointCloud2 fields for [`lidar_xyzi`] packed as 16-byte points.
-pub fn xyzi_fields() -> Vec<PointField> {
-    ["x", "y", "z", "intensity"].iter().enumerate().map(|(i, n)| PointField { name: n.to_string(), offset: 4 * i as u32, datatype: FLOAT32, count: 1 }).collect()
-}
-
-pub fn pack(points: &[[f32; 4]]) -> Vec<u8> {
-    points.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect()
-}

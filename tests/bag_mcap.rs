@@ -1,8 +1,9 @@
 //! The simulator's rosbag2 export decoded by the Rust `mcap` crate: every message, by its schema, into the
 //! ros::msgs structs.
-use endfuser::bag::from_cdr;
+use endfuser::sim::bag::from_cdr;
 use endfuser::ros::msgs::{Clock, Float32, Image, Odometry, Path, PointCloud2};
-use endfuser::sim::dataset::{collect_route, route_dir, CollectConfig};
+use endfuser::dataset::route_dir;
+use endfuser::sim::collect::{collect_route, CollectConfig};
 use endfuser::sim::episode::EpisodeConfig;
 use endfuser::sim::town::TownConfig;
 

@@ -7,6 +7,7 @@ use endfuser::model::{Config, Model};
 use endfuser::pipeline::{Pipeline, PipelineError, SamplingConfig, SensorFrame};
 use endfuser::planning::PlanningConfig;
 use endfuser::preprocess::{CloudView, Encoding, ImageView, LidarConfig, PreprocessError};
+use endfuser::preprocess::lidar;
 use endfuser::scene;
 use std::process::Command;
 
@@ -31,14 +32,13 @@ struct SceneData {
 impl SceneData {
     fn new() -> Self {
         let pts = scene::lidar_xyzi(20_000);
-        Self { image: scene::camera_bgra(), cloud: scene::pack(&pts), pts, fields: scene::xyzi_fields() }
+        Self { image: scene::camera_bgra(), cloud: lidar::pack_xyzi(&pts), pts, fields: lidar::xyzi_fields() }
     }
 
     fn frame(&self, target: XyRos, speed: f64) -> SensorFrame<'_> {
-        let n = self.pts.len() as u32;
         SensorFrame {
             image: ImageView { width: scene::WIDTH, height: scene::HEIGHT, step: scene::WIDTH * 4, encoding: Encoding::Bgra8, data: &self.image },
-            cloud: CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &self.fields, is_bigendian: false, data: &self.cloud },
+            cloud: CloudView::unorganized(&self.fields, 16, &self.cloud),
             pose: None,
             target,
             speed,

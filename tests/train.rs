@@ -2,10 +2,12 @@
 //! preprocessing and its labels agree with the speedometer; collection and training are bit-for-bit reproducible.
 mod common;
 use common::torch_rng_lock;
-use endfuser::sim::dataset::{collect_route, CameraShift, CollectConfig};
+use endfuser::sim::collect::{collect_route, CameraShift, CollectConfig};
 use endfuser::sim::episode::EpisodeConfig;
 use endfuser::sim::town::TownConfig;
-use endfuser::train::data::{find_routes, load_route, Cache, SKIP_FIRST};
+use endfuser::dataset::reader::{find_routes, load_route};
+use endfuser::dataset::SKIP_FIRST;
+use endfuser::train::cache::Cache;
 use std::io::Write;
 
 #[test]
@@ -45,7 +47,7 @@ fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
     let (t, r) = (m["augmentation_translation"].as_f64().unwrap() as f32, m["augmentation_rotation"].as_f64().unwrap() as f32);
     let wp = Vec::<f32>::try_from(twins.waypoints.get(n).flatten(0, -1)).unwrap();
     for k in 0..8 {
-        let p = endfuser::train::data::into_shifted_frame(samples[0].waypoints[k], t, r);
+        let p = endfuser::dataset::reader::into_shifted_frame(samples[0].waypoints[k], t, r);
         assert!((wp[2 * k] - p[0]).abs() < 1e-4 && (wp[2 * k + 1] - p[1]).abs() < 1e-4, "waypoint {k}");
     }
     assert!((twins.images.get(n).to_kind(tch::Kind::Float) - twins.images.get(0).to_kind(tch::Kind::Float)).abs().mean(tch::Kind::Float).double_value(&[]) > 1.0, "the twin image differs");
@@ -60,7 +62,7 @@ fn the_reader_loads_a_collected_drive_and_labels_match_the_speedometer() {
     }
     // `--frame-stride 2`: every other sample, each with the very image and labels of the full read (the labels
     // still come from every saved frame), and each twin still after its own frame.
-    let strided = endfuser::train::data::Route { stride: 2, ..routes[0].clone() };
+    let strided = endfuser::dataset::reader::Route { stride: 2, ..routes[0].clone() };
     let half = load_route(&strided).unwrap();
     assert_eq!(half.len(), samples.len().div_ceil(2));
     for (h, s) in half.iter().zip(samples.iter().step_by(2)) {

@@ -17,7 +17,7 @@ pub use weights::WeightsError;
 
 use backbone::{BackboneOutput, TransfuserBackbone};
 use denoiser::{Conditioning, Denoiser, FrameMemory};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 /// DETR / TF++ `PositionEmbeddingSine` (normalize=True, scale 2π, temperature 10⁴) for an H × W grid:
@@ -260,6 +260,63 @@ impl Model {
     pub fn num_params(&self, prefix: &str) -> i64 {
         self.vs.variables().iter().filter(|(k, v)| k.starts_with(prefix) && v.requires_grad()).map(|(_, v)| v.numel() as i64).sum()
     }
+}
+
+/// Where a model's weights come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WeightsSource {
+    /// A safetensors file with its YAML sidecar.
+    File(PathBuf),
+    /// Freshly initialised, untrained weights of a preset, seeded: benchmarks, tests and demos only.
+    InitRandom { preset: String, seed: i64 },
+}
+
+/// How to load a model: the one loader behind the command line, the simulator's model agent and the node.
+#[derive(Debug, Clone)]
+pub struct LoadOptions {
+    pub source: WeightsSource,
+    pub device: Device,
+    /// Run in bf16 on the CPU whatever the config's `runtime.bf16_on_cpu` says.
+    pub force_bf16_on_cpu: bool,
+}
+
+impl LoadOptions {
+    /// Load (or initialise) the model and switch it to its runtime precision. Returns the model and a line
+    /// saying where its weights came from (`UNTRAINED ...` for an init).
+    pub fn load(&self) -> Result<(Model, String), WeightsError> {
+        let (mut model, origin) = match &self.source {
+            WeightsSource::InitRandom { preset, seed } => {
+                let cfg = Config::preset(preset).ok_or_else(|| WeightsError::Config { path: "<preset>".into(), msg: format!("unknown preset `{preset}` (have {:?})", Config::PRESETS) })?;
+                (Model::new_init(&cfg, self.device, *seed)?, format!("UNTRAINED seeded init of preset `{preset}`"))
+            }
+            WeightsSource::File(path) => {
+                if !path.exists() {
+                    return Err(WeightsError::NotFound { path: path.clone() });
+                }
+                (Model::load(path, self.device)?, path.display().to_string())
+            }
+        };
+        if self.force_bf16_on_cpu {
+            model.net.set_runtime(|r| r.bf16_on_cpu = true);
+        }
+        model.apply_runtime();
+        Ok((model, origin))
+    }
+}
+
+/// `cpu`, `cuda` or `cuda:N`; CUDA only when libtorch has it.
+pub fn parse_device(s: &str) -> Result<Device, WeightsError> {
+    let bad = |msg: String| WeightsError::Device { device: s.to_string(), msg };
+    let d = match s {
+        "cpu" => Device::Cpu,
+        "cuda" => Device::Cuda(0),
+        s if s.starts_with("cuda:") => Device::Cuda(s[5..].parse().map_err(|_| bad("expected cuda:N".into()))?),
+        _ => return Err(bad("expected cpu, cuda or cuda:N".into())),
+    };
+    if d.is_cuda() && !tch::Cuda::is_available() {
+        return Err(bad("CUDA is not available to libtorch".into()));
+    }
+    Ok(d)
 }
 
 /// Read a model config YAML; errors name the file.

@@ -64,6 +64,10 @@ pub enum WeightsError {
     Mismatch { path: PathBuf, scope: String, report: MismatchReport },
     #[error("config {path}: {msg}")]
     Config { path: PathBuf, msg: String },
+    #[error("weights file {path} not found")]
+    NotFound { path: PathBuf },
+    #[error("device `{device}`: {msg}")]
+    Device { device: String, msg: String },
 }
 
 /// Compare the file's tensors with the store's variables under `prefix` (file key k ↔ variable `prefix` + k).

@@ -67,7 +67,7 @@ pub fn sample_variance(v: &[f64]) -> f64 {
     v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Selection {
     /// Pick a candidate uniformly at random (the paper's choice).
@@ -91,7 +91,7 @@ impl std::str::FromStr for Selection {
 }
 
 /// Where the controller's desired speed comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum SpeedSource {
     /// Algorithm 1's speed of the chosen trajectory (the paper: speed and path from one candidate).

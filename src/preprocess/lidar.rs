@@ -41,6 +41,15 @@ struct Axis {
     f64: bool,
 }
 
+impl<'a> CloudView<'a> {
+    /// One row of `data.len() / point_step` little-endian points laid out as `fields` say: how every in-process
+    /// producer (files, the scene, the simulator, the training cache) hands points over.
+    pub fn unorganized(fields: &'a [PointField], point_step: u32, data: &'a [u8]) -> Self {
+        let n = data.len() as u32 / point_step.max(1);
+        Self { width: n, height: 1, point_step, row_step: point_step * n, fields, is_bigendian: false, data }
+    }
+}
+
 impl CloudView<'_> {
     fn axis(&self, name: &'static str) -> Result<Axis, PreprocessError> {
         let f = self.fields.iter().find(|f| f.name == name).ok_or(PreprocessError::MissingField(name))?;
@@ -291,6 +300,16 @@ impl LidarPreprocessor {
 /// Describe a packed xyz float32 buffer (e.g. from a file) as PointCloud2 fields.
 pub fn xyz_f32_fields() -> Vec<PointField> {
     ["x", "y", "z"].iter().enumerate().map(|(i, n)| PointField { name: n.to_string(), offset: 4 * i as u32, datatype: FLOAT32, count: 1 }).collect()
+}
+
+/// Fields of 16-byte x, y, z, intensity float32 points (carla-ros-bridge's LiDAR layout), as [`pack_xyzi`] packs them.
+pub fn xyzi_fields() -> Vec<PointField> {
+    ["x", "y", "z", "intensity"].iter().enumerate().map(|(i, n)| PointField { name: n.to_string(), offset: 4 * i as u32, datatype: FLOAT32, count: 1 }).collect()
+}
+
+/// Little-endian bytes of x, y, z, intensity points, laid out as [`xyzi_fields`].
+pub fn pack_xyzi(points: &[[f32; 4]]) -> Vec<u8> {
+    points.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect()
 }
 
 #[cfg(test)]

@@ -7,5 +7,4 @@ pub mod node;
 pub mod param_server;
 pub mod params;
 pub mod safety;
-pub mod sim_node;
 pub mod state;

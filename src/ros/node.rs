@@ -9,12 +9,12 @@ use super::params::NodeParams;
 use super::safety::{Command, Gate, Planned};
 use super::state::{lock, DiagContext, Shared};
 use crate::frames::{carla_xy_to_ros, yaw_carla_to_ros};
-use crate::model::Model;
+use crate::model::{LoadOptions, WeightsSource};
 use crate::pipeline::{FrameResult, Pipeline, SamplingConfig, SensorFrame};
 use crate::planning::{HORIZON, WAYPOINT_DT};
 use crate::planning::{PlanningConfig, Selection};
 use crate::preprocess::lidar::Extrinsics;
-use crate::preprocess::{CloudView, ImageView, LidarConfig};
+use crate::preprocess::{ImageView, LidarConfig};
 use anyhow::{bail, Context as _, Result};
 use futures::StreamExt;
 use ros2_client::dds::{Context, Node, Publisher, ServiceMapping};
@@ -357,18 +357,16 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let params = NodeParams::load(&ros, &node_name, &fq)?;
 
     // Model first: a bad weights file or config stops start-up with the file and tensor named.
-    let device = crate::cli_device(&params.device)?;
-    let model = if params.init_random_preset.is_empty() {
-        let p = std::path::Path::new(&params.weights);
-        if !p.exists() {
-            bail!("weights file {} not found (parameter `weights`; or set init_random_preset for untrained weights)", p.display());
-        }
-        Model::load(p, device)?
+    let device = crate::model::parse_device(&params.device).context("parameter `device`")?;
+    let source = if params.init_random_preset.is_empty() {
+        WeightsSource::File(params.weights.clone().into())
     } else {
-        let cfg = crate::model::Config::preset(&params.init_random_preset).with_context(|| format!("init_random_preset `{}` is not a preset", params.init_random_preset))?;
-        log::warn!("running preset `{}` with UNTRAINED seeded weights: not a driving policy", params.init_random_preset);
-        Model::new_init(&cfg, device, params.seed)?
+        WeightsSource::InitRandom { preset: params.init_random_preset.clone(), seed: params.seed }
     };
+    let (model, origin) = LoadOptions { source, device, force_bf16_on_cpu: false }.load().context("parameter `weights` (or `init_random_preset` for untrained weights)")?;
+    if !params.init_random_preset.is_empty() {
+        log::warn!("running {origin}: not a driving policy");
+    }
     let e = &params.lidar_extrinsics;
     let lidar = LidarConfig { extrinsics: Extrinsics { translation: [e[0], e[1], e[2]], rpy: [e[3], e[4], e[5]] }, merge_previous_sweep: params.lidar_merge_previous_sweep, ..Default::default() };
     let dynamic = Dynamic::from_params(&params);
@@ -628,7 +626,7 @@ fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, side: &Side
         };
         let frame = SensorFrame {
             image: ImageView { width: img.width, height: img.height, step: img.step, encoding, data: &img.data },
-            cloud: CloudView { width: cloud.width, height: cloud.height, point_step: cloud.point_step, row_step: cloud.row_step, fields: &fields, is_bigendian: cloud.is_bigendian, data: &cloud.data },
+            cloud: super::state::cloud_view(cloud, &fields),
             pose,
             target,
             speed,

@@ -133,7 +133,12 @@ pub fn fields(msg: &PointCloud2) -> Vec<PF> {
 /// The message as the preprocessor's borrowed view, for `f`.
 pub fn fields_view<R>(m: &PointCloud2, f: impl FnOnce(CloudView) -> R) -> R {
     let fl = fields(m);
-    f(CloudView { width: m.width, height: m.height, point_step: m.point_step, row_step: m.row_step, fields: &fl, is_bigendian: m.is_bigendian, data: &m.data })
+    f(cloud_view(m, &fl))
+}
+
+/// A PointCloud2 as the preprocessing reads it, with its fields converted by [`fields`].
+pub fn cloud_view<'a>(m: &'a PointCloud2, fields: &'a [PF]) -> CloudView<'a> {
+    CloudView { width: m.width, height: m.height, point_step: m.point_step, row_step: m.row_step, fields, is_bigendian: m.is_bigendian, data: &m.data }
 }
 
 /// A stamp whose nanoseconds are not below one second is not a time.

@@ -3,10 +3,12 @@
 //! [`drive`], so every agent is scored by the same code.
 use super::dynamics::{ExpertControl, Situation};
 use super::geometry::{Class, EgoPose};
-use super::scenarios::{self, ScenarioKind};
+use super::scenarios::{self, ScenarioKind, Scenarios};
+use super::scoring::{infraction_score, RouteSummary, StandingTime};
 use super::sensors::{Camera, Lidar};
 use super::town::{Town, TownConfig};
-use super::world::{Infraction, World};
+use super::scoring::Infraction;
+use super::world::World;
 use crate::planning::route_target;
 use anyhow::Result;
 use rand::SeedableRng;
@@ -28,7 +30,7 @@ pub struct SensorNoise {
 }
 
 /// Where a route's target points (the model's driving instruction) are placed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum RouteTargets {
     /// About every 30 m along the route, wherever that falls (the shipped weights' data and Table 1).
@@ -39,16 +41,6 @@ pub enum RouteTargets {
     Junctions,
 }
 
-impl std::str::FromStr for RouteTargets {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "uniform" => Ok(Self::Uniform),
-            "junctions" => Ok(Self::Junctions),
-            other => anyhow::bail!("route targets `{other}`: expected `uniform` or `junctions`"),
-        }
-    }
-}
 
 /// A route's target points: about `TARGET_SPACING_M` apart, and with [`RouteTargets::Junctions`] also at every
 /// junction's entry and exit.
@@ -65,7 +57,7 @@ pub const TARGET_SPACING_M: f64 = 30.0;
 
 /// TF++'s `RoutePlanner` on a route's remaining target points (`route_planner_min_distance` 7.5 m,
 /// `route_planner_max_distance` 50 m): the target for a car at `ego` (world frame).
-fn planner_target(planner: &mut VecDeque<[f64; 2]>, ego: [f64; 2]) -> Option<[f64; 2]> {
+pub(crate) fn planner_target(planner: &mut VecDeque<[f64; 2]>, ego: [f64; 2]) -> Option<[f64; 2]> {
     route_target(planner, ego, 7.5, 50.0)
 }
 
@@ -161,8 +153,8 @@ pub struct Episode {
     pub blocked: bool,
     /// Seconds stood still, by what the expert would be waiting for.
     pub standing: StandingTime,
-    /// Scenarios actually placed on the route.
-    pub placed: Vec<ScenarioKind>,
+    /// The scenarios placed on the route, fired before each world step.
+    pub scenarios: Scenarios,
     /// Wall time spent ray casting the LiDAR and the camera (s).
     pub lidar_s: f64,
     pub camera_s: f64,
@@ -171,69 +163,7 @@ pub struct Episode {
 /// CARLA's "agent blocked": no motion for this long.
 const BLOCKED_S: f64 = 90.0;
 /// At or below this speed (m/s) the ego counts as standing still.
-const STILL_SPEED: f64 = 0.1;
-
-/// Time stood still, split by the nearest reason the privileged expert has to wait (an obstacle within
-/// [`StandingTime::NEAR_M`] of the bumper, or a pedestrian near the route). `free` is standing with none of them: a
-/// stop the expert would not make, the time a closed-loop agent loses to a false stop or a missed restart.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
-pub struct StandingTime {
-    pub red_light: f64,
-    pub vehicle: f64,
-    pub stop_sign: f64,
-    pub yield_gap: f64,
-    pub hazard: f64,
-    pub pedestrian: f64,
-    pub free: f64,
-}
-
-impl StandingTime {
-    pub const NEAR_M: f64 = 10.0;
-    /// A leader slower than this (m/s) is one to wait behind.
-    pub const LEADER_STILL: f64 = 1.0;
-    /// A leader closer than this (m) is one to wait behind at any speed (the IDM's 4 m standstill gap + a car).
-    pub const LEADER_CLOSE_M: f64 = 8.0;
-
-    pub fn add(&mut self, sit: &Situation, dt: f64) {
-        // A leader that is driving away is a reason to stand only while it is still close; beyond, the expert
-        // accelerates behind it.
-        let leader = sit.leader.filter(|l| l.1 < Self::LEADER_STILL || l.0 < Self::LEADER_CLOSE_M).map(|l| l.0);
-        type Slot = fn(&mut StandingTime) -> &mut f64;
-        let reasons: [(Option<f64>, Slot); 5] = [
-            (sit.red_light_in, |s| &mut s.red_light),
-            (leader, |s| &mut s.vehicle),
-            (sit.stop_in, |s| &mut s.stop_sign),
-            (sit.yield_in, |s| &mut s.yield_gap),
-            (sit.hazard_in, |s| &mut s.hazard),
-        ];
-        let nearest = reasons.into_iter().filter_map(|(d, slot)| d.filter(|&d| d < Self::NEAR_M).map(|d| (d, slot))).min_by(|a, b| a.0.total_cmp(&b.0));
-        let slot = match nearest {
-            Some((_, slot)) => slot(self),
-            None if sit.pedestrian_close => &mut self.pedestrian,
-            None => &mut self.free,
-        };
-        *slot += dt;
-    }
-
-    pub fn total(&self) -> f64 {
-        self.red_light + self.vehicle + self.stop_sign + self.yield_gap + self.hazard + self.pedestrian + self.free
-    }
-
-    fn sum(rows: &[RouteSummary]) -> StandingTime {
-        rows.iter().fold(StandingTime::default(), |a, r| {
-            let b = &r.standing_s;
-            StandingTime {
-                red_light: a.red_light + b.red_light,
-                vehicle: a.vehicle + b.vehicle,
-                stop_sign: a.stop_sign + b.stop_sign,
-                yield_gap: a.yield_gap + b.yield_gap,
-                hazard: a.hazard + b.hazard,
-                pedestrian: a.pedestrian + b.pedestrian,
-                free: a.free + b.free,
-            }
-        })
-    }
-}
+pub(crate) const STILL_SPEED: f64 = 0.1;
 
 impl Episode {
     pub fn new(mut cfg: EpisodeConfig) -> Self {
@@ -241,7 +171,7 @@ impl Episode {
         let j = town.random_route(cfg.route_seed, 3);
         let mut world = World::new(town, cfg.vehicles, cfg.walkers, &j, cfg.route_seed ^ 0x5eed);
         world.light_heads_visible = !cfg.noise.hide_light_heads;
-        let placed = scenarios::plan(&mut world, &cfg.scenarios);
+        let scenarios = scenarios::plan(&mut world, &cfg.scenarios);
         let targets = route_targets(&world.ego_route, cfg.route_targets);
         if cfg.max_seconds <= 0.0 {
             cfg.max_seconds = world.ego_route.length_m() / 2.0 + 30.0;
@@ -260,7 +190,7 @@ impl Episode {
             still_since: 0.0,
             blocked: false,
             standing: StandingTime::default(),
-            placed,
+            scenarios,
             lidar_s: 0.0,
             camera_s: 0.0,
             cfg,
@@ -329,6 +259,7 @@ impl Episode {
         if self.world.ego.v <= STILL_SPEED {
             self.standing.add(&self.world.ego_situation(), DT);
         }
+        scenarios::fire(&mut self.world, &mut self.scenarios);
         self.world.step(c.throttle, c.brake, c.steer, DT);
         if self.world.ego.v > STILL_SPEED {
             self.still_since = self.world.time;
@@ -351,9 +282,8 @@ impl Episode {
     pub fn summary(&self, name: String, frames: usize) -> RouteSummary {
         let w = &self.world;
         let er = &w.ego_route;
-        // Leaderboard 1.0: the product of the penalties, times the share of the covered route inside its lanes.
         let outside = er.criteria.outside_percent();
-        let is: f64 = w.infractions.iter().map(|(_, k)| k.penalty()).product::<f64>() * (1.0 - outside / 100.0);
+        let is = infraction_score(&w.infractions, outside);
         let mut infractions: Vec<String> = w.infractions.iter().map(|(t, k)| format!("{k:?} at {t:.1} s")).collect();
         if outside > 0.0 {
             infractions.push(format!("OutsideRouteLanes {outside:.1} % of {:.0} m", er.criteria.covered_m));
@@ -396,7 +326,7 @@ impl Episode {
             red_lights: count(Infraction::RedLight),
             stop_signs: count(Infraction::StopSign),
             standing_s: self.standing,
-            scenarios: self.placed.iter().map(|k| format!("{k:?}")).collect(),
+            scenarios: self.scenarios.placed().iter().map(|k| format!("{k:?}")).collect(),
         }
     }
 }
@@ -444,38 +374,6 @@ impl FrameContext {
     }
 }
 
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct RouteSummary {
-    pub name: String,
-    pub town_seed: u64,
-    pub route_seed: u64,
-    pub frames: usize,
-    pub route_completion: f64,
-    pub infraction_score: f64,
-    pub driving_score: f64,
-    pub infractions: Vec<String>,
-    pub seconds: f64,
-    /// Distance the ego drove, km.
-    pub km: f64,
-    pub route_km: f64,
-    pub timeout: bool,
-    pub blocked: bool,
-    /// The route ended in a route deviation (30 m from the route, or 30 % of it 15 m away).
-    pub route_deviation: bool,
-    /// Share of the covered route driven outside the route lanes (%); IS is multiplied by (1 − it / 100).
-    pub outside_lanes_percent: f64,
-    pub collisions_pedestrian: usize,
-    pub collisions_vehicle: usize,
-    pub collisions_static: usize,
-    /// The static collisions by what was hit.
-    pub static_hits: std::collections::BTreeMap<String, usize>,
-    pub red_lights: usize,
-    pub stop_signs: usize,
-    /// Seconds stood still, by the reason the expert would have to wait (`free`: none).
-    pub standing_s: StandingTime,
-    pub scenarios: Vec<String>,
-}
-
 /// Gaussian pixel noise of std `levels` (8-bit levels); nothing when `levels` is 0.
 pub fn add_camera_noise(rgb: &mut [u8], levels: f64, rng: &mut impl rand::Rng) {
     if levels > 0.0 {
@@ -496,396 +394,4 @@ pub fn drive(ep: &mut Episode, agent: &mut dyn Agent, extra: &dyn Fn(usize) -> N
         ep.step(d.control);
     }
     Ok(())
-}
-
-/// The privileged rule-based expert as an agent.
-pub struct ExpertAgent {
-    pub expert: super::dynamics::Expert,
-}
-
-impl ExpertAgent {
-    pub fn new(ep: &Episode) -> Self {
-        Self::taking_over(&ep.world)
-    }
-
-    /// The expert as it would drive from the world's current state: its only state is its route progress, which
-    /// the world tracks with the same rule (`advance_progress` on the ego's position), so an expert made here at any
-    /// tick of an expert drive is the one that drove it.
-    pub fn taking_over(world: &World) -> Self {
-        let er = &world.ego_route;
-        let junctions = er.junctions.iter().map(|&n| world.town.nodes[n]).collect();
-        let mut expert = super::dynamics::Expert::new(Default::default(), er.route.clone(), junctions);
-        expert.progress = er.progress;
-        Self { expert }
-    }
-}
-
-/// What the expert would drive from here, for DAgger labels: the ego's world positions after every
-/// `ticks_per_point` of `points × ticks_per_point` expert-driven ticks on a copy of the world, and whether that
-/// drive stayed clean (no infraction and no route deviation). The agent's own drive continues untouched.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ExpertRollout {
-    pub positions: Vec<[f64; 2]>,
-    pub clean: bool,
-}
-
-pub fn expert_rollout(world: &World, ticks_per_point: usize, points: usize) -> ExpertRollout {
-    let mut w = world.clone();
-    let mut expert = ExpertAgent::taking_over(world).expert;
-    let infractions = w.infractions.len();
-    let mut positions = Vec::with_capacity(points);
-    for tick in 1..=ticks_per_point * points {
-        let c = expert.step(&w.ego, &w.ego_situation());
-        w.step(c.throttle, c.brake, c.steer, DT);
-        if tick % ticks_per_point == 0 {
-            positions.push([w.ego.x, w.ego.y]);
-        }
-    }
-    let clean = w.infractions.len() == infractions && w.ego_route.criteria.deviated_at.is_none();
-    ExpertRollout { positions, clean }
-}
-
-impl Agent for ExpertAgent {
-    fn needs(&self, _: usize) -> Needs {
-        Needs::default()
-    }
-
-    fn act(&mut self, ep: &Episode, _: &Observation) -> Result<Decision> {
-        let sit = ep.world.ego_situation();
-        let c = self.expert.step(&ep.world.ego, &sit);
-        Ok(Decision { control: Control { throttle: c.throttle, brake: c.brake, steer: c.steer }, expert: Some((sit, c)), perturbed: false })
-    }
-}
-
-/// The standard evaluation set: towns never used for training data (seeds 100–103), five fixed routes each, each
-/// route with two of the five scenario kinds (every kind on eight routes).
-pub fn eval_set() -> Vec<(u64, u64, Vec<ScenarioKind>)> {
-    routes_in_towns(100)
-}
-
-/// The development set: the same recipe in four other unseen towns (seeds 200–203), for choosing settings without
-/// looking at the evaluation routes.
-pub fn dev_set() -> Vec<(u64, u64, Vec<ScenarioKind>)> {
-    routes_in_towns(200)
-}
-
-fn routes_in_towns(first_town: u64) -> Vec<(u64, u64, Vec<ScenarioKind>)> {
-    let k = ScenarioKind::ALL;
-    (first_town..first_town + 4).flat_map(|t| (1..=5u64).map(move |r| (t, t * 1000 + r, vec![k[(r as usize - 1) % 5], k[(r as usize + 1) % 5]]))).collect()
-}
-
-/// Aggregate route summaries the CARLA leaderboard way: DS, RC and IS are means over routes; infractions per km.
-pub fn aggregate(rows: &[RouteSummary]) -> serde_json::Value {
-    let n = rows.len().max(1) as f64;
-    let mean = |f: fn(&RouteSummary) -> f64| rows.iter().map(f).sum::<f64>() / n;
-    let km: f64 = rows.iter().map(|r| r.km).sum::<f64>().max(1e-9);
-    let per_km = |f: fn(&RouteSummary) -> usize| rows.iter().map(f).sum::<usize>() as f64 / km;
-    serde_json::json!({
-        "driving_score": mean(|r| r.driving_score),
-        "route_completion": mean(|r| r.route_completion),
-        "infraction_score": mean(|r| r.infraction_score),
-        "km_driven": km,
-        "outside_lanes_percent": mean(|r| r.outside_lanes_percent),
-        "static_hits": rows.iter().flat_map(|r| r.static_hits.iter()).fold(serde_json::Map::new(), |mut m, (k, n)| {
-            let total = m.get(k).and_then(|v| v.as_u64()).unwrap_or(0) + *n as u64;
-            m.insert(k.clone(), total.into());
-            m
-        }),
-        "per_km": {
-            "collisions_pedestrian": per_km(|r| r.collisions_pedestrian),
-            "collisions_vehicle": per_km(|r| r.collisions_vehicle),
-            "collisions_static": per_km(|r| r.collisions_static),
-            "red_light": per_km(|r| r.red_lights),
-            "stop_sign": per_km(|r| r.stop_signs),
-            "timeouts": per_km(|r| usize::from(r.timeout)),
-            "route_deviations": per_km(|r| usize::from(r.route_deviation)),
-            "blocked": per_km(|r| usize::from(r.blocked)),
-        },
-        // Where the route time went while standing: `free` is time lost to stops the expert would not make.
-        "standing_s": StandingTime::sum(rows),
-        "per_route": rows,
-    })
-}
-
-/// The expert, steering hard right for 0.75 s every 4 s once moving (a DART-like burst), and reporting no expert
-/// labels, as a model agent does: someone else's drive, for the DAgger tests.
-#[cfg(test)]
-pub(crate) struct Weaver(pub ExpertAgent);
-
-#[cfg(test)]
-impl Agent for Weaver {
-    fn needs(&self, _: usize) -> Needs {
-        Needs::default()
-    }
-    fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
-        let mut d = self.0.act(ep, obs)?;
-        if ep.tick >= 60 && ep.tick % 80 < 15 {
-            d.control.steer = 0.3;
-        }
-        d.expert = None;
-        Ok(d)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Every turning junction (heading change over 30°) of the evaluation routes with the target points placed as
-    /// `placement`, walked 1 m at a time through TF++'s route planner up to the junction's entry: whether the target
-    /// there is the turn's exit or a point past it (on the new road).
-    fn targets_at_turn_entries(placement: RouteTargets) -> Vec<bool> {
-        let heading = |r: &[[f64; 2]], i: usize| {
-            let i = i.min(r.len() - 2);
-            (r[i + 1][1] - r[i][1]).atan2(r[i + 1][0] - r[i][0])
-        };
-        let mut out = vec![];
-        for (town, route, sc) in eval_set() {
-            let ep = Episode::new(EpisodeConfig { vehicles: 0, walkers: 0, route_targets: placement, ..EpisodeConfig::evaluation(town, route, sc) });
-            let r = &ep.world.ego_route.route;
-            let mut planner: VecDeque<[f64; 2]> = ep.targets.iter().copied().collect();
-            let mut walked = 0;
-            for e in &ep.world.ego_route.entries {
-                let mut tp = r[0];
-                for p in &r[walked..=e.line] {
-                    tp = planner_target(&mut planner, *p).unwrap();
-                }
-                walked = e.line + 1;
-                let h0 = heading(r, e.line);
-                let turn = (heading(r, e.exit) - h0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-                if turn.abs() < 30f64.to_radians() {
-                    continue;
-                }
-                let nearest = (0..r.len()).min_by(|&a, &b| (r[a][0] - tp[0]).hypot(r[a][1] - tp[1]).total_cmp(&(r[b][0] - tp[0]).hypot(r[b][1] - tp[1]))).unwrap();
-                out.push(nearest >= e.exit);
-            }
-        }
-        out
-    }
-
-    #[test]
-    fn junction_targets_show_a_turns_exit_from_its_entry() {
-        let junctions = targets_at_turn_entries(RouteTargets::Junctions);
-        let uniform = targets_at_turn_entries(RouteTargets::Uniform);
-        assert_eq!(junctions.len(), uniform.len(), "the same routes and turns");
-        assert!(junctions.len() >= 20, "{} turns", junctions.len());
-        let short = |v: &[bool]| v.iter().filter(|past| !**past).count();
-        eprintln!("{} turns; at the entry the target is before the exit on {} (uniform) / {} (junctions)", junctions.len(), short(&uniform), short(&junctions));
-        // At the stop line the car is told where the turn ends, as in CARLA; the 30 m grid leaves some turns'
-        // target inside the junction or still before it.
-        assert_eq!(short(&junctions), 0);
-        assert!(short(&uniform) > 0);
-    }
-
-    /// Drive every evaluation route with the agent `make` builds for it; the routes' summaries.
-    fn drive_eval_set(make: impl Fn(&Episode) -> Box<dyn Agent>) -> Vec<RouteSummary> {
-        eval_set()
-            .into_iter()
-            .map(|(town, route, sc)| {
-                let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
-                let mut agent = make(&ep);
-                drive(&mut ep, agent.as_mut(), &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
-                ep.summary(format!("{town}/{route}"), 0)
-            })
-            .collect()
-    }
-
-    #[test]
-    fn the_expert_drives_the_evaluation_set_with_ds_at_least_90() {
-        let rows = drive_eval_set(|ep| Box::new(ExpertAgent::new(ep)));
-        let agg = aggregate(&rows);
-        let ds = agg["driving_score"].as_f64().unwrap();
-        assert!(ds >= 90.0, "expert DS {ds:.1}: {agg}");
-        // Every scenario kind is on the evaluation set several times.
-        for k in ScenarioKind::ALL {
-            let n = rows.iter().filter(|r| r.scenarios.contains(&format!("{k:?}"))).count();
-            assert!(n >= 4, "{k:?} placed on {n} routes");
-        }
-        // The LB 1.0 arithmetic: DS per route = RC · IS, IS = product of penalties.
-        for r in &rows {
-            let is = 0.5f64.powi(r.collisions_pedestrian as i32) * 0.6f64.powi(r.collisions_vehicle as i32) * 0.65f64.powi(r.collisions_static as i32) * 0.7f64.powi(r.red_lights as i32) * 0.8f64.powi(r.stop_signs as i32) * (1.0 - r.outside_lanes_percent / 100.0);
-            assert!((r.infraction_score - is).abs() < 1e-12 && (r.driving_score - r.route_completion * is).abs() < 1e-9);
-        }
-    }
-
-    /// The expert, but every time it would pull away from standing still it keeps braking for `hold` ticks more.
-    struct LateStarter {
-        expert: ExpertAgent,
-        hold: usize,
-        holding: usize,
-        /// Held once already at this standstill.
-        held: bool,
-        restarts: usize,
-    }
-
-    impl Agent for LateStarter {
-        fn needs(&self, _: usize) -> Needs {
-            Needs::default()
-        }
-        fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
-            let mut d = self.expert.act(ep, obs)?;
-            if ep.world.ego.v > STILL_SPEED {
-                self.held = false;
-            } else if !self.held && d.control.throttle > 0.0 {
-                (self.holding, self.held) = (self.hold, true);
-                self.restarts += 1;
-            }
-            if self.holding > 0 {
-                self.holding -= 1;
-                d.control = Control { throttle: 0.0, brake: 1.0, steer: 0.0 };
-            }
-            Ok(d)
-        }
-    }
-
-    #[test]
-    fn standing_time_is_free_only_where_the_expert_would_drive() {
-        // The expert stands only for a reason; an agent that restarts 3 s late adds about 3 s of `free` standing per
-        // restart (less where a new reason to wait turns up meanwhile: the light turns, a leader stops again).
-        let set: Vec<_> = eval_set().into_iter().take(6).collect();
-        let run = |late: Option<usize>| {
-            let (mut free, mut total, mut restarts) = (0.0, 0.0, 0);
-            for (town, route, sc) in &set {
-                let mut ep = Episode::new(EpisodeConfig::evaluation(*town, *route, sc.clone()));
-                let mut expert = ExpertAgent::new(&ep);
-                let r = match late {
-                    None => {
-                        drive(&mut ep, &mut expert, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
-                        0
-                    }
-                    Some(hold) => {
-                        let mut a = LateStarter { expert, hold, holding: 0, held: false, restarts: 0 };
-                        drive(&mut ep, &mut a, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
-                        a.restarts
-                    }
-                };
-                free += ep.standing.free;
-                total += ep.standing.total();
-                restarts += r;
-            }
-            (free, total, restarts)
-        };
-        let (free, total, _) = run(None);
-        assert!(total > 20.0 && free < 0.02 * total, "expert stood {total:.1} s, {free:.1} s of it free");
-        let (late_free, _, restarts) = run(Some(60));
-        let added = late_free - free;
-        assert!(restarts >= 6, "{restarts} restarts");
-        assert!(added > 0.7 * 3.0 * restarts as f64 && added <= 3.0 * restarts as f64 + 1.0, "{added:.1} s free added over {restarts} late restarts");
-    }
-
-    #[test]
-    fn the_expert_stands_only_where_the_context_names_a_reason() {
-        // Where the expert waits, the uncertainty log's situation must say why (a leader, a light, a sign, a
-        // pedestrian, a gap); a stand labelled `straight` would be a reason the labels miss.
-        let (mut standing, mut unexplained) = (0usize, 0usize);
-        let mut seen = std::collections::BTreeSet::new();
-        for (town, route, sc) in eval_set().into_iter().take(6) {
-            let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
-            let mut expert = ExpertAgent::new(&ep);
-            drive(&mut ep, &mut expert, &|_| Needs::default(), &mut |ep, _, _| {
-                if ep.world.ego.v <= STILL_SPEED && ep.world.time > 2.0 {
-                    let label = ep.context().label();
-                    standing += 1;
-                    // Being in a junction is no reason to stand.
-                    unexplained += usize::from(label.split('+').all(|p| p == "straight" || p == "junction"));
-                    seen.extend(label.split('+').map(String::from));
-                }
-                Ok(())
-            })
-            .unwrap();
-        }
-        assert!(standing > 400, "{standing} standing ticks");
-        assert!((unexplained as f64) < 0.02 * standing as f64, "{unexplained} of {standing} standing ticks with no reason");
-        assert!(seen.contains("red_light") && seen.contains("leader"), "{seen:?}");
-    }
-
-    /// Distance from `p` to the route polyline.
-    fn off_route(route: &[[f64; 2]], p: [f64; 2]) -> f64 {
-        route.windows(2).map(|w| super::super::town::seg_dist(p, w[0], w[1]).0).fold(f64::INFINITY, f64::min)
-    }
-
-    #[test]
-    fn the_experts_rollout_is_its_own_future_and_brings_a_drifted_car_back() {
-        let cfg = EpisodeConfig { max_seconds: 40.0, ..EpisodeConfig::evaluation(3, 3003, vec![ScenarioKind::ALL[0], ScenarioKind::ALL[2]]) };
-        // 1. The expert drives: a rollout from a copy of the world at any tick is exactly what then happened.
-        let mut ep = Episode::new(cfg.clone());
-        let (mut rollouts, mut path) = (vec![], vec![]);
-        let mut expert = ExpertAgent::new(&ep);
-        drive(&mut ep, &mut expert, &|_| Needs::default(), &mut |ep, _, _| {
-            if ep.tick % 5 == 0 {
-                rollouts.push((ep.tick, expert_rollout(&ep.world, 5, 8)));
-            }
-            path.push([ep.world.ego.x, ep.world.ego.y]);
-            Ok(())
-        })
-        .unwrap();
-        path.push([ep.world.ego.x, ep.world.ego.y]);
-        let mut compared = 0;
-        for (t, r) in rollouts.iter().filter(|(t, _)| t + 40 < path.len()) {
-            let future: Vec<[f64; 2]> = (1..=8).map(|k| path[t + 5 * k]).collect();
-            assert_eq!(r.positions, future, "tick {t}");
-            assert!(r.clean, "tick {t}: the expert's own drive has no infraction");
-            compared += 1;
-        }
-        assert!(compared > 100, "{compared} rollouts compared");
-        // 2. Someone else drives and knocks the car off its lane: the expert's rollout from there steers back.
-        let mut ep = Episode::new(cfg);
-        let mut drifted = vec![];
-        let mut agent = Weaver(ExpertAgent::new(&ep));
-        drive(&mut ep, &mut agent, &|_| Needs::default(), &mut |ep, _, _| {
-            let route = &ep.world.ego_route.route;
-            let off = off_route(route, [ep.world.ego.x, ep.world.ego.y]);
-            if ep.tick % 5 == 0 && off > 0.7 && ep.world.ego.v > 3.0 {
-                let r = expert_rollout(&ep.world, 5, 8);
-                drifted.push((ep.tick, off, off_route(route, *r.positions.last().unwrap()), r.clean));
-            }
-            Ok(())
-        })
-        .unwrap();
-        assert!(drifted.len() >= 5, "{} drifted frames", drifted.len());
-        for (t, off, back, clean) in &drifted {
-            assert!(*clean && *back < 0.5 * off, "tick {t}: {off:.2} m off the route, {back:.2} m after the expert's 2 s (clean: {clean})");
-        }
-    }
-
-    /// Full throttle, wheel straight: leaves the route at its first turn.
-    struct StraightOn;
-
-    impl Agent for StraightOn {
-        fn needs(&self, _: usize) -> Needs {
-            Needs::default()
-        }
-        fn act(&mut self, _: &Episode, _: &Observation) -> Result<Decision> {
-            Ok(Decision { control: Control { throttle: 0.5, brake: 0.0, steer: 0.0 }, expert: None, perturbed: false })
-        }
-    }
-
-    #[test]
-    fn leaving_the_route_ends_it_with_a_route_deviation() {
-        // The first evaluation route that is 40 m off its start heading 150 m in.
-        let (town, route, sc) = eval_set().into_iter().find(|(t, r, sc)| {
-            let ep = Episode::new(EpisodeConfig::evaluation(*t, *r, sc.clone()));
-            let rt = &ep.world.ego_route.route;
-            let (a, b, c) = (rt[0], rt[1], rt[150.min(rt.len() - 1)]);
-            let heading = (b[1] - a[1]).atan2(b[0] - a[0]);
-            let (dx, dy) = (c[0] - a[0], c[1] - a[1]);
-            (-heading.sin() * dx + heading.cos() * dy).abs() > 40.0
-        }).expect("a route that turns early");
-        let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
-        drive(&mut ep, &mut StraightOn, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
-        let r = ep.summary("straight on".into(), 0);
-        assert!(r.route_deviation && !r.timeout, "{r:?}");
-        assert!(r.route_completion < 50.0 && r.seconds < 60.0, "{r:?}");
-        assert!(r.infractions.iter().any(|i| i.starts_with("RouteDeviation")), "{:?}", r.infractions);
-    }
-
-    #[test]
-    fn perfect_waypoints_through_the_model_controller_drive_the_evaluation_set() {
-        // The controller + vehicle half of the model agent, fed the route's lane centre at the expert's speed at
-        // the model's 10 Hz: if this fails, closed-loop losses are not the planner's.
-        let rows = drive_eval_set(|ep| Box::new(super::super::oracle_agent::WaypointOracle::new(ep, Default::default(), 2)));
-        let agg = aggregate(&rows);
-        assert!(agg["driving_score"].as_f64().unwrap() >= 90.0, "{agg}");
-        assert!(rows.iter().all(|r| r.outside_lanes_percent < 1.0 && !r.route_deviation && !r.blocked && !r.timeout), "{agg}");
-    }
 }

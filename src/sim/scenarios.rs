@@ -49,16 +49,29 @@ pub struct Scenario {
 
 /// Plan one scenario of each kind in `kinds` on the world's ego route (kinds with no suitable place are skipped).
 /// Returns the kinds placed.
-pub fn plan(world: &mut World, kinds: &[ScenarioKind]) -> Vec<ScenarioKind> {
+pub fn plan(world: &mut World, kinds: &[ScenarioKind]) -> Scenarios {
     let mut used: Vec<usize> = vec![];
-    let mut placed = vec![];
+    let mut list = vec![];
     for &kind in kinds {
         if let Some(sc) = plan_one(world, kind, &mut used) {
-            placed.push(kind);
-            world.scenarios.push(sc);
+            list.push(sc);
         }
     }
-    placed
+    Scenarios { list }
+}
+
+/// The scenarios placed on a route. The episode owns them and fires them before each world step, so the world
+/// itself knows nothing of scenarios.
+#[derive(Debug, Clone, Default)]
+pub struct Scenarios {
+    list: Vec<Scenario>,
+}
+
+impl Scenarios {
+    /// The kinds placed, in placement order.
+    pub fn placed(&self) -> Vec<ScenarioKind> {
+        self.list.iter().map(|s| s.kind).collect()
+    }
 }
 
 fn unit(a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
@@ -176,12 +189,11 @@ fn plan_one(world: &mut World, kind: ScenarioKind, used: &mut Vec<usize>) -> Opt
 }
 
 /// Fire every scenario whose trigger the ego has reached.
-pub fn fire(world: &mut World) {
+pub fn fire(world: &mut World, scenarios: &mut Scenarios) {
     let progress = world.ego_route.progress;
     let (now, v_ego) = (world.time, world.ego.v);
     let (ex, ey) = (world.ego.x, world.ego.y);
-    let mut scenarios = std::mem::take(&mut world.scenarios);
-    for sc in scenarios.iter_mut().filter(|s| !s.fired && progress >= s.trigger) {
+    for sc in scenarios.list.iter_mut().filter(|s| !s.fired && progress >= s.trigger) {
         sc.fired = true;
         match &sc.action {
             Action::SpawnTimed { vehicle, meet, ego_meet } => {
@@ -207,5 +219,4 @@ pub fn fire(world: &mut World) {
             Action::Walk { walker } => world.walkers[*walker].delay = world.walkers[*walker].t,
         }
     }
-    world.scenarios = scenarios;
 }

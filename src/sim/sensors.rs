@@ -153,10 +153,9 @@ impl Lidar {
 
 /// The TF++ BEV histogram of a sweep from [`Lidar::scan`], through the same preprocessing as real PointCloud2s.
 pub fn bev_of_sweep(pts: &[[f32; 4]]) -> Vec<f32> {
-    let data = crate::scene::pack(pts);
-    let fields = crate::scene::xyzi_fields();
-    let n = pts.len() as u32;
-    let view = crate::preprocess::CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &fields, is_bigendian: false, data: &data };
+    let data = crate::preprocess::lidar::pack_xyzi(pts);
+    let fields = crate::preprocess::lidar::xyzi_fields();
+    let view = crate::preprocess::CloudView::unorganized(&fields, 16, &data);
     let mut pre = crate::preprocess::LidarPreprocessor::new(crate::preprocess::LidarConfig::default());
     pre.process(&view, None).expect("a ray-cast sweep is well formed").0.to_vec()
 }

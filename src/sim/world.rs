@@ -1,10 +1,9 @@
 //! A running world: the town, traffic vehicles that follow their own routes with IDM, obey lights and stop signs
 //! and give way inside junctions, pedestrians crossing the road, scripted adversarial scenarios, the ego on its
 //! route, and the infractions the scoring needs (collisions, red lights, stop signs).
-use super::criteria::{LaneGeometry, RouteCriteria};
+use super::scoring::{Infraction, LaneGeometry, RouteCriteria};
 use super::dynamics::{advance_progress, idm_accel, phase_group, Bicycle, LightCycle, LightState, Situation};
 use super::geometry::{Box3, Class, Scene};
-use super::scenarios::Scenario;
 use super::town::{arc_lengths, JunctionControl, Town};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -122,28 +121,6 @@ impl Walker {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub enum Infraction {
-    CollisionVehicle,
-    CollisionPedestrian,
-    CollisionStatic,
-    RedLight,
-    StopSign,
-}
-
-impl Infraction {
-    /// CARLA leaderboard 1.0 penalty factor.
-    pub fn penalty(self) -> f64 {
-        match self {
-            Infraction::CollisionPedestrian => 0.5,
-            Infraction::CollisionVehicle => 0.6,
-            Infraction::CollisionStatic => 0.65,
-            Infraction::RedLight => 0.7,
-            Infraction::StopSign => 0.8,
-        }
-    }
-}
-
 /// The ego's route and how far along it the ego is.
 #[derive(Debug, Clone)]
 pub struct EgoRoute {
@@ -194,7 +171,6 @@ pub struct World {
     pub walkers: Vec<Walker>,
     pub ego: Bicycle,
     pub ego_route: EgoRoute,
-    pub scenarios: Vec<Scenario>,
     pub time: f64,
     pub infractions: Vec<(f64, Infraction)>,
     /// What each counted static collision hit (parked car, building, pole, light), in order.
@@ -300,7 +276,7 @@ impl World {
         let n_entries = entries.len();
         let cum = arc_lengths(&route);
         let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries], cum, criteria: RouteCriteria::default() };
-        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, scenarios: vec![], time: 0.0, infractions: vec![], static_hits: vec![], collisions: CollisionMemory::default(), next_id: 1, light_heads_visible: true };
+        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, time: 0.0, infractions: vec![], static_hits: vec![], collisions: CollisionMemory::default(), next_id: 1, light_heads_visible: true };
         for k in 0..n_vehicles {
             let j = w.town.random_route(seed.wrapping_mul(7919).wrapping_add(k as u64), 3);
             let route = w.town.lane_route(&j);
@@ -511,9 +487,8 @@ impl World {
         None
     }
 
-    /// Advance by `dt` with the ego's control; records infractions and fires scenarios.
+    /// Advance by `dt` with the ego's control; records infractions.
     pub fn step(&mut self, throttle: f64, brake: f64, steer: f64, dt: f64) {
-        super::scenarios::fire(self);
         let obstacles: Vec<Option<(f64, f64)>> = (0..self.vehicles.len()).map(|i| self.vehicle_obstacle(i)).collect();
         let time = self.time;
         for (v, obstacle) in self.vehicles.iter_mut().zip(obstacles) {

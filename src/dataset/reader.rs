@@ -1,15 +1,10 @@
-//! TF++-layout datasets (ours from `sim collect`, or the public TF++ data): route discovery, frame loading, TF++'s
-//! future-waypoint labels, and a preprocessed in-memory cache built with the inference preprocessing
-//! ([`ImagePreprocessor`], [`LidarPreprocessor`]) so that training sees exactly what the node sees.
-use crate::preprocess::{CloudView, Encoding, ImagePreprocessor, ImageView, LidarConfig, LidarPreprocessor};
+//! Reading TF++-layout datasets (ours from `sim collect`, or the public TF++ data): route discovery, frame loading
+//! and TF++'s future-waypoint labels, all in the CARLA ego frame (x forward, y right) as the files store them.
 use anyhow::{bail, Context, Result};
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use tch::{Kind, Tensor};
 
-/// TF++'s loader skips the first `skip_first` = 10 saved frames and needs 8 future frames for the labels.
-pub const SKIP_FIRST: usize = 10;
-pub const PRED_LEN: usize = 8;
+use super::{BEV_CLASSES, BEV_SIDE, PRED_LEN, ROLLOUT_LABELS, SKIP_FIRST};
 
 fn read_gz_json(path: &Path) -> Result<serde_json::Value> {
     let f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
@@ -40,7 +35,7 @@ pub fn find_routes(roots: &[PathBuf], all: bool) -> Result<Vec<Route>> {
             let results = if res.exists() { Some(read_gz_json(&res)?) } else { None };
             let perfect = results.as_ref().is_some_and(|r| r["scores"]["score_composed"].as_f64().is_some_and(|s| s >= 100.0 - 1e-9));
             // DAgger routes: the score is the driver's, every label the expert's (`sim collect --policy model`).
-            let expert_labelled = results.as_ref().is_some_and(|r| r["meta"]["labels"] == crate::sim::dataset::ROLLOUT_LABELS);
+            let expert_labelled = results.as_ref().is_some_and(|r| r["meta"]["labels"] == ROLLOUT_LABELS);
             if perfect || expert_labelled || all {
                 let frames = std::fs::read_dir(d.join("measurements"))?.filter(|e| e.as_ref().is_ok_and(|e| e.file_name().to_string_lossy().ends_with(".json.gz"))).count();
                 out.push(Route { dir: d, frames, stride: 1 });
@@ -73,8 +68,6 @@ pub struct RawSample {
     pub situation: Situation,
 }
 
-use crate::sim::bev::SIDE as BEV_SIDE;
-
 /// Read a BEV semantic label PNG if it exists: `None` when the file is absent, an error naming it when it is not
 /// a 256 × 256 grey image of class ids < 11.
 fn read_bev_semantics(path: &Path) -> Result<Option<Vec<u8>>> {
@@ -86,8 +79,8 @@ fn read_bev_semantics(path: &Path) -> Result<Option<Vec<u8>>> {
         bail!("{}: BEV semantics must be {BEV_SIDE} x {BEV_SIDE}, is {} x {}", path.display(), img.width(), img.height());
     }
     let v = img.into_raw();
-    if let Some(c) = v.iter().find(|&&c| c as usize >= crate::sim::bev::CLASSES) {
-        bail!("{}: class id {c} out of range (TF++ has {} BEV classes)", path.display(), crate::sim::bev::CLASSES);
+    if let Some(c) = v.iter().find(|&&c| c as usize >= BEV_CLASSES) {
+        bail!("{}: class id {c} out of range (TF++ has {} BEV classes)", path.display(), BEV_CLASSES);
     }
     Ok(Some(v))
 }
@@ -267,183 +260,6 @@ fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>>
         .collect()
 }
 
-/// Preprocessed samples, stored compactly: the model-size image as u8 (the bilinear-aa resize rounded, at most
-/// half a grey level from the float the node computes), the BEV as hit counts (the histogram is count / 5, so the
-/// u8 counts are exact).
-pub struct Cache {
-    pub images: Tensor,
-    pub bevs: Tensor,
-    /// (N, 2) CARLA ego, m; (N, 1) m/s; (N, 8, 2) CARLA ego, m.
-    pub target_points: Tensor,
-    pub speeds: Tensor,
-    pub waypoints: Tensor,
-    /// (N, 256, 256) u8 BEV semantic class ids, when every frame (and twin) has its label.
-    pub bev_labels: Option<Tensor>,
-    /// Each frame's [`Situation`] (`frames` of them: a twin's is its frame's).
-    pub situations: Vec<Situation>,
-    /// Frames; with camera-shift twins the tensors hold 2 × `frames` rows and row `i + frames` is frame `i`'s twin.
-    pub frames: i64,
-    pub has_shifted: bool,
-}
-
-/// Runs the inference preprocessing on raw samples.
-pub struct Preprocessor {
-    image: ImagePreprocessor,
-    lidar: LidarPreprocessor,
-    image_hw: [i64; 2],
-    max_hits: f32,
-    fields: Vec<crate::preprocess::PointField>,
-    packed: Vec<u8>,
-}
-
-impl Preprocessor {
-    pub fn new(image_hw: [i64; 2]) -> Self {
-        let lidar = LidarConfig::default();
-        let max_hits = lidar.bev.hist_max_per_pixel;
-        Self { image: ImagePreprocessor::default(), lidar: LidarPreprocessor::new(lidar), image_hw, max_hits, fields: crate::scene::xyzi_fields(), packed: vec![] }
-    }
-
-    /// (image u8 (3, H, W), BEV counts u8 (1, 256, 256)).
-    pub fn process(&mut self, s: &RawSample) -> Result<(Tensor, Tensor)> {
-        let view = ImageView { width: s.rgb.width(), height: s.rgb.height(), step: s.rgb.width() * 3, encoding: Encoding::Rgb8, data: s.rgb.as_raw() };
-        let img = self.image.to_tensor(&view, self.image_hw).map_err(|e| anyhow::anyhow!("image: {e}"))?;
-        let img = img.round().clamp(0.0, 255.0).to_kind(Kind::Uint8).squeeze_dim(0);
-        // The ego-frame (CARLA) points back into the LiDAR's own REP-103 frame, as a PointCloud2 would carry them.
-        let mount = self.lidar.config().extrinsics.translation;
-        self.packed.clear();
-        for p in &s.points {
-            for v in [p[0] - mount[0] as f32, -p[1] - mount[1] as f32, p[2] - mount[2] as f32, 0.0] {
-                self.packed.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        let n = s.points.len() as u32;
-        let cloud = CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &self.fields, is_bigendian: false, data: &self.packed };
-        let side = self.lidar.config().bev.side() as i64;
-        let (bev, _) = self.lidar.process(&cloud, None).map_err(|e| anyhow::anyhow!("lidar: {e}"))?;
-        let counts: Vec<u8> = bev.iter().map(|v| (v * self.max_hits).round() as u8).collect();
-        Ok((img, Tensor::from_slice(&counts).view([1, side, side])))
-    }
-
-    pub fn max_hits(&self) -> f32 {
-        self.max_hits
-    }
-}
-
-/// `Tensor::stack(rows, 0)`, freeing each row once it is copied: the peak is the stacked tensor plus one row, not
-/// twice the cache (a 19k-frame cache with camera-shift twins is 12 GB; `stack` needed 24 and was OOM-killed).
-/// `rows` must be non-empty and of one shape, kind and device.
-pub fn stack_draining(rows: Vec<Tensor>) -> Tensor {
-    let mut shape = vec![rows.len() as i64];
-    shape.extend(rows[0].size());
-    let out = Tensor::empty(shape.as_slice(), (rows[0].kind(), rows[0].device()));
-    for (i, r) in rows.into_iter().enumerate() {
-        out.get(i as i64).copy_(&r);
-    }
-    out
-}
-
-impl Cache {
-    /// Load and preprocess every sample of `routes` on `jobs` threads, with a progress bar.
-    pub fn build(routes: &[Route], image_hw: [i64; 2], jobs: usize, what: &str) -> Result<Self> {
-        Self::build_with(routes, image_hw, jobs, what, false)
-    }
-
-    /// [`Cache::build`], with the camera-shift twins appended after the plain frames when `shifted`.
-    pub fn build_with(routes: &[Route], image_hw: [i64; 2], jobs: usize, what: &str, shifted: bool) -> Result<Self> {
-        if routes.is_empty() {
-            bail!("no usable routes for {what}");
-        }
-        let bar = indicatif::ProgressBar::new(routes.len() as u64);
-        bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} routes {{elapsed_precise}} eta {{eta}}")).unwrap());
-        let next = std::sync::atomic::AtomicUsize::new(0);
-        type Part = (Vec<Tensor>, Vec<Tensor>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<Option<Tensor>>, Vec<Situation>);
-        let parts: std::sync::Mutex<Vec<(usize, Result<(Part, Part)>)>> = Default::default();
-        std::thread::scope(|sc| {
-            for _ in 0..jobs.max(1) {
-                sc.spawn(|| {
-                    let mut pre = Preprocessor::new(image_hw);
-                    loop {
-                        let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                        if i >= routes.len() {
-                            break;
-                        }
-                        let r = (|| -> Result<(Part, Part)> {
-                            // Plain frames in `part`, twins in `twins`, so each route's twins line up after concatenation.
-                            let (mut part, mut twins): (Part, Part) = Default::default();
-                            for (s, twin) in load_route_with(&routes[i], shifted)? {
-                                // One situation per frame: a twin's is its frame's, so the twins keep none.
-                                part.6.push(s.situation);
-                                for (s, p) in std::iter::once((s, &mut part)).chain(twin.map(|t| (t, &mut twins))) {
-                                    let (img, bev) = pre.process(&s)?;
-                                    p.0.push(img);
-                                    p.1.push(bev);
-                                    p.2.extend(s.target_point);
-                                    p.3.push(s.speed);
-                                    p.4.extend(s.waypoints.iter().flatten());
-                                    p.5.push(s.bev_semantics.as_ref().map(|b| Tensor::from_slice(b).view([BEV_SIDE as i64, BEV_SIDE as i64])));
-                                }
-                            }
-                            Ok((part, twins))
-                        })();
-                        bar.inc(1);
-                        parts.lock().unwrap().push((i, r));
-                    }
-                });
-            }
-        });
-        bar.finish();
-        let mut parts = parts.into_inner().unwrap();
-        parts.sort_by_key(|p| p.0);
-        let (mut imgs, mut bevs, mut tps, mut sps, mut wps, mut sem, mut sits) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
-        let mut all_twins = vec![];
-        for (_, p) in parts {
-            let (p, twins) = p?;
-            imgs.extend(p.0);
-            bevs.extend(p.1);
-            tps.extend(p.2);
-            sps.extend(p.3);
-            wps.extend(p.4);
-            sem.extend(p.5);
-            sits.extend(p.6);
-            all_twins.push(twins);
-        }
-        if imgs.is_empty() {
-            bail!("{what}: the routes have no usable frames (each needs more than {} saved frames)", SKIP_FIRST + PRED_LEN + 1);
-        }
-        let frames = imgs.len() as i64;
-        for t in all_twins {
-            imgs.extend(t.0);
-            bevs.extend(t.1);
-            tps.extend(t.2);
-            sps.extend(t.3);
-            wps.extend(t.4);
-            sem.extend(t.5);
-        }
-        let n = imgs.len() as i64;
-        Ok(Self {
-            images: stack_draining(imgs),
-            bevs: stack_draining(bevs),
-            target_points: Tensor::from_slice(&tps).view([n, 2]),
-            speeds: Tensor::from_slice(&sps).view([n, 1]),
-            waypoints: Tensor::from_slice(&wps).view([n, PRED_LEN as i64, 2]),
-            // All or nothing: a dataset with labels on only some frames cannot supervise every batch.
-            bev_labels: sem.iter().all(Option::is_some).then(|| stack_draining(sem.into_iter().flatten().collect())),
-            situations: sits,
-            frames,
-            has_shifted: shifted,
-        })
-    }
-
-    /// Frames (not counting camera-shift twins).
-    pub fn len(&self) -> i64 {
-        self.frames
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -484,15 +300,6 @@ mod tests {
         assert_eq!(sample_range(12), 10..10);
     }
 
-    #[test]
-    fn draining_stack_is_torch_stack() {
-        let rows: Vec<Tensor> = (0..5).map(|i| Tensor::arange(24, (Kind::Uint8, tch::Device::Cpu)).view([2, 3, 4]) * (i + 1)).collect();
-        let want = Tensor::stack(&rows, 0);
-        let got = stack_draining(rows);
-        assert_eq!(got.size(), vec![5, 2, 3, 4]);
-        assert_eq!(got.kind(), Kind::Uint8);
-        assert!(got.equal(&want));
-    }
 
     #[test]
     fn samples_whose_labels_hold_a_disturbed_interval_are_skipped() {

@@ -1,7 +1,7 @@
 //! EnDfuser driving the synthetic world closed loop, in process: the rendered camera image and LiDAR sweep go
 //! through the same [`Pipeline`] (preprocessing, backbone, DDIM, Algorithm 1, safety rule, PID) as the ROS node.
 //! Each inference frame's σ²_s is logged with the ego position and the situation, for uncertainty maps.
-use super::episode::{Agent, Control, Decision, Episode, FrameContext, Needs, Observation};
+use crate::sim::episode::{Agent, Control, Decision, Episode, FrameContext, Needs, Observation};
 use crate::frames::XyRos;
 use crate::pipeline::{Pipeline, SensorFrame};
 use crate::preprocess::{CloudView, Encoding, ImageView};
@@ -69,7 +69,7 @@ pub struct ModelAgent {
 
 impl ModelAgent {
     pub fn new(pipeline: Pipeline, every: usize, route_name: String) -> Self {
-        Self { pipeline, every: every.max(1), route_name, log: vec![], failures: 0, model_s: 0.0, gallery: vec![], gallery_size: 3, last: Control { brake: 1.0, ..Default::default() }, fields: crate::scene::xyzi_fields(), packed: vec![] }
+        Self { pipeline, every: every.max(1), route_name, log: vec![], failures: 0, model_s: 0.0, gallery: vec![], gallery_size: 3, last: Control { brake: 1.0, ..Default::default() }, fields: crate::preprocess::lidar::xyzi_fields(), packed: vec![] }
     }
 }
 
@@ -83,12 +83,11 @@ impl Agent for ModelAgent {
         let (Some(rgb), Some(sweep)) = (&obs.rgb, &obs.sweep) else { return Ok(Decision { control: self.last, expert: None, perturbed: false }) };
         self.packed.clear();
         self.packed.extend(sweep.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())));
-        let n = sweep.len() as u32;
         let tp = obs.pose.to_ego(&nalgebra::Point3::new(obs.target_world[0], obs.target_world[1], 0.0));
         let cam = &ep.camera;
         let frame = SensorFrame {
             image: ImageView { width: cam.width, height: cam.height, step: cam.width * 3, encoding: Encoding::Rgb8, data: rgb },
-            cloud: CloudView { width: n, height: 1, point_step: 16, row_step: 16 * n, fields: &self.fields, is_bigendian: false, data: &self.packed },
+            cloud: CloudView::unorganized(&self.fields, 16, &self.packed),
             pose: None,
             target: XyRos { x: tp[0] as f32, y: tp[1] as f32 },
             speed: obs.speed,
@@ -139,7 +138,7 @@ impl Agent for ModelAgent {
                         yaws_deg: r.plan.yaws_deg.clone(),
                         selected: r.plan.selected,
                         safety_brake: r.plan.safety_brake,
-                        bev: super::sensors::bev_of_sweep(sweep),
+                        bev: crate::sim::sensors::bev_of_sweep(sweep),
                         junction: ctx.junction,
                         interaction: ctx.interaction(),
                     });

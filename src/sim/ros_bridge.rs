@@ -5,14 +5,14 @@
 //! steps the world with it. A tick not answered within a second is published again (an agent that joined late,
 //! a lost message); one not answered within `control_timeout_s` brakes and counts as missed. The route goes out once, latched, on `/carla/ego_vehicle/waypoints`. At the end the
 //! leaderboard score is written as JSON.
-use super::args::{resolve_topic, RosArgs};
-use super::msgs as M;
-use super::node::ros_context;
-use super::params::{load_params, ParamsError};
-use crate::sim::dataset::{bgra_image, odometry, point_cloud};
-use crate::sim::episode::{Control, Episode, EpisodeConfig, Needs, SensorNoise};
-use crate::sim::scenarios::ScenarioKind;
-use crate::sim::town::TownConfig;
+use super::episode::{Control, Episode, EpisodeConfig, Needs, SensorNoise};
+use super::geometry::EgoPose;
+use super::scenarios::ScenarioKind;
+use super::town::TownConfig;
+use crate::ros::args::{resolve_topic, RosArgs};
+use crate::ros::msgs as M;
+use crate::ros::node::ros_context;
+use crate::ros::params::{load_params, ParamsError};
 use anyhow::{Context as _, Result};
 use futures::StreamExt;
 use ros2_client::dds::Node;
@@ -204,10 +204,31 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     })?;
     log::info!("done: DS {:.1} (RC {:.1}, IS {:.3}); {stats}", summary.driving_score, summary.route_completion, summary.infraction_score);
     if !p.result_file.is_empty() {
-        let mut v = crate::sim::episode::aggregate(std::slice::from_ref(&summary));
+        let mut v = super::scoring::aggregate(std::slice::from_ref(&summary));
         v["sim"] = stats;
         std::fs::write(&p.result_file, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", p.result_file))?;
         log::info!("wrote {}", p.result_file);
     }
     Ok(())
+}
+
+/// carla-ros-bridge's odometry of the ego: pose in `map`, speed along the body x axis.
+pub fn odometry(pose: &EgoPose, speed: f64, header: M::Header) -> M::Odometry {
+    let pose_msg = M::Pose { position: M::Point { x: pose.x, y: pose.y, z: 0.0 }, orientation: M::Quaternion::from_yaw(pose.yaw) };
+    let twist = M::Twist { linear: M::Vector3 { x: speed, ..Default::default() }, ..Default::default() };
+    M::Odometry { header, child_frame_id: "ego_vehicle".into(), pose: M::PoseWithCovariance { pose: pose_msg, covariance: [0.0; 36] }, twist: M::TwistWithCovariance { twist, covariance: [0.0; 36] } }
+}
+
+/// carla-ros-bridge's camera message: bgra8.
+pub fn bgra_image(rgb: &[u8], width: u32, height: u32, header: M::Header) -> M::Image {
+    let data: Vec<u8> = rgb.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0], 255]).collect();
+    M::Image { header, height, width, encoding: "bgra8".into(), is_bigendian: 0, step: width * 4, data }
+}
+
+/// carla-ros-bridge's LiDAR message: x, y, z, intensity float32 in the sensor's own (REP-103) frame.
+pub fn point_cloud(sweep: &[[f32; 4]], header: M::Header) -> M::PointCloud2 {
+    let data: Vec<u8> = sweep.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
+    let n = sweep.len() as u32;
+    let fields = ["x", "y", "z", "intensity"].iter().enumerate().map(|(i, f)| M::PointField { name: f.to_string(), offset: 4 * i as u32, datatype: 7, count: 1 }).collect();
+    M::PointCloud2 { header, height: 1, width: n, fields, is_bigendian: false, point_step: 16, row_step: 16 * n, data, is_dense: true }
 }

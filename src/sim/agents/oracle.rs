@@ -3,7 +3,8 @@
 //! at that speed (what a perfect planner would output), and the TF++ PID that the model agent uses turns them into
 //! control, at the model agent's inference rate. If this agent leaves its lane, the controller (or the vehicle it
 //! drives) is to blame, not the model.
-use super::episode::{Agent, Control, Decision, Episode, ExpertAgent, Needs, Observation};
+use super::ExpertAgent;
+use crate::sim::episode::{Agent, Control, Decision, Episode, Needs, Observation};
 use crate::planning::{candidate_speed, Controller, ControllerConfig, Trajectory};
 use anyhow::Result;
 

@@ -1,23 +1,23 @@
-//! Expert drives saved in the TF++ dataset layout (`tfpp.md` §7): `rgb/%04d.jpg`, `lidar/%04d.laz` (CARLA ego
-//! frame, both half sweeps), `measurements/%04d.json.gz`, `boxes/%04d.json.gz`, `bev_semantics/%04d.png` (`bev.rs`),
-//! `results.json.gz`; 20 Hz simulation,
-//! saved every 5th tick (4 Hz). Conversions into TF++'s CARLA conventions (y right, yaw clockwise-positive,
-//! left-handed world) happen here, once, for everything written.
+//! Expert (or model) drives saved in the TF++ dataset layout ([`crate::dataset`]): 20 Hz simulation, saved every
+//! 5th tick (4 Hz), with TF++'s camera-shift twin, DART-style perturbations and DAgger rollout labels on request.
+//! Everything written is moved into TF++'s CARLA conventions here, through [`crate::frames`].
 use super::dynamics::ExpertConfig;
-use super::episode::{drive, expert_rollout, Agent, Episode, EpisodeConfig, ExpertAgent, Needs, RouteSummary, SensorNoise};
-
-/// `results.json.gz`'s `meta.labels` of a route whose waypoint labels are expert rollouts (`CollectConfig::rollout_labels`).
-pub const ROLLOUT_LABELS: &str = "expert_rollout";
-use super::perturb::{PerturbConfig, PerturbedExpert};
+use super::agents::expert::expert_rollout;
+use super::agents::perturb::{PerturbConfig, PerturbedExpert};
+use super::agents::ExpertAgent;
+use super::episode::{drive, Agent, Episode, EpisodeConfig, Needs, SensorNoise};
+use super::scenarios::ScenarioKind;
+use super::scoring::RouteSummary;
+use crate::dataset::writer::{write_bev_png, write_gz, write_jpg, write_laz};
+use crate::dataset::{route_dir, PRED_LEN, ROLLOUT_LABELS};
+use crate::frames::{ros_xy_to_carla_f64, ros_xyz_to_carla_f64, yaw_ros_to_carla};
 use super::geometry::EgoPose;
-#[cfg(test)]
 use super::town::TownConfig;
 use super::world::{CAR_HALF, EGO_HALF, WALKER_HALF};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use rand::{Rng, SeedableRng};
 use serde_json::json;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(Debug, Clone)]
 pub struct CollectConfig {
@@ -69,47 +69,15 @@ fn stamp(t: f64) -> M::Time {
     M::Time::from_secs_f64(1.0 + t)
 }
 
-fn write_gz(path: &Path, v: &serde_json::Value) -> Result<()> {
-    let f = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut gz = flate2::write::GzEncoder::new(f, flate2::Compression::fast());
-    gz.write_all(serde_json::to_string(v)?.as_bytes())?;
-    gz.finish()?;
-    Ok(())
-}
 
-/// World (REP-103-like) → CARLA world: y flips.
-fn carla_xy(p: [f64; 2]) -> [f64; 2] {
-    [p[0], -p[1]]
-}
 
 /// A world point in the ego's CARLA frame (x forward, y right).
 fn ego_carla(ego: &EgoPose, p: [f64; 2], z: f64) -> [f64; 3] {
     let q = ego.to_ego(&nalgebra::Point3::new(p[0], p[1], z));
-    [q[0], -q[1], q[2]]
+    ros_xyz_to_carla_f64([q[0], q[1], q[2]])
 }
 
-fn write_laz(path: &Path, pts: &[[f64; 3]]) -> Result<()> {
-    let mut b = las::Builder::default();
-    b.point_format = las::point::Format::new(0)?;
-    let min = |k: usize| pts.iter().map(|p| p[k]).fold(f64::INFINITY, f64::min);
-    let off = [min(0), min(1), min(2)].map(|m| if m.is_finite() { m } else { 0.0 });
-    b.transforms = las::Vector {
-        x: las::Transform { scale: 0.001, offset: off[0] },
-        y: las::Transform { scale: 0.001, offset: off[1] },
-        z: las::Transform { scale: 0.001, offset: off[2] },
-    };
-    let mut w = las::Writer::from_path(path, b.into_header()?).with_context(|| format!("creating {}", path.display()))?;
-    for p in pts {
-        w.write_point(las::Point { x: p[0], y: p[1], z: p[2], ..Default::default() })?;
-    }
-    w.close()?;
-    Ok(())
-}
 
-/// Where `collect_route` writes route `route_index` of town `town_seed` (the TF++ `Routes_*/<route>` layout).
-pub fn route_dir(out: &Path, town_seed: u64, route_index: usize) -> PathBuf {
-    out.join("synth").join(format!("Routes_town{town_seed:02}_Repetition0")).join(format!("town{town_seed:02}_route{route_index:03}"))
-}
 
 /// Drive one route with the expert and write it; returns the summary (also written as results.json.gz).
 pub fn collect_route(cfg: &CollectConfig, route_index: usize) -> Result<RouteSummary> {
@@ -135,7 +103,7 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
         std::fs::create_dir_all(dir.join("bev_semantics_augmented"))?;
     }
     let mut aug_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.episode.route_seed ^ 0x5a17_cafe);
-    let mut bag = if cfg.bag { Some(crate::bag::BagWriter::create(&dir.join("bag"))?) } else { None };
+    let mut bag = if cfg.bag { Some(super::bag::BagWriter::create(&dir.join("bag"))?) } else { None };
     if let Some(b) = bag.as_mut() {
         let poses = ep.targets.iter().map(|p| M::PoseStamped { header: M::Header { stamp: M::Time::default(), frame_id: "map".into() }, pose: M::Pose { position: M::Point { x: p[0], y: p[1], z: 0.0 }, ..Default::default() } }).collect();
         b.write("/carla/ego_vehicle/waypoints", "nav_msgs/msg/Path", BAG_T0, &M::Path { header: M::Header { stamp: stamp(0.0), frame_id: "map".into() }, poses })?;
@@ -158,7 +126,7 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
         if let Some(b) = bag.as_mut() {
             b.write("/clock", "rosgraph_msgs/msg/Clock", t_ns, &M::Clock { clock: stamp(time) })?;
             b.write("/carla/ego_vehicle/speedometer", "std_msgs/msg/Float32", t_ns, &M::Float32 { data: obs.speed as f32 })?;
-            b.write("/carla/ego_vehicle/odometry", "nav_msgs/msg/Odometry", t_ns, &odometry(&pose, obs.speed, h("map")))?;
+            b.write("/carla/ego_vehicle/odometry", "nav_msgs/msg/Odometry", t_ns, &super::ros_bridge::odometry(&pose, obs.speed, h("map")))?;
         }
         // A driver may sense other ticks too; frames are saved only every `save_every`.
         let (Some(rgb), Some(sweep)) = (&obs.rgb, &obs.sweep) else { return Ok(()) };
@@ -174,25 +142,17 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
             }
         };
         let m = ep.lidar.pos;
-        let pts: Vec<[f64; 3]> = sweep.iter().map(|p| [p[0] as f64 + m[0], -(p[1] as f64 + m[1]), p[2] as f64 + m[2]]).collect();
+        let pts: Vec<[f64; 3]> = sweep.iter().map(|p| ros_xyz_to_carla_f64([p[0] as f64 + m[0], p[1] as f64 + m[1], p[2] as f64 + m[2]])).collect();
         write_laz(&dir.join(format!("lidar/{frame:04}.laz")), &pts)?;
         if let Some(b) = bag.as_mut() {
             let cam = &ep.camera;
-            b.write("/carla/ego_vehicle/rgb_front/image", "sensor_msgs/msg/Image", t_ns, &bgra_image(rgb, cam.width, cam.height, h("ego_vehicle/rgb_front")))?;
-            b.write("/carla/ego_vehicle/lidar", "sensor_msgs/msg/PointCloud2", t_ns, &point_cloud(sweep, h("ego_vehicle/lidar")))?;
+            b.write("/carla/ego_vehicle/rgb_front/image", "sensor_msgs/msg/Image", t_ns, &super::ros_bridge::bgra_image(rgb, cam.width, cam.height, h("ego_vehicle/rgb_front")))?;
+            b.write("/carla/ego_vehicle/lidar", "sensor_msgs/msg/PointCloud2", t_ns, &super::ros_bridge::point_cloud(sweep, h("ego_vehicle/lidar")))?;
         }
-        let save_jpg = |rgb: Vec<u8>, sub: &str| -> Result<()> {
-            image::RgbImage::from_raw(ep.camera.width, ep.camera.height, rgb).context("camera buffer")?.save_with_format(dir.join(format!("{sub}/{frame:04}.jpg")), image::ImageFormat::Jpeg)?;
-            Ok(())
-        };
+        let save_jpg = |rgb: Vec<u8>, sub: &str| write_jpg(&dir.join(format!("{sub}/{frame:04}.jpg")), rgb, ep.camera.width, ep.camera.height);
         save_jpg(rgb.clone(), "rgb")?;
         // BEV semantic labels draw no random numbers, so every other file stays as it was without them.
-        let save_bev = |p: &EgoPose, sub: &str| -> Result<()> {
-            let side = super::bev::SIDE as u32;
-            let path = dir.join(format!("{sub}/{frame:04}.png"));
-            image::GrayImage::from_raw(side, side, super::bev::bev_semantics(world, p)).context("BEV buffer")?.save_with_format(&path, image::ImageFormat::Png).with_context(|| format!("writing {}", path.display()))?;
-            Ok(())
-        };
+        let save_bev = |p: &EgoPose, sub: &str| write_bev_png(&dir.join(format!("{sub}/{frame:04}.png")), super::bev::bev_semantics(world, p));
         save_bev(&pose, "bev_semantics")?;
         let (mut aug_t, mut aug_r) = (0.0, 0.0);
         if let Some(range) = cfg.shift_camera {
@@ -210,14 +170,14 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
         let la = (ExpertConfig::default().lookahead + 0.3 * obs.speed).round() as usize;
         let aim = ego_carla(&pose, route[(progress + la).min(route.len() - 1)], 0.0);
         let dense: Vec<[f64; 2]> = route[progress..(progress + 20).min(route.len())].iter().map(|p| { let q = ego_carla(&pose, *p, 0.0); [q[0], q[1]] }).collect();
-        let (cy, sy) = ((-pose.yaw).cos(), (-pose.yaw).sin());
-        let g = carla_xy([pose.x, pose.y]);
+        let (cy, sy) = (yaw_ros_to_carla(pose.yaw).cos(), yaw_ros_to_carla(pose.yaw).sin());
+        let g = ros_xy_to_carla_f64([pose.x, pose.y]);
         let in_junction = er.junctions.iter().any(|&n| { let jn = world.town.nodes[n]; (jn[0] - pose.x).hypot(jn[1] - pose.y) < ExpertConfig::default().junction_radius });
         let tp_e = ego_carla(&pose, obs.target_world, 0.0);
         let tpn_e = ego_carla(&pose, obs.target_next_world, 0.0);
         let angle = aim[1].atan2(aim[0]).to_degrees() / 90.0;
         let mut meas = json!({
-            "pos_global": g, "theta": -pose.yaw, "speed": obs.speed,
+            "pos_global": g, "theta": yaw_ros_to_carla(pose.yaw), "speed": obs.speed,
             "ego_matrix": [[cy, -sy, 0.0, g[0]], [sy, cy, 0.0, g[1]], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
             "target_point": [tp_e[0], tp_e[1]],
             "target_point_next": [tpn_e[0], tpn_e[1]],
@@ -231,7 +191,7 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
             "augmentation_translation": aug_t, "augmentation_rotation": aug_r
         });
         if cfg.rollout_labels {
-            let r = expert_rollout(world, save_every, crate::train::data::PRED_LEN);
+            let r = expert_rollout(ep, save_every, PRED_LEN);
             meas["expert_waypoints"] = if r.clean {
                 json!(r.positions.iter().map(|p| { let q = ego_carla(&pose, *p, 0.0); [q[0], q[1]] }).collect::<Vec<_>>())
             } else {
@@ -267,25 +227,8 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
     Ok(summary)
 }
 
-pub fn odometry(pose: &EgoPose, speed: f64, header: M::Header) -> M::Odometry {
-    let pose_msg = M::Pose { position: M::Point { x: pose.x, y: pose.y, z: 0.0 }, orientation: M::Quaternion::from_yaw(pose.yaw) };
-    let twist = M::Twist { linear: M::Vector3 { x: speed, ..Default::default() }, ..Default::default() };
-    M::Odometry { header, child_frame_id: "ego_vehicle".into(), pose: M::PoseWithCovariance { pose: pose_msg, covariance: [0.0; 36] }, twist: M::TwistWithCovariance { twist, covariance: [0.0; 36] } }
-}
 
-/// carla-ros-bridge's camera message: bgra8.
-pub fn bgra_image(rgb: &[u8], width: u32, height: u32, header: M::Header) -> M::Image {
-    let data: Vec<u8> = rgb.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0], 255]).collect();
-    M::Image { header, height, width, encoding: "bgra8".into(), is_bigendian: 0, step: width * 4, data }
-}
 
-/// carla-ros-bridge's LiDAR message: x, y, z, intensity float32 in the sensor's own (REP-103) frame.
-pub fn point_cloud(sweep: &[[f32; 4]], header: M::Header) -> M::PointCloud2 {
-    let data: Vec<u8> = sweep.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
-    let n = sweep.len() as u32;
-    let fields = ["x", "y", "z", "intensity"].iter().enumerate().map(|(i, f)| M::PointField { name: f.to_string(), offset: 4 * i as u32, datatype: 7, count: 1 }).collect();
-    M::PointCloud2 { header, height: 1, width: n, fields, is_bigendian: false, point_step: 16, row_step: 16 * n, data, is_dense: true }
-}
 
 /// TF++ `boxes/*.json.gz`: the ego, cars and walkers within 40 m (with LiDAR hit counts), lights and stop signs.
 fn boxes(ep: &Episode, pose: &EgoPose, pts: &[[f64; 3]], speed: f64) -> serde_json::Value {
@@ -334,6 +277,78 @@ fn boxes(ep: &Episode, pose: &EgoPose, pts: &[[f64; 3]], speed: f64) -> serde_js
     serde_json::Value::Array(boxes)
 }
 
+/// A whole collection: `routes` routes, town seeds round-robin over 0..`towns`, driven in parallel.
+#[derive(Debug, Clone)]
+pub struct CollectPlan {
+    pub out: PathBuf,
+    pub routes: usize,
+    /// Town seeds are taken round-robin from 0..towns (below the evaluation towns, 100 and up).
+    pub towns: u64,
+    pub seed: u64,
+    pub seconds: f64,
+    pub vehicles: usize,
+    pub walkers: usize,
+    /// Adversarial scenarios per route, kinds drawn at random (seeded).
+    pub scenarios_per_route: usize,
+    pub jobs: usize,
+    pub bag: bool,
+    pub shift_camera: Option<CameraShift>,
+    pub perturb: bool,
+    /// DAgger: these weights drive (without the safety rule) and the expert labels every frame by its rollout.
+    pub model: Option<crate::model::LoadOptions>,
+    pub rollout_labels: bool,
+    /// With a model driving: infer every this many 20 Hz ticks, holding the control in between.
+    pub infer_every: usize,
+    pub noise: SensorNoise,
+    pub route_targets: super::episode::RouteTargets,
+}
+
+/// Run a [`CollectPlan`]; writes every route and `collect_summary.json`, returns the routes' summaries.
+pub fn collect_routes(plan: &CollectPlan) -> Result<Vec<RouteSummary>> {
+    if plan.towns > 100 {
+        anyhow::bail!("towns {}: town seeds 100 and up are the held-out evaluation towns", plan.towns);
+    }
+    if plan.model.is_some() && plan.perturb {
+        anyhow::bail!("perturbing disturbs the expert; with a model policy the model drives");
+    }
+    if let Some(m) = &plan.model {
+        m.load()?; // a bad weights file stops here, before any route starts
+    }
+    let seed = plan.seed;
+    let results = super::parallel(plan.routes, plan.jobs, "routes", |i| {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed * 100_000 + i as u64);
+        let kinds: Vec<ScenarioKind> = (0..plan.scenarios_per_route).map(|_| ScenarioKind::ALL[rng.gen_range(0..5)]).collect();
+        let episode = EpisodeConfig {
+            town: TownConfig { seed: i as u64 % plan.towns.max(1), ..Default::default() },
+            route_seed: seed * 100_000 + i as u64,
+            vehicles: plan.vehicles,
+            walkers: plan.walkers,
+            max_seconds: plan.seconds,
+            scenarios: kinds,
+            noise: plan.noise,
+            route_targets: plan.route_targets,
+        };
+        let driver: Option<Box<dyn Agent>> = match &plan.model {
+            Some(load) => {
+                let (m, _) = load.load()?;
+                // The policy as `sim eval --lambda none` drives it: the config's sampling, a random candidate and
+                // its own speed, seeded per route.
+                let route_seed = seed as i64 * 1_000_003 + i as i64;
+                let sampling = super::eval::SamplingOverrides { seed: route_seed, ..Default::default() }.resolve(&m);
+                let planning = crate::planning::PlanningConfig { lambda: None, seed: route_seed as u64, ..Default::default() };
+                let pipe = crate::pipeline::Pipeline::new(m, sampling, Default::default(), planning)?;
+                Some(Box::new(super::agents::model::ModelAgent::new(pipe, plan.infer_every, format!("route{i}"))))
+            }
+            None => None,
+        };
+        let cfg = CollectConfig { out: plan.out.clone(), episode, save_every: 5, bag: plan.bag, shift_camera: plan.shift_camera, perturb: plan.perturb.then(Default::default), rollout_labels: plan.rollout_labels || plan.model.is_some() };
+        collect_route_driven(&cfg, i, driver)
+    })?;
+    std::fs::create_dir_all(&plan.out)?;
+    std::fs::write(plan.out.join("collect_summary.json"), serde_json::to_string_pretty(&results)?)?;
+    Ok(results)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -366,7 +381,7 @@ mod tests {
         let (u, v, n) = red_centroid(&img, 1024);
         assert!(n > 20.0, "post visible ({n} px)");
         // The trainer moves the post into the shifted frame; the camera model projects it (REP-103: y = −CARLA y).
-        let p = crate::train::data::into_shifted_frame([15.0, 2.0], shift as f32, rot as f32);
+        let p = crate::dataset::reader::into_shifted_frame([15.0, 2.0], shift as f32, rot as f32);
         let (pu, pv) = cam.project([p[0] as f64, -p[1] as f64, 1.0]).unwrap();
         assert!((u - pu).abs() < 1.5 && (v - pv).abs() < 1.5, "seen at ({u:.1}, {v:.1}), predicted ({pu:.1}, {pv:.1})");
         // Without the shift the post is elsewhere, so the check above can fail.
@@ -376,16 +391,16 @@ mod tests {
 
     #[test]
     fn rollout_labels_are_the_experts_future_and_keep_a_route_someone_else_drove() {
-        use crate::train::data::{find_routes, frame_labels, read_measurements, sample_indices, waypoint_labels};
+        use crate::dataset::reader::{find_routes, frame_labels, read_measurements, sample_indices, waypoint_labels};
         let out = std::env::temp_dir().join(format!("endfuser_rollout_{}", std::process::id()));
         let episode = EpisodeConfig { town: TownConfig { seed: 3, ..Default::default() }, route_seed: 3003, vehicles: 6, walkers: 3, max_seconds: 16.0, scenarios: vec![], noise: Default::default(), route_targets: Default::default() };
         let cfg = CollectConfig { out: out.clone(), episode, save_every: 5, bag: false, shift_camera: None, perturb: None, rollout_labels: true };
         // The expert drives: its stored rollouts are the driven future that TF++'s label computes from ego_matrix.
         collect_route(&cfg, 0).unwrap();
-        let expert_route = crate::train::data::Route { dir: route_dir(&out, 3, 0), frames: 64, stride: 1 };
+        let expert_route = crate::dataset::reader::Route { dir: route_dir(&out, 3, 0), frames: 64, stride: 1 };
         let ms = read_measurements(&expert_route).unwrap();
         let idx = sample_indices(&ms);
-        assert_eq!(idx.len(), crate::train::data::sample_range(64).len(), "every rollout of the expert's own drive is clean");
+        assert_eq!(idx.len(), crate::dataset::reader::sample_range(64).len(), "every rollout of the expert's own drive is clean");
         for &i in &idx {
             let (stored, driven) = (frame_labels(&ms, i, &expert_route.dir).unwrap(), waypoint_labels(&ms, i, &expert_route.dir).unwrap());
             for (a, b) in stored.iter().zip(&driven) {
@@ -395,7 +410,7 @@ mod tests {
         // Someone else drives: the labels are the expert's, not the driven future, and the route is trained on
         // although its score is not 100.
         let probe = Episode::new(cfg.episode.clone());
-        let s = collect_route_driven(&cfg, 1, Some(Box::new(super::super::episode::Weaver(ExpertAgent::new(&probe))))).unwrap();
+        let s = collect_route_driven(&cfg, 1, Some(Box::new(crate::sim::agents::expert::Weaver(ExpertAgent::new(&probe))))).unwrap();
         assert!(s.driving_score < 100.0, "the weaving drive scores {}", s.driving_score);
         let routes = find_routes(std::slice::from_ref(&out), false).unwrap();
         assert_eq!(routes.len(), 2, "{routes:?}");
@@ -437,8 +452,8 @@ mod tests {
             assert_eq!(std::fs::read_dir(route_dir(&out, 5, 0).join(sub)).unwrap().count(), 24, "{sub}");
         }
         // Camera-shift draws within TF++'s ranges, different per frame; the trainer reads the twins.
-        let route = crate::train::data::Route { dir: route_dir(&out, 5, 0), frames: 24, stride: 1 };
-        let twins = crate::train::data::load_route_with(&route, true).unwrap();
+        let route = crate::dataset::reader::Route { dir: route_dir(&out, 5, 0), frames: 24, stride: 1 };
+        let twins = crate::dataset::reader::load_route_with(&route, true).unwrap();
         assert!(!twins.is_empty());
         let mut shifts = vec![];
         for i in 0..24 {
@@ -471,7 +486,7 @@ mod tests {
             let (bev, bev_twin) = (png("bev_semantics", i), png("bev_semantics_augmented", i));
             for car in b.as_array().unwrap().iter().filter(|c| c["class"] == "car") {
                 let c = [car["position"][0].as_f64().unwrap() as f32, car["position"][1].as_f64().unwrap() as f32];
-                let (Some(p), Some(q)) = (pixel(c), pixel(crate::train::data::into_shifted_frame(c, t, r))) else { continue };
+                let (Some(p), Some(q)) = (pixel(c), pixel(crate::dataset::reader::into_shifted_frame(c, t, r))) else { continue };
                 checked += 1;
                 hits += usize::from(bev[p] == 9);
                 twin_hits += usize::from(bev_twin[q] == 9);

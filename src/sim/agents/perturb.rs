@@ -4,7 +4,8 @@
 //! LiDAR and labels. Camera-shift twins only move the camera; these frames move the car. A saved frame whose label
 //! window (the next `PRED_LEN` frames) contains a disturbed interval is flagged and not trained on, so every label
 //! is the expert's own driving.
-use super::episode::{Agent, Decision, Episode, ExpertAgent, Needs, Observation};
+use super::ExpertAgent;
+use crate::sim::episode::{Agent, Decision, Episode, Needs, Observation};
 use anyhow::Result;
 use rand::{Rng, SeedableRng};
 
@@ -93,7 +94,7 @@ impl Agent for PerturbedExpert {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::criteria::route_offset;
+    use crate::sim::scoring::route_offset;
     use crate::sim::episode::{drive, EpisodeConfig, SensorNoise};
     use crate::sim::town::TownConfig;
 

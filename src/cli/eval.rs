@@ -1,0 +1,121 @@
+//! `endfuser sim eval`: closed-loop evaluation on the held-out (or development) routes, through
+//! [`endfuser::sim::eval`].
+use super::common::{ModelArgs, SamplingArgs};
+use super::sim::WorldArgs;
+use anyhow::Result;
+use clap::Args;
+use endfuser::planning::{ControllerConfig, CreepConfig};
+use endfuser::sim::episode::EpisodeConfig;
+use endfuser::sim::eval::{AgentKind, EvalConfig, EvalSet, ModelSpec};
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Who drives.
+    #[arg(long, value_enum, default_value_t = AgentKind::Expert)]
+    agent: AgentKind,
+    #[arg(long, default_value = "results/eval_expert.json")]
+    out: PathBuf,
+    #[arg(long, default_value_t = EpisodeConfig::EVAL_VEHICLES)]
+    vehicles: usize,
+    #[arg(long, default_value_t = EpisodeConfig::EVAL_WALKERS)]
+    walkers: usize,
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    sampling: SamplingArgs,
+    /// The naïve baseline: subtract this many km/h from every desired speed (the paper's Fig. 4 uses 0.5 and 1).
+    #[arg(long, default_value_t = 0.0)]
+    naive_kmh: f64,
+    /// The controller's stop threshold (m/s): full brake when the desired speed is below it. TF++'s 0.4 fits its
+    /// speed classes, where a stop is exactly 0; the Algorithm 1 speed of a waypoint plan that stops is a few
+    /// tenths of a m/s.
+    #[arg(long, default_value_t = ControllerConfig::default().brake_speed)]
+    brake_speed: f64,
+    /// TF++'s creep override: after this many seconds standing still, 1 s at throttle ≥ 0.4 unless LiDAR points
+    /// fill the box ahead (the leaderboard calls an agent blocked after 90 s); 0 = off.
+    #[arg(long, default_value_t = 55.0)]
+    creep_after_s: f64,
+    /// Metres the car must cover before the creep's standstill clock restarts; 0 = TF++ (any frame above
+    /// 0.1 m/s restarts it, so a crawl of a few cm at a time never creeps).
+    #[arg(long, default_value_t = 0.0)]
+    creep_reset_m: f64,
+    /// Repetitions with different sampling seeds (seed, seed + 1, …); the table reports mean ± std.
+    #[arg(long, default_value_t = 1)]
+    reps: usize,
+    /// Routes driven in parallel (each with its own model; torch gets one thread each).
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+    /// Infer every this many 20 Hz ticks, holding the control in between.
+    #[arg(long, default_value_t = 1)]
+    infer_every: usize,
+    /// Only the first N routes of the evaluation set (a quick look; the standard set is all 20).
+    #[arg(long)]
+    routes: Option<usize>,
+    /// Which routes.
+    #[arg(long, value_enum, default_value_t = EvalSet::Test)]
+    set: EvalSet,
+    /// Log every inference frame's σ²_s with the ego position here (CSV); the towns' maps are written next to
+    /// it (`<stem>_town<seed>.png` + `.json` with the pixel transform) for `tools/uncertainty_map.py`.
+    #[arg(long)]
+    uncertainty_log: Option<PathBuf>,
+    /// Write the highest-σ²_s frames (BEV, candidates, speeds, yaws) here as JSON, for `tools/gallery.py`.
+    #[arg(long)]
+    gallery: Option<PathBuf>,
+    #[command(flatten)]
+    world: WorldArgs,
+}
+
+pub fn run(a: EvalArgs) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let mut planning = a.sampling.planning();
+    planning.naive_speed_reduction = a.naive_kmh / 3.6;
+    planning.controller.brake_speed = a.brake_speed;
+    planning.creep = CreepConfig { reset_m: a.creep_reset_m, ..CreepConfig::after(a.creep_after_s) };
+    let model = match a.agent {
+        AgentKind::Model => {
+            let load = a.model.options()?;
+            if a.jobs > 1 && a.model.threads.is_none() {
+                tch::set_num_threads(1);
+            }
+            Some(ModelSpec { load, sampling: a.sampling.overrides() })
+        }
+        _ => None,
+    };
+    let cfg = EvalConfig {
+        agent: a.agent,
+        set: a.set,
+        routes: a.routes,
+        vehicles: a.vehicles,
+        walkers: a.walkers,
+        noise: a.world.noise(),
+        route_targets: a.world.route_targets,
+        reps: a.reps,
+        jobs: a.jobs,
+        infer_every: a.infer_every,
+        planning,
+        naive_kmh: a.naive_kmh,
+        creep_after_s: a.creep_after_s,
+        creep_reset_m: a.creep_reset_m,
+        model,
+    };
+    let outcome = endfuser::sim::eval::run(&cfg)?;
+    if let Some(t) = outcome.results.get("timing_ms") {
+        println!("timing: {t}");
+    }
+    if let Some(d) = a.out.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    std::fs::write(&a.out, serde_json::to_string_pretty(&outcome.results)?)?;
+    let md = outcome.markdown(a.agent);
+    std::fs::write(a.out.with_extension("md"), &md)?;
+    print!("{md}");
+    if let Some(path) = &a.uncertainty_log {
+        outcome.write_uncertainty_log(path)?;
+    }
+    if let Some(path) = &a.gallery {
+        outcome.write_gallery(path)?;
+    }
+    println!("evaluation took {:.1} s; wrote {} and {}", t0.elapsed().as_secs_f64(), a.out.display(), a.out.with_extension("md").display());
+    Ok(())
+}

@@ -1,0 +1,486 @@
+//! The closed-loop evaluation harness: drive an evaluation set with an agent, repeat with other sampling seeds,
+//! aggregate the leaderboard way ([`super::scoring`]) and write the results JSON, the Markdown table and, on
+//! request, the uncertainty log with its town maps and the gallery of the highest-variance frames.
+use super::agents::model::{GalleryFrame, ModelAgent, UncertaintyRecord};
+use super::agents::oracle::WaypointOracle;
+use super::agents::ExpertAgent;
+use super::episode::{drive, Agent, Episode, EpisodeConfig, Needs, RouteTargets, SensorNoise};
+use super::scenarios::ScenarioKind;
+use super::scoring::{aggregate, mean_std, route_table, RouteSummary};
+use super::town::{Town, TownConfig};
+use super::{parallel, pictures};
+use crate::model::LoadOptions;
+use crate::pipeline::{Pipeline, SamplingConfig};
+use crate::planning::PlanningConfig;
+use anyhow::{Context, Result};
+use serde::Serialize;
+use serde_json::json;
+
+/// One evaluation route: town seed, route seed and its scenario kinds.
+pub type EvalRoute = (u64, u64, Vec<ScenarioKind>);
+
+/// Which routes to drive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalSet {
+    /// The held-out evaluation routes (towns 100–103): the reported numbers.
+    Test,
+    /// The same recipe in towns 200–203, for choosing settings without looking at the test routes.
+    Dev,
+}
+
+impl EvalSet {
+    pub fn routes(self) -> Vec<EvalRoute> {
+        match self {
+            Self::Test => eval_set(),
+            Self::Dev => dev_set(),
+        }
+    }
+}
+
+/// Who drives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum AgentKind {
+    /// The rule-based expert (privileged).
+    Expert,
+    /// EnDfuser closed loop, in process.
+    Model,
+    /// Lane-centre waypoints at the expert's target speed through the model's controller: how much of the model's
+    /// score the controller loses.
+    Oracle,
+}
+
+/// The standard evaluation set: towns never used for training data (seeds 100–103), five fixed routes each, each
+/// route with two of the five scenario kinds (every kind on eight routes).
+pub fn eval_set() -> Vec<EvalRoute> {
+    routes_in_towns(100)
+}
+
+/// The development set: the same recipe in four other unseen towns (seeds 200–203).
+pub fn dev_set() -> Vec<EvalRoute> {
+    routes_in_towns(200)
+}
+
+fn routes_in_towns(first_town: u64) -> Vec<EvalRoute> {
+    let k = ScenarioKind::ALL;
+    (first_town..first_town + 4).flat_map(|t| (1..=5u64).map(move |r| (t, t * 1000 + r, vec![k[(r as usize - 1) % 5], k[(r as usize + 1) % 5]]))).collect()
+}
+
+/// The model a [`AgentKind::Model`] evaluation drives: loaded once per route (each job has its own), sampled with
+/// `sampling` and a seed offset per repetition and route.
+#[derive(Debug, Clone)]
+pub struct ModelSpec {
+    pub load: LoadOptions,
+    pub sampling: SamplingOverrides,
+}
+
+/// Sampling settings that default to the model config's.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SamplingOverrides {
+    pub candidates: Option<i64>,
+    pub steps: Option<i64>,
+    pub eta: Option<f64>,
+    pub seed: i64,
+}
+
+impl SamplingOverrides {
+    pub fn resolve(&self, model: &crate::model::Model) -> SamplingConfig {
+        let d = &model.net.config().diffusion;
+        SamplingConfig { num_candidates: self.candidates.unwrap_or(d.num_candidates), ddim_steps: self.steps.unwrap_or(d.ddim_steps), eta: self.eta.unwrap_or(d.eta), seed: Some(self.seed) }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct EvalConfig {
+    pub agent: AgentKind,
+    pub set: EvalSet,
+    /// Only the first N routes of the set.
+    pub routes: Option<usize>,
+    pub vehicles: usize,
+    pub walkers: usize,
+    pub noise: SensorNoise,
+    pub route_targets: RouteTargets,
+    /// Repetitions with sampling seeds seed, seed + 1, … (model only).
+    pub reps: usize,
+    /// Routes driven in parallel (model only; the privileged agents always use 2).
+    pub jobs: usize,
+    /// Infer every this many 20 Hz ticks, holding the control in between.
+    pub infer_every: usize,
+    /// The planner (and the oracle's controller) settings.
+    pub planning: PlanningConfig,
+    /// Subtracted from every desired speed (km/h), the paper's naïve baseline; recorded in the results.
+    pub naive_kmh: f64,
+    pub creep_after_s: f64,
+    pub creep_reset_m: f64,
+    /// Required for [`AgentKind::Model`].
+    pub model: Option<ModelSpec>,
+}
+
+/// What an evaluation produced.
+pub struct EvalOutcome {
+    /// The results JSON (aggregate, or mean ± std over repetitions, with the settings).
+    pub results: serde_json::Value,
+    /// Every route of every repetition.
+    pub rows: Vec<RouteSummary>,
+    /// Per route: the model's inference frames with their uncertainty.
+    pub logs: Vec<Vec<UncertaintyRecord>>,
+    /// The model's highest-variance frames over all routes.
+    pub gallery: Vec<GalleryFrame>,
+    pub routes: Vec<EvalRoute>,
+    /// Where the weights came from (or what the privileged agent is).
+    pub origin: String,
+}
+
+type RouteOutput = (RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>));
+
+/// Drive the set; seeded, so a rerun gives the same numbers.
+pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
+    let t0 = std::time::Instant::now();
+    let set: Vec<EvalRoute> = cfg.set.routes().into_iter().take(cfg.routes.unwrap_or(usize::MAX)).collect();
+    let model_agent = cfg.agent == AgentKind::Model;
+    let spec = match (cfg.agent, &cfg.model) {
+        (AgentKind::Model, None) => anyhow::bail!("a model evaluation needs the model to drive"),
+        (_, spec) => spec.clone(),
+    };
+    let reps = if model_agent { cfg.reps.max(1) } else { 1 };
+    let planning = &cfg.planning;
+    let origin = match cfg.agent {
+        // A bad weights file stops here, before any route starts.
+        AgentKind::Model => spec.as_ref().map(|s| s.load.load()).transpose()?.map(|m| m.1).unwrap_or_default(),
+        AgentKind::Oracle => "lane-centre waypoints at the expert's target speed through the TF++ PID (privileged)".into(),
+        AgentKind::Expert => "rule-based expert (privileged)".into(),
+    };
+    let n = set.len();
+    let results = parallel(n * reps, if model_agent { cfg.jobs } else { 2 }, "routes", |i| -> Result<RouteOutput> {
+        let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
+        let ep_cfg = EpisodeConfig { vehicles: cfg.vehicles, walkers: cfg.walkers, noise: cfg.noise, route_targets: cfg.route_targets, ..EpisodeConfig::evaluation(town, route, kinds.clone()) };
+        let mut ep = Episode::new(ep_cfg);
+        let name = format!("town{town}_route{route}_rep{rep}");
+        let none = |_: usize| Needs::default();
+        match (cfg.agent, &spec) {
+            (AgentKind::Model, Some(spec)) => {
+                let (model, _) = spec.load.load()?;
+                let mut sampling = spec.sampling.resolve(&model);
+                sampling.seed = Some(spec.sampling.seed + rep as i64 * 1_000_003 + i as i64);
+                let mut pl = planning.clone();
+                pl.seed = planning.seed + (rep * 1000 + i) as u64;
+                let pipe = Pipeline::new(model, sampling, Default::default(), pl)?;
+                let mut agent = ModelAgent::new(pipe, cfg.infer_every, name.clone());
+                drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
+                Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s], agent.gallery)))
+            }
+            // The privileged agents log no uncertainty, time no model and keep no gallery.
+            _ => {
+                let mut agent: Box<dyn Agent> = match cfg.agent {
+                    AgentKind::Oracle => Box::new(WaypointOracle::new(&ep, planning.controller.clone(), cfg.infer_every)),
+                    _ => Box::new(ExpertAgent::new(&ep)),
+                };
+                drive(&mut ep, agent.as_mut(), &none, &mut |_, _, _| Ok(()))?;
+                Ok((ep.summary(name, 0), (vec![], [0.0; 3], vec![])))
+            }
+        }
+    })?;
+    let (rows, extra): (Vec<RouteSummary>, Vec<(Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>)>) = results.into_iter().unzip();
+    let mut logs = vec![];
+    let mut times = vec![];
+    let mut gallery = vec![];
+    for (l, t, g) in extra {
+        logs.push(l);
+        times.push(t);
+        gallery.extend(g);
+    }
+    let frames: usize = logs.iter().map(Vec::len).sum();
+    let ticks: f64 = rows.iter().map(|r| r.seconds / super::episode::DT).sum();
+    let total = |k: usize| times.iter().map(|t| t[k]).sum::<f64>();
+    let per_rep: Vec<serde_json::Value> = rows.chunks(n).map(aggregate).collect();
+    let mut res = if reps == 1 { per_rep[0].clone() } else { mean_std(&per_rep) };
+    res["agent"] = json!(cfg.agent);
+    res["weights"] = json!(origin);
+    res["lambda"] = json!(planning.lambda);
+    res["selection"] = json!(planning.selection);
+    res["speed_from"] = json!(planning.speed_source);
+    res["naive_kmh"] = json!(cfg.naive_kmh);
+    res["brake_speed"] = json!(planning.controller.brake_speed);
+    res["creep_after_s"] = json!(cfg.creep_after_s);
+    res["creep_reset_m"] = json!(cfg.creep_reset_m);
+    res["repetitions"] = json!(reps);
+    res["routes"] = json!(n);
+    res["set"] = json!(cfg.set);
+    res["scenarios_per_route"] = json!(set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>());
+    res["noise"] = json!(cfg.noise);
+    res["route_targets"] = json!(cfg.route_targets);
+    res["wall_s"] = json!(t0.elapsed().as_secs_f64());
+    if model_agent {
+        // Where the time goes, per 20 Hz tick / per inference frame (summed over the parallel jobs).
+        res["timing_ms"] = json!({"lidar_per_tick": 1e3 * total(0) / ticks.max(1.0), "camera_per_frame": 1e3 * total(1) / frames.max(1) as f64, "pipeline_per_frame": 1e3 * total(2) / frames.max(1) as f64, "jobs": cfg.jobs, "infer_every": cfg.infer_every});
+    }
+    Ok(EvalOutcome { results: res, rows, logs, gallery, routes: set, origin })
+}
+
+impl EvalOutcome {
+    /// The per-route table and the headline line (DS, RC, IS; mean ± std over repetitions).
+    pub fn markdown(&self, agent: AgentKind) -> String {
+        let res = &self.results;
+        let reps = res["repetitions"].as_u64().unwrap_or(1);
+        let f = |k: &str| if reps == 1 { format!("{:.2}", res[k].as_f64().unwrap_or(f64::NAN)) } else { format!("{:.2} ± {:.2}", res[k]["mean"].as_f64().unwrap_or(f64::NAN), res[k]["std"].as_f64().unwrap_or(f64::NAN)) };
+        let name = serde_json::to_value(agent).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
+        let mut md = route_table(&self.rows);
+        md += &format!("\n**{name} ({}): DS {}, RC {}, IS {}** over {} routes × {reps} repetitions\n", self.origin, f("driving_score"), f("route_completion"), f("infraction_score"), self.routes.len());
+        md
+    }
+
+    /// Every inference frame's σ²_s with the ego position (CSV), and each town's map next to it
+    /// (`<stem>_town<seed>.png` + `.json` with the pixel transform) for `tools/uncertainty_map.py`.
+    pub fn write_uncertainty_log(&self, path: &std::path::Path) -> Result<()> {
+        let mut w = String::from("route,t,x,y,speed,sigma2_s,sigma2_yaw,safety_brake,junction,interaction,situation,tp_x,tp_y,plan_end_x,plan_end_y,steer\n");
+        for r in self.logs.iter().flatten() {
+            let ([tx, ty], [ex, ey]) = (r.target_rep103, r.plan_end_rep103);
+            w += &format!(
+                "{},{:.2},{:.2},{:.2},{:.3},{:.5},{:.4},{},{},{},{},{tx:.2},{ty:.2},{ex:.2},{ey:.2},{:.3}\n",
+                r.route, r.t, r.x, r.y, r.speed, r.sigma2_s, r.sigma2_yaw, r.safety_brake, r.context.junction, r.context.interaction(), r.context.label(), r.steer
+            );
+        }
+        std::fs::write(path, w).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {} inference frames to {}", self.logs.iter().map(Vec::len).sum::<usize>(), path.display());
+        let mut towns: Vec<u64> = self.routes.iter().map(|s| s.0).collect();
+        towns.dedup();
+        for t in towns {
+            let town = Town::generate(TownConfig { seed: t, ..Default::default() });
+            let routes: Vec<Vec<[f64; 2]>> = self.routes.iter().filter(|s| s.0 == t).map(|s| town.lane_route(&town.random_route(s.1, 3))).collect();
+            let (img, meta) = pictures::town_map_with_transform(&town, &routes, 0.5);
+            // Appended, not `with_extension`: a stem with a dot in it (`brake0.7_unc`) would lose its tail.
+            let named = |ext: &str| path.with_file_name(format!("{}_town{t}.{ext}", path.file_stem().unwrap_or_default().to_string_lossy()));
+            img.save(named("png"))?;
+            std::fs::write(named("json"), serde_json::to_string(&meta)?)?;
+        }
+        Ok(())
+    }
+
+    /// The 12 highest-σ²_s frames (BEV, candidates, speeds, yaws) as JSON, for `tools/gallery.py`.
+    pub fn write_gallery(&self, path: &std::path::Path) -> Result<()> {
+        let mut gallery = self.gallery.clone();
+        gallery.sort_by(|a, b| b.sigma2_s.total_cmp(&a.sigma2_s));
+        gallery.truncate(12);
+        std::fs::write(path, serde_json::to_string(&gallery)?).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote the {} highest-variance frames to {}", gallery.len(), path.display());
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::episode::{planner_target, Control, Decision, Observation, STILL_SPEED};
+    use std::collections::VecDeque;
+
+    /// Every turning junction (heading change over 30°) of the evaluation routes with the target points placed as
+    /// `placement`, walked 1 m at a time through TF++'s route planner up to the junction's entry: whether the target
+    /// there is the turn's exit or a point past it (on the new road).
+    fn targets_at_turn_entries(placement: RouteTargets) -> Vec<bool> {
+        let heading = |r: &[[f64; 2]], i: usize| {
+            let i = i.min(r.len() - 2);
+            (r[i + 1][1] - r[i][1]).atan2(r[i + 1][0] - r[i][0])
+        };
+        let mut out = vec![];
+        for (town, route, sc) in eval_set() {
+            let ep = Episode::new(EpisodeConfig { vehicles: 0, walkers: 0, route_targets: placement, ..EpisodeConfig::evaluation(town, route, sc) });
+            let r = &ep.world.ego_route.route;
+            let mut planner: VecDeque<[f64; 2]> = ep.targets.iter().copied().collect();
+            let mut walked = 0;
+            for e in &ep.world.ego_route.entries {
+                let mut tp = r[0];
+                for p in &r[walked..=e.line] {
+                    tp = planner_target(&mut planner, *p).unwrap();
+                }
+                walked = e.line + 1;
+                let h0 = heading(r, e.line);
+                let turn = (heading(r, e.exit) - h0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+                if turn.abs() < 30f64.to_radians() {
+                    continue;
+                }
+                let nearest = (0..r.len()).min_by(|&a, &b| (r[a][0] - tp[0]).hypot(r[a][1] - tp[1]).total_cmp(&(r[b][0] - tp[0]).hypot(r[b][1] - tp[1]))).unwrap();
+                out.push(nearest >= e.exit);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn junction_targets_show_a_turns_exit_from_its_entry() {
+        let junctions = targets_at_turn_entries(RouteTargets::Junctions);
+        let uniform = targets_at_turn_entries(RouteTargets::Uniform);
+        assert_eq!(junctions.len(), uniform.len(), "the same routes and turns");
+        assert!(junctions.len() >= 20, "{} turns", junctions.len());
+        let short = |v: &[bool]| v.iter().filter(|past| !**past).count();
+        eprintln!("{} turns; at the entry the target is before the exit on {} (uniform) / {} (junctions)", junctions.len(), short(&uniform), short(&junctions));
+        // At the stop line the car is told where the turn ends, as in CARLA; the 30 m grid leaves some turns'
+        // target inside the junction or still before it.
+        assert_eq!(short(&junctions), 0);
+        assert!(short(&uniform) > 0);
+    }
+
+    /// Drive every evaluation route with the agent `make` builds for it; the routes' summaries.
+    fn drive_eval_set(make: impl Fn(&Episode) -> Box<dyn Agent>) -> Vec<RouteSummary> {
+        eval_set()
+            .into_iter()
+            .map(|(town, route, sc)| {
+                let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
+                let mut agent = make(&ep);
+                drive(&mut ep, agent.as_mut(), &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+                ep.summary(format!("{town}/{route}"), 0)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_expert_drives_the_evaluation_set_with_ds_at_least_90() {
+        let rows = drive_eval_set(|ep| Box::new(ExpertAgent::new(ep)));
+        let agg = aggregate(&rows);
+        let ds = agg["driving_score"].as_f64().unwrap();
+        assert!(ds >= 90.0, "expert DS {ds:.1}: {agg}");
+        // Every scenario kind is on the evaluation set several times.
+        for k in ScenarioKind::ALL {
+            let n = rows.iter().filter(|r| r.scenarios.contains(&format!("{k:?}"))).count();
+            assert!(n >= 4, "{k:?} placed on {n} routes");
+        }
+        // The LB 1.0 arithmetic: DS per route = RC · IS, IS = product of penalties.
+        for r in &rows {
+            let is = 0.5f64.powi(r.collisions_pedestrian as i32) * 0.6f64.powi(r.collisions_vehicle as i32) * 0.65f64.powi(r.collisions_static as i32) * 0.7f64.powi(r.red_lights as i32) * 0.8f64.powi(r.stop_signs as i32) * (1.0 - r.outside_lanes_percent / 100.0);
+            assert!((r.infraction_score - is).abs() < 1e-12 && (r.driving_score - r.route_completion * is).abs() < 1e-9);
+        }
+    }
+
+    /// The expert, but every time it would pull away from standing still it keeps braking for `hold` ticks more.
+    struct LateStarter {
+        expert: ExpertAgent,
+        hold: usize,
+        holding: usize,
+        /// Held once already at this standstill.
+        held: bool,
+        restarts: usize,
+    }
+
+    impl Agent for LateStarter {
+        fn needs(&self, _: usize) -> Needs {
+            Needs::default()
+        }
+        fn act(&mut self, ep: &Episode, obs: &Observation) -> Result<Decision> {
+            let mut d = self.expert.act(ep, obs)?;
+            if ep.world.ego.v > STILL_SPEED {
+                self.held = false;
+            } else if !self.held && d.control.throttle > 0.0 {
+                (self.holding, self.held) = (self.hold, true);
+                self.restarts += 1;
+            }
+            if self.holding > 0 {
+                self.holding -= 1;
+                d.control = Control { throttle: 0.0, brake: 1.0, steer: 0.0 };
+            }
+            Ok(d)
+        }
+    }
+
+    #[test]
+    fn standing_time_is_free_only_where_the_expert_would_drive() {
+        // The expert stands only for a reason; an agent that restarts 3 s late adds about 3 s of `free` standing per
+        // restart (less where a new reason to wait turns up meanwhile: the light turns, a leader stops again).
+        let set: Vec<_> = eval_set().into_iter().take(6).collect();
+        let run = |late: Option<usize>| {
+            let (mut free, mut total, mut restarts) = (0.0, 0.0, 0);
+            for (town, route, sc) in &set {
+                let mut ep = Episode::new(EpisodeConfig::evaluation(*town, *route, sc.clone()));
+                let mut expert = ExpertAgent::new(&ep);
+                let r = match late {
+                    None => {
+                        drive(&mut ep, &mut expert, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+                        0
+                    }
+                    Some(hold) => {
+                        let mut a = LateStarter { expert, hold, holding: 0, held: false, restarts: 0 };
+                        drive(&mut ep, &mut a, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+                        a.restarts
+                    }
+                };
+                free += ep.standing.free;
+                total += ep.standing.total();
+                restarts += r;
+            }
+            (free, total, restarts)
+        };
+        let (free, total, _) = run(None);
+        assert!(total > 20.0 && free < 0.02 * total, "expert stood {total:.1} s, {free:.1} s of it free");
+        let (late_free, _, restarts) = run(Some(60));
+        let added = late_free - free;
+        assert!(restarts >= 6, "{restarts} restarts");
+        assert!(added > 0.7 * 3.0 * restarts as f64 && added <= 3.0 * restarts as f64 + 1.0, "{added:.1} s free added over {restarts} late restarts");
+    }
+
+    #[test]
+    fn the_expert_stands_only_where_the_context_names_a_reason() {
+        // Where the expert waits, the uncertainty log's situation must say why (a leader, a light, a sign, a
+        // pedestrian, a gap); a stand labelled `straight` would be a reason the labels miss.
+        let (mut standing, mut unexplained) = (0usize, 0usize);
+        let mut seen = std::collections::BTreeSet::new();
+        for (town, route, sc) in eval_set().into_iter().take(6) {
+            let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
+            let mut expert = ExpertAgent::new(&ep);
+            drive(&mut ep, &mut expert, &|_| Needs::default(), &mut |ep, _, _| {
+                if ep.world.ego.v <= STILL_SPEED && ep.world.time > 2.0 {
+                    let label = ep.context().label();
+                    standing += 1;
+                    // Being in a junction is no reason to stand.
+                    unexplained += usize::from(label.split('+').all(|p| p == "straight" || p == "junction"));
+                    seen.extend(label.split('+').map(String::from));
+                }
+                Ok(())
+            })
+            .unwrap();
+        }
+        assert!(standing > 400, "{standing} standing ticks");
+        assert!((unexplained as f64) < 0.02 * standing as f64, "{unexplained} of {standing} standing ticks with no reason");
+        assert!(seen.contains("red_light") && seen.contains("leader"), "{seen:?}");
+    }
+
+    /// Distance from `p` to the route polyline.
+    #[test]
+    fn leaving_the_route_ends_it_with_a_route_deviation() {
+        // The first evaluation route that is 40 m off its start heading 150 m in.
+        let (town, route, sc) = eval_set().into_iter().find(|(t, r, sc)| {
+            let ep = Episode::new(EpisodeConfig::evaluation(*t, *r, sc.clone()));
+            let rt = &ep.world.ego_route.route;
+            let (a, b, c) = (rt[0], rt[1], rt[150.min(rt.len() - 1)]);
+            let heading = (b[1] - a[1]).atan2(b[0] - a[0]);
+            let (dx, dy) = (c[0] - a[0], c[1] - a[1]);
+            (-heading.sin() * dx + heading.cos() * dy).abs() > 40.0
+        }).expect("a route that turns early");
+        let mut ep = Episode::new(EpisodeConfig::evaluation(town, route, sc));
+        drive(&mut ep, &mut StraightOn, &|_| Needs::default(), &mut |_, _, _| Ok(())).unwrap();
+        let r = ep.summary("straight on".into(), 0);
+        assert!(r.route_deviation && !r.timeout, "{r:?}");
+        assert!(r.route_completion < 50.0 && r.seconds < 60.0, "{r:?}");
+        assert!(r.infractions.iter().any(|i| i.starts_with("RouteDeviation")), "{:?}", r.infractions);
+    }
+
+    #[test]
+    fn perfect_waypoints_through_the_model_controller_drive_the_evaluation_set() {
+        // The controller + vehicle half of the model agent, fed the route's lane centre at the expert's speed at
+        // the model's 10 Hz: if this fails, closed-loop losses are not the planner's.
+        let rows = drive_eval_set(|ep| Box::new(WaypointOracle::new(ep, Default::default(), 2)));
+        let agg = aggregate(&rows);
+        assert!(agg["driving_score"].as_f64().unwrap() >= 90.0, "{agg}");
+        assert!(rows.iter().all(|r| r.outside_lanes_percent < 1.0 && !r.route_deviation && !r.blocked && !r.timeout), "{agg}");
+    }
+
+    /// Full throttle, wheel straight: leaves the route at its first turn.
+    struct StraightOn;
+
+    impl Agent for StraightOn {
+        fn needs(&self, _: usize) -> Needs {
+            Needs::default()
+        }
+        fn act(&mut self, _: &Episode, _: &Observation) -> Result<Decision> {
+            Ok(Decision { control: Control { throttle: 0.5, brake: 0.0, steer: 0.0 }, expert: None, perturbed: false })
+        }
+    }
+}
