@@ -164,7 +164,7 @@ impl Config {
                 n_layers: 8,
                 n_heads: 4,
                 ff_mult: 4,
-                n_waypoints: 8,
+                n_waypoints: crate::planning::HORIZON as i64,
                 tp_scale: 1.0 / 32.0,
                 speed_scale: 1.0 / 10.0,
             },
@@ -206,7 +206,7 @@ impl Config {
                 n_layers: 2,
                 n_heads: 4,
                 ff_mult: 2,
-                n_waypoints: 8,
+                n_waypoints: crate::planning::HORIZON as i64,
                 tp_scale: 1.0 / 32.0,
                 speed_scale: 1.0 / 10.0,
             },
@@ -271,8 +271,8 @@ impl Config {
             return Err(format!("backbone.bev_channels={} must be ≥ 1", b.bev_channels));
         }
         let d = &self.denoiser;
-        if d.n_waypoints != 8 {
-            return Err(format!("denoiser.n_waypoints={} but the planner and messages use 8 waypoints", d.n_waypoints));
+        if d.n_waypoints != crate::planning::HORIZON as i64 {
+            return Err(format!("denoiser.n_waypoints={} but the planner and messages use {} waypoints", d.n_waypoints, crate::planning::HORIZON));
         }
         if d.d_model % d.n_heads != 0 || d.d_model % 4 != 0 {
             return Err(format!("denoiser.d_model={} must be divisible by n_heads={} and by 4", d.d_model, d.n_heads));
@@ -305,7 +305,7 @@ impl DiffusionConfig {
     /// x ∈ [−1, 2(k+1) + 1] m (the expert never exceeds 8 m/s) and |y| ≤ 1.5 + 8.5 k/7 m (the widest turn's lateral
     /// offset, 7.5 m at 2 s, plus the twins' 1 m shift and 5° turn).
     pub fn per_waypoint_ranges() -> Vec<[f64; 4]> {
-        (0..8).map(|k| {
+        (0..crate::planning::HORIZON).map(|k| {
             let y = 1.5 + 8.5 * k as f64 / 7.0;
             [-1.0, 2.0 * (k + 1) as f64 + 1.0, -y, y]
         }).collect()

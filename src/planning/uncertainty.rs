@@ -36,9 +36,10 @@ impl Uncertainty {
     }
 }
 
-/// Entropy (nats) of the histogram of `v` with bins [k·w, (k+1)·w).
+/// Entropy (nats) of the histogram of `v` with bins [k·w, (k+1)·w), summed in bin order so that the same speeds
+/// give the same bits (a hash map's order changes from run to run, and with it the last bit of the sum).
 pub fn histogram_entropy(v: &[f64], w: f64) -> f64 {
-    let mut counts = std::collections::HashMap::<i64, usize>::new();
+    let mut counts = std::collections::BTreeMap::<i64, usize>::new();
     for x in v {
         *counts.entry((x / w).floor() as i64).or_default() += 1;
     }
@@ -92,6 +93,16 @@ pub fn bearing_at_arc_length(t: &Trajectory, s: f64) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn entropy_is_summed_in_bin_order() {
+        // 40 bins of unequal counts: any other summation order may round differently.
+        let v: Vec<f64> = (0..400).map(|i| ((i * i) % 40) as f64 * 0.5 + 0.01 * (i % 7) as f64).collect();
+        let mut counts = vec![0usize; 40];
+        v.iter().for_each(|x| counts[(x / 0.5).floor() as usize] += 1);
+        let want: f64 = counts.iter().filter(|&&c| c > 0).map(|&c| c as f64 / 400.0).map(|p| -p * p.ln()).sum();
+        assert_eq!(histogram_entropy(&v, 0.5).to_bits(), want.to_bits());
+    }
 
     #[test]
     fn entropy_by_hand() {

@@ -349,14 +349,8 @@ where
     Ok(())
 }
 
-pub fn run(argv: Vec<String>) -> Result<()> {
-    let ros = RosArgs::parse(argv).context("--ros-args")?;
-    let node_name = ros.node_name.clone().unwrap_or_else(|| "endfuser".into());
-    let namespace = ros.namespace.clone().unwrap_or_else(|| "/".into());
-    let fq = format!("{}/{}", namespace.trim_end_matches('/'), node_name);
-    let params = NodeParams::load(&ros, &node_name, &fq)?;
-
-    // Model first: a bad weights file or config stops start-up with the file and tensor named.
+/// The model and the per-frame pipeline as the parameters ask for them.
+fn build_pipeline(params: &NodeParams) -> Result<Pipeline> {
     let device = crate::model::parse_device(&params.device).context("parameter `device`")?;
     let source = if params.init_random_preset.is_empty() {
         WeightsSource::File(params.weights.clone().into())
@@ -369,11 +363,116 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     }
     let e = &params.lidar_extrinsics;
     let lidar = LidarConfig { extrinsics: Extrinsics { translation: [e[0], e[1], e[2]], rpy: [e[3], e[4], e[5]] }, merge_previous_sweep: params.lidar_merge_previous_sweep, ..Default::default() };
-    let dynamic = Dynamic::from_params(&params);
+    let dynamic = Dynamic::from_params(params);
     let sampling = SamplingConfig { num_candidates: dynamic.num_candidates, ddim_steps: dynamic.ddim_steps, eta: dynamic.eta, seed: Some(params.seed) };
     let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, creep: crate::planning::CreepConfig { reset_m: params.creep_reset_m, ..crate::planning::CreepConfig::after(params.creep_after_s) }, ..Default::default() };
-    let pipeline = Pipeline::new(model, sampling, lidar, planning)?;
-    let device_name = params.device.clone();
+    Ok(Pipeline::new(model, sampling, lidar, planning)?)
+}
+
+/// The parameter server: accepted sets update the dynamic settings and are announced on /parameter_events, as
+/// rclcpp does (one event per accepted request, with the changed values).
+fn parameter_server(ctx: &Context, node: &mut Node, params: &NodeParams, fq: &str, clock: Arc<NodeClock>, dynamic: Arc<Mutex<Dynamic>>) -> Result<Arc<ParamServer>> {
+    let param_events: Publisher<ros2_client::parameters::raw::ParameterEvent> = node.create_publisher(&ctx.get_parameter_events_topic(), None)?;
+    let fq = fq.to_string();
+    Ok(Arc::new(ParamServer::new(
+        params.clone(),
+        Box::new(move |p, changes| {
+            *lock(&dynamic) = Dynamic::from_params(p);
+            for (name, v) in changes {
+                log::info!("parameter {name} set to {v:?}");
+            }
+            let changed = changes.iter().map(|(name, value)| ros2_client::Parameter { name: name.clone(), value: value.clone() }.into()).collect();
+            let event = ros2_client::parameters::raw::ParameterEvent {
+                stamp: ros2_client::builtin_interfaces::Time::from_nanos(clock.nanos()),
+                node: fq.clone(),
+                new_parameters: vec![],
+                changed_parameters: changed,
+                deleted_parameters: vec![],
+            };
+            if let Err(e) = param_events.publish(event) {
+                log::warn!("parameter event: {e:?}");
+            }
+        }),
+    )))
+}
+
+/// The six rcl_interfaces parameter services, answered by `ps`.
+fn serve_parameters(node: &mut Node, fq: &str, ps: &Arc<ParamServer>, sh: &Arc<Shared>) -> Result<()> {
+    use ros2_client::rcl_interfaces::*;
+    serve::<ListParametersRequest, ListParametersResponse>(node, fq, "list_parameters", "ListParameters", ps.clone(), sh.clone(), |p, r| p.list_parameters(&r))?;
+    serve::<GetParametersRequest, GetParametersResponse>(node, fq, "get_parameters", "GetParameters", ps.clone(), sh.clone(), |p, r| p.get_parameters(&r))?;
+    serve::<GetParameterTypesRequest, GetParameterTypesResponse>(node, fq, "get_parameter_types", "GetParameterTypes", ps.clone(), sh.clone(), |p, r| p.get_parameter_types(&r))?;
+    serve::<SetParametersRequest, SetParametersResponse>(node, fq, "set_parameters", "SetParameters", ps.clone(), sh.clone(), |p, r| p.set_parameters(r))?;
+    serve::<SetParametersRequest, SetParametersAtomicallyResponse>(node, fq, "set_parameters_atomically", "SetParametersAtomically", ps.clone(), sh.clone(), |p, r| p.set_parameters_atomically(r))?;
+    serve::<DescribeParametersRequest, DescribeParametersResponse>(node, fq, "describe_parameters", "DescribeParameters", ps.clone(), sh.clone(), |p, r| p.describe_parameters(&r))?;
+    Ok(())
+}
+
+/// What the inference thread, the control loop and the diagnostics share.
+struct Loops {
+    shared: Arc<Shared>,
+    control: Arc<ControlOut>,
+    dynamic: Arc<Mutex<Dynamic>>,
+}
+
+/// The inference thread owns the pipeline; the receiver hears when it has ended.
+fn spawn_inference(pipeline: Pipeline, l: Loops, side: Arc<SideOutputs>, injected: Arc<Mutex<Injected>>, params: &NodeParams) -> Result<std::sync::mpsc::Receiver<()>> {
+    let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
+    let base = params.base_frame.clone();
+    let threads = params.torch_threads;
+    std::thread::Builder::new().name("inference".into()).spawn(move || {
+        if threads > 0 {
+            tch::set_num_threads(threads as i32); // OpenMP settings are per calling thread
+        }
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| inference_loop(pipeline, &l.shared, &l.control, &side, &l.dynamic, &injected, base)));
+        if r.is_err() {
+            log::error!("the inference thread panicked outside a frame; the control loop brakes from here on");
+        }
+        l.shared.set_inference_exited();
+        let _ = done_tx.send(());
+    })?;
+    Ok(done_rx)
+}
+
+/// Diagnostics at 1 Hz, named the diagnostic_updater way.
+fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loops, clock: Arc<NodeClock>, ps: Arc<ParamServer>, params: &NodeParams, fq: &str) {
+    let hw = params.hardware_id.clone();
+    let device = params.device.clone();
+    let fq = fq.trim_start_matches('/').to_string();
+    let expected = params.expected_rate_hz;
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(1));
+        loop {
+            tick.tick().await;
+            let d = lock(&l.dynamic).clone();
+            let ctx = DiagContext {
+                node: &fq,
+                hw: &hw,
+                device: &device,
+                expected_hz: expected,
+                input_timeout_s: d.input_timeout_s,
+                plan_timeout_s: d.plan_timeout_s,
+                lambda: d.safety_rule.then_some(d.safety_lambda),
+                plan_age_s: l.control.plan_age(l.shared.now()),
+                params_accepted: ps.accepted.load(std::sync::atomic::Ordering::Relaxed),
+                params_refused: ps.refused.load(std::sync::atomic::Ordering::Relaxed),
+            };
+            let status = l.shared.diagnostics(&ctx);
+            let _ = diagnostics.publish(DiagnosticArray { header: Header { stamp: clock.now(), frame_id: String::new() }, status });
+        }
+    });
+}
+
+pub fn run(argv: Vec<String>) -> Result<()> {
+    let ros = RosArgs::parse(argv).context("--ros-args")?;
+    let node_name = ros.node_name.clone().unwrap_or_else(|| "endfuser".into());
+    let namespace = ros.namespace.clone().unwrap_or_else(|| "/".into());
+    let fq = format!("{}/{}", namespace.trim_end_matches('/'), node_name);
+    let params = NodeParams::load(&ros, &node_name, &fq)?;
+
+    // Model first: a bad weights file or config stops start-up with the file and tensor named.
+    let pipeline = build_pipeline(&params)?;
+    let dynamic = Dynamic::from_params(&params);
     if params.lock_safety_parameters {
         log::info!("safety parameters (safety_rule, safety_lambda, input_timeout_s, plan_timeout_s) are read-only at run time");
     }
@@ -426,42 +525,10 @@ pub fn run(argv: Vec<String>) -> Result<()> {
 
     let shared = Arc::new(Shared::new(&params));
     let injected = Arc::new(Mutex::new(Injected::default()));
-    let d2 = dyn_shared.clone();
-    // rclcpp's /parameter_events: one event per accepted request, with the changed values.
-    let param_events: Publisher<ros2_client::parameters::raw::ParameterEvent> = node.create_publisher(&ctx.get_parameter_events_topic(), None)?;
-    let (c2, fq2) = (clock.clone(), fq.clone());
-    let param_server = Arc::new(ParamServer::new(
-        params.clone(),
-        Box::new(move |p, changes| {
-            *lock(&d2) = Dynamic::from_params(p);
-            for (name, v) in changes {
-                log::info!("parameter {name} set to {v:?}");
-            }
-            let changed = changes.iter().map(|(name, value)| ros2_client::Parameter { name: name.clone(), value: value.clone() }.into()).collect();
-            let event = ros2_client::parameters::raw::ParameterEvent {
-                stamp: ros2_client::builtin_interfaces::Time::from_nanos(c2.nanos()),
-                node: fq2.clone(),
-                new_parameters: vec![],
-                changed_parameters: changed,
-                deleted_parameters: vec![],
-            };
-            if let Err(e) = param_events.publish(event) {
-                log::warn!("parameter event: {e:?}");
-            }
-        }),
-    ));
+    let param_server = parameter_server(&ctx, &mut node, &params, &fq, clock.clone(), dyn_shared.clone())?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let inference_done = rt.block_on(async {
-        {
-            let (ps, sh) = (param_server.clone(), shared.clone());
-            use ros2_client::rcl_interfaces::*;
-            serve::<ListParametersRequest, ListParametersResponse>(&mut node, &fq, "list_parameters", "ListParameters", ps.clone(), sh.clone(), |p, r| p.list_parameters(&r))?;
-            serve::<GetParametersRequest, GetParametersResponse>(&mut node, &fq, "get_parameters", "GetParameters", ps.clone(), sh.clone(), |p, r| p.get_parameters(&r))?;
-            serve::<GetParameterTypesRequest, GetParameterTypesResponse>(&mut node, &fq, "get_parameter_types", "GetParameterTypes", ps.clone(), sh.clone(), |p, r| p.get_parameter_types(&r))?;
-            serve::<SetParametersRequest, SetParametersResponse>(&mut node, &fq, "set_parameters", "SetParameters", ps.clone(), sh.clone(), |p, r| p.set_parameters(r))?;
-            serve::<SetParametersRequest, SetParametersAtomicallyResponse>(&mut node, &fq, "set_parameters_atomically", "SetParametersAtomically", ps.clone(), sh.clone(), |p, r| p.set_parameters_atomically(r))?;
-            serve::<DescribeParametersRequest, DescribeParametersResponse>(&mut node, &fq, "describe_parameters", "DescribeParameters", ps, sh, |p, r| p.describe_parameters(&r))?;
-        }
+        serve_parameters(&mut node, &fq, &param_server, &shared)?;
         tokio::spawn(node.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?.spin());
 
         macro_rules! subscribe {
@@ -509,25 +576,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
             let (side, sh) = (side.clone(), shared.clone());
             std::thread::Builder::new().name("side-outputs".into()).spawn(move || side.run(&sh))?;
         }
-        // Inference thread: owns the pipeline.
-        let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
-        {
-            let (sh, ctl, side, dy, inj) = (shared.clone(), control.clone(), side.clone(), dyn_shared.clone(), injected.clone());
-            let base = params.base_frame.clone();
-            let threads = params.torch_threads;
-            std::thread::Builder::new().name("inference".into()).spawn(move || {
-                if threads > 0 {
-                    tch::set_num_threads(threads as i32); // OpenMP settings are per calling thread
-                }
-                let sh2 = sh.clone();
-                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| inference_loop(pipeline, &sh, &ctl, &side, &dy, &inj, base)));
-                if r.is_err() {
-                    log::error!("the inference thread panicked outside a frame; the control loop brakes from here on");
-                }
-                sh2.set_inference_exited();
-                let _ = done_tx.send(());
-            })?;
-        }
+        let done_rx = spawn_inference(pipeline, Loops { shared: shared.clone(), control: control.clone(), dynamic: dyn_shared.clone() }, side.clone(), injected.clone(), &params)?;
         // Control loop: brakes within one period of the plan or an input going stale.
         {
             let (sh, ctl, dy) = (shared.clone(), control.clone(), dyn_shared.clone());
@@ -542,34 +591,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
                 }
             });
         }
-        // Diagnostics at 1 Hz, named the diagnostic_updater way.
-        {
-            let (sh, ctl, dy, clock, ps) = (shared.clone(), control.clone(), dyn_shared.clone(), clock.clone(), param_server.clone());
-            let hw = params.hardware_id.clone();
-            let fq = fq.trim_start_matches('/').to_string();
-            let expected = params.expected_rate_hz;
-            tokio::spawn(async move {
-                let mut tick = tokio::time::interval(Duration::from_secs(1));
-                loop {
-                    tick.tick().await;
-                    let d = lock(&dy).clone();
-                    let ctx = DiagContext {
-                        node: &fq,
-                        hw: &hw,
-                        device: &device_name,
-                        expected_hz: expected,
-                        input_timeout_s: d.input_timeout_s,
-                        plan_timeout_s: d.plan_timeout_s,
-                        lambda: d.safety_rule.then_some(d.safety_lambda),
-                        plan_age_s: ctl.plan_age(sh.now()),
-                        params_accepted: ps.accepted.load(std::sync::atomic::Ordering::Relaxed),
-                        params_refused: ps.refused.load(std::sync::atomic::Ordering::Relaxed),
-                    };
-                    let status = sh.diagnostics(&ctx);
-                    let _ = diagnostics.publish(DiagnosticArray { header: Header { stamp: clock.now(), frame_id: String::new() }, status });
-                }
-            });
-        }
+        spawn_diagnostics(diagnostics, Loops { shared: shared.clone(), control: control.clone(), dynamic: dyn_shared.clone() }, clock.clone(), param_server.clone(), &params, &fq);
         log::info!("endfuser node `{fq}` running");
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         tokio::select! {

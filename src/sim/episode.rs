@@ -24,8 +24,8 @@ pub struct SensorNoise {
     pub lidar_range_m: f64,
     /// Std of Gaussian per-channel camera pixel noise, in 8-bit levels.
     pub camera_levels: f64,
-    /// Render no traffic-light heads: the world as it was sensed before stop 14, when a light's state was in no
-    /// sensor. For training-data ablations; driving and the expert are unchanged.
+    /// Render no traffic-light heads, so that a light's state is in no sensor: the world the shipped weights were
+    /// trained in. For training-data ablations; driving and the expert are unchanged.
     pub hide_light_heads: bool,
 }
 

@@ -1,8 +1,8 @@
 //! AdamW with amsgrad (TF++'s optimiser) whose moments can be saved and restored, so that `endfuser train --resume`
 //! continues the run it stopped instead of restarting Adam from zero moments. tch's `nn::AdamW` keeps its state
 //! inside libtorch, where it cannot be read: a resumed run then took full-size steps (Adam's first steps are ~lr per
-//! weight whatever the gradient) and lost an epoch's progress (stop 23: minADE 0.376 → 0.511 m in the epoch after
-//! a resume).
+//! weight whatever the gradient) and lost an epoch's progress (minADE 0.376 → 0.511 m in the epoch after a
+//! resume, docs/experiments.md).
 //!
 //! The update is libtorch's `AdamW::step` (torch/csrc/api/src/optim/adamw.cpp), with the scalings folded into
 //! fewer in-place ops; it agrees with `nn::AdamW` to rounding (`tests` checks the two against each other), not bit

@@ -53,28 +53,10 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     if let Some(what) = checkpoint::recover(&cfg.out)? {
         log::warn!("{}: {what}", cfg.out.display());
     }
-    let (mut model, mut state) = if resume && ckpt.exists() {
-        let st: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path).with_context(|| format!("reading {}", state_path.display()))?)?;
-        log::info!("resuming from {} (epoch {}, step {})", ckpt.display(), st.epoch, st.step);
-        (Model::load(&ckpt, device)?, st)
-    } else {
-        let mc = Config::preset(&cfg.preset).with_context(|| format!("unknown preset `{}` (have {:?})", cfg.preset, Config::PRESETS))?;
-        let m = Model::new_init(&mc, device, cfg.seed as i64)?;
-        if let Some(b) = &cfg.init_backbone {
-            m.load_backbone(b)?;
-        }
-        (m, RunState::default())
-    };
+    let (model, mut state) = init_model(cfg, device, resume, &ckpt, &state_path)?;
     // The EMA copy; made before the training seed is set, so that the raw run is the same with and without it.
     let ema_ckpt = cfg.out.join("checkpoint_ema.safetensors");
-    let ema = if cfg.ema_decay > 0.0 {
-        let resumed = resume && ema_ckpt.exists();
-        let shadow = if resumed { Model::load(&ema_ckpt, device)? } else { Model::new_init(model.net.config(), device, cfg.seed as i64)? };
-        let e = Ema::new(&shadow.vs, &model.vs, cfg.ema_decay, resumed)?;
-        Some((shadow, e))
-    } else {
-        None
-    };
+    let ema = init_ema(cfg, device, resume, &model, &ema_ckpt)?;
     std::fs::write(cfg.out.join("train_config.yaml"), serde_yaml::to_string(cfg)?)?;
     // Data: held-out validation routes, then both caches through the inference preprocessing.
     let (routes, val_routes) = split_routes(cfg)?;
@@ -95,24 +77,9 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     log::info!("{} training frames from {} routes, {} validation frames from {} routes", train_set.len(), routes.len(), val_set.len(), val_routes.len());
 
     let opt_path = cfg.out.join("optimizer.safetensors");
-    let mut opt = if cfg.libtorch_adamw {
-        if state.step > 0 {
-            log::warn!("--libtorch-adamw: AdamW's moments start from zero on resume");
-        }
-        Optimizer::Libtorch(adamw::libtorch(&model.vs, cfg.lr, cfg.weight_decay)?)
-    } else {
-        let mut o = adamw::AdamW::new(&model.vs, cfg.lr, cfg.weight_decay);
-        if state.step > 0 {
-            if opt_path.exists() {
-                o.load(&opt_path)?;
-            } else {
-                log::warn!("{} is missing (a checkpoint from before it was saved): AdamW's moments start from zero", opt_path.display());
-            }
-        }
-        Optimizer::Saved(o)
-    };
-    // Both generators from (seed, epoch). The pre-stop-23 stream (--libtorch-adamw) seeds them once here and draws
-    // on across epochs.
+    let mut opt = optimizer(cfg, &model, state.step, &opt_path)?;
+    // Both generators from (seed, epoch). The shipped recipe's stream (--libtorch-adamw) seeds them once here and
+    // draws on across epochs.
     let seed_epoch = |epoch: usize| {
         tch::manual_seed(cfg.seed as i64 + epoch as i64);
         rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(epoch as u64))
@@ -129,26 +96,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         std::fs::remove_file(&metrics_path).with_context(|| format!("removing {}", metrics_path.display()))?;
     }
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?;
-    // Each oversampled list is found only when its copies are asked for.
-    let oversampled = |copies: usize, what: &str, find: &dyn Fn() -> Result<Vec<i64>>| -> Result<Vec<i64>> {
-        if copies == 0 {
-            return Ok(vec![]);
-        }
-        let frames = find()?;
-        log::info!("{} {what}, each {copies} more times per epoch", frames.len());
-        Ok(frames)
-    };
-    let (plain, brake_speed) = (|t: &Tensor| t.narrow(0, 0, train_set.frames), PlanningConfig::default().controller.brake_speed);
-    let pull_aways = oversampled(cfg.oversample_pull_away, "pull-away frames", &|| pull_away_frames(&plain(&train_set.speeds), &plain(&train_set.waypoints), brake_speed))?;
-    let turns = oversampled(cfg.oversample_turns, &format!("turning frames (target {}° or more off)", cfg.turn_min_deg), &|| turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
-    let left_turns = oversampled(cfg.oversample_left_turns, &format!("left-turning frames (target {}° or more to the left)", cfg.turn_min_deg), &|| left_turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
-    let vehicle_stops = oversampled(cfg.oversample_vehicle_stops, "frames where the expert stops for a vehicle", &|| vehicle_stop_frames(&train_set.situations, &plain(&train_set.waypoints), brake_speed))?;
-    let mut epoch_frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&left_turns, cfg.oversample_left_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
-    if cfg.drop_red_light_frames {
-        let dropped = red_light_frames(&train_set.situations);
-        log::info!("leaving out {} red-light frames (a red light within 10 m) of {}", dropped.len(), train_set.len());
-        epoch_frames = without_frames(epoch_frames, &dropped, train_set.len());
-    }
+    let epoch_frames = epoch_frames(cfg, &train_set)?;
     let steps_per_epoch = epoch_frames.len().div_ceil(cfg.batch_size as usize);
     let wall0 = state.wall_s;
     let steps_spent = |step: u64| cfg.max_steps.is_some_and(|m| step >= m);
@@ -254,7 +202,76 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
         }
         None => model.save(&last)?,
     }
-    let _ = &mut model;
     Ok(last)
 }
 
+/// The model to train: the checkpoint's when resuming, else a seeded init of the preset (with a TF++ backbone if
+/// asked for), with the run state that goes with it.
+fn init_model(cfg: &TrainConfig, device: Device, resume: bool, ckpt: &Path, state_path: &Path) -> Result<(Model, RunState)> {
+    if resume && ckpt.exists() {
+        let st: RunState = serde_json::from_str(&std::fs::read_to_string(state_path).with_context(|| format!("reading {}", state_path.display()))?)?;
+        log::info!("resuming from {} (epoch {}, step {})", ckpt.display(), st.epoch, st.step);
+        return Ok((Model::load(ckpt, device)?, st));
+    }
+    let mc = Config::preset(&cfg.preset).with_context(|| format!("unknown preset `{}` (have {:?})", cfg.preset, Config::PRESETS))?;
+    let m = Model::new_init(&mc, device, cfg.seed as i64)?;
+    if let Some(b) = &cfg.init_backbone {
+        m.load_backbone(b)?;
+    }
+    Ok((m, RunState::default()))
+}
+
+/// The EMA shadow model and its updater, when `ema_decay` asks for one.
+fn init_ema(cfg: &TrainConfig, device: Device, resume: bool, model: &Model, ema_ckpt: &Path) -> Result<Option<(Model, Ema)>> {
+    if cfg.ema_decay <= 0.0 {
+        return Ok(None);
+    }
+    let resumed = resume && ema_ckpt.exists();
+    let shadow = if resumed { Model::load(ema_ckpt, device)? } else { Model::new_init(model.net.config(), device, cfg.seed as i64)? };
+    let e = Ema::new(&shadow.vs, &model.vs, cfg.ema_decay, resumed)?;
+    Ok(Some((shadow, e)))
+}
+
+/// AdamW: ours, whose moments are saved and restored, or libtorch's for the shipped recipe.
+fn optimizer(cfg: &TrainConfig, model: &Model, step: u64, opt_path: &Path) -> Result<Optimizer> {
+    if cfg.libtorch_adamw {
+        if step > 0 {
+            log::warn!("--libtorch-adamw: AdamW's moments start from zero on resume");
+        }
+        return Ok(Optimizer::Libtorch(adamw::libtorch(&model.vs, cfg.lr, cfg.weight_decay)?));
+    }
+    let mut o = adamw::AdamW::new(&model.vs, cfg.lr, cfg.weight_decay);
+    if step > 0 {
+        if opt_path.exists() {
+            o.load(opt_path)?;
+        } else {
+            log::warn!("{} is missing (a checkpoint written without it): AdamW's moments start from zero", opt_path.display());
+        }
+    }
+    Ok(Optimizer::Saved(o))
+}
+
+/// One epoch's frames before shuffling: every training frame, the oversampled ones again, less the dropped ones.
+fn epoch_frames(cfg: &TrainConfig, train_set: &Cache) -> Result<Vec<i64>> {
+    // Each oversampled list is found only when its copies are asked for.
+    let oversampled = |copies: usize, what: &str, find: &dyn Fn() -> Result<Vec<i64>>| -> Result<Vec<i64>> {
+        if copies == 0 {
+            return Ok(vec![]);
+        }
+        let frames = find()?;
+        log::info!("{} {what}, each {copies} more times per epoch", frames.len());
+        Ok(frames)
+    };
+    let (plain, brake_speed) = (|t: &Tensor| t.narrow(0, 0, train_set.frames), PlanningConfig::default().controller.brake_speed);
+    let pull_aways = oversampled(cfg.oversample_pull_away, "pull-away frames", &|| pull_away_frames(&plain(&train_set.speeds), &plain(&train_set.waypoints), brake_speed))?;
+    let turns = oversampled(cfg.oversample_turns, &format!("turning frames (target {}° or more off)", cfg.turn_min_deg), &|| turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
+    let left_turns = oversampled(cfg.oversample_left_turns, &format!("left-turning frames (target {}° or more to the left)", cfg.turn_min_deg), &|| left_turn_frames(&plain(&train_set.target_points), cfg.turn_min_deg))?;
+    let vehicle_stops = oversampled(cfg.oversample_vehicle_stops, "frames where the expert stops for a vehicle", &|| vehicle_stop_frames(&train_set.situations, &plain(&train_set.waypoints), brake_speed))?;
+    let mut frames = epoch_order(train_set.len(), &[(&pull_aways, cfg.oversample_pull_away), (&turns, cfg.oversample_turns), (&left_turns, cfg.oversample_left_turns), (&vehicle_stops, cfg.oversample_vehicle_stops)]);
+    if cfg.drop_red_light_frames {
+        let dropped = red_light_frames(&train_set.situations);
+        log::info!("leaving out {} red-light frames (a red light within 10 m) of {}", dropped.len(), train_set.len());
+        frames = without_frames(frames, &dropped, train_set.len());
+    }
+    Ok(frames)
+}

@@ -104,7 +104,7 @@ pub fn bev_iou_counts(logits: &Tensor, labels: &Tensor, acc: &mut [(f64, f64); B
     }
 }
 
-pub fn ade(a: &[[f32; 2]; 8], b: &[[f32; 2]; 8]) -> (f64, f64) {
+pub fn ade(a: &Trajectory, b: &Trajectory) -> (f64, f64) {
     let d: Vec<f64> = a.iter().zip(b).map(|(p, q)| ((p[0] - q[0]) as f64).hypot((p[1] - q[1]) as f64)).collect();
     (d.iter().sum::<f64>() / 8.0, d[7])
 }

@@ -38,7 +38,7 @@ pub struct GalleryFrame {
     pub sigma2_s: f64,
     pub speed: f64,
     /// CARLA ego frame (x forward, y right), metres.
-    pub candidates: Vec<[[f32; 2]; 8]>,
+    pub candidates: Vec<crate::planning::Trajectory>,
     pub speeds: Vec<f64>,
     pub yaws_deg: Vec<f64>,
     pub selected: Option<usize>,

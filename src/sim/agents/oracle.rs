@@ -5,7 +5,7 @@
 //! drives) is to blame, not the model.
 use super::ExpertAgent;
 use crate::sim::episode::{Agent, Control, Decision, Episode, Needs, Observation};
-use crate::planning::{candidate_speed, Controller, ControllerConfig, Trajectory};
+use crate::planning::{candidate_speed, Controller, ControllerConfig, Trajectory, WAYPOINT_DT};
 use anyhow::Result;
 
 pub struct WaypointOracle {
@@ -28,7 +28,7 @@ impl WaypointOracle {
         std::array::from_fn(|i| {
             // Route points are about 1 m apart; past the end the last segment is extended, so that the waypoints
             // do not bunch up (and stop the car) short of the finish.
-            let k = (er.progress as f64 + v * 0.25 * (i + 1) as f64).round() as usize;
+            let k = (er.progress as f64 + v * WAYPOINT_DT * (i + 1) as f64).round() as usize;
             let n = er.route.len();
             let (a, b) = (er.route[n - 2], er.route[n - 1]);
             let beyond = k.saturating_sub(n - 1) as f64;
