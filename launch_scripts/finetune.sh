@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Fine-tune trained weights with the schedule of stops 19-26: the run starts at epoch 7 of the shipped recipe's
+# Fine-tune trained weights with the schedule of the fine-tuning experiments (docs/experiments.md): the run starts at epoch 7 of the shipped recipe's
 # 10 (2 epochs at 3e-4, then 1 at 3e-5 from --lr-milestones 9), AdamW's moments fresh.
 #
 #   launch_scripts/finetune.sh WEIGHTS.safetensors DATA OUT [endfuser train args...]

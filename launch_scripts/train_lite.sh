@@ -2,7 +2,7 @@
 # Train the shipped lite model (weights/lite.safetensors) from scratch on a 2-core CPU in about 70 minutes:
 #   1. expert drives in 12 training towns (seeds 0-11; the evaluation towns are 100-103), TF++ layout with the
 #      camera-shift copy (rgb_augmented/), ~14 min (skipped when <workdir>/data is already there). With
-#      --hide-light-heads: the shipped weights were trained before stop 14 gave the traffic lights visible lamps, and
+#      --hide-light-heads: the shipped weights were trained in a world whose traffic lights had no visible lamps, and
 #      this renders the sensors as they were then (the lights still govern traffic and the expert);
 #   2. `endfuser train` (DDPM x0 loss, AdamW amsgrad 3e-4, wd 0.01, camera-shift augmentation 0.5, colour jitter),
 #      ego-speed input noise 1 m/s, 7 epochs (~54 min here), with --libtorch-adamw: the optimiser and seeding that

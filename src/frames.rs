@@ -78,6 +78,12 @@ pub fn ros_xy_to_carla_f64(p: [f64; 2]) -> [f64; 2] {
     [p[0], -p[1]]
 }
 
+/// A CARLA-convention point (x, y) in the simulator's right-handed frame (y mirrored): BEV pixels into the world.
+#[inline]
+pub fn carla_xy_to_ros_f64(p: [f64; 2]) -> [f64; 2] {
+    [p[0], -p[1]]
+}
+
 /// [`ros_xy_to_carla_f64`] for (x, y, z).
 #[inline]
 pub fn ros_xyz_to_carla_f64(p: [f64; 3]) -> [f64; 3] {
@@ -103,5 +109,10 @@ mod tests {
         assert_eq!(ros_to_carla_point(1.0, 2.0, 3.0), PointCarla { x: 1.0, y: -2.0, z: 3.0 });
         assert_eq!(yaw_carla_to_ros(30.0), -30.0);
         assert_eq!(carla_xy_to_ros([10.0, -5.0]), [10.0, 5.0]);
+        assert_eq!(carla_xyz_to_ros([10.0, -5.0, 1.0]), [10.0, 5.0, 1.0]);
+        assert_eq!(ros_xy_to_carla_f64([10.0, 5.0]), [10.0, -5.0]);
+        assert_eq!(carla_xy_to_ros_f64([10.0, -5.0]), [10.0, 5.0]);
+        assert_eq!(ros_xyz_to_carla_f64([10.0, 5.0, 1.0]), [10.0, -5.0, 1.0]);
+        assert_eq!(yaw_ros_to_carla(30.0), -30.0);
     }
 }

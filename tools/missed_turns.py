@@ -49,7 +49,7 @@ def turns(stem):
     routes = {}
     for name, rows in frames_by_route(stem).items():
         if "tp_x" not in rows[0]:
-            sys.exit(f"{stem}'s log has no target-point columns (a log from before stop 26)")
+            sys.exit(f"{stem}'s log has no target-point columns (written by a `sim eval --uncertainty-log` without the tp_x / tp_y columns)")
         routes[name] = [{"t": float(r["t"]), "junction": r["junction"] == "true", "speed": float(r["speed"]),
                          "tp": bearing((float(r["tp_x"]), float(r["tp_y"]))), "red": "red_light" in r.get("situation", ""),
                          "plan": bearing((float(r["plan_end_x"]), float(r["plan_end_y"])))} for r in rows]

@@ -52,3 +52,17 @@ pub fn camera_visible(fov_deg: f64, cam_x: f64) -> Vec<bool> {
 pub fn route_dir(out: &Path, town_seed: u64, route_index: usize) -> PathBuf {
     out.join("synth").join(format!("Routes_town{town_seed:02}_Repetition0")).join(format!("town{town_seed:02}_route{route_index:03}"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_camera_mask_covers_tfpps_share_of_the_grid() {
+        let m = camera_visible(110.0, -1.5);
+        let share = m.iter().filter(|&&v| v).count() as f64 / m.len() as f64;
+        assert!((share - 0.348).abs() < 0.005, "{share}");
+        // Ahead is visible, behind and 60° to the side are not.
+        assert!(m[128 * BEV_SIDE + 200] && !m[128 * BEV_SIDE + 60] && !m[20 * BEV_SIDE + 140]);
+    }
+}

@@ -8,9 +8,8 @@ use super::geometry::{Class, EgoPose};
 use super::town::Ground;
 use super::world::{World, CAR_HALF, WALKER_HALF};
 
-pub const SIDE: usize = 256;
-pub const PIXELS_PER_METER: f64 = 4.0;
-pub const CLASSES: usize = 11;
+use crate::dataset::{bev_pixel_center, BEV_PIXELS_PER_METER as PIXELS_PER_METER, BEV_SIDE as SIDE};
+use crate::frames::{carla_xy_to_ros_f64, ros_xy_to_carla_f64};
 
 /// Extra half width (m) of the painted markings, so that a 0.16 m line covers a row of 0.25 m pixels.
 const MARKING_WIDEN: f64 = 0.12;
@@ -20,15 +19,11 @@ const STOP_AREA_M: f64 = 3.0;
 /// Half the grid's extent (m).
 const HALF_M: f64 = SIDE as f64 / 2.0 / PIXELS_PER_METER;
 
-/// The centre of BEV pixel (row, col) in the CARLA ego frame: [x forward, y right] (m).
-fn pixel_center(row: usize, col: usize) -> [f64; 2] {
-    [-HALF_M + (col as f64 + 0.5) / PIXELS_PER_METER, -HALF_M + (row as f64 + 0.5) / PIXELS_PER_METER]
-}
 
 /// The world point at the centre of BEV pixel (row, col) of an ego at `pose`.
 fn pixel_world(pose: &EgoPose, row: usize, col: usize) -> [f64; 2] {
-    let [x, y_carla] = pixel_center(row, col);
-    let p = pose.to_world([x, -y_carla, 0.0]); // REP-103 y = −CARLA y
+    let [x, y] = carla_xy_to_ros_f64(bev_pixel_center(row, col));
+    let p = pose.to_world([x, y, 0.0]);
     [p.x, p.y]
 }
 
@@ -43,15 +38,15 @@ fn paint_rect(bev: &mut [u8], pose: &EgoPose, c: [f64; 2], yaw: f64, half: [f64;
     let r_y = half[0] * s.abs() + half[1] * co.abs();
     let to_px = |v: f64| ((v + HALF_M) * PIXELS_PER_METER).floor();
     let (c0, c1) = (to_px(q[0] - r).max(0.0), to_px(q[0] + r).min(SIDE as f64 - 1.0));
-    // CARLA y = −REP-103 y.
-    let (r0, r1) = (to_px(-q[1] - r_y).max(0.0), to_px(-q[1] + r_y).min(SIDE as f64 - 1.0));
+    let y_carla = ros_xy_to_carla_f64([q[0], q[1]])[1];
+    let (r0, r1) = (to_px(y_carla - r_y).max(0.0), to_px(y_carla + r_y).min(SIDE as f64 - 1.0));
     if c0 > c1 || r0 > r1 {
         return;
     }
     for row in r0 as usize..=r1 as usize {
         for col in c0 as usize..=c1 as usize {
-            let [px, py_carla] = pixel_center(row, col);
-            let (x, y) = (px - q[0], -py_carla - q[1]);
+            let [px, py] = carla_xy_to_ros_f64(bev_pixel_center(row, col));
+            let (x, y) = (px - q[0], py - q[1]);
             if (co * x + s * y).abs() <= half[0] && (-s * x + co * y).abs() <= half[1] {
                 bev[row * SIDE + col] = class;
             }
@@ -106,18 +101,6 @@ pub fn bev_semantics(world: &World, pose: &EgoPose) -> Vec<u8> {
     bev
 }
 
-/// TF++'s `valid_bev_pixels`: the BEV pixels inside the camera's horizontal field of view (apex at the camera,
-/// `cam_x` m along x). About 34.8 % of the grid for the TF++ rig (110°, x = −1.5 m).
-pub fn camera_visible(fov_deg: f64, cam_x: f64) -> Vec<bool> {
-    let t = (fov_deg.to_radians() / 2.0).tan();
-    (0..SIDE * SIDE)
-        .map(|i| {
-            let [x, y] = pixel_center(i / SIDE, i % SIDE);
-            let x = x - cam_x;
-            x > 0.0 && y.abs() <= t * x
-        })
-        .collect()
-}
 
 #[cfg(test)]
 mod tests {
@@ -163,12 +146,4 @@ mod tests {
         assert!(cars.iter().all(|&(r, c)| (106..=109).contains(&r) && (164..=171).contains(&c)), "{cars:?}");
     }
 
-    #[test]
-    fn the_camera_mask_covers_tfpps_share_of_the_grid() {
-        let m = camera_visible(110.0, -1.5);
-        let share = m.iter().filter(|&&v| v).count() as f64 / m.len() as f64;
-        assert!((share - 0.348).abs() < 0.005, "{share}");
-        // Ahead is visible, behind and 60° to the side are not.
-        assert!(m[128 * SIDE + 200] && !m[128 * SIDE + 60] && !m[20 * SIDE + 140]);
-    }
 }
