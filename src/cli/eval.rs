@@ -5,7 +5,6 @@ use super::sim::WorldArgs;
 use anyhow::Result;
 use clap::Args;
 use endfuser::planning::{ControllerConfig, CreepConfig};
-use endfuser::sim::episode::EpisodeConfig;
 use endfuser::sim::eval::{AgentKind, EvalConfig, EvalSet, ModelSpec};
 use std::path::PathBuf;
 
@@ -16,10 +15,12 @@ pub struct EvalArgs {
     agent: AgentKind,
     #[arg(long, default_value = "results/eval_expert.json")]
     out: PathBuf,
-    #[arg(long, default_value_t = EpisodeConfig::EVAL_VEHICLES)]
-    vehicles: usize,
-    #[arg(long, default_value_t = EpisodeConfig::EVAL_WALKERS)]
-    walkers: usize,
+    /// Background vehicles per route (default: 12 in a standard town, 24 in the long set's four-times-larger ones).
+    #[arg(long)]
+    vehicles: Option<usize>,
+    /// Walkers per route (default: 6 in a standard town, scaled like the vehicles).
+    #[arg(long)]
+    walkers: Option<usize>,
     #[command(flatten)]
     model: ModelArgs,
     #[command(flatten)]
@@ -33,7 +34,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = ControllerConfig::default().brake_speed)]
     brake_speed: f64,
     /// TF++'s creep override: after this many seconds standing still, 1 s at throttle ≥ 0.4 unless LiDAR points
-    /// fill the box ahead (the leaderboard calls an agent blocked after 90 s); 0 = off.
+    /// fill the box ahead; 0 = off. (Leaderboard 1.0 calls an agent blocked after 180 s below 0.1 m/s.)
     #[arg(long, default_value_t = 55.0)]
     creep_after_s: f64,
     /// Metres the car must cover before the creep's standstill clock restarts; 0 = TF++ (any frame above

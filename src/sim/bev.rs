@@ -13,8 +13,7 @@ use crate::frames::{carla_xy_to_ros_f64, ros_xy_to_carla_f64};
 
 /// Extra half width (m) of the painted markings, so that a 0.16 m line covers a row of 0.25 m pixels.
 const MARKING_WIDEN: f64 = 0.12;
-/// Length (m) of the stop-line area painted for a light or stop sign, measured back from the line.
-const STOP_AREA_M: f64 = 3.0;
+use super::scoring::STOP_AREA_M;
 
 /// Half the grid's extent (m).
 const HALF_M: f64 = SIDE as f64 / 2.0 / PIXELS_PER_METER;

@@ -4,7 +4,7 @@
 use super::dynamics::{ExpertControl, Situation};
 use super::geometry::{Class, EgoPose};
 use super::scenarios::{self, ScenarioKind, Scenarios};
-use super::scoring::{infraction_score, RouteSummary, StandingTime};
+use super::scoring::{infraction_score, route_timeout_s, RouteSummary, StandingTime, BLOCKED_S, BLOCKED_SPEED};
 use super::sensors::{Camera, Lidar};
 use super::town::{Town, TownConfig};
 use super::scoring::Infraction;
@@ -67,7 +67,7 @@ pub struct EpisodeConfig {
     pub route_seed: u64,
     pub vehicles: usize,
     pub walkers: usize,
-    /// Time limit; 0 = from the route length like the leaderboard's route timeout (length / 2 m/s + 30 s).
+    /// Time limit; 0 = the leaderboard's route timeout for the route's length ([`route_timeout_s`]).
     pub max_seconds: f64,
     pub scenarios: Vec<ScenarioKind>,
     pub noise: SensorNoise,
@@ -75,14 +75,19 @@ pub struct EpisodeConfig {
 }
 
 impl EpisodeConfig {
-    /// Background traffic of the evaluation and dev routes (and the defaults of `sim eval` and the world node).
+    /// Background traffic of the evaluation and dev routes in the standard town (and the defaults of the world
+    /// node). Larger towns get it in proportion to their side, not their area: at the standard density per cell
+    /// the world's traffic gridlocks in the long set's towns (the expert was blocked on 3 of 6 routes).
     pub const EVAL_VEHICLES: usize = 12;
     pub const EVAL_WALKERS: usize = 6;
 
-    /// An evaluation or dev route as `sim eval` drives it by default: the standard traffic, the leaderboard's
-    /// route timeout, no sensor noise.
+    /// An evaluation route as `sim eval` drives it by default: its town ([`TownConfig::evaluation`]), the standard
+    /// traffic density, the leaderboard's route timeout, no sensor noise.
     pub fn evaluation(town: u64, route_seed: u64, scenarios: Vec<ScenarioKind>) -> Self {
-        Self { town: TownConfig { seed: town, ..Default::default() }, route_seed, vehicles: Self::EVAL_VEHICLES, walkers: Self::EVAL_WALKERS, max_seconds: 0.0, scenarios, noise: SensorNoise::default(), route_targets: RouteTargets::Uniform }
+        let town = TownConfig::evaluation(town);
+        let scale = (town.cells() as f64 / TownConfig::default().cells() as f64).sqrt();
+        let (vehicles, walkers) = ((Self::EVAL_VEHICLES as f64 * scale).round() as usize, (Self::EVAL_WALKERS as f64 * scale).round() as usize);
+        Self { town, route_seed, vehicles, walkers, max_seconds: 0.0, scenarios, noise: SensorNoise::default(), route_targets: RouteTargets::Uniform }
     }
 }
 
@@ -160,21 +165,19 @@ pub struct Episode {
     pub camera_s: f64,
 }
 
-/// CARLA's "agent blocked": no motion for this long.
-const BLOCKED_S: f64 = 90.0;
 /// At or below this speed (m/s) the ego counts as standing still.
 pub(crate) const STILL_SPEED: f64 = 0.1;
 
 impl Episode {
     pub fn new(mut cfg: EpisodeConfig) -> Self {
         let town = Town::generate(cfg.town.clone());
-        let j = town.random_route(cfg.route_seed, 3);
+        let j = town.random_route(cfg.route_seed, cfg.town.route_min_hops);
         let mut world = World::new(town, cfg.vehicles, cfg.walkers, &j, cfg.route_seed ^ 0x5eed);
         world.light_heads_visible = !cfg.noise.hide_light_heads;
         let scenarios = scenarios::plan(&mut world, &cfg.scenarios);
         let targets = route_targets(&world.ego_route, cfg.route_targets);
         if cfg.max_seconds <= 0.0 {
-            cfg.max_seconds = world.ego_route.length_m() / 2.0 + 30.0;
+            cfg.max_seconds = route_timeout_s(world.ego_route.length_m());
         }
         let lidar = Lidar { range_noise: cfg.noise.lidar_range_m, ..Default::default() };
         Self {
@@ -261,7 +264,7 @@ impl Episode {
         }
         scenarios::fire(&mut self.world, &mut self.scenarios);
         self.world.step(c.throttle, c.brake, c.steer, DT);
-        if self.world.ego.v > STILL_SPEED {
+        if self.world.ego.v >= BLOCKED_SPEED {
             self.still_since = self.world.time;
         } else if self.world.time - self.still_since > BLOCKED_S {
             self.blocked = true;

@@ -124,6 +124,123 @@ impl Infraction {
 }
 
 
+/// Leaderboard 1.0 `route_scenario.py`'s route timeout: `int(SECONDS_GIVEN_PER_METERS · length +
+/// INITIAL_SECONDS_DELAY)` with 0.8 s/m and 5 s.
+pub fn route_timeout_s(route_length_m: f64) -> f64 {
+    (0.8 * route_length_m + 5.0).trunc()
+}
+
+/// Leaderboard 1.0's `ActorSpeedAboveThresholdTest(speed_threshold=0.1, below_threshold_max_time=180)`: an agent
+/// slower than `BLOCKED_SPEED` for longer than `BLOCKED_S` is blocked, and the route ends.
+pub const BLOCKED_S: f64 = 180.0;
+pub const BLOCKED_SPEED: f64 = 0.1;
+
+/// scenario_runner `RouteCompletionTest`: the route metres up to the last route point passed, over the route's
+/// length (`cum` is the route's cumulative arc length); 100 once the route is completed.
+pub fn route_completion(cum: &[f64], progress: usize, done: bool) -> f64 {
+    let total = cum.last().copied().unwrap_or(0.0);
+    if done || total <= 0.0 {
+        return 100.0;
+    }
+    100.0 * cum[progress.min(cum.len() - 1)] / total
+}
+
+/// What the ego touched: a traffic vehicle (by id), a walker or a town box (by index).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Contact {
+    Vehicle(usize),
+    Walker(usize),
+    /// The map layout: buildings, poles, parked cars, light posts.
+    Static(usize),
+}
+
+/// scenario_runner `CollisionTest`'s bookkeeping. The collision sensor reports every tick of contact; one counts
+/// unless it is with the same actor as the last counted collision (remembered for `MAX_ID_TIME` = 5 s), or the ego
+/// is within `MIN_AREA_OF_COLLISION` = 3 m of where an earlier one was counted (those places are forgotten once the
+/// ego is `MAX_AREA_OF_COLLISION` = 5 m away). The map layout has actor id 0, which never becomes the last actor
+/// ("Number 0: static objects -> ignore it"), so only the 3 m rule holds for it: scraping along a wall counts again
+/// every few metres, a car pinned against it counts once.
+#[derive(Debug, Clone, Default)]
+pub struct CollisionTest {
+    places: Vec<[f64; 2]>,
+    last: Option<(Contact, f64)>,
+}
+
+impl CollisionTest {
+    const MIN_AREA: f64 = 3.0;
+    const MAX_AREA: f64 = 5.0;
+    const MAX_ID_TIME: f64 = 5.0;
+
+    /// Once per tick, before the contacts: forget far places and an old last actor.
+    pub fn update(&mut self, ego: [f64; 2], time: f64) {
+        self.places.retain(|p| (p[0] - ego[0]).hypot(p[1] - ego[1]) <= Self::MAX_AREA);
+        if self.last.is_some_and(|(_, t)| time - t > Self::MAX_ID_TIME) {
+            self.last = None;
+        }
+    }
+
+    /// Does this contact count as a new collision? Registers it when it does.
+    pub fn counts(&mut self, other: Contact, ego: [f64; 2], time: f64) -> bool {
+        if self.last.is_some_and(|(o, _)| o == other) || self.places.iter().any(|p| (p[0] - ego[0]).hypot(p[1] - ego[1]) <= Self::MIN_AREA) {
+            return false;
+        }
+        self.places.push(ego);
+        if !matches!(other, Contact::Static(_)) {
+            self.last = Some((other, time));
+        }
+        true
+    }
+}
+
+/// Length of a stop sign's trigger area (m): the last metres of the approach lane before the stop line, where
+/// CARLA puts the sign's trigger volume (and where the BEV labels paint it).
+pub const STOP_AREA_M: f64 = 3.0;
+
+/// scenario_runner `RunningStopTest`: a stop sign affects the ego while its trigger area lies within the ego's
+/// position and the next `STOP_LOOKAHEAD_M` of its lane (`is_actor_affected_by_stop` with 20 one-metre steps). The
+/// sign is obeyed if the ego is below `STOP_SPEED` at any tick while affected; leaving the area without that is
+/// an infraction.
+#[derive(Debug, Clone, Default)]
+pub struct StopSignTest {
+    /// Per route entry with a stop sign: (affected at some tick, stopped while affected, judged).
+    state: Vec<(usize, bool, bool, bool)>,
+}
+
+impl StopSignTest {
+    pub const STOP_LOOKAHEAD_M: f64 = 20.0;
+    pub const STOP_SPEED: f64 = 0.1;
+
+    /// One tick: `stops` are (entry, arc length of its stop line) along the ego's route, `s_ego` the ego's arc
+    /// length and `speed` its speed. Returns the entries whose sign was run this tick.
+    pub fn update(&mut self, stops: &[(usize, f64)], s_ego: f64, speed: f64) -> Vec<usize> {
+        let mut run = vec![];
+        for &(entry, s_line) in stops {
+            let k = match self.state.iter().position(|s| s.0 == entry) {
+                Some(k) => k,
+                None => {
+                    self.state.push((entry, false, false, false));
+                    self.state.len() - 1
+                }
+            };
+            let st = &mut self.state[k];
+            if st.3 {
+                continue;
+            }
+            let affected = s_ego <= s_line && s_ego + Self::STOP_LOOKAHEAD_M >= s_line - STOP_AREA_M;
+            if affected {
+                st.1 = true;
+                st.2 |= speed < Self::STOP_SPEED;
+            } else if st.1 {
+                st.3 = true;
+                if !st.2 {
+                    run.push(entry);
+                }
+            }
+        }
+        run
+    }
+}
+
 /// Leaderboard 1.0's infraction score: the product of the penalties, times the share of the covered route inside
 /// its lanes.
 pub fn infraction_score(infractions: &[(f64, Infraction)], outside_lanes_percent: f64) -> f64 {
@@ -299,6 +416,72 @@ pub fn route_table(rows: &[RouteSummary]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn collisions_count_as_the_leaderboard_counts_them() {
+        let count = |m: &mut CollisionTest, other, x: f64, t: f64| {
+            m.update([x, 0.0], t);
+            m.counts(other, [x, 0.0], t)
+        };
+        // Pinned against one wall for 10 s at 20 Hz: one collision.
+        let mut m = CollisionTest::default();
+        assert_eq!((0..200).filter(|&k| count(&mut m, Contact::Static(7), 0.0, k as f64 / 20.0)).count(), 1);
+        // Scraping along the map layout at 1 m per tick: the layout is never the last actor, so only the 3 m rule
+        // holds and every 4th metre counts (3 m from the last counted place is still "close").
+        let mut m = CollisionTest::default();
+        let ticks: Vec<usize> = (0..20).filter(|&k| count(&mut m, Contact::Static(7), 100.0 + k as f64, k as f64 / 20.0)).collect();
+        assert_eq!(ticks, vec![0, 4, 8, 12, 16]);
+        // Along one vehicle (an actor): counted at k = 0, then again only once it is forgotten as the last actor
+        // (t − 0 > 5 s, k = 101); the first place is far behind by then.
+        let mut m = CollisionTest::default();
+        let ticks: Vec<usize> = (0..150).filter(|&k| count(&mut m, Contact::Vehicle(7), 100.0 + k as f64, k as f64 / 20.0)).collect();
+        assert_eq!(ticks, vec![0, 101]);
+        // Two actors: A at x = 0 counts; B at x = 2 is within 3 m of it; B at 3.5 counts; A at 4 is within 3 m of 3.5.
+        let mut m = CollisionTest::default();
+        let got: Vec<bool> = [(Contact::Vehicle(1), 0.0), (Contact::Vehicle(2), 2.0), (Contact::Vehicle(2), 3.5), (Contact::Vehicle(1), 4.0)]
+            .into_iter()
+            .enumerate()
+            .map(|(k, (o, x))| count(&mut m, o, x, k as f64 * 0.05))
+            .collect();
+        assert_eq!(got, vec![true, false, true, false]);
+    }
+
+    #[test]
+    fn route_timeout_and_blocking_are_the_leaderboards() {
+        // int(0.8 s/m · L + 5 s): 340 m → 277 s (ours was L/2 + 30 = 200 s); 1234.5 m → 992 s.
+        assert_eq!(route_timeout_s(340.0), 277.0);
+        assert_eq!(route_timeout_s(1234.5), 992.0);
+        assert_eq!(route_timeout_s(0.0), 5.0);
+        assert_eq!((BLOCKED_S, BLOCKED_SPEED), (180.0, 0.1));
+    }
+
+    #[test]
+    fn route_completion_is_route_metres_to_the_last_point_passed() {
+        // Points 0, 1, 3, 6, 10 m along: at point 2, 3 of 10 m (not (2 + 2) / 5 points).
+        let cum = [0.0, 1.0, 3.0, 6.0, 10.0];
+        assert_eq!(route_completion(&cum, 2, false), 30.0);
+        assert_eq!(route_completion(&cum, 0, false), 0.0);
+        assert_eq!(route_completion(&cum, 3, true), 100.0);
+    }
+
+    #[test]
+    fn a_stop_sign_is_obeyed_by_a_stop_anywhere_its_area_is_within_the_lookahead() {
+        // Stop line at 100 m, trigger area 97–100 m: affected from 77 m (20 m look-ahead reaches 97) to 100 m.
+        let drive = |speed_at: &dyn Fn(f64) -> f64| {
+            let mut t = StopSignTest::default();
+            let mut run = vec![];
+            for k in 0..1500 {
+                let s = 50.0 + k as f64 * 0.1;
+                run.extend(t.update(&[(3, 100.0)], s, speed_at(s)));
+            }
+            run
+        };
+        assert_eq!(drive(&|_| 5.0), vec![3], "never stopping runs it, judged once");
+        assert!(drive(&|s| if (78.0..78.2).contains(&s) { 0.05 } else { 5.0 }).is_empty(), "a stop 22 m before the line, inside the look-ahead, obeys it (our old 8 m rule did not)");
+        assert_eq!(drive(&|s| if (70.0..70.2).contains(&s) { 0.0 } else { 5.0 }), vec![3], "a stop before the area is within 20 m does not count");
+        assert_eq!(drive(&|s| if (100.5..100.7).contains(&s) { 0.0 } else { 5.0 }), vec![3], "a stop past the line is too late");
+        assert_eq!(drive(&|_| 0.2), vec![3], "0.2 m/s is not a stop (below 0.1 is)");
+    }
     use crate::sim::town::arc_lengths;
 
     const LANES: LaneGeometry = LaneGeometry { lane_width: 3.5, parking_width: 2.5 };

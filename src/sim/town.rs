@@ -28,12 +28,34 @@ pub struct TownConfig {
     pub max_bend: f64,
     /// Share of 3-way junctions controlled by all-way stop signs instead of lights.
     pub stop_sign_share: f64,
+    /// The fewest junction-to-junction hops of a random route in this town (`random_route`).
+    pub route_min_hops: usize,
     pub seed: u64,
+}
+
+impl TownConfig {
+    /// Town seeds from here on are the long evaluation set's larger towns.
+    pub const LONG_TOWNS: std::ops::Range<u64> = 300..400;
+
+    /// The town of an evaluation route: the standard 4 × 4 grid, or for seeds in [`Self::LONG_TOWNS`] a 7 × 7 grid
+    /// (four times the area) whose routes cross at least 12 junctions, 1–2 km like Longest6's.
+    pub fn evaluation(seed: u64) -> Self {
+        if Self::LONG_TOWNS.contains(&seed) {
+            Self { nx: 7, ny: 7, route_min_hops: 12, seed, ..Default::default() }
+        } else {
+            Self { seed, ..Default::default() }
+        }
+    }
+
+    /// Road-grid cells, the unit traffic is scaled by (9 for the standard town).
+    pub fn cells(&self) -> usize {
+        self.nx.saturating_sub(1) * self.ny.saturating_sub(1)
+    }
 }
 
 impl Default for TownConfig {
     fn default() -> Self {
-        Self { nx: 4, ny: 4, spacing: 90.0, jitter: 12.0, drop_link: 0.25, lane_width: 3.5, parking_width: 2.5, sidewalk_width: 2.5, parked_per_100m: 3.0, max_bend: 8.0, stop_sign_share: 0.5, seed: 0 }
+        Self { nx: 4, ny: 4, spacing: 90.0, jitter: 12.0, drop_link: 0.25, lane_width: 3.5, parking_width: 2.5, sidewalk_width: 2.5, parked_per_100m: 3.0, max_bend: 8.0, stop_sign_share: 0.5, route_min_hops: 3, seed: 0 }
     }
 }
 

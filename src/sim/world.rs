@@ -1,7 +1,7 @@
 //! A running world: the town, traffic vehicles that follow their own routes with IDM, obey lights and stop signs
 //! and give way inside junctions, pedestrians crossing the road, scripted adversarial scenarios, the ego on its
 //! route, and the infractions the scoring needs (collisions, red lights, stop signs).
-use super::scoring::{Infraction, LaneGeometry, RouteCriteria};
+use super::scoring::{route_completion, CollisionTest, Contact, Infraction, LaneGeometry, RouteCriteria, StopSignTest};
 use super::dynamics::{advance_progress, idm_accel, phase_group, Bicycle, LightCycle, LightState, Situation};
 use super::geometry::{Box3, Class, Scene};
 use super::town::{arc_lengths, JunctionControl, Town};
@@ -153,9 +153,14 @@ impl EgoRoute {
         self.cum.last().copied().unwrap_or(0.0)
     }
 
-    /// Route completion, percent.
+    /// Route completion, percent ([`route_completion`]).
     pub fn completion(&self) -> f64 {
-        100.0 * (self.progress + 2).min(self.route.len()) as f64 / self.route.len() as f64
+        route_completion(&self.cum, self.progress, self.done())
+    }
+
+    /// Arc length (m) along the route at route index `i`.
+    pub fn arc_at(&self, i: usize) -> f64 {
+        self.cum[i.min(self.cum.len().saturating_sub(1))]
     }
 }
 
@@ -175,54 +180,12 @@ pub struct World {
     pub infractions: Vec<(f64, Infraction)>,
     /// What each counted static collision hit (parked car, building, pole, light), in order.
     pub static_hits: Vec<Class>,
-    collisions: CollisionMemory,
+    collisions: CollisionTest,
+    stop_signs: StopSignTest,
     next_id: usize,
     /// Whether the sensors see the traffic-light heads (true unless an ablation hides them; they are no collision
     /// boxes either way).
     pub light_heads_visible: bool,
-}
-
-/// What the ego touched: a traffic vehicle (by id), a walker or a town box (by index).
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Other {
-    Vehicle(usize),
-    Walker(usize),
-    Static(usize),
-}
-
-/// CARLA leaderboard 1.0's `CollisionTest` bookkeeping (scenario_runner `atomic_criteria.py`). The collision sensor
-/// reports every tick of contact; one of them counts unless it is with the same actor as the last counted collision
-/// (remembered for `MAX_ID_TIME` = 5 s), or the ego is within `MIN_AREA_OF_COLLISION` = 3 m of where an earlier one
-/// was counted (those places are forgotten once the ego is `MAX_AREA_OF_COLLISION` = 5 m away). So an ego pinned
-/// against a wall counts once, and one scraping along it counts again every few metres.
-#[derive(Debug, Clone, Default)]
-struct CollisionMemory {
-    places: Vec<[f64; 2]>,
-    last: Option<(Other, f64)>,
-}
-
-impl CollisionMemory {
-    const MIN_AREA: f64 = 3.0;
-    const MAX_AREA: f64 = 5.0;
-    const MAX_ID_TIME: f64 = 5.0;
-
-    /// Once per tick, before the contacts: forget far places and an old last actor.
-    fn update(&mut self, ego: [f64; 2], time: f64) {
-        self.places.retain(|p| (p[0] - ego[0]).hypot(p[1] - ego[1]) <= Self::MAX_AREA);
-        if self.last.is_some_and(|(_, t)| time - t > Self::MAX_ID_TIME) {
-            self.last = None;
-        }
-    }
-
-    /// Does this contact count as a new collision? Registers it when it does.
-    fn counts(&mut self, other: Other, ego: [f64; 2], time: f64) -> bool {
-        if self.last.is_some_and(|(o, _)| o == other) || self.places.iter().any(|p| (p[0] - ego[0]).hypot(p[1] - ego[1]) <= Self::MIN_AREA) {
-            return false;
-        }
-        self.places.push(ego);
-        self.last = Some((other, time));
-        true
-    }
 }
 
 /// The lit lamp of a light head.
@@ -276,7 +239,7 @@ impl World {
         let n_entries = entries.len();
         let cum = arc_lengths(&route);
         let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries], cum, criteria: RouteCriteria::default() };
-        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, time: 0.0, infractions: vec![], static_hits: vec![], collisions: CollisionMemory::default(), next_id: 1, light_heads_visible: true };
+        let mut w = Self { town, lights: LightCycle::default(), light_offset, vehicles: vec![], walkers: vec![], ego, ego_route, time: 0.0, infractions: vec![], static_hits: vec![], collisions: CollisionTest::default(), stop_signs: StopSignTest::default(), next_id: 1, light_heads_visible: true };
         for k in 0..n_vehicles {
             let j = w.town.random_route(seed.wrapping_mul(7919).wrapping_add(k as u64), 3);
             let route = w.town.lane_route(&j);
@@ -529,61 +492,77 @@ impl World {
         for w in &mut self.walkers {
             w.t += dt;
         }
+        let before = self.ego.clone();
         self.ego.step(throttle, brake, steer, dt);
+        // Contacts at the pose the control drove into; then the collision response: the ego stops where it was,
+        // as a rigid body stopped by what it hit would, and the episode carries on from there.
+        let contacts = self.ego_contacts();
+        if !contacts.is_empty() {
+            self.ego = Bicycle { v: 0.0, ..before };
+        }
         let in_junction = self.ego_in_junction(0.0);
         let lanes = LaneGeometry { lane_width: self.town.cfg.lane_width, parking_width: self.town.cfg.parking_width };
         let er = &mut self.ego_route;
         let from = er.progress;
         er.progress = advance_progress(&er.route, er.progress, [self.ego.x, self.ego.y]);
         er.criteria.update(&er.route, &er.cum, from, er.progress, [self.ego.x, self.ego.y], in_junction, lanes, self.time + dt);
-        // Red lights and stop signs are judged when the ego crosses the stop line.
         for i in 0..er.entries.len() {
             let e = er.entries[i];
+            // The expert's own bookkeeping (it waits at a sign until it has halted near the line); the
+            // leaderboard's stop-sign rule is judged below, apart from it.
             let to_line = e.line as f64 - er.progress as f64 - EGO_HALF[0];
             if e.control == JunctionControl::Stop && self.ego.v < 0.1 && (-0.5..STOP_ZONE).contains(&to_line) {
                 er.halted[i] = true;
             }
+            // Red lights are judged when the ego crosses the stop line.
             if er.passed[i] || er.progress < e.line {
                 continue;
             }
             er.passed[i] = true;
             let light = self.lights.state(self.time, phase_group(&self.town, e.link), self.light_offset[e.node]);
-            match e.control {
-                JunctionControl::Light if light == LightState::Red => self.infractions.push((self.time, Infraction::RedLight)),
-                JunctionControl::Stop if !er.halted[i] => self.infractions.push((self.time, Infraction::StopSign)),
-                _ => {}
+            if e.control == JunctionControl::Light && light == LightState::Red {
+                self.infractions.push((self.time, Infraction::RedLight));
             }
+        }
+        let stop_lines: Vec<(usize, f64)> = er.entries.iter().enumerate().filter(|(_, e)| e.control == JunctionControl::Stop).map(|(i, e)| (i, er.arc_at(e.line))).collect();
+        for _ in self.stop_signs.update(&stop_lines, er.arc_at(er.progress), self.ego.v) {
+            self.infractions.push((self.time, Infraction::StopSign));
         }
         // Collisions, counted as the leaderboard's CollisionTest counts them.
-        let ego_box = ([self.ego.x, self.ego.y], self.ego.yaw, [EGO_HALF[0], EGO_HALF[1]]);
-        let mut contacts: Vec<(Other, Infraction)> = vec![];
-        for v in &self.vehicles {
-            let (p, yaw) = v.pose();
-            if boxes_overlap(ego_box, (p, yaw, [CAR_HALF[0], CAR_HALF[1]])) {
-                contacts.push((Other::Vehicle(v.id), Infraction::CollisionVehicle));
-            }
-        }
-        for (i, w) in self.walkers.iter().enumerate() {
-            if boxes_overlap(ego_box, (w.position(), 0.0, [WALKER_HALF[0], WALKER_HALF[1]])) {
-                contacts.push((Other::Walker(i), Infraction::CollisionPedestrian));
-            }
-        }
-        for (i, b) in self.town.boxes.iter().enumerate() {
-            if boxes_overlap(ego_box, ([b.center[0], b.center[1]], b.yaw, [b.half[0], b.half[1]])) {
-                contacts.push((Other::Static(i), Infraction::CollisionStatic));
-            }
-        }
         let ego_xy = [self.ego.x, self.ego.y];
         self.collisions.update(ego_xy, self.time);
         for (other, kind) in contacts {
             if self.collisions.counts(other, ego_xy, self.time) {
-                if let Other::Static(i) = other {
+                if let Contact::Static(i) = other {
                     self.static_hits.push(self.town.boxes[i].class);
                 }
                 self.infractions.push((self.time, kind));
             }
         }
         self.time += dt;
+    }
+
+    /// What the ego's box overlaps now: traffic vehicles, walkers and the town's boxes, with the infraction each is.
+    fn ego_contacts(&self) -> Vec<(Contact, Infraction)> {
+        let ego_box = ([self.ego.x, self.ego.y], self.ego.yaw, [EGO_HALF[0], EGO_HALF[1]]);
+        let mut contacts = vec![];
+        for v in &self.vehicles {
+            let (p, yaw) = v.pose();
+            if boxes_overlap(ego_box, (p, yaw, [CAR_HALF[0], CAR_HALF[1]])) {
+                contacts.push((Contact::Vehicle(v.id), Infraction::CollisionVehicle));
+            }
+        }
+        for (i, w) in self.walkers.iter().enumerate() {
+            if boxes_overlap(ego_box, (w.position(), 0.0, [WALKER_HALF[0], WALKER_HALF[1]])) {
+                contacts.push((Contact::Walker(i), Infraction::CollisionPedestrian));
+            }
+        }
+        for (i, b) in self.town.boxes.iter().enumerate() {
+            if boxes_overlap(ego_box, ([b.center[0], b.center[1]], b.yaw, [b.half[0], b.half[1]])) {
+                contacts.push((Contact::Static(i), Infraction::CollisionStatic));
+            }
+        }
+        contacts
     }
 
     /// Is the ego inside (or within `margin` m of) a junction box?
@@ -743,6 +722,34 @@ mod tests {
     }
 
     #[test]
+    fn the_ego_stops_at_what_it_hits_and_the_drive_goes_on() {
+        // A wall across the ego's lane 30 m ahead; full throttle into it for 15 s.
+        let mut town = plus_town();
+        town.lights.clear();
+        let mut w = World::new(town.clone(), 0, 0, &[1, 0, 2], 1);
+        let (x0, y0, yaw) = (w.ego.x, w.ego.y, w.ego.yaw);
+        let ahead = [x0 + 30.0 * yaw.cos(), y0 + 30.0 * yaw.sin()];
+        w.town.boxes.push(Box3 { center: [ahead[0], ahead[1], 1.0], half: [0.3, 3.0, 1.0], yaw, color: [90; 3], class: Class::Building });
+        let wall = ([ahead[0], ahead[1]], yaw, [0.3, 3.0]);
+        let mut stopped_at = None;
+        for k in 0..300 {
+            w.step(1.0, 0.0, 0.0, 0.05);
+            let ego_box = ([w.ego.x, w.ego.y], w.ego.yaw, [EGO_HALF[0], EGO_HALF[1]]);
+            assert!(!boxes_overlap(ego_box, wall), "tick {k}: the ego is never left inside the wall");
+            if w.ego.v == 0.0 && stopped_at.is_none() {
+                stopped_at = Some((w.ego.x, w.ego.y));
+            }
+        }
+        let (sx, sy) = stopped_at.expect("the impact stops the ego");
+        let front = (sx - x0).hypot(sy - y0) + EGO_HALF[0];
+        assert!((front - (30.0 - 0.3)).abs() < 1.5, "stopped with its front at the wall: {front:.2} m");
+        // Pushing into the wall for the rest of the 15 s is one collision: the ego stays where it was stopped.
+        assert_eq!(w.infractions.iter().filter(|(_, k)| *k == Infraction::CollisionStatic).count(), 1, "{:?}", w.infractions);
+        assert!((w.ego.x - sx).hypot(w.ego.y - sy) < 1.0, "still at the wall");
+        assert_eq!(w.static_hits, vec![Class::Building]);
+    }
+
+    #[test]
     fn stop_signs_are_obeyed_by_the_expert_and_judged_for_the_ego() {
         let mut town = plus_town();
         town.lights.clear();
@@ -813,30 +820,6 @@ mod tests {
         assert!(!boxes_overlap(a, ([3.5, 0.0], std::f64::consts::FRAC_PI_4, [1.0, 1.0])));
     }
 
-    #[test]
-    fn collisions_count_as_the_leaderboard_counts_them() {
-        let mut m = CollisionMemory::default();
-        let count = |m: &mut CollisionMemory, other, x: f64, t: f64| {
-            m.update([x, 0.0], t);
-            m.counts(other, [x, 0.0], t)
-        };
-        // Pinned against one wall for 10 s at 20 Hz: one collision.
-        let pinned = (0..200).filter(|&k| count(&mut m, Other::Static(7), 0.0, k as f64 / 20.0)).count();
-        assert_eq!(pinned, 1);
-        // Scraping along one wall at 1 m per tick (t = k/20 s): counted at k = 0, then again only once the last
-        // actor is forgotten (t − 0 > 5 s, k = 101); the first place is far behind by then.
-        let mut m = CollisionMemory::default();
-        let ticks: Vec<usize> = (0..150).filter(|&k| count(&mut m, Other::Static(7), 100.0 + k as f64, k as f64 / 20.0)).collect();
-        assert_eq!(ticks, vec![0, 101]);
-        // Two actors: A at x = 0 counts; B at x = 2 is within 3 m of it; B at 3.5 counts; A at 4 is within 3 m of 3.5.
-        let mut m = CollisionMemory::default();
-        let got: Vec<bool> = [(Other::Vehicle(1), 0.0), (Other::Vehicle(2), 2.0), (Other::Vehicle(2), 3.5), (Other::Vehicle(1), 4.0)]
-            .into_iter()
-            .enumerate()
-            .map(|(k, (o, x))| count(&mut m, o, x, k as f64 * 0.05))
-            .collect();
-        assert_eq!(got, vec![true, false, true, false]);
-    }
 
     #[test]
     fn expert_drives_through_traffic_without_infractions() {
