@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Score the privileged agents, the shipped lite model and another model on the held-out `test` set and the
+# Longest6-like `long` set under the leaderboard-1.0 rules (docs/simulator.md), the models with two sampling seeds
+# and Table 1's no-rule protocol (no safety rule, 10 Hz planning, two routes in parallel; the shipped weights in the
+# world without lamps they were trained in, another model in the default world). Writes results/leaderboard/.
+#
+#   launch_scripts/eval_leaderboard.sh [OTHER_WEIGHTS]   (default: none; the README's "best" is lamps_ft2,
+#                                                           git show eeba129:results/experiments/weights/lamps_ft2.*)
+# About 15 min per model run on a 2-core CPU; finished runs are skipped, so the script can be rerun to go on.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+[ -x target/release/endfuser ] || ./launch_scripts/setup.sh
+BIN=target/release/endfuser
+OUT=results/leaderboard
+mkdir -p "$OUT"
+for set in test long; do
+  "$BIN" sim eval --agent expert --set "$set" --out "$OUT/expert_$set.json" > /dev/null
+  "$BIN" sim eval --agent oracle --set "$set" --infer-every 2 --out "$OUT/oracle_$set.json" > /dev/null
+done
+run() { # name weights set seed [world args]
+  [ -f "$OUT/$1_$3_seed$4.json" ] && return
+  echo "== $1 on $3, seed $4"
+  "$BIN" sim eval --agent model --weights "$2" --set "$3" --seed "$4" --jobs 2 --infer-every 2 --lambda none "${@:5}" --out "$OUT/$1_$3_seed$4.json" | tail -1
+}
+for seed in 0 1; do
+  for set in test long; do
+    # The shipped weights were trained in the world without lamps, Table 1's (see docs/experiments.md).
+    run lite weights/lite.safetensors "$set" "$seed" --hide-light-heads
+    if [ $# -ge 1 ]; then run best "$1" "$set" "$seed"; fi
+  done
+done
