@@ -76,6 +76,22 @@ pub struct SamplingConfig {
     pub seed: Option<i64>,
 }
 
+/// Sampling settings that default to the model config's.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SamplingOverrides {
+    pub candidates: Option<i64>,
+    pub steps: Option<i64>,
+    pub eta: Option<f64>,
+    pub seed: i64,
+}
+
+impl SamplingOverrides {
+    pub fn resolve(&self, model: &Model) -> SamplingConfig {
+        let d = &model.net.config().diffusion;
+        SamplingConfig { num_candidates: self.candidates.unwrap_or(d.num_candidates), ddim_steps: self.steps.unwrap_or(d.ddim_steps), eta: self.eta.unwrap_or(d.eta), seed: Some(self.seed) }
+    }
+}
+
 /// The most candidates one frame may sample: the bound that keeps the noise and decoder buffers finite whatever a
 /// caller asks for (the node's parameter contract is tighter).
 pub const MAX_CANDIDATES: i64 = 4096;

@@ -3,7 +3,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use endfuser::model::{parse_device, LoadOptions, Model, WeightsSource};
 use endfuser::planning::{PlanningConfig, Selection, SpeedSource};
-use endfuser::sim::eval::SamplingOverrides;
+use endfuser::pipeline::SamplingOverrides;
 use std::path::PathBuf;
 
 /// The weights the tools use when none are given.

@@ -28,7 +28,7 @@ pub const CAMERA_FOV_DEG: f64 = 110.0;
 pub const CAMERA_POS: [f64; 3] = [-1.5, 0.0, 2.0];
 
 /// Half the BEV grid's extent (m).
-const BEV_HALF_M: f64 = BEV_SIDE as f64 / 2.0 / BEV_PIXELS_PER_METER;
+pub const BEV_HALF_M: f64 = BEV_SIDE as f64 / 2.0 / BEV_PIXELS_PER_METER;
 
 /// The centre of BEV pixel (row, col) in the CARLA ego frame: [x forward, y right] (m).
 pub fn bev_pixel_center(row: usize, col: usize) -> [f64; 2] {

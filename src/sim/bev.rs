@@ -8,15 +8,13 @@ use super::geometry::{Class, EgoPose};
 use super::town::Ground;
 use super::world::{World, CAR_HALF, WALKER_HALF};
 
-use crate::dataset::{bev_pixel_center, BEV_PIXELS_PER_METER as PIXELS_PER_METER, BEV_SIDE as SIDE};
+use crate::dataset::{bev_pixel_center, BEV_HALF_M as HALF_M, BEV_PIXELS_PER_METER as PIXELS_PER_METER, BEV_SIDE as SIDE};
 use crate::frames::{carla_xy_to_ros_f64, ros_xy_to_carla_f64};
 
 /// Extra half width (m) of the painted markings, so that a 0.16 m line covers a row of 0.25 m pixels.
 const MARKING_WIDEN: f64 = 0.12;
 use super::scoring::STOP_AREA_M;
 
-/// Half the grid's extent (m).
-const HALF_M: f64 = SIDE as f64 / 2.0 / PIXELS_PER_METER;
 
 
 /// The world point at the centre of BEV pixel (row, col) of an ego at `pose`.

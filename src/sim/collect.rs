@@ -334,7 +334,7 @@ pub fn collect_routes(plan: &CollectPlan) -> Result<Vec<RouteSummary>> {
                 // The policy as `sim eval --lambda none` drives it: the config's sampling, a random candidate and
                 // its own speed, seeded per route.
                 let route_seed = seed as i64 * 1_000_003 + i as i64;
-                let sampling = super::eval::SamplingOverrides { seed: route_seed, ..Default::default() }.resolve(&m);
+                let sampling = crate::pipeline::SamplingOverrides { seed: route_seed, ..Default::default() }.resolve(&m);
                 let planning = crate::planning::PlanningConfig { lambda: None, seed: route_seed as u64, ..Default::default() };
                 let pipe = crate::pipeline::Pipeline::new(m, sampling, Default::default(), planning)?;
                 Some(Box::new(super::agents::model::ModelAgent::new(pipe, plan.infer_every, format!("route{i}"))))

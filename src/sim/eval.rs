@@ -10,7 +10,7 @@ use super::scoring::{aggregate, mean_std, route_table, RouteSummary};
 use super::town::{Town, TownConfig};
 use super::{parallel, pictures};
 use crate::model::LoadOptions;
-use crate::pipeline::{Pipeline, SamplingConfig};
+use crate::pipeline::{Pipeline, SamplingOverrides};
 use crate::planning::PlanningConfig;
 use anyhow::{Context, Result};
 use serde::Serialize;
@@ -87,21 +87,6 @@ pub struct ModelSpec {
     pub sampling: SamplingOverrides,
 }
 
-/// Sampling settings that default to the model config's.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct SamplingOverrides {
-    pub candidates: Option<i64>,
-    pub steps: Option<i64>,
-    pub eta: Option<f64>,
-    pub seed: i64,
-}
-
-impl SamplingOverrides {
-    pub fn resolve(&self, model: &crate::model::Model) -> SamplingConfig {
-        let d = &model.net.config().diffusion;
-        SamplingConfig { num_candidates: self.candidates.unwrap_or(d.num_candidates), ddim_steps: self.steps.unwrap_or(d.ddim_steps), eta: self.eta.unwrap_or(d.eta), seed: Some(self.seed) }
-    }
-}
 
 #[derive(Debug, Clone)]
 pub struct EvalConfig {

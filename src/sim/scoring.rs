@@ -202,8 +202,16 @@ pub const STOP_AREA_M: f64 = 3.0;
 /// an infraction.
 #[derive(Debug, Clone, Default)]
 pub struct StopSignTest {
-    /// Per route entry with a stop sign: (affected at some tick, stopped while affected, judged).
-    state: Vec<(usize, bool, bool, bool)>,
+    signs: Vec<StopSign>,
+}
+
+/// One stop sign of the route, as the test has seen it.
+#[derive(Debug, Clone, Copy)]
+struct StopSign {
+    entry: usize,
+    affected: bool,
+    stopped: bool,
+    judged: bool,
 }
 
 impl StopSignTest {
@@ -211,28 +219,27 @@ impl StopSignTest {
     pub const STOP_SPEED: f64 = 0.1;
 
     /// One tick: `stops` are (entry, arc length of its stop line) along the ego's route, `s_ego` the ego's arc
-    /// length and `speed` its speed. Returns the entries whose sign was run this tick.
-    pub fn update(&mut self, stops: &[(usize, f64)], s_ego: f64, speed: f64) -> Vec<usize> {
+    /// length and `speed` its speed. Returns the entries whose sign was run this tick (no allocation when none).
+    pub fn update(&mut self, stops: impl IntoIterator<Item = (usize, f64)>, s_ego: f64, speed: f64) -> Vec<usize> {
         let mut run = vec![];
-        for &(entry, s_line) in stops {
-            let k = match self.state.iter().position(|s| s.0 == entry) {
+        for (entry, s_line) in stops {
+            let k = match self.signs.iter().position(|s| s.entry == entry) {
                 Some(k) => k,
                 None => {
-                    self.state.push((entry, false, false, false));
-                    self.state.len() - 1
+                    self.signs.push(StopSign { entry, affected: false, stopped: false, judged: false });
+                    self.signs.len() - 1
                 }
             };
-            let st = &mut self.state[k];
-            if st.3 {
+            let sign = &mut self.signs[k];
+            if sign.judged {
                 continue;
             }
-            let affected = s_ego <= s_line && s_ego + Self::STOP_LOOKAHEAD_M >= s_line - STOP_AREA_M;
-            if affected {
-                st.1 = true;
-                st.2 |= speed < Self::STOP_SPEED;
-            } else if st.1 {
-                st.3 = true;
-                if !st.2 {
+            if s_ego <= s_line && s_ego + Self::STOP_LOOKAHEAD_M >= s_line - STOP_AREA_M {
+                sign.affected = true;
+                sign.stopped |= speed < Self::STOP_SPEED;
+            } else if sign.affected {
+                sign.judged = true;
+                if !sign.stopped {
                     run.push(entry);
                 }
             }
@@ -472,7 +479,7 @@ mod tests {
             let mut run = vec![];
             for k in 0..1500 {
                 let s = 50.0 + k as f64 * 0.1;
-                run.extend(t.update(&[(3, 100.0)], s, speed_at(s)));
+                run.extend(t.update([(3, 100.0)], s, speed_at(s)));
             }
             run
         };

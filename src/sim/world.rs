@@ -524,8 +524,8 @@ impl World {
                 self.infractions.push((self.time, Infraction::RedLight));
             }
         }
-        let stop_lines: Vec<(usize, f64)> = er.entries.iter().enumerate().filter(|(_, e)| e.control == JunctionControl::Stop).map(|(i, e)| (i, er.arc_at(e.line))).collect();
-        for _ in self.stop_signs.update(&stop_lines, er.arc_at(er.progress), self.ego.v) {
+        let stop_lines = er.entries.iter().enumerate().filter(|(_, e)| e.control == JunctionControl::Stop).map(|(i, e)| (i, er.arc_at(e.line)));
+        for _ in self.stop_signs.update(stop_lines, er.arc_at(er.progress), self.ego.v) {
             self.infractions.push((self.time, Infraction::StopSign));
         }
         // Collisions, counted as the leaderboard's CollisionTest counts them.
