@@ -11,8 +11,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "python"))
-import endfuser_ref as ref  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from endfuser_torch import model as ref  # noqa: E402
 import yaml  # noqa: E402
 import subprocess  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Parity of the Rust/tch model with an independent PyTorch implementation (endfuser_ref.py), tensor by tensor,
+"""Parity of the Rust/tch model with an independent PyTorch implementation (endfuser_torch/model.py), tensor by tensor,
 through the `endfuser features` tool."""
 import os
 import subprocess
@@ -10,7 +10,7 @@ import torch
 import yaml
 from safetensors.torch import load_file, save_file
 
-import endfuser_ref as ref
+from endfuser_torch import model as ref
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = ROOT / "target" / "release" / "endfuser"

@@ -1,4 +1,5 @@
-"""An independent PyTorch implementation of EnDfuser, for tensor-by-tensor parity with the Rust/tch one.
+"""EnDfuser in PyTorch, written independently of the Rust/tch runtime: the reference for tensor-by-tensor parity
+with it, and the model the PyTorch trainer (endfuser_torch.train) trains.
 
 Written from ../shared/reference/tfpp.md and the paper, not translated from the Rust code:
 - the RegNet encoders are timm's own `regnety_032` for the `tfpp` preset, and a plain PyTorch RegNet
