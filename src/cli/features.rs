@@ -1,5 +1,6 @@
 //! `endfuser features`: the parity tool. Dumps every backbone stage, the LiDAR features, the image grid, the memory
-//! tokens and one DDIM run to safetensors, for the PyTorch comparison in `tests/python/test_parity.py`.
+//! tokens and one DDIM run to safetensors, for the PyTorch comparison in `tests/python/test_parity.py`; given labels,
+//! steps and noises, also the trainer's x0 loss on them, for the PyTorch trainer's.
 use super::common::{ModelArgs, SamplingArgs};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -14,8 +15,13 @@ pub struct FeaturesArgs {
     /// A TF++ backbone checkpoint (TF++ keys) to load into `backbone.*` after building the model.
     #[arg(long)]
     backbone: Option<PathBuf>,
+    /// Weight the x0 loss per waypoint (`endfuser train --metric-loss`).
+    #[arg(long)]
+    metric_loss: bool,
     /// safetensors with `image` (1,3,H,W; RGB 0..255), `lidar` (1,1,256,256), `target_point` (1,2; CARLA ego, m),
-    /// `speed` (1,1; m/s) and optionally `noise` (N,8,2) for the DDIM run.
+    /// `speed` (1,1; m/s) and optionally `noise` (N,8,2) for the DDIM run. A batch of B frames is allowed without
+    /// `noise`. With `waypoints` (B,8,2; CARLA ego, m), `k` (B; int64 diffusion steps) and `eps` (B·m,8,2; row i·m + j
+    /// is frame i's j-th noise) also the trainer's x0 loss on them, as `x0_loss`.
     #[arg(long)]
     inputs: PathBuf,
     #[arg(long)]
@@ -51,10 +57,17 @@ pub fn run(a: FeaturesArgs) -> Result<()> {
             out.push(("bev_semantic".into(), logits));
         }
         out.push(("memory".into(), enc.memory.tokens.shallow_clone()));
-        tch::manual_seed(s.seed.unwrap_or(0));
-        let noise = inputs.get("noise");
-        let n = noise.map(|z| z.size()[0]).unwrap_or(s.num_candidates);
-        out.push(("candidates".into(), model.net.sample(&enc.memory, n, &sampler, noise)));
+        if let (Some(wps), Some(k), Some(eps)) = (inputs.get("waypoints"), inputs.get("k"), inputs.get("eps")) {
+            let dev = model.device;
+            let l = endfuser::train::loss::x0_loss(&model.net, &enc.memory, &wps.to_device(dev), &k.to_device(dev), &eps.to_device(dev), a.metric_loss);
+            out.push(("x0_loss".into(), l.view([1])));
+        }
+        if image.size()[0] == 1 {
+            tch::manual_seed(s.seed.unwrap_or(0));
+            let noise = inputs.get("noise");
+            let n = noise.map(|z| z.size()[0]).unwrap_or(s.num_candidates);
+            out.push(("candidates".into(), model.net.sample(&enc.memory, n, &sampler, noise)));
+        }
         Ok(())
     })?;
     let out: Vec<(String, Tensor)> = out.into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu).to_kind(tch::Kind::Float).contiguous())).collect();

@@ -5,6 +5,7 @@ mod config;
 mod eval;
 mod features;
 mod infer;
+mod samples;
 mod scene;
 mod sim;
 mod train;
@@ -38,6 +39,8 @@ enum Cmd {
         #[command(subcommand)]
         cmd: sim::SimCmd,
     },
+    /// Dump route folders' training samples as the trainer sees them, to safetensors.
+    Samples(samples::SamplesArgs),
     /// Train EnDfuser on TF++-layout data (ours from `sim collect`, or the public TF++ dataset).
     Train(train::TrainArgs),
     /// Print a preset's model config as YAML (the format of the weights sidecar).
@@ -60,6 +63,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Cmd::Scene { out_dir } => scene::run(&out_dir),
         Cmd::Sim { cmd } => sim::run(cmd),
         Cmd::Node { args } => endfuser::ros::node::run(args),
+        Cmd::Samples(a) => samples::run(a),
         Cmd::Train(a) => train::run(a),
         Cmd::Config { preset } => config::run(&preset),
     }

@@ -16,7 +16,8 @@ pub use diffusion::{DdimSampler, NoiseSchedule};
 pub use weights::WeightsError;
 
 use backbone::{BackboneOutput, TransfuserBackbone};
-use denoiser::{Conditioning, Denoiser, FrameMemory};
+use denoiser::{Conditioning, Denoiser};
+pub use denoiser::FrameMemory;
 use std::path::{Path, PathBuf};
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 

@@ -74,20 +74,26 @@ pub fn loss_on(model: &Model, enc: &crate::model::FrameEncoding, b: &Batch, m: i
     let bsz = b.wps.size()[0];
     let dev = b.wps.device();
     let k = Tensor::randint(net.schedule.train_steps() as i64, [bsz], (Kind::Int64, dev));
-    let x0 = net.normalize(&b.wps).repeat_interleave_self_int(m, Some(0), None);
-    let eps = Tensor::randn(x0.size(), (Kind::Float, dev));
-    let x_t = net.schedule.add_noise(&x0, &eps, &k.repeat_interleave_self_int(m, Some(0), None));
-    let pred = net.predict_x0(&enc.memory, &x_t, &k);
-    let sq = (pred - x0).square();
-    let x0_loss = match if metric { net.metric_loss_weights(dev) } else { None } {
-        Some(w) => (sq * w).mean(Kind::Float),
-        None => sq.mean(Kind::Float),
-    };
+    let eps = Tensor::randn([bsz * m, b.wps.size()[1], 2], (Kind::Float, dev));
+    let x0_loss = x0_loss(net, &enc.memory, &b.wps, &k, &eps, metric);
     let bev_logits = b.bev.as_ref().and_then(|_| net.bev_semantic_logits(&enc.backbone.lidar_features));
     let bev = bev_logits.as_ref().zip(b.bev.as_ref()).map(|(l, t)| l.cross_entropy_loss::<Tensor>(t, None, tch::Reduction::Mean, IGNORE, 0.0));
     Losses { x0: x0_loss, bev, bev_logits }
 }
 
+/// The DDPM x0 loss (paper Eq. 3) for label trajectories `wps` (B, 8, 2; metres), one diffusion step `k` (B) per
+/// frame and `m` = eps.rows / B noises `eps` (B·m, 8, 2) per frame, row `i·m + j` being frame `i`'s `j`-th: the mean
+/// squared error of the predicted x0 in normalised units, weighted per waypoint when `metric`.
+pub fn x0_loss(net: &crate::model::EnDfuser, memory: &crate::model::FrameMemory, wps: &Tensor, k: &Tensor, eps: &Tensor, metric: bool) -> Tensor {
+    let m = eps.size()[0] / wps.size()[0];
+    let x0 = net.normalize(wps).repeat_interleave_self_int(m, Some(0), None);
+    let x_t = net.schedule.add_noise(&x0, eps, &k.repeat_interleave_self_int(m, Some(0), None));
+    let sq = (net.predict_x0(memory, &x_t, k) - x0).square();
+    match if metric { net.metric_loss_weights(wps.device()) } else { None } {
+        Some(w) => (sq * w).mean(Kind::Float),
+        None => sq.mean(Kind::Float),
+    }
+}
 
 #[cfg(test)]
 mod tests {
