@@ -149,8 +149,8 @@ class Backbone(nn.Module):
             self.up_conv4 = nn.Conv2d(c, c, 3, padding=1)
 
     def forward(self, image, lidar):
-        mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
-        std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+        mean = image.new_tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+        std = image.new_tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
         x = (image / 255.0 - mean) / std if self.cfg["normalize_imagenet"] else image
         y = lidar
         x, y = self.image_encoder.stem(x), self.lidar_encoder.stem(y)
@@ -192,7 +192,7 @@ def sine_pos(h, w, npf):
 
 def step_emb(k, d):
     half = d // 2
-    f = torch.exp(torch.arange(half, dtype=torch.float32) * -(math.log(10000) / (half - 1)))
+    f = torch.exp(torch.arange(half, dtype=torch.float32, device=k.device) * -(math.log(10000) / (half - 1)))
     a = k.float()[:, None] * f[None]
     return torch.cat([a.sin(), a.cos()], -1)
 
@@ -242,7 +242,7 @@ class EnDfuserRef(nn.Module):
         dc = self.cfg["denoiser"]
         d = dc["d_model"]
         h, w = self.cfg["backbone"]["lidar_anchors"]
-        bev = (self.change_channel(lidar_features) + sine_pos(h, w, d // 2)).flatten(2).transpose(1, 2)
+        bev = (self.change_channel(lidar_features) + sine_pos(h, w, d // 2).to(lidar_features)).flatten(2).transpose(1, 2)
         tpt = self.cond.tp_mlp(tp * dc["tp_scale"])
         spt = self.cond.speed_mlp(speed * dc["speed_scale"])
         return torch.cat([bev, torch.stack([tpt, spt], 1) + self.cond.cond_pos_emb[:, :2]], 1)
@@ -256,6 +256,65 @@ class EnDfuserRef(nn.Module):
         for layer in self.denoiser.layers:
             x = layer(x, full)
         return self.denoiser.head(self.denoiser.ln_f(x))
+
+
+    # ------------------------------------------------------------ batched paths of the trainer
+    def encode(self, image, lidar, tp, speed):
+        """Memory tokens (B, T, d) of a batch: one backbone pass per frame, shared by all its noises and steps."""
+        return self.memory(self.backbone(image, lidar)["lidar_features"], tp, speed)
+
+    def predict_x0_batch(self, mem, x_t, k):
+        """mem (B, T, d); k (B,) int64, one diffusion step per frame; x_t (B·m, 8, 2), row i·m + j being frame i's
+        j-th noisy copy. The frame's memory and step token are repeated to its m copies."""
+        m = x_t.shape[0] // mem.shape[0]
+        st = self.cond.step_mlp(step_emb(k, mem.shape[-1]))[:, None] + self.cond.cond_pos_emb[:, 2:]
+        full = torch.cat([mem, st], 1).repeat_interleave(m, 0)
+        x = self.denoiser.input_emb(x_t) + self.denoiser.pos_emb
+        for layer in self.denoiser.layers:
+            x = layer(x, full)
+        return self.denoiser.head(self.denoiser.ln_f(x))
+
+    def normalize(self, wps):
+        """Metres (CARLA ego frame) to the diffusion's normalised units: the x and y ranges map to [−1, 1]."""
+        xr, yr = self.cfg["diffusion"]["x_range"], self.cfg["diffusion"]["y_range"]
+        c = wps.new_tensor([(xr[0] + xr[1]) / 2, (yr[0] + yr[1]) / 2])
+        h = wps.new_tensor([(xr[1] - xr[0]) / 2, (yr[1] - yr[0]) / 2])
+        return (wps - c) / h
+
+    def denormalize(self, x):
+        xr, yr = self.cfg["diffusion"]["x_range"], self.cfg["diffusion"]["y_range"]
+        c = x.new_tensor([(xr[0] + xr[1]) / 2, (yr[0] + yr[1]) / 2])
+        h = x.new_tensor([(xr[1] - xr[0]) / 2, (yr[1] - yr[0]) / 2])
+        return x * h + c
+
+
+def x0_loss(model, mem, wps, k, eps):
+    """The DDPM x0 objective (paper Eq. 3): labels `wps` (B, 8, 2; metres) noised to step `k` (B,) with `eps`
+    (B·m, 8, 2), the mean squared error of the predicted x0 in normalised units."""
+    m = eps.shape[0] // wps.shape[0]
+    x0 = model.normalize(wps).repeat_interleave(m, 0)
+    ab = torch.as_tensor(alphas_cumprod(model.cfg["diffusion"]["train_steps"]), dtype=x0.dtype, device=x0.device)[k]
+    ab = ab.repeat_interleave(m, 0)[:, None, None]
+    x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * eps
+    return (model.predict_x0_batch(mem, x_t, k) - x0).square().mean()
+
+
+def ddim_batch(model, mem, noise, steps, clip=True):
+    """`ddim` for a batch of frames: mem (B, T, d), noise (B·N, 8, 2) with frame i's N candidates in rows i·N ...;
+    returns metres (CARLA ego frame)."""
+    kk = model.cfg["diffusion"]["train_steps"]
+    acp = alphas_cumprod(kk)
+    ks = (np.round(np.arange(kk, 0, -kk / steps)).astype(np.int64) - 1).tolist()
+    x = noise
+    for i, k in enumerate(ks):
+        a = float(acp[k])
+        ap = float(acp[ks[i + 1]]) if i + 1 < len(ks) else 1.0
+        x0 = model.predict_x0_batch(mem, x, torch.full((mem.shape[0],), k, dtype=torch.int64, device=mem.device))
+        if clip:
+            x0 = x0.clamp(-1, 1)
+        eps = (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
+        x = math.sqrt(ap) * x0 + math.sqrt(1 - ap) * eps
+    return model.denormalize(x)
 
 
 def alphas_cumprod(k_steps):
