@@ -103,7 +103,7 @@ def main(argv=None):
     if a.frames:
         from . import data as D
 
-        frames = D.TfppDataset(D.find_routes(a.frames, all_routes=True), cfg["backbone"]["image_size"], twins=False, bev=False)
+        frames = D.TfppDataset(D.find_routes(a.frames, True), cfg["backbone"]["image_size"], twins=False, bev=False)
     export(net, cfg, a.out, frames)
 
 

@@ -135,6 +135,12 @@ def model_config(a):
     return yaml.safe_load(r.stdout)
 
 
+def init_model(cfg, seed):
+    """The untrained model: PyTorch's default initialisation, seeded."""
+    torch.manual_seed(seed)
+    return M.EnDfuserRef(cfg)
+
+
 def freeze_batchnorm(model):
     """The Rust model runs BatchNorm on its stored statistics in training too: keep every BatchNorm in eval mode."""
     for mod in model.modules():
@@ -241,8 +247,7 @@ def main(argv=None):
     val_set = D.TfppDataset(val_routes, hw, twins=False, bev=False)
     frames = train_set.frames
 
-    torch.manual_seed(a.seed)
-    net = M.EnDfuserRef(cfg).to(device)
+    net = init_model(cfg, a.seed).to(device)
     if a.init_backbone:
         from safetensors.torch import load_file
 
@@ -278,7 +283,7 @@ def main(argv=None):
         epoch = pos["epoch"]
         for g in opt.param_groups:
             g["lr"] = lr_at_epoch(a, epoch)
-        plan = epoch_plan(a.seed, epoch, frames, train_set.has_twins, a.shift_augment, a.batch_size)
+        plan = epoch_plan(a.seed, epoch, frames, train_set.twins, a.shift_augment, a.batch_size)
         mine = plan[pos["step_in_epoch"]:, rank * per:(rank + 1) * per].tolist()
         loader = torch.utils.data.DataLoader(train_set, batch_sampler=mine, num_workers=a.workers, pin_memory=device.type == "cuda",
                                              persistent_workers=False)

@@ -55,3 +55,80 @@ def test_x0_loss_equals_the_rust_trainers(tmp_path, m):
     print(f"m={m}: Rust {rust:.7f}, PyTorch {torch_loss:.7f}, relative difference {abs(rust - torch_loss) / rust:.1e}")
     assert abs(rust - torch_loss) <= 1e-5 * rust
     assert abs(other - torch_loss) > 10 * 1e-5 * torch_loss
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """Two 14 s expert routes in one town (about 37 training and 37 validation frames), camera-shift copies included."""
+    d = tmp_path_factory.mktemp("data")
+    subprocess.run([str(BIN), "sim", "collect", "--out", str(d), "--routes", "2", "--towns", "1", "--seconds", "14", "--jobs", "1"],
+                   check=True, capture_output=True)
+    return d
+
+
+def train(data, out, *extra, procs=1, wait=True):
+    """endfuser_torch.train on the tiny set: batch 4 (global), 1 thread and no loader workers per process, a cheap
+    validation; `procs` > 1 runs it under torchrun (gloo on the loopback)."""
+    args = ["-m", "endfuser_torch.train", "--data", str(data), "--all-routes", "--out", str(out), "--batch-size", "4", "--workers", "0",
+            "--threads", "1", "--val-frames", "4", "--val-candidates", "8", "--no-export", *map(str, extra)]
+    cmd = [PY, *args] if procs == 1 else [str(Path(PY).parent / "torchrun"), "--standalone", f"--nproc_per_node={procs}", *args]
+    env = {**os.environ, "GLOO_SOCKET_IFNAME": "lo", "OMP_NUM_THREADS": "1"}
+    if not wait:
+        return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return torch.load(out / "checkpoint.pt", weights_only=True)
+
+
+def weights_distance(a, b):
+    ks = [k for k in a if a[k].is_floating_point() and "running_" not in k]
+    return sum(((a[k] - b[k]).double() ** 2).sum() for k in ks).sqrt().item()
+
+
+def test_two_process_ddp_equals_one_process_with_the_same_global_batch(tiny_data, tmp_path):
+    from endfuser_torch import train as T
+
+    one = train(tiny_data, tmp_path / "one", "--max-steps", 3)
+    two = train(tiny_data, tmp_path / "two", "--max-steps", 3, procs=2)
+    # A control that must differ: one process, another global batch (2 frames).
+    other = train(tiny_data, tmp_path / "other", "--max-steps", 3, "--batch-size", 2)
+    assert one["step"] == two["step"] == other["step"] == 3
+    w0 = T.init_model(yaml.safe_load((tmp_path / "one" / "config.yaml").read_text()), 0).state_dict()
+    moved = weights_distance(one["model"], w0)
+    ddp = weights_distance(two["model"], one["model"]) / moved
+    control = weights_distance(other["model"], one["model"]) / moved
+    print(f"after 3 steps: |w_2proc − w_1proc| = {ddp:.1e} and |w_batch2 − w_1proc| = {control:.2f} of |w_1proc − w_init| ({moved:.3f})")
+    # Adam turns float noise in gradients that are zero analytically (attention key biases) into full-size steps,
+    # so the comparison is over all the weights, not per element.
+    assert ddp < 1e-2
+    assert control > 0.1
+
+
+def test_a_resumed_run_continues_the_killed_one_step_for_step(tiny_data, tmp_path):
+    # 12 steps cross the end of the first epoch (9 steps of 4 frames) and its validation.
+    whole = train(tiny_data, tmp_path / "whole", "--max-steps", 12, "--epochs", 2, "--checkpoint-every", 4)
+    out = tmp_path / "killed"
+    p = train(tiny_data, out, "--max-steps", 12, "--epochs", 2, "--checkpoint-every", 4, wait=False)
+    ck = out / "checkpoint.pt"
+    deadline = time.time() + 300
+    while time.time() < deadline and p.poll() is None:
+        if ck.exists() and torch.load(ck, weights_only=True)["step"] >= 4:
+            break
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be killed: " + p.stderr.read().decode()[-2000:]
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    killed_at = torch.load(ck, weights_only=True)["step"]
+    assert 4 <= killed_at < 12
+    resumed = train(tiny_data, out, "--max-steps", 12, "--epochs", 2, "--checkpoint-every", 4, "--resume")
+    assert resumed["step"] == whole["step"] == 12 and resumed["epoch"] == whole["epoch"] == 1
+    diff = max((resumed["model"][k].double() - whole["model"][k].double()).abs().max().item() for k in whole["model"] if whole["model"][k].is_floating_point())
+    print(f"killed after step {killed_at}, resumed to 12: max |Δw| = {diff:.1e}")
+    assert diff == 0.0
+    for k in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
+        assert all(torch.equal(resumed["optimizer"]["state"][i][k], s[k]) for i, s in whole["optimizer"]["state"].items())
+    # The metrics log holds each step once: rows after the checkpoint were dropped and logged again.
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    want = [json.loads(line) for line in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["kind"], r["step"]) for r in rows] == [(r["kind"], r["step"]) for r in want]
+    assert [r.get("loss") for r in rows] == [r.get("loss") for r in want]
