@@ -549,7 +549,8 @@ class TfppDataset(torch.utils.data.Dataset):
     Index scheme (the Rust cache's rows): items 0..frames are the plain frames of every route in route order; with
     `twins`, item i + frames is frame i's camera-shift twin (`rgb_augmented/`, `bev_semantics_augmented/`, the
     target point, waypoints and LiDAR points moved into the shifted frame). A trainer swaps frame i for its twin with
-    probability p by asking for i + frames (see `TwinSwap`); `get(i, shifted=True)` does the same by frame index.
+    probability p by asking for i + frames (endfuser_torch.train's epoch plan); `get(i, shifted=True)` does the same by
+    frame index.
 
     `bev`: True needs a label for every frame (and twin), False never loads them, None (default) loads them when
     every frame has one (the Rust cache's all-or-nothing rule). `jpeg`: the camera decode (`read_rgb`), "exact"
@@ -653,29 +654,3 @@ class TfppDataset(torch.utils.data.Dataset):
             labels = torch.from_numpy(read_bev_semantics(d / bev_dir / f"{i:04d}.png").copy())
             out["bev"] = bev_targets(labels, torch.from_numpy(self._visible))
         return out
-
-
-class TwinSwap(torch.utils.data.Sampler):
-    """Wraps a sampler of frame indices (e.g. a `DistributedSampler` over range(frames)) and swaps each frame for
-    its camera-shift twin (index + frames) with probability `p`, as the Rust trainer's `shift_augment` does.
-
-    The draws are one Bernoulli per frame per epoch from a generator seeded with seed + epoch, the same on every
-    rank, so a run is reproducible and independent of the number of workers; call `set_epoch` each epoch (it is
-    passed on to the wrapped sampler)."""
-
-    def __init__(self, sampler, frames: int, p: float, seed: int = 0):
-        self.sampler, self.frames, self.p, self.seed, self.epoch = sampler, int(frames), float(p), int(seed), 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-        if hasattr(self.sampler, "set_epoch"):
-            self.sampler.set_epoch(epoch)
-
-    def __len__(self) -> int:
-        return len(self.sampler)
-
-    def __iter__(self) -> Iterator[int]:
-        g = torch.Generator().manual_seed(self.seed + self.epoch)
-        swap = torch.rand(self.frames, generator=g) < min(self.p, 1.0)
-        for i in self.sampler:
-            yield int(i) + self.frames if swap[int(i)] else int(i)

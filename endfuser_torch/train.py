@@ -71,6 +71,9 @@ def parse_args(argv=None):
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward passes (AMP)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (each process takes cuda:LOCAL_RANK)")
     ap.add_argument("--workers", type=int, default=2, help="loader processes per training process")
+    ap.add_argument("--jpeg", choices=["pil", "exact"], default="pil",
+                    help="camera decode: PIL (any JPEG; at most a few grey levels off the Rust decode on ~0.2 %% of values) "
+                         "or the Rust decode bit for bit (baseline 4:4:4 JPEGs as `sim collect` writes; about 5x slower)")
     ap.add_argument("--threads", type=int, help="intra-op threads per process (default: cores / processes)")
     ap.add_argument("--all-routes", action="store_true")
     ap.add_argument("--frame-stride", type=int, default=1)
@@ -243,8 +246,8 @@ def main(argv=None):
     bev = a.bev_semantic_weight > 0
     if bev and not cfg.get("aux", {}).get("bev_semantic"):
         sys.exit(f"--bev-semantic-weight {a.bev_semantic_weight}, but the model has no BEV semantic head (aux.bev_semantic)")
-    train_set = D.TfppDataset(train_routes, hw, twins=a.shift_augment > 0, bev=bev)
-    val_set = D.TfppDataset(val_routes, hw, twins=False, bev=False)
+    train_set = D.TfppDataset(train_routes, hw, twins=a.shift_augment > 0, bev=bev, jpeg=a.jpeg)
+    val_set = D.TfppDataset(val_routes, hw, twins=False, bev=False, jpeg=a.jpeg)
     frames = train_set.frames
 
     net = init_model(cfg, a.seed).to(device)

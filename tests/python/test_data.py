@@ -135,23 +135,6 @@ def test_dataloader_workers_yield_the_direct_items(dataset):
             assert torch.equal(t[j], s[name]), f"item {k}: {name}"
 
 
-def test_twin_swap_sampler_is_seeded_per_epoch():
-    frames = 1000
-    base = list(range(frames))
-
-    def draw(p, seed, epoch):
-        s = D.TwinSwap(base, frames, p, seed)
-        s.set_epoch(epoch)
-        return list(s)
-
-    assert draw(0.0, 0, 0) == base
-    assert draw(1.0, 0, 0) == [i + frames for i in base]
-    a, b, c = draw(0.5, 3, 0), draw(0.5, 3, 0), draw(0.5, 3, 1)
-    assert a == b and a != c
-    swapped = sum(i >= frames for i in a)
-    assert 400 < swapped < 600 and [i % frames for i in a] == base
-
-
 def write_gz_json(path, obj):
     path.parent.mkdir(parents=True, exist_ok=True)
     with gzip.open(path, "wt") as f:
