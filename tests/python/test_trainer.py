@@ -132,3 +132,21 @@ def test_a_resumed_run_continues_the_killed_one_step_for_step(tiny_data, tmp_pat
     want = [json.loads(line) for line in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
     assert [(r["kind"], r["step"]) for r in rows] == [(r["kind"], r["step"]) for r in want]
     assert [r.get("loss") for r in rows] == [r.get("loss") for r in want]
+
+
+def test_a_frozen_converted_backbone_stays_as_loaded_and_bf16_trains(tiny_data, tmp_path):
+    """--init-backbone + --freeze-backbone (the cheap way to tfpp weights: train only the planning part on a converted
+    TF++ backbone), here with a lite backbone in TF++ names, under bf16 autocast."""
+    shipped = load_file(ROOT / "weights" / "lite.safetensors")
+    backbone = {k[len("backbone."):]: v for k, v in shipped.items() if k.startswith("backbone.")}
+    save_file(backbone, tmp_path / "backbone.safetensors")
+    c = train(tiny_data, tmp_path / "frozen", "--max-steps", 3, "--init-backbone", tmp_path / "backbone.safetensors", "--freeze-backbone", "--bf16")
+    w = c["model"]
+    assert all(torch.equal(w["backbone." + k], v) for k, v in backbone.items()), "a frozen backbone does not move"
+    from endfuser_torch import train as T
+
+    w0 = T.init_model(yaml.safe_load((tmp_path / "frozen" / "config.yaml").read_text()), 0).state_dict()
+    planning = [k for k in w if not k.startswith("backbone.") and w[k].is_floating_point()]
+    assert all(not torch.equal(w[k], w0[k]) for k in planning if k.endswith("weight")), "the planning part trains"
+    # AdamW holds state for the trainable (planning) weights only.
+    assert len(c["optimizer"]["state"]) == sum(1 for k in planning if "running_" not in k)
