@@ -38,6 +38,6 @@ print(f"{len(c)} TrajectoryCandidates for {len(sent)} frames, N={c[-1].num_candi
       f"pipeline {np.median([x.inference_time_ms for x in c]):.1f} ms median")
 print(f"speed variance: median {np.median(sv):.3f}, max {sv.max():.3f} (lambda {c[-1].safety_lambda:.2f}); "
       f"safety brake in {sum(x.safety_brake for x in c)} frames")
-print(f"last VehicleControl: throttle {ctl[-1].throttle:.2f} steer {ctl[-1].steer:+.3f} brake {ctl[-1].brake:.0f}")
+print(f"last control: throttle {ctl[-1].throttle:.2f} steer {ctl[-1].steer:+.3f} brake {ctl[-1].brake:.0f}")
 for s in d[-1].status:
     print(f"diagnostics [{['OK', 'WARN', 'ERROR', 'STALE'][s.level]}] {s.name}: {s.message}")

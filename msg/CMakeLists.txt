@@ -7,7 +7,6 @@ find_package(std_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/TrajectoryCandidates.msg"
-  "msg/VehicleControl.msg"
   DEPENDENCIES std_msgs
 )
 

@@ -3,7 +3,7 @@
 <package format="3">
   <name>endfuser_msgs</name>
   <version>0.1.0</version>
-  <description>Messages of the endfuser planning node: the EnDfuser candidate set and a CARLA-compatible vehicle control.</description>
+  <description>Messages of the endfuser planning node: the EnDfuser candidate set. (The control is carla_msgs/CarlaEgoVehicleControl.)</description>
   <maintainer email="dev@endfuser.local">endfuser developers</maintainer>
   <license>MIT</license>
   <buildtool_depend>ament_cmake</buildtool_depend>

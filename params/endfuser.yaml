@@ -49,3 +49,4 @@
       route: /carla/ego_vehicle/waypoints
       speed: /carla/ego_vehicle/speedometer
       odometry: /carla/ego_vehicle/odometry
+      control: /carla/ego_vehicle/vehicle_control_cmd   # output: carla_msgs/CarlaEgoVehicleControl

@@ -2,7 +2,7 @@
 benchmarks (tools/bench_node.py, tools/soak_node.py) and the interop tests (tests/interop/): Cyclone DDS for
 transport, rosbags for the bag and for the message definitions, nothing taken from the Rust code.
 
-- Message types: rosbags' typestore (ROS 2 jazzy + msg/msg/*.msg) gives the field definitions, and Cyclone DDS
+- Message types: rosbags' typestore (ROS 2 jazzy + msg/msg/*.msg + msg/carla_msgs/msg/*.msg) gives the field definitions, and Cyclone DDS
   IdlStruct classes with ROS naming (`pkg::msg::dds_::Type_`) are generated from them (`typestore`, `IdlTypes`).
 - `Peer`: a domain participant on loopback-only discovery, writers for the node's inputs and a thread collecting
   every output; `writer` / `reader` for further topics, `dds_writer` for other participants.
@@ -61,6 +61,9 @@ def typestore():
     add = {}
     for f in sorted((ROOT / "msg" / "msg").glob("*.msg")):
         add.update(get_types_from_msg(f.read_text(), f"endfuser_msgs/msg/{f.stem}"))
+    # The one carla_msgs type the node publishes (carla-ros-bridge's control).
+    for f in sorted((ROOT / "msg" / "carla_msgs" / "msg").glob("*.msg")):
+        add.update(get_types_from_msg(f.read_text(), f"carla_msgs/msg/{f.stem}"))
     ts.register(add)
     return ts
 
@@ -131,7 +134,7 @@ OUTPUTS = {
     "candidates": ("/endfuser/candidates", "endfuser_msgs/msg/TrajectoryCandidates"),
     "trajectory": ("/endfuser/trajectory", "nav_msgs/msg/Path"),
     "cmd_vel": ("/endfuser/cmd_vel", "geometry_msgs/msg/Twist"),
-    "control": ("/endfuser/vehicle_control", "endfuser_msgs/msg/VehicleControl"),
+    "control": ("/carla/ego_vehicle/vehicle_control_cmd", "carla_msgs/msg/CarlaEgoVehicleControl"),
     "speed_variance": ("/endfuser/speed_variance", "std_msgs/msg/Float32"),
     "markers": ("/endfuser/markers", "visualization_msgs/msg/MarkerArray"),
     "diagnostics": ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
@@ -423,12 +426,12 @@ def key(stamp):
 
 
 def is_brake(c):
-    """A VehicleControl that is a full brake (the gate's fail-safe command)."""
+    """A control that is a full brake (the gate's fail-safe command)."""
     return c.brake == 1.0 and c.throttle == 0.0 and c.steer == 0.0
 
 
 def controls(peer, t0=0.0, t1=float("inf")):
-    """(receive time, VehicleControl) received within [t0, t1]."""
+    """(receive time, CarlaEgoVehicleControl) received within [t0, t1]."""
     return [(t, c) for t, c in peer.items("control") if t0 <= t <= t1]
 
 

@@ -66,7 +66,7 @@ pub enum SimCmd {
         #[arg(long, default_value = "results/sample.png")]
         out: PathBuf,
     },
-    /// Run the world as a ROS 2 node: publishes the carla-ros-bridge topics and /clock, consumes VehicleControl,
+    /// Run the world as a ROS 2 node: publishes the carla-ros-bridge topics and /clock, consumes carla_msgs/CarlaEgoVehicleControl,
     /// and steps synchronously at 20 Hz (`sim drive --ros-args -p town_seed:=100 ...`).
     Drive {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]

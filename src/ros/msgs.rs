@@ -240,10 +240,10 @@ pub struct TrajectoryCandidates {
     pub inference_time_ms: f32,
 }
 
-/// endfuser_msgs/VehicleControl (msg/msg/VehicleControl.msg), field-compatible with
-/// carla_msgs/CarlaEgoVehicleControl.
+/// carla_msgs/msg/CarlaEgoVehicleControl (msg/carla_msgs/msg/CarlaEgoVehicleControl.msg): what carla-ros-bridge
+/// takes on `/carla/<role_name>/vehicle_control_cmd`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct VehicleControl {
+pub struct CarlaEgoVehicleControl {
     pub header: Header,
     pub throttle: f32,
     pub steer: f32,
@@ -383,7 +383,7 @@ mod tests {
     }
 
     fn check<T: Serialize + Default>(file: &str) {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("msg/msg").join(file);
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("msg").join(file);
         let msg = msg_fields(&std::fs::read_to_string(&path).unwrap());
         let st = struct_fields(&T::default());
         let msg: Vec<(String, &str)> = msg.iter().map(|(t, n)| (n.clone(), kind_of_msg_type(t))).collect();
@@ -392,7 +392,7 @@ mod tests {
 
     #[test]
     fn custom_structs_match_msg_files() {
-        check::<TrajectoryCandidates>("TrajectoryCandidates.msg");
-        check::<VehicleControl>("VehicleControl.msg");
+        check::<TrajectoryCandidates>("msg/TrajectoryCandidates.msg");
+        check::<CarlaEgoVehicleControl>("carla_msgs/msg/CarlaEgoVehicleControl.msg");
     }
 }

@@ -113,10 +113,10 @@ impl Dynamic {
     }
 }
 
-/// The control outputs and the gate that decides them. Only this publishes VehicleControl and Twist.
+/// The control outputs and the gate that decides them. Only this publishes the control and the Twist.
 struct ControlOut {
     gate: Mutex<Gate>,
-    vehicle_control: Publisher<VehicleControl>,
+    vehicle_control: Publisher<CarlaEgoVehicleControl>,
     cmd_vel: Publisher<Twist>,
     base: String,
     clock: Arc<NodeClock>,
@@ -125,7 +125,7 @@ struct ControlOut {
 impl ControlOut {
     fn publish(&self, c: &Command, stamp: Time) {
         let header = Header { stamp, frame_id: self.base.clone() };
-        if let Err(e) = self.vehicle_control.publish(VehicleControl { header, throttle: c.throttle, steer: c.steer, brake: c.brake, ..Default::default() }) {
+        if let Err(e) = self.vehicle_control.publish(CarlaEgoVehicleControl { header, throttle: c.throttle, steer: c.steer, brake: c.brake, ..Default::default() }) {
             log::debug!("vehicle_control publish: {e:?}");
         }
         let _ = self.cmd_vel.publish(Twist { linear: Vector3 { x: c.linear_x, ..Default::default() }, angular: Vector3 { z: c.angular_z, ..Default::default() } });
@@ -496,7 +496,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let clock = Arc::new(NodeClock { sim: params.use_sim_time, sim_ns: Default::default() });
     let control = Arc::new(ControlOut {
         gate: Mutex::new(Gate::default()),
-        vehicle_control: node.create_publisher(&topic(&node, "~/vehicle_control", "endfuser_msgs", "VehicleControl", &CONTROL_QOS)?, None)?,
+        vehicle_control: node.create_publisher(&topic(&node, &params.topic_control, "carla_msgs", "CarlaEgoVehicleControl", &CONTROL_QOS)?, None)?,
         cmd_vel: node.create_publisher(&topic(&node, "~/cmd_vel", "geometry_msgs", "Twist", &CONTROL_QOS)?, None)?,
         base: params.base_frame.clone(),
         clock: clock.clone(),

@@ -83,6 +83,9 @@ pub struct NodeParams {
     pub topic_speed: String,
     #[serde(rename = "topics.odometry")]
     pub topic_odometry: String,
+    /// The control output: carla-ros-bridge's control topic for the `ego_vehicle` role by default.
+    #[serde(rename = "topics.control")]
+    pub topic_control: String,
 }
 
 impl Default for NodeParams {
@@ -127,6 +130,7 @@ impl Default for NodeParams {
             topic_route: "/carla/ego_vehicle/waypoints".into(),
             topic_speed: "/carla/ego_vehicle/speedometer".into(),
             topic_odometry: "/carla/ego_vehicle/odometry".into(),
+            topic_control: "/carla/ego_vehicle/vehicle_control_cmd".into(),
         }
     }
 }
@@ -321,6 +325,7 @@ pub const SPECS: &[ParamSpec] = &[
     p("topics.route", TOPIC, "nav_msgs/Path"),
     p("topics.speed", TOPIC, "std_msgs/Float32"),
     p("topics.odometry", TOPIC, "nav_msgs/Odometry"),
+    p("topics.control", TOPIC, "output: carla_msgs/CarlaEgoVehicleControl"),
 ];
 
 /// The parameter table of the README, from [`SPECS`] and the defaults (a test keeps the README equal to it).

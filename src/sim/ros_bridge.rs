@@ -1,7 +1,7 @@
 //! `endfuser sim drive`: the synthetic world as a ROS 2 node, standing in for CARLA + carla-ros-bridge in
 //! synchronous mode. Each 20 Hz tick it publishes `/clock`, the speedometer, odometry, the LiDAR sweep and the
 //! camera image (bgra8) on the bridge's topics, all stamped with the tick's sim time, then waits for a
-//! VehicleControl stamped at or after that time (the endfuser node stamps its control with the sensor stamp) and
+//! CarlaEgoVehicleControl stamped at or after that time (the endfuser node stamps its control with the sensor stamp) and
 //! steps the world with it. A tick not answered within a second is published again (an agent that joined late,
 //! a lost message); one not answered within `control_timeout_s` brakes and counts as missed. The route goes out once, latched, on `/carla/ego_vehicle/waypoints`. At the end the
 //! leaderboard score is written as JSON.
@@ -57,7 +57,8 @@ impl Default for SimNodeParams {
             lidar_noise: 0.0,
             camera_noise: 0.0,
             result_file: String::new(),
-            topic_control: "/carla/ego_vehicle/vehicle_control_cmd".into(),
+            // The planning node's default, so that the two meet without remapping.
+            topic_control: crate::ros::params::NodeParams::default().topic_control,
         }
     }
 }
@@ -122,7 +123,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let cam_pub = node.create_publisher::<M::Image>(&topic(&node, "/carla/ego_vehicle/rgb_front/image", "sensor_msgs", "Image", &sensor)?, None)?;
     let latched = qos(true, 1).durability(Durability::TransientLocal);
     let route_pub = node.create_publisher::<M::Path>(&topic(&node, "/carla/ego_vehicle/waypoints", "nav_msgs", "Path", &latched)?, None)?;
-    let control_sub = node.create_subscription::<M::VehicleControl>(&topic(&node, &p.topic_control, "endfuser_msgs", "VehicleControl", &qos(true, 10))?, None)?;
+    let control_sub = node.create_subscription::<M::CarlaEgoVehicleControl>(&topic(&node, &p.topic_control, "carla_msgs", "CarlaEgoVehicleControl", &qos(true, 10))?, None)?;
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let (summary, stats) = rt.block_on(async {

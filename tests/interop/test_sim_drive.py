@@ -1,7 +1,7 @@
 """`endfuser sim drive` (the world as a ROS 2 node in CARLA's synchronous mode) against independent peers.
 
 1. A Cyclone DDS agent subscribes to the carla-ros-bridge topics and answers every /clock tick with a
-   VehicleControl: the world steps exactly once per answered tick (0.05 s of sim time), every sensor message is
+   CarlaEgoVehicleControl: the world steps exactly once per answered tick (0.05 s of sim time), every sensor message is
    stamped with its tick, the messages decode with rosbags' definitions (bgra8 1024×256 camera, x/y/z/intensity
    cloud in the sensor frame, odometry in `map`, the latched route), and throttle moves the ego.
 2. The endfuser node closes the loop: it drives the world through the same topics (with `use_sim_time`), and every
@@ -44,7 +44,7 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
     best = rp.best_effort(10)
     rel = rp.reliable(50)
     readers = {k: peer.reader(n, ty, best if k == "clock" else rel) for k, (n, ty) in BRIDGE.items()}
-    ctrl_w = peer.writer("/carla/ego_vehicle/vehicle_control_cmd", "endfuser_msgs/msg/VehicleControl", rel)
+    ctrl_w = peer.writer("/carla/ego_vehicle/vehicle_control_cmd", "carla_msgs/msg/CarlaEgoVehicleControl", rel)
     ticks, seconds = 60, 3.0
     sim, log, result = start_sim(tmp_path, "max_seconds:=3.0", "vehicles:=2", "walkers:=0", "startup_timeout_s:=30.0")
     got = {k: [] for k in BRIDGE}
@@ -62,7 +62,7 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
             for o in got["odometry"][len(answered):]:
                 answered.append(o.header.stamp)  # a repeated tick is answered again; the sim ignores stale answers
                 hdr = T.get("std_msgs/msg/Header")(stamp=o.header.stamp, frame_id="ego_vehicle")
-                ctrl_w.write(T.get("endfuser_msgs/msg/VehicleControl")(header=hdr, throttle=1.0, steer=0.0, brake=0.0, hand_brake=False, reverse=False, gear=1, manual_gear_shift=False))
+                ctrl_w.write(T.get("carla_msgs/msg/CarlaEgoVehicleControl")(header=hdr, throttle=1.0, steer=0.0, brake=0.0, hand_brake=False, reverse=False, gear=1, manual_gear_shift=False))
             time.sleep(0.002)
         assert sim.wait(10) == 0, "".join(log)
         # The last tick's samples (a 1 MB image among them) can still sit in the readers when the sim exits.
@@ -118,8 +118,8 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
 
 def test_the_endfuser_node_drives_the_world_closed_loop(tmp_path):
     sim, slog, result = start_sim(tmp_path, "max_seconds:=2.0", "vehicles:=2", "walkers:=0", "startup_timeout_s:=60.0", "control_timeout_s:=10.0")
-    node, nlog = rp.start_node("-p", "init_random_preset:=lite", "-p", "use_sim_time:=true", "-p", "torch_threads:=1",
-                               "-r", "~/vehicle_control:=/carla/ego_vehicle/vehicle_control_cmd")
+    # No remapping: the node publishes carla-ros-bridge's control type on its topic, which the world subscribes to.
+    node, nlog = rp.start_node("-p", "init_random_preset:=lite", "-p", "use_sim_time:=true", "-p", "torch_threads:=1")
     try:
         assert sim.wait(240) == 0, "".join(slog[-30:])
     finally:
