@@ -4,6 +4,10 @@ mod cli;
 use clap::Parser;
 
 fn main() -> anyhow::Result<()> {
-    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
-    cli::run(cli::Cli::parse())
+    let cli = cli::Cli::parse();
+    // The node sets up its own logging from `--ros-args --log-level`.
+    if !cli.is_node() {
+        endfuser::ros::logging::init(&Default::default());
+    }
+    cli::run(cli)
 }

@@ -231,24 +231,26 @@ class Peer:
 NODE_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "RUST_LOG": "warn,rustdds=error", "ROS_DISTRO": "jazzy"}
 
 
-def start_process(args):
-    """A process with loopback-only discovery (NODE_ENV); returns it and its (growing) list of output lines."""
-    proc = subprocess.Popen([str(a) for a in args], env={**os.environ, **NODE_ENV},
+def start_process(args, env=None):
+    """A process with loopback-only discovery (NODE_ENV, then `env`; a None value unsets); returns it and its
+    (growing) list of output lines."""
+    full = {**os.environ, **NODE_ENV, **(env or {})}
+    proc = subprocess.Popen([str(a) for a in args], env={k: v for k, v in full.items() if v is not None},
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     log = []
     threading.Thread(target=lambda: [log.append(line) for line in proc.stdout], daemon=True).start()
     return proc, log
 
 
-def start_node(*ros_args):
+def start_node(*ros_args, env=None):
     """The node binary with loopback-only discovery; returns the process and its (growing) log lines."""
-    return start_process([NODE, "--ros-args", *ros_args])
+    return start_process([NODE, "--ros-args", *ros_args], env)
 
 
-def start_node_ready(peer, *ros_args, timeout=30.0):
+def start_node_ready(peer, *ros_args, timeout=30.0, env=None):
     """`start_node`, then wait until `peer` has the node's first /diagnostics; fails (with the node's log) if the
     node exits or stays silent for `timeout` s."""
-    node, log = start_node(*ros_args)
+    node, log = start_node(*ros_args, env=env)
     deadline = time.monotonic() + timeout
     while not peer.take("diagnostics") and time.monotonic() < deadline:
         assert node.poll() is None, "node exited:\n" + "".join(log)

@@ -55,6 +55,12 @@ enum Cmd {
     },
 }
 
+impl Cli {
+    pub fn is_node(&self) -> bool {
+        matches!(self.cmd, Cmd::Node { .. })
+    }
+}
+
 pub fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Infer(a) => infer::run(a),

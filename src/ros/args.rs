@@ -11,6 +11,10 @@ pub struct RosArgs {
     /// (name, YAML-parsed value) overrides, applied after the params files.
     pub params: Vec<(String, serde_yaml::Value)>,
     pub params_files: Vec<PathBuf>,
+    /// `--log-level` values in order (`LEVEL` or `LOGGER:=LEVEL`; see [`super::logging::LogLevels`]).
+    pub log_levels: Vec<String>,
+    /// `--disable-rosout-logs`: records go to stderr only.
+    pub disable_rosout: bool,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -53,10 +57,13 @@ impl RosArgs {
                         _ => out.remaps.push((from.to_string(), to.to_string())),
                     }
                 }
-                "--log-level" | "--enclave" => {
-                    value(&a)?; // accepted for compatibility; logging follows RUST_LOG
+                "--log-level" => out.log_levels.push(value(&a)?),
+                "--enclave" => {
+                    value(&a)?; // accepted for compatibility: no DDS Security here
                 }
-                "--disable-rosout-logs" | "--disable-stdout-logs" | "--enable-rosout-logs" | "--enable-stdout-logs" => {}
+                "--disable-rosout-logs" => out.disable_rosout = true,
+                "--enable-rosout-logs" => out.disable_rosout = false,
+                "--disable-stdout-logs" | "--enable-stdout-logs" => {}
                 other => return Err(ArgsError::Unknown(other.to_string())),
             }
         }
@@ -64,26 +71,36 @@ impl RosArgs {
     }
 }
 
-/// Topic name resolution (rcl rules, simplified): `~/x` → `<ns>/<node>/x`, `x` → `<ns>/x`, `/x` stays; then the
-/// first remap whose `from` equals the name as written or as resolved wins.
-pub fn resolve_topic(name: &str, namespace: &str, node: &str, remaps: &[(String, String)]) -> String {
+/// A topic name as rcl expands it: `~/x` → `<ns>/<node>/x`, `x` → `<ns>/x`, `/x` stays.
+fn expand(name: &str, namespace: &str, node: &str) -> String {
     let ns = namespace.trim_end_matches('/');
-    let resolve = |n: &str| -> String {
-        if let Some(rest) = n.strip_prefix("~/") {
-            format!("{ns}/{node}/{rest}")
-        } else if n.starts_with('/') {
-            n.to_string()
-        } else {
-            format!("{ns}/{n}")
-        }
-    };
-    let resolved = resolve(name);
-    for (from, to) in remaps {
-        if from == name || resolve(from) == resolved {
-            return resolve(to);
-        }
+    if let Some(rest) = name.strip_prefix("~/") {
+        format!("{ns}/{node}/{rest}")
+    } else if name.starts_with('/') {
+        name.to_string()
+    } else {
+        format!("{ns}/{name}")
     }
-    resolved
+}
+
+/// Whether remap rule `from` applies to topic `name`: it equals the name as written or as expanded.
+fn remap_applies(from: &str, name: &str, namespace: &str, node: &str) -> bool {
+    from == name || expand(from, namespace, node) == expand(name, namespace, node)
+}
+
+/// Topic name resolution (rcl rules, simplified): the name expanded ([`expand`]), then the first remap whose `from`
+/// equals the name as written or as expanded wins.
+pub fn resolve_topic(name: &str, namespace: &str, node: &str, remaps: &[(String, String)]) -> String {
+    match remaps.iter().find(|(from, _)| remap_applies(from, name, namespace, node)) {
+        Some((_, to)) => expand(to, namespace, node),
+        None => expand(name, namespace, node),
+    }
+}
+
+/// The remap rules that apply to none of `names` (the topic names as the node writes them): a rule that names no
+/// topic of the node is almost always a typo, or a `~` that the shell expanded.
+pub fn unused_remaps<'a>(names: &[String], namespace: &str, node: &str, remaps: &'a [(String, String)]) -> Vec<&'a (String, String)> {
+    remaps.iter().filter(|(from, _)| !names.iter().any(|n| remap_applies(from, n, namespace, node))).collect()
 }
 
 #[cfg(test)]
@@ -112,6 +129,20 @@ mod tests {
         assert_eq!(RosArgs::parse(args("x --ros-args -p")), Err(ArgsError::MissingValue("-p".into())));
         assert!(matches!(RosArgs::parse(args("x --ros-args -p lambda")), Err(ArgsError::BadAssignment { .. })));
         assert_eq!(RosArgs::parse(args("x --ros-args --bogus")), Err(ArgsError::Unknown("--bogus".into())));
+    }
+
+    #[test]
+    fn remap_rules_that_name_no_topic_are_found() {
+        let names: Vec<String> = ["~/cmd_vel", "/carla/ego_vehicle/lidar", "/diagnostics"].map(String::from).to_vec();
+        let rules: Vec<(String, String)> = [("~/cmd_vel", "/x"), ("/planning/endfuser/cmd_vel", "/y"), ("/root/cmd_vel", "/z"), ("/carla/ego_vehicle/lidar", "/l"), ("lidar", "/w")]
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+            .to_vec();
+        // `~/cmd_vel` as written and expanded, and the absolute LiDAR name apply; a shell-expanded `~` and a relative
+        // name that expands elsewhere do not.
+        let unused: Vec<&str> = unused_remaps(&names, "/planning", "endfuser", &rules).iter().map(|r| r.0.as_str()).collect();
+        assert_eq!(unused, vec!["/root/cmd_vel", "lidar"]);
+        let a = RosArgs::parse(args("x --ros-args --log-level warn --log-level rustdds:=info --disable-rosout-logs")).unwrap();
+        assert_eq!((a.log_levels, a.disable_rosout), (vec!["warn".to_string(), "rustdds:=info".to_string()], true));
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! (sync, latest-wins slot, counters) and the node itself.
 pub mod args;
 pub mod fuzz;
+pub mod logging;
 pub mod msgs;
 pub mod node;
 pub mod param_server;

@@ -2,7 +2,8 @@
 //! slot → the inference thread (owns the model; tch tensors are not `Sync`) → the control gate, then the other
 //! outputs from their own thread. The 20 Hz control loop asks the gate every period, so a stale input, a stale or
 //! failed plan, or shutdown is a brake; diagnostics go out at 1 Hz; parameters are served under their contracts.
-use super::args::{resolve_topic, RosArgs};
+use super::args::{resolve_topic, unused_remaps, RosArgs};
+use super::logging::{self, LogLevels};
 use super::msgs::*;
 use super::param_server::ParamServer;
 use super::params::NodeParams;
@@ -467,6 +468,11 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let ros = RosArgs::parse(argv).context("--ros-args")?;
     let node_name = ros.node_name.clone().unwrap_or_else(|| "endfuser".into());
     let namespace = ros.namespace.clone().unwrap_or_else(|| "/".into());
+    let mut levels = LogLevels::default();
+    for l in &ros.log_levels {
+        levels.apply(l, &node_name).context("--ros-args")?;
+    }
+    logging::init(&levels);
     let fq = format!("{}/{}", namespace.trim_end_matches('/'), node_name);
     let params = NodeParams::load(&ros, &node_name, &fq)?;
 
@@ -483,9 +489,16 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     // ROS side.
     let ctx = ros_context()?;
     let dyn_shared = Arc::new(Mutex::new(dynamic));
-    let opts = NodeOptions::new().enable_rosout(true).start_parameter_services(false);
+    // The node's own /rosout writer (ros::logging), with rcl's QoS; ros2-client's keeps only the last record.
+    let opts = NodeOptions::new().enable_rosout(false).start_parameter_services(false);
     let mut node = ctx.new_node(NodeName::new(&namespace, &node_name).map_err(|e| anyhow::anyhow!("node name: {e:?}"))?, opts).map_err(|e| anyhow::anyhow!("creating node: {e:?}"))?;
+    if !ros.disable_rosout {
+        let t = node.create_topic(&Name::parse("/rosout").map_err(|e| anyhow::anyhow!("{e:?}"))?, MessageTypeName::new("rcl_interfaces", "Log"), &logging::ROSOUT_QOS)?;
+        logging::attach_rosout(node.create_publisher(&t, None)?, logging::logger_name(&namespace, &node_name));
+    }
+    let names = std::cell::RefCell::new(Vec::<String>::new());
     let topic = |node: &Node, name: &str, pkg: &str, ty: &str, qos: &QosProfile| -> Result<ros2_client::dds::rustdds::Topic> {
+        names.borrow_mut().push(name.to_string());
         let full = resolve_topic(name, &namespace, &node_name, &ros.remaps);
         let n = Name::parse(&full).map_err(|e| anyhow::anyhow!("topic `{full}`: {e:?}"))?;
         log::info!("{name} → {full} ({pkg}/{ty})");
@@ -523,6 +536,11 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         None
     };
 
+    for (from, to) in unused_remaps(&names.borrow(), &namespace, &node_name, &ros.remaps) {
+        let home = std::env::var("HOME").ok().filter(|h| !h.is_empty() && from.starts_with(h.as_str()));
+        let hint = if home.is_some() { " (did the shell expand `~`? quote the rule: -r '~/...:=...')" } else { "" };
+        log::warn!("remap rule `{from}:={to}` matches no topic of this node{hint}; its topics: {}", names.borrow().join(", "));
+    }
     let shared = Arc::new(Shared::new(&params));
     let injected = Arc::new(Mutex::new(Injected::default()));
     let param_server = parameter_server(&ctx, &mut node, &params, &fq, clock.clone(), dyn_shared.clone())?;
