@@ -28,6 +28,15 @@ if ! command -v unshare >/dev/null || ! command -v ip >/dev/null; then
   apt-get update -qq && apt-get install -y -qq iproute2 util-linux >/dev/null
 fi
 
+# Fast DDS (the DDS of ROS 2's default RMW) and its code generator, for the peer of tests/interop/test_fastdds.py.
+if ! command -v fastddsgen >/dev/null || ! command -v cmake >/dev/null || ! command -v g++ >/dev/null \
+   || [ ! -e /usr/include/fastdds/dds/domain/DomainParticipant.hpp ]; then
+  echo "[setup] installing libfastrtps-dev fastddsgen cmake g++"
+  apt-get update -qq && apt-get install -y -qq libfastrtps-dev fastddsgen cmake g++ >/dev/null
+fi
+echo "[setup] building the Fast DDS peer (target/fastdds_peer/)"
+tests/interop/fastdds/build.sh >/dev/null
+
 source launch_scripts/env.sh
 echo "[setup] cargo build --release"
 cargo build --release --locked 2>&1 | grep -v "^\s*Compiling\|^\s*Fresh" || true

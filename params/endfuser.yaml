@@ -31,8 +31,11 @@
     hardware_id: endfuser
     use_sim_time: false
     lidar:
-      extrinsics: [0.0, 0.0, 2.5, 0.0, 0.0, 0.0]   # LiDAR -> base_link x, y, z, roll, pitch, yaw
+      extrinsics: [0.0, 0.0, 2.5, 0.0, 0.0, 0.0]   # LiDAR -> base_link x, y, z, roll, pitch, yaw (unless TF has it)
+      frame_id: ego_vehicle/lidar   # TF's mount of this frame wins over extrinsics
       merge_previous_sweep: false
+    camera:
+      frame_id: ego_vehicle/rgb_front
     route:
       min_distance: 7.5
       max_distance: 50.0

@@ -151,6 +151,11 @@ impl Pipeline {
         }
     }
 
+    /// The LiDAR's mount in `base_link` for the frames from now on (the node takes it from TF when TF has it).
+    pub fn set_lidar_to_base(&mut self, lidar_to_base: nalgebra::Isometry3<f32>) {
+        self.lidar_pre.set_sensor_to_base(lidar_to_base);
+    }
+
     pub fn run(&mut self, frame: &SensorFrame) -> Result<FrameResult, PipelineError> {
         if !frame.speed.is_finite() {
             return Err(PipelineError::NonFinite("ego speed"));

@@ -228,6 +228,12 @@ impl LidarPreprocessor {
         Self { sensor_to_base: cfg.extrinsics.isometry(), cfg, current: Vec::new(), previous: Vec::new(), previous_pose: None, bev: vec![0.0; n * n] }
     }
 
+    /// The sensor's mount in `base_link` for the clouds from now on (e.g. from TF), instead of the configured
+    /// extrinsics.
+    pub fn set_sensor_to_base(&mut self, sensor_to_base: Isometry3<f32>) {
+        self.sensor_to_base = sensor_to_base;
+    }
+
     pub fn config(&self) -> &LidarConfig {
         &self.cfg
     }

@@ -121,14 +121,14 @@ pub fn seeds(name: &str) -> Vec<Vec<u8>> {
             p[..4].copy_from_slice(&(i as f32 * 0.5 + 3.0).to_le_bytes());
             p[8..12].copy_from_slice(&(-1.5f32).to_le_bytes());
         }
-        PointCloud2 { header: header("lidar"), height: 1, width: n, fields: xyz(step), is_bigendian: false, point_step: step, row_step: n * step, data, is_dense: true }
+        PointCloud2 { header: header("ego_vehicle/lidar"), height: 1, width: n, fields: xyz(step), is_bigendian: false, point_step: step, row_step: n * step, data, is_dense: true }
     };
     let pose = |x: f64| Pose { position: Point { x, y: 2.0, z: 0.0 }, orientation: Quaternion::from_yaw(0.3) };
     match name {
         "image" => vec![
-            encode(&Image { header: header("cam"), height: 4, width: 8, encoding: "bgra8".into(), is_bigendian: 0, step: 32, data: (0..128).map(|i| i as u8).collect() }),
-            encode(&Image { header: header("cam"), height: 3, width: 5, encoding: "rgb8".into(), is_bigendian: 0, step: 16, data: vec![7; 48] }),
-            encode(&Image { header: header("cam"), height: 2, width: 2, encoding: "mono8".into(), is_bigendian: 0, step: 2, data: vec![1, 2, 3, 4] }),
+            encode(&Image { header: header("ego_vehicle/rgb_front"), height: 4, width: 8, encoding: "bgra8".into(), is_bigendian: 0, step: 32, data: (0..128).map(|i| i as u8).collect() }),
+            encode(&Image { header: header("ego_vehicle/rgb_front"), height: 3, width: 5, encoding: "rgb8".into(), is_bigendian: 0, step: 16, data: vec![7; 48] }),
+            encode(&Image { header: header("ego_vehicle/rgb_front"), height: 2, width: 2, encoding: "mono8".into(), is_bigendian: 0, step: 2, data: vec![1, 2, 3, 4] }),
         ],
         "point_cloud" => vec![encode(&cloud(6, 16)), encode(&cloud(3, 12))],
         "odometry" => vec![encode(&Odometry {

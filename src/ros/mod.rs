@@ -3,6 +3,7 @@
 pub mod args;
 pub mod fuzz;
 pub mod logging;
+pub mod tf;
 pub mod msgs;
 pub mod node;
 pub mod param_server;

@@ -530,6 +530,9 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let speed_sub = node.create_subscription::<Float32>(&topic(&node, &params.topic_speed, "std_msgs", "Float32", &SENSOR_QOS)?, None)?;
     let clock_sub = node.create_subscription::<Clock>(&topic(&node, "/clock", "rosgraph_msgs", "Clock", &SENSOR_QOS)?, None)?;
     let odom_sub = node.create_subscription::<Odometry>(&topic(&node, &params.topic_odometry, "nav_msgs", "Odometry", &SENSOR_QOS)?, None)?;
+    // tf2's QoS: /tf reliable keep-last 100; /tf_static reliable, transient local (latched mounts).
+    let tf_sub = node.create_subscription::<TFMessage>(&topic(&node, "/tf", "tf2_msgs", "TFMessage", &reliable(100))?, None)?;
+    let tf_static_sub = node.create_subscription::<TFMessage>(&topic(&node, "/tf_static", "tf2_msgs", "TFMessage", &reliable(100).durability(Durability::TransientLocal))?, None)?;
     let inject_sub = if params.test_fault_injection {
         Some(node.create_subscription::<StringMsg>(&topic(&node, "~/test_only/inject_fault", "std_msgs", "String", &reliable(10))?, None)?)
     } else {
@@ -571,6 +574,8 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         subscribe!(route_sub, "route", |m, sh| sh.on_route(m));
         subscribe!(speed_sub, "speed", |m, sh| sh.on_speed(m));
         subscribe!(odom_sub, "odometry", |m, sh| sh.on_odometry(m));
+        subscribe!(tf_sub, "tf", |m, sh| sh.on_tf(m));
+        subscribe!(tf_static_sub, "tf_static", |m, sh| sh.on_tf(m));
         {
             // Stamps follow /clock under use_sim_time; the clock's health is an input of its own.
             let c = clock.clone();
@@ -664,6 +669,7 @@ fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, side: &Side
             sh.set_busy(false);
             continue; // rejected at receive time already
         };
+        pipe.set_lidar_to_base(sh.lidar_mount(&cloud.header.frame_id, &img.header.frame_id));
         let frame = SensorFrame {
             image: ImageView { width: img.width, height: img.height, step: img.step, encoding, data: &img.data },
             cloud: super::state::cloud_view(cloud, &fields),

@@ -49,6 +49,13 @@ pub struct NodeParams {
     /// LiDAR → base_link: [x, y, z, roll, pitch, yaw] (m, rad).
     #[serde(rename = "lidar.extrinsics")]
     pub lidar_extrinsics: Vec<f64>,
+    /// The LiDAR's frame: clouds in it use `lidar.extrinsics` unless TF places it; clouds in a frame TF does not
+    /// place in a vehicle frame are malformed.
+    #[serde(rename = "lidar.frame_id")]
+    pub lidar_frame: String,
+    /// The camera's frame, checked the same way (the model sees the image as it is; TF only reports the mount).
+    #[serde(rename = "camera.frame_id")]
+    pub camera_frame: String,
     #[serde(rename = "lidar.merge_previous_sweep")]
     pub lidar_merge_previous_sweep: bool,
     /// TF++'s creep override: after this long standing still (s, by the sensor stamps) drive on for 1 s unless
@@ -115,6 +122,8 @@ impl Default for NodeParams {
             hardware_id: "endfuser".into(),
             use_sim_time: false,
             lidar_extrinsics: vec![0.0, 0.0, 2.5, 0.0, 0.0, 0.0],
+            lidar_frame: "ego_vehicle/lidar".into(),
+            camera_frame: "ego_vehicle/rgb_front".into(),
             lidar_merge_previous_sweep: false,
             creep_after_s: 55.0,
             creep_reset_m: 0.0,
@@ -310,6 +319,8 @@ pub const SPECS: &[ParamSpec] = &[
     p("hardware_id", ANY_STR, "diagnostics hardware_id"),
     p("use_sim_time", Contract::Bool, "stamp outputs with /clock; a stopped or backwards /clock makes the inputs stale"),
     p("lidar.extrinsics", Contract::Doubles { len: 6 }, "LiDAR -> base_link x, y, z, roll, pitch, yaw (m, rad)"),
+    p("lidar.frame_id", ANY_STR, "the LiDAR frame; TF's mount of it wins over lidar.extrinsics"),
+    p("camera.frame_id", ANY_STR, "the camera frame"),
     p("lidar.merge_previous_sweep", Contract::Bool, "merge the previous half sweep, moved by odometry"),
     p("creep_after_s", Contract::Double { min: 0.0, max: 3600.0 }, "TF++ creep after standing this long (s); 0 = off"),
     p("creep_reset_m", Contract::Double { min: 0.0, max: 1000.0 }, "metres driven before the creep clock restarts"),

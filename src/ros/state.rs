@@ -5,6 +5,7 @@
 use super::msgs::*;
 use super::params::NodeParams;
 use super::safety::InferenceActivity;
+use super::tf::TfBuffer;
 use crate::frames::XyRos;
 use crate::planning::route_target;
 use crate::preprocess::{CloudView, Encoding, ImageView, PointField as PF, Pose2, PreprocessError};
@@ -101,6 +102,28 @@ pub struct Shared {
     activity: Mutex<InferenceActivity>,
     clock: std::sync::OnceLock<Box<dyn Fn() -> f64 + Send + Sync>>,
     epoch: Instant,
+    tf: Mutex<TfBuffer>,
+    lidar_frame: String,
+    camera_frame: String,
+    lidar_param: nalgebra::Isometry3<f64>,
+    mounts: Mutex<Mounts>,
+}
+
+/// Where the sensors' mounts came from, for the diagnostics.
+#[derive(Debug, Default, Clone)]
+struct Mounts {
+    lidar: Option<(&'static str, nalgebra::Isometry3<f64>)>,
+    camera: Option<nalgebra::Isometry3<f64>>,
+}
+
+/// The TF++ camera rig in REP-103 `base_link` (x forward, y left): what the model was trained with.
+const TFPP_CAMERA_ROS: [f64; 3] = [crate::dataset::CAMERA_POS[0], -crate::dataset::CAMERA_POS[1], crate::dataset::CAMERA_POS[2]];
+
+/// x, y, z, roll, pitch, yaw of an isometry, as the `lidar.extrinsics` parameter writes them.
+fn xyz_rpy(iso: &nalgebra::Isometry3<f64>) -> String {
+    let t = iso.translation.vector;
+    let (r, p, y) = iso.rotation.euler_angles();
+    format!("[{:.3}, {:.3}, {:.3}, {r:.4}, {p:.4}, {y:.4}]", t.x, t.y, t.z)
 }
 
 /// Per-topic size limits (parameters `limits.*`).
@@ -167,7 +190,47 @@ impl Shared {
             activity: Mutex::default(),
             clock: std::sync::OnceLock::new(),
             epoch: Instant::now(),
+            tf: Mutex::default(),
+            lidar_frame: p.lidar_frame.trim_start_matches('/').to_string(),
+            camera_frame: p.camera_frame.trim_start_matches('/').to_string(),
+            lidar_param: {
+                let e = &p.lidar_extrinsics;
+                let iso = crate::preprocess::lidar::Extrinsics { translation: [e[0], e[1], e[2]], rpy: [e[3], e[4], e[5]] }.isometry();
+                nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(iso.translation.vector.cast::<f64>()), iso.rotation.cast::<f64>())
+            },
+            mounts: Mutex::default(),
         }
+    }
+
+    /// `/tf` and `/tf_static`: a transform that cannot be one is malformed; the rest of its message is kept.
+    pub fn on_tf(&self, m: TFMessage) {
+        let errors = lock(&self.tf).update(&m);
+        for e in errors {
+            self.malformed("tf", "bad_transform", &e.to_string());
+        }
+    }
+
+    /// A sensor message's frame must be the configured one or a frame TF places in a vehicle frame.
+    fn frame_check(&self, frame_id: &str, configured: &str, what: &str) -> Result<(), (&'static str, String)> {
+        let f = frame_id.trim_start_matches('/');
+        if f == configured || lock(&self.tf).lookup_any(&self.vehicle_frames, f).is_some() {
+            return Ok(());
+        }
+        Err(("frame_id", format!("{what} frame `{frame_id}` is neither {what}.frame_id (`{configured}`) nor placed by /tf in a vehicle frame {:?}", self.vehicle_frames)))
+    }
+
+    /// The LiDAR's mount in `base_link` for a cloud in `frame_id`: TF's when TF places the frame in a vehicle frame,
+    /// else `lidar.extrinsics`. Also the camera's from TF, for the diagnostics.
+    pub fn lidar_mount(&self, frame_id: &str, camera_frame_id: &str) -> nalgebra::Isometry3<f32> {
+        let tf = lock(&self.tf);
+        let (source, iso) = match tf.lookup_any(&self.vehicle_frames, frame_id) {
+            Some((_, iso)) => ("tf", iso),
+            None => ("parameter", self.lidar_param),
+        };
+        let camera = tf.lookup_any(&self.vehicle_frames, camera_frame_id).map(|(_, iso)| iso);
+        drop(tf);
+        *lock(&self.mounts) = Mounts { lidar: Some((source, iso)), camera };
+        nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(iso.translation.vector.cast::<f32>()), iso.rotation.cast::<f32>())
     }
 
     /// Replace the monotonic clock (seconds); for tests that drive time by hand.
@@ -210,7 +273,8 @@ impl Shared {
             return Err(("bad_flag", format!("is_bigendian={} is not 0 or 1", m.is_bigendian)));
         }
         ImageView { width: m.width, height: m.height, step: m.step, encoding, data: &m.data }.validate().map_err(|e| (e.class(), e.to_string()))?;
-        stamp_check(&m.header)
+        stamp_check(&m.header)?;
+        self.frame_check(&m.header.frame_id, &self.camera_frame, "camera")
     }
 
     pub fn check_lidar(&self, m: &PointCloud2) -> Result<(), (&'static str, String)> {
@@ -222,7 +286,8 @@ impl Shared {
             return Err(("zero_point_step", "point_step is 0".into()));
         }
         fields_view(m, |view| view.validate()).map_err(|e| (e.class(), e.to_string()))?;
-        stamp_check(&m.header)
+        stamp_check(&m.header)?;
+        self.frame_check(&m.header.frame_id, &self.lidar_frame, "lidar")
     }
 
     pub fn on_camera(&self, m: Image) {
@@ -596,6 +661,18 @@ impl Shared {
             values.push(kv(&format!("malformed.{t}"), n.to_string()));
         }
         values.push(kv("failsafe_brake_ticks", s.failsafe_ticks.to_string()));
+        let mounts = lock(&self.mounts).clone();
+        if let Some((source, iso)) = mounts.lidar {
+            values.push(kv("lidar_extrinsics_source", source.into()));
+            values.push(kv("lidar_extrinsics", xyz_rpy(&iso)));
+        }
+        values.push(kv("camera_extrinsics_source", if mounts.camera.is_some() { "tf" } else { "none (the TF++ rig is assumed)" }.into()));
+        if let Some(c) = mounts.camera {
+            values.push(kv("camera_extrinsics", xyz_rpy(&c)));
+            // The model knows only the camera it was trained with: a mount elsewhere changes what it sees.
+            let off = (c.translation.vector - nalgebra::Vector3::from(TFPP_CAMERA_ROS)).norm();
+            values.push(kv("camera_offset_from_trained_rig_m", format!("{off:.3}")));
+        }
         let (lvl, msg) = if !stale.is_empty() {
             (DiagnosticStatus::ERROR, format!("stale or missing: {} (braking)", stale.join(", ")))
         } else if malformed_total > 0 {
@@ -650,12 +727,69 @@ mod tests {
     use super::*;
 
     fn img(t: f64) -> Image {
-        Image { header: Header { stamp: Time::from_secs_f64(t), frame_id: "cam".into() }, height: 1, width: 1, encoding: "rgb8".into(), step: 3, data: vec![1, 2, 3], ..Default::default() }
+        Image { header: Header { stamp: Time::from_secs_f64(t), frame_id: "ego_vehicle/rgb_front".into() }, height: 1, width: 1, encoding: "rgb8".into(), step: 3, data: vec![1, 2, 3], ..Default::default() }
     }
 
     fn cloud(t: f64) -> PointCloud2 {
         let fields = ["x", "y", "z"].iter().enumerate().map(|(i, n)| PointField { name: n.to_string(), offset: 4 * i as u32, datatype: 7, count: 1 }).collect();
-        PointCloud2 { header: Header { stamp: Time::from_secs_f64(t), frame_id: "lidar".into() }, height: 1, width: 1, fields, point_step: 12, row_step: 12, data: vec![0; 12], ..Default::default() }
+        PointCloud2 { header: Header { stamp: Time::from_secs_f64(t), frame_id: "ego_vehicle/lidar".into() }, height: 1, width: 1, fields, point_step: 12, row_step: 12, data: vec![0; 12], ..Default::default() }
+    }
+
+    fn mount(parent: &str, child: &str, xyz: [f64; 3], rpy: [f64; 3]) -> TransformStamped {
+        let q = nalgebra::UnitQuaternion::from_euler_angles(rpy[0], rpy[1], rpy[2]);
+        TransformStamped {
+            header: Header { frame_id: parent.into(), ..Default::default() },
+            child_frame_id: child.into(),
+            transform: Transform { translation: Vector3 { x: xyz[0], y: xyz[1], z: xyz[2] }, rotation: Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } },
+        }
+    }
+
+    #[test]
+    fn a_lidar_mount_on_tf_gives_the_bev_of_the_same_mount_by_parameter() {
+        use crate::preprocess::{LidarConfig, LidarPreprocessor};
+        // An asymmetric mount: forward, to the right, yawed and rolled a little.
+        let (xyz, rpy) = ([0.7, -0.4, 2.1], [0.03, 0.0, 0.2]);
+        let by_tf = Shared::new(&NodeParams::default());
+        by_tf.on_tf(TFMessage { transforms: vec![mount("ego_vehicle", "ego_vehicle/lidar", xyz, rpy)] });
+        let by_param = Shared::new(&NodeParams { lidar_extrinsics: [xyz, rpy].concat(), ..Default::default() });
+        let default = Shared::new(&NodeParams::default());
+        // A cloud with structure in every direction: a ring of poles and a wall.
+        let pts: Vec<[f32; 3]> = (0..720)
+            .flat_map(|i| {
+                let a = i as f32 * std::f32::consts::PI / 360.0;
+                let r = 6.0 + 10.0 * ((i / 45) % 2) as f32;
+                (0..8).map(move |k| [r * a.cos(), r * a.sin(), -2.0 + 0.4 * k as f32])
+            })
+            .chain((0..400).map(|i| [12.0, -8.0 + 0.04 * i as f32, -1.0]))
+            .collect();
+        let data: Vec<u8> = pts.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
+        let fields = crate::preprocess::lidar::xyz_f32_fields();
+        let view = CloudView::unorganized(&fields, 12, &data);
+        let bev = |sh: &Shared| {
+            let mut pre = LidarPreprocessor::new(LidarConfig::default());
+            pre.set_sensor_to_base(sh.lidar_mount("ego_vehicle/lidar", "ego_vehicle/rgb_front"));
+            pre.process(&view, None).unwrap().0.to_vec()
+        };
+        let (a, b, c) = (bev(&by_tf), bev(&by_param), bev(&default));
+        let diff = |x: &[f32], y: &[f32]| x.iter().zip(y).filter(|(p, q)| p != q).count();
+        assert_eq!(diff(&a, &b), 0, "TF and parameter mounts bin the points alike");
+        assert!(diff(&a, &c) > 100, "the default mount bins them elsewhere: {} pixels differ", diff(&a, &c));
+        assert_eq!(lock(&by_tf.mounts).lidar.map(|m| m.0), Some("tf"));
+        assert_eq!(lock(&by_param.mounts).lidar.map(|m| m.0), Some("parameter"));
+        // A cloud in a frame that is neither lidar.frame_id nor placed by TF is malformed; once TF places it, it is not.
+        let mut odd = cloud(1.0);
+        odd.header.frame_id = "velodyne".into();
+        by_tf.on_lidar(odd.clone());
+        assert_eq!(lock(&by_tf.stats).malformed_by_class.get("lidar.frame_id"), Some(&1));
+        by_tf.on_tf(TFMessage { transforms: vec![mount("base_link", "velodyne", [0.0, 0.0, 1.8], [0.0; 3])] });
+        by_tf.on_lidar(odd);
+        assert_eq!(lock(&by_tf.stats).lidar_msgs, 1);
+        // A transform that cannot be one is malformed too, and changes nothing.
+        let mut bad = mount("ego_vehicle", "ego_vehicle/lidar", [0.0; 3], [0.0; 3]);
+        bad.transform.rotation.w = 3.0;
+        by_tf.on_tf(TFMessage { transforms: vec![bad] });
+        assert_eq!(lock(&by_tf.stats).malformed_by_class.get("tf.bad_transform"), Some(&1));
+        assert_eq!(bev(&by_tf), a);
     }
 
     #[test]

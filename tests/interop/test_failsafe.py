@@ -199,10 +199,10 @@ def test_malformed_matrix_each_class_counted(rig, tmp_path):
     P = peer.msg
     now = time.time_ns()
     hdr = lambda f, ns=now: peer.header(ns, f)  # noqa: E731
-    img = lambda **kw: P("sensor_msgs/msg/Image", **{**dict(header=hdr("cam"), height=4, width=8, encoding="bgra8", is_bigendian=0, step=32, data=bytes(128)), **kw})  # noqa: E731
+    img = lambda **kw: P("sensor_msgs/msg/Image", **{**dict(header=hdr("ego_vehicle/rgb_front"), height=4, width=8, encoding="bgra8", is_bigendian=0, step=32, data=bytes(128)), **kw})  # noqa: E731
     fld = lambda n, o, dt=7: P("sensor_msgs/msg/PointField", name=n, offset=o, datatype=dt, count=1)  # noqa: E731
     xyz = [fld("x", 0), fld("y", 4), fld("z", 8)]
-    cloud = lambda **kw: P("sensor_msgs/msg/PointCloud2", **{**dict(header=hdr("lidar"), height=1, width=100, fields=xyz, is_bigendian=False, point_step=12, row_step=1200, data=bytes(1200), is_dense=True), **kw})  # noqa: E731
+    cloud = lambda **kw: P("sensor_msgs/msg/PointCloud2", **{**dict(header=hdr("ego_vehicle/lidar"), height=1, width=100, fields=xyz, is_bigendian=False, point_step=12, row_step=1200, data=bytes(1200), is_dense=True), **kw})  # noqa: E731
     pt = lambda x=20.0, y=1.0, z=0.0: P("geometry_msgs/msg/Point", x=x, y=y, z=z)  # noqa: E731
     ps = lambda f="map", x=1.0: P("geometry_msgs/msg/PoseStamped", header=hdr(f), pose=P("geometry_msgs/msg/Pose", position=pt(x), orientation=P("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)))  # noqa: E731
     path = lambda f="map", poses=None: P("nav_msgs/msg/Path", header=hdr(f), poses=[ps()] if poses is None else poses)  # noqa: E731
@@ -252,6 +252,8 @@ def test_malformed_matrix_each_class_counted(rig, tmp_path):
         ("lidar", "zero_size", cloud(width=0, row_step=0, data=b"")),
         ("lidar", "zero_point_step", cloud(point_step=0)),
         ("lidar", "over_cap", cloud(width=50000, row_step=600000, data=bytes(600000))),
+        ("lidar", "frame_id", cloud(header=hdr("velodyne"))),   # neither lidar.frame_id nor placed by /tf
+        ("camera", "frame_id", img(header=hdr(""))),
         ("speed", "non_finite", P("std_msgs/msg/Float32", data=float("nan"))),
         ("speed", "out_of_range", P("std_msgs/msg/Float32", data=500.0)),
         ("target", "non_finite", P("geometry_msgs/msg/PointStamped", header=hdr("base_link"), point=pt(x=float("inf")))),

@@ -140,10 +140,10 @@ def test_malformed_messages_are_counted_and_survived(world):
     P = peer.msg
     now = time.time_ns()
     hdr = lambda f: peer.header(now, f)  # noqa: E731
-    img = lambda **kw: P("sensor_msgs/msg/Image", **{**dict(header=hdr("cam"), height=256, width=1024, encoding="bgra8", is_bigendian=0, step=4096, data=bytes(4096 * 256)), **kw})  # noqa: E731
+    img = lambda **kw: P("sensor_msgs/msg/Image", **{**dict(header=hdr("ego_vehicle/rgb_front"), height=256, width=1024, encoding="bgra8", is_bigendian=0, step=4096, data=bytes(4096 * 256)), **kw})  # noqa: E731
     field = lambda n, o, dt=7: P("sensor_msgs/msg/PointField", name=n, offset=o, datatype=dt, count=1)  # noqa: E731
     xyz = [field("x", 0), field("y", 4), field("z", 8)]
-    cloud = lambda **kw: P("sensor_msgs/msg/PointCloud2", **{**dict(header=hdr("lidar"), height=1, width=100, fields=xyz, is_bigendian=False, point_step=12, row_step=1200, data=bytes(1200), is_dense=True), **kw})  # noqa: E731
+    cloud = lambda **kw: P("sensor_msgs/msg/PointCloud2", **{**dict(header=hdr("ego_vehicle/lidar"), height=1, width=100, fields=xyz, is_bigendian=False, point_step=12, row_step=1200, data=bytes(1200), is_dense=True), **kw})  # noqa: E731
     bad = {
         "camera": [
             img(step=100),                       # wrong step
