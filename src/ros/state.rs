@@ -29,6 +29,8 @@ pub struct Inputs {
     pub route: VecDeque<[f64; 2]>,
     pub route_at: Option<Arrival>,
     pub pose: Option<(Pose2, Arrival)>,
+    /// Where `pose` comes from: odometry when it has arrived, else TF (a world frame → a vehicle frame).
+    pub pose_source: Option<&'static str>,
     /// Under `use_sim_time`: the newest /clock value and when it arrived.
     pub clock: Option<(Time, Arrival)>,
     /// Inputs that arrived before this are stale: set when /clock jumps back or cannot be decoded, so that nothing
@@ -207,6 +209,26 @@ impl Shared {
         let errors = lock(&self.tf).update(&m);
         for e in errors {
             self.malformed("tf", "bad_transform", &e.to_string());
+        }
+        // World → ego from TF for a graph without odometry (carla-ros-bridge publishes map → ego_vehicle on /tf).
+        if lock(&self.inputs).pose_source == Some("odometry") {
+            return;
+        }
+        let moved = m.transforms.iter().any(|t| self.vehicle_frames.iter().any(|v| v.trim_start_matches('/') == t.child_frame_id.trim_start_matches('/')));
+        if !moved {
+            return;
+        }
+        let found = {
+            let tf = lock(&self.tf);
+            self.world_frames.iter().find_map(|w| tf.lookup_any(&self.vehicle_frames, w).map(|(_, world_in_vehicle)| world_in_vehicle.inverse()))
+        };
+        if let Some(ego_in_world) = found {
+            let t = ego_in_world.translation.vector;
+            let (_, _, yaw) = ego_in_world.rotation.euler_angles();
+            let now = self.now();
+            let mut i = lock(&self.inputs);
+            i.pose = Some((Pose2 { x: t.x, y: t.y, yaw }, now));
+            i.pose_source = Some("tf");
         }
     }
 
@@ -496,6 +518,7 @@ impl Shared {
         let now = self.now();
         let mut i = lock(&self.inputs);
         i.pose = Some((Pose2 { x: p.position.x, y: p.position.y, yaw: p.orientation.yaw() }, now));
+        i.pose_source = Some("odometry");
         i.speed = Some((v, now));
     }
 
@@ -598,6 +621,7 @@ impl Shared {
                 ("speed_age_s".into(), age(i.speed.map(|s| s.1))),
                 ("target_point_age_s".into(), age(i.target_vehicle.map(|t| t.1).into_iter().chain(i.target_world.map(|t| t.1)).reduce(f64::max))),
                 ("odometry_age_s".into(), age(i.pose.map(|p| p.1))),
+                ("pose_source".into(), i.pose_source.unwrap_or("none").to_string()),
                 ("route_points".into(), i.route.len().to_string()),
             ]
         };
@@ -784,6 +808,16 @@ mod tests {
         by_tf.on_tf(TFMessage { transforms: vec![mount("base_link", "velodyne", [0.0, 0.0, 1.8], [0.0; 3])] });
         by_tf.on_lidar(odd);
         assert_eq!(lock(&by_tf.stats).lidar_msgs, 1);
+        // World → ego from TF while no odometry has come: map → ego_vehicle at (100, 50), facing +y.
+        by_tf.on_tf(TFMessage { transforms: vec![mount("map", "ego_vehicle", [100.0, 50.0, 0.0], [0.0, 0.0, std::f64::consts::FRAC_PI_2])] });
+        let (pose, source) = { let i = lock(&by_tf.inputs); (i.pose.unwrap().0, i.pose_source) };
+        assert_eq!(source, Some("tf"));
+        assert!((pose.x - 100.0).abs() < 1e-9 && (pose.y - 50.0).abs() < 1e-9 && (pose.yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-9, "{pose:?}");
+        // A world-frame target 10 m further along +y is 10 m straight ahead.
+        lock(&by_tf.inputs).target_world = Some(([100.0, 60.0], by_tf.now()));
+        let (tp, _, _) = by_tf.guidance();
+        let tp = tp.unwrap();
+        assert!((tp.x - 10.0).abs() < 1e-4 && tp.y.abs() < 1e-4, "{tp:?}");
         // A transform that cannot be one is malformed too, and changes nothing.
         let mut bad = mount("ego_vehicle", "ego_vehicle/lidar", [0.0; 3], [0.0; 3]);
         bad.transform.rotation.w = 3.0;
