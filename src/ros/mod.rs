@@ -9,4 +9,5 @@ pub mod node;
 pub mod param_server;
 pub mod params;
 pub mod safety;
+pub mod services;
 pub mod state;

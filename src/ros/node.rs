@@ -18,9 +18,9 @@ use crate::preprocess::lidar::Extrinsics;
 use crate::preprocess::{ImageView, LidarConfig};
 use anyhow::{bail, Context as _, Result};
 use futures::StreamExt;
-use ros2_client::dds::{Context, Node, Publisher, ServiceMapping};
+use ros2_client::dds::{Context, Node, Publisher};
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
-use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions, QosProfile, ServiceTypeName};
+use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions, QosProfile};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -325,25 +325,31 @@ impl Injected {
 }
 
 /// The rcl_interfaces parameter services on `server`, each answered by `f`.
-fn serve<Req, Resp>(node: &mut Node, fq: &str, name: &str, ty: &str, ps: Arc<ParamServer>, sh: Arc<Shared>, f: fn(&ParamServer, Req) -> Resp) -> Result<()>
+fn serve<Req, Resp>(ctx: &Context, fq: &str, name: &str, ty: &str, ps: Arc<ParamServer>, sh: Arc<Shared>, f: fn(&ParamServer, Req) -> Resp) -> Result<()>
 where
-    Req: ros2_client::Message + Clone + Send + Sync + 'static,
-    Resp: ros2_client::Message + Send + Sync + 'static,
+    Req: serde::de::DeserializeOwned + Send + 'static,
+    Resp: serde::Serialize + Send + Sync + 'static,
 {
-    let qos = reliable(10);
-    let n = Name::new(fq, name).map_err(|e| anyhow::anyhow!("service name {fq}/{name}: {e:?}"))?;
-    let server = node.create_server::<Req, Resp>(ServiceMapping::Enhanced, &n, &ServiceTypeName::new("rcl_interfaces", ty), qos.clone(), qos)?;
+    let qos: ros2_client::dds::rustdds::QosPolicies = (&reliable(10)).into();
+    let super::services::RawServer { requests, replies } = super::services::RawServer::new(&ctx.domain_participant(), fq, name, "rcl_interfaces", ty, &qos)?;
     tokio::spawn(async move {
-        let mut st = std::pin::pin!(server.receive_request_stream());
+        let mut st = std::pin::pin!(requests.async_sample_stream());
         while let Some(r) = st.next().await {
-            match r {
-                Ok((id, req)) => {
-                    let resp = f(&ps, req);
-                    if let Err(e) = server.async_send_response(id, resp).await {
-                        log::warn!("parameter service reply: {e:?}");
+            let sample = match r {
+                Ok(s) => s,
+                Err(e) => {
+                    sh.undecodable("parameter_services", &format!("{e:?}"));
+                    continue;
+                }
+            };
+            let info = sample.sample_info();
+            match super::services::decode_request::<Req>(sample.value(), info.related_sample_identity(), info.sample_identity()) {
+                Ok((format, req)) => {
+                    if let Err(e) = super::services::reply(&replies, format, &f(&ps, req)) {
+                        log::warn!("parameter service reply: {e}");
                     }
                 }
-                Err(e) => sh.undecodable("parameter_services", &format!("{e:?}")),
+                Err(e) => sh.undecodable("parameter_services", &e.to_string()),
             }
         }
     });
@@ -398,14 +404,14 @@ fn parameter_server(ctx: &Context, node: &mut Node, params: &NodeParams, fq: &st
 }
 
 /// The six rcl_interfaces parameter services, answered by `ps`.
-fn serve_parameters(node: &mut Node, fq: &str, ps: &Arc<ParamServer>, sh: &Arc<Shared>) -> Result<()> {
+fn serve_parameters(ctx: &Context, fq: &str, ps: &Arc<ParamServer>, sh: &Arc<Shared>) -> Result<()> {
     use ros2_client::rcl_interfaces::*;
-    serve::<ListParametersRequest, ListParametersResponse>(node, fq, "list_parameters", "ListParameters", ps.clone(), sh.clone(), |p, r| p.list_parameters(&r))?;
-    serve::<GetParametersRequest, GetParametersResponse>(node, fq, "get_parameters", "GetParameters", ps.clone(), sh.clone(), |p, r| p.get_parameters(&r))?;
-    serve::<GetParameterTypesRequest, GetParameterTypesResponse>(node, fq, "get_parameter_types", "GetParameterTypes", ps.clone(), sh.clone(), |p, r| p.get_parameter_types(&r))?;
-    serve::<SetParametersRequest, SetParametersResponse>(node, fq, "set_parameters", "SetParameters", ps.clone(), sh.clone(), |p, r| p.set_parameters(r))?;
-    serve::<SetParametersRequest, SetParametersAtomicallyResponse>(node, fq, "set_parameters_atomically", "SetParametersAtomically", ps.clone(), sh.clone(), |p, r| p.set_parameters_atomically(r))?;
-    serve::<DescribeParametersRequest, DescribeParametersResponse>(node, fq, "describe_parameters", "DescribeParameters", ps.clone(), sh.clone(), |p, r| p.describe_parameters(&r))?;
+    serve::<ListParametersRequest, ListParametersResponse>(ctx, fq, "list_parameters", "ListParameters", ps.clone(), sh.clone(), |p, r| p.list_parameters(&r))?;
+    serve::<GetParametersRequest, GetParametersResponse>(ctx, fq, "get_parameters", "GetParameters", ps.clone(), sh.clone(), |p, r| p.get_parameters(&r))?;
+    serve::<GetParameterTypesRequest, GetParameterTypesResponse>(ctx, fq, "get_parameter_types", "GetParameterTypes", ps.clone(), sh.clone(), |p, r| p.get_parameter_types(&r))?;
+    serve::<SetParametersRequest, SetParametersResponse>(ctx, fq, "set_parameters", "SetParameters", ps.clone(), sh.clone(), |p, r| p.set_parameters(r))?;
+    serve::<SetParametersRequest, SetParametersAtomicallyResponse>(ctx, fq, "set_parameters_atomically", "SetParametersAtomically", ps.clone(), sh.clone(), |p, r| p.set_parameters_atomically(r))?;
+    serve::<DescribeParametersRequest, DescribeParametersResponse>(ctx, fq, "describe_parameters", "DescribeParameters", ps.clone(), sh.clone(), |p, r| p.describe_parameters(&r))?;
     Ok(())
 }
 
@@ -549,7 +555,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let param_server = parameter_server(&ctx, &mut node, &params, &fq, clock.clone(), dyn_shared.clone())?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let inference_done = rt.block_on(async {
-        serve_parameters(&mut node, &fq, &param_server, &shared)?;
+        serve_parameters(&ctx, &fq, &param_server, &shared)?;
         tokio::spawn(node.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?.spin());
 
         macro_rules! subscribe {
