@@ -4,6 +4,7 @@ pub mod args;
 pub mod fuzz;
 pub mod logging;
 pub mod tf;
+pub mod type_hash;
 pub mod msgs;
 pub mod node;
 pub mod param_server;

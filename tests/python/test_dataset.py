@@ -91,5 +91,12 @@ def test_rosbag2_export_reads_with_rosbags(tmp_path):
                 assert np.abs(xyz[:, 2] + 2.5).min() < 0.05, "ground 2.5 m below the sensor"
             if conn.topic == "/clock":
                 assert abs(m.clock.sec + m.clock.nanosec * 1e-9 - t * 1e-9) < 1e-6, "/clock equals the bag time"
+    # REP-2011 type hashes in the metadata, as Jazzy's rosbag2 writes them, equal rosbags' own computation.
+    import yaml
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["topics_with_message_count"]
+    hashes = {m["topic_metadata"]["type"]: m["topic_metadata"]["type_description_hash"] for m in meta}
+    assert len(hashes) == 6 and all(h == ts.hash_rihs01(t) for t, h in hashes.items()), {t: (h, ts.hash_rihs01(t)) for t, h in hashes.items()}
     assert counts == {"/clock": 80, "/carla/ego_vehicle/speedometer": 80, "/carla/ego_vehicle/odometry": 80,
                       "/carla/ego_vehicle/rgb_front/image": 16, "/carla/ego_vehicle/lidar": 16, "/carla/ego_vehicle/waypoints": 1}

@@ -92,8 +92,10 @@ impl BagWriter {
             "rosbag2_bagfile_information:\n  version: 9\n  storage_identifier: mcap\n  duration:\n    nanoseconds: {dur}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n  message_count: {total}\n  topics_with_message_count:\n"
         );
         for (topic, c) in &self.channels {
+            let def = ros2msg_defs::DEFS.iter().find(|(n, _)| *n == c.msgtype).map(|(_, d)| *d).with_context(|| format!("no message definition for {}", c.msgtype))?;
+            let hash = crate::ros::type_hash::rihs01(&c.msgtype, def)?;
             y += &format!(
-                "    - topic_metadata:\n        name: {topic}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles:\n{}\n        type_description_hash: \"\"\n      message_count: {}\n",
+                "    - topic_metadata:\n        name: {topic}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles:\n{}\n        type_description_hash: {hash}\n      message_count: {}\n",
                 c.msgtype,
                 indent(c.qos, 10),
                 c.count
