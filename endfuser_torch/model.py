@@ -302,18 +302,8 @@ def x0_loss(model, mem, wps, k, eps):
 def ddim_batch(model, mem, noise, steps, clip=True):
     """`ddim` for a batch of frames: mem (B, T, d), noise (B·N, 8, 2) with frame i's N candidates in rows i·N ...;
     returns metres (CARLA ego frame)."""
-    kk = model.cfg["diffusion"]["train_steps"]
-    acp = alphas_cumprod(kk)
-    ks = (np.round(np.arange(kk, 0, -kk / steps)).astype(np.int64) - 1).tolist()
-    x = noise
-    for i, k in enumerate(ks):
-        a = float(acp[k])
-        ap = float(acp[ks[i + 1]]) if i + 1 < len(ks) else 1.0
-        x0 = model.predict_x0_batch(mem, x, torch.full((mem.shape[0],), k, dtype=torch.int64, device=mem.device))
-        if clip:
-            x0 = x0.clamp(-1, 1)
-        eps = (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
-        x = math.sqrt(ap) * x0 + math.sqrt(1 - ap) * eps
+    k_of = lambda k: torch.full((mem.shape[0],), k, dtype=torch.int64, device=mem.device)  # noqa: E731
+    x = ddim_loop(lambda x, k: model.predict_x0_batch(mem, x, k_of(k)), noise, model.cfg["diffusion"]["train_steps"], steps, clip)
     return model.denormalize(x)
 
 
@@ -324,25 +314,27 @@ def alphas_cumprod(k_steps):
     return np.cumprod(1 - betas)
 
 
-def ddim(model, mem, noise, steps, clip=True):
-    """η = 0 DDIM with trailing spacing, in normalised units; returns metres (CARLA ego frame)."""
-    dcfg = model.cfg["diffusion"]
-    kk = dcfg["train_steps"]
-    acp = alphas_cumprod(kk)
-    ks = (np.round(np.arange(kk, 0, -kk / steps)).astype(np.int64) - 1).tolist()
+def ddim_loop(predict, noise, train_steps, steps, clip=True):
+    """η = 0 DDIM with trailing spacing, in normalised units; `predict(x, k)` is the network's x̂0 at step k."""
+    acp = alphas_cumprod(train_steps)
+    ks = (np.round(np.arange(train_steps, 0, -train_steps / steps)).astype(np.int64) - 1).tolist()
     x = noise
     for i, k in enumerate(ks):
         a = float(acp[k])
         ap = float(acp[ks[i + 1]]) if i + 1 < len(ks) else 1.0
-        x0 = model.predict_x0(mem, x, k)
+        x0 = predict(x, k)
         if clip:
             x0 = x0.clamp(-1, 1)
         eps = (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
         x = math.sqrt(ap) * x0 + math.sqrt(1 - ap) * eps
-    xr, yr = dcfg["x_range"], dcfg["y_range"]
-    c = torch.tensor([(xr[0] + xr[1]) / 2, (yr[0] + yr[1]) / 2])
-    h = torch.tensor([(xr[1] - xr[0]) / 2, (yr[1] - yr[0]) / 2])
-    return x * h + c
+    return x
+
+
+def ddim(model, mem, noise, steps, clip=True):
+    """η = 0 DDIM with trailing spacing for one frame (the memory expanded to every candidate); returns metres (CARLA
+    ego frame)."""
+    x = ddim_loop(lambda x, k: model.predict_x0(mem, x, k), noise, model.cfg["diffusion"]["train_steps"], steps, clip)
+    return model.denormalize(x)
 
 
 def randomize_(module, seed):

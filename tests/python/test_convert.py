@@ -20,6 +20,7 @@ from safetensors.torch import load_file, save_file
 
 from endfuser_torch import convert_tfpp
 from endfuser_torch import model as ref
+from rust_cli import backbone_errors, endfuser
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = ROOT / "target" / "release" / "endfuser"
@@ -29,19 +30,8 @@ DTYPES = {"float32": torch.float32, "int64": torch.int64}
 torch.set_num_threads(2)
 
 
-def endfuser(*args):
-    r = subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True, env={**os.environ, "RUST_LOG": "warn"})
-    assert r.returncode == 0, r.stderr
-    return r.stdout
 
 
-def close(name, got, want, rtol=1e-3):
-    """max |got − want| within rtol of the tensor's scale (plus a small absolute floor), as in test_parity.py."""
-    assert got.shape == want.shape, f"{name}: {tuple(got.shape)} vs {tuple(want.shape)}"
-    err = (got - want).abs().max().item()
-    scale = want.abs().max().item()
-    assert err <= rtol * scale + 1e-4, f"{name}: max error {err:.3g} at scale {scale:.3g}"
-    return err / max(scale, 1e-12)
 
 
 def tsv_rows(path):
@@ -242,13 +232,7 @@ def test_converted_backbone_matches_reference(tfpp, converted, tmp_path):
     rust = load_file(tmp_path / "out.safetensors")
     with torch.no_grad():
         want = tfpp.backbone(x["image"], x["lidar"])
-    errs = {}
-    for i, (im, li) in enumerate(want["stages"]):
-        errs[f"stage{i}.image"] = close(f"stage{i}.image", rust[f"stage{i}.image"], im)
-        errs[f"stage{i}.lidar"] = close(f"stage{i}.lidar", rust[f"stage{i}.lidar"], li)
-    for k in ["lidar_features", "image_grid", "bev_features"]:
-        errs[k] = close(k, rust[k], want[k])
-    print("relative max errors:", {k: f"{v:.1e}" for k, v in errs.items()})
+    backbone_errors(rust, want)
 
 
 def test_module_prefix_and_args_txt_only(tfpp, converted, scratch, capsys):

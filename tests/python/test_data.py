@@ -3,8 +3,6 @@ dataset is dumped by `endfuser samples` (the cache's tensors, plain frames then 
 the loader yields is compared with its row; the route split is checked on hand-made route folders."""
 import gzip
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -14,16 +12,13 @@ import yaml
 from safetensors.torch import load_file
 
 from endfuser_torch import data as D
+from rust_cli import endfuser
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = ROOT / "target" / "release" / "endfuser"
 torch.set_num_threads(2)
 
 
-def endfuser(*args):
-    r = subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True, env={**os.environ, "RUST_LOG": "warn"})
-    assert r.returncode == 0, r.stderr
-    return r.stdout
 
 
 @pytest.fixture(scope="module")

@@ -1,16 +1,14 @@
 """Parity of the Rust/tch model with an independent PyTorch implementation (endfuser_torch/model.py), tensor by tensor,
 through the `endfuser features` tool."""
-import os
-import subprocess
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 import yaml
 from safetensors.torch import load_file, save_file
 
 from endfuser_torch import model as ref
+from rust_cli import backbone_errors, close, endfuser, preset
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = ROOT / "target" / "release" / "endfuser"
@@ -18,23 +16,10 @@ TSV = ROOT / "tests" / "data" / "tfpp_backbone_state_dict.tsv"
 torch.set_num_threads(2)
 
 
-def endfuser(*args):
-    r = subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True, env={**os.environ, "RUST_LOG": "warn"})
-    assert r.returncode == 0, r.stderr
-    return r.stdout
 
 
-def preset(name):
-    return yaml.safe_load(endfuser("config", name))
 
 
-def close(name, got, want, rtol=1e-3):
-    """max |got − want| within rtol of the tensor's scale (plus a small absolute floor)."""
-    assert got.shape == want.shape, f"{name}: {tuple(got.shape)} vs {tuple(want.shape)}"
-    err = (got - want).abs().max().item()
-    scale = want.abs().max().item()
-    assert err <= rtol * scale + 1e-4, f"{name}: max error {err:.3g} at scale {scale:.3g}"
-    return err / max(scale, 1e-12)
 
 
 def inputs(cfg, seed, noise_n=None):
@@ -84,13 +69,7 @@ def test_tfpp_backbone_matches_timm_reference(tmp_path):
     got = load_file(tmp_path / "out.safetensors")
     with torch.no_grad():
         want = model.backbone(x["image"], x["lidar"])
-    errs = {}
-    for i, (im, li) in enumerate(want["stages"]):
-        errs[f"stage{i}.image"] = close(f"stage{i}.image", got[f"stage{i}.image"], im)
-        errs[f"stage{i}.lidar"] = close(f"stage{i}.lidar", got[f"stage{i}.lidar"], li)
-    for k in ["lidar_features", "image_grid", "bev_features"]:
-        errs[k] = close(k, got[k], want[k])
-    print("relative max errors:", {k: f"{v:.1e}" for k, v in errs.items()})
+    backbone_errors(got, want)
 
 
 @pytest.mark.parametrize("name,steps", [("lite", 2), ("lite", 4), ("lite_bev", 2)])

@@ -15,6 +15,7 @@ import yaml
 from safetensors.torch import load_file, save_file
 
 from endfuser_torch import model as ref
+from rust_cli import preset
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = ROOT / "target" / "release" / "endfuser"
@@ -22,8 +23,6 @@ PY = sys.executable
 torch.set_num_threads(2)
 
 
-def preset(name):
-    return yaml.safe_load(subprocess.run([str(BIN), "config", name], check=True, capture_output=True, text=True).stdout)
 
 
 @pytest.mark.parametrize("m", [1, 3])

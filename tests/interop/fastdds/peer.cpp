@@ -249,8 +249,8 @@ struct Dds {
 
 // ROS 2's profiles spelled out: reliability, history depth and durability set explicitly (Fast DDS's own writer
 // default is transient-local, rmw_fastrtps sets volatile for ROS's default profile).
-static DataWriterQos writer_qos(bool reliable, int depth) {
-  DataWriterQos q = DATAWRITER_QOS_DEFAULT;
+template <class Qos>
+static Qos ros_qos(Qos q, bool reliable, int depth) {
   q.reliability().kind = reliable ? RELIABLE_RELIABILITY_QOS : BEST_EFFORT_RELIABILITY_QOS;
   q.durability().kind = VOLATILE_DURABILITY_QOS;
   q.history().kind = KEEP_LAST_HISTORY_QOS;
@@ -260,16 +260,9 @@ static DataWriterQos writer_qos(bool reliable, int depth) {
   return q;
 }
 
-static DataReaderQos reader_qos(bool reliable, int depth) {
-  DataReaderQos q = DATAREADER_QOS_DEFAULT;
-  q.reliability().kind = reliable ? RELIABLE_RELIABILITY_QOS : BEST_EFFORT_RELIABILITY_QOS;
-  q.durability().kind = VOLATILE_DURABILITY_QOS;
-  q.history().kind = KEEP_LAST_HISTORY_QOS;
-  q.history().depth = depth;
-  q.endpoint().history_memory_policy = eprosima::fastrtps::rtps::PREALLOCATED_WITH_REALLOC_MEMORY_MODE;
-  q.data_sharing().off();
-  return q;
-}
+static DataWriterQos writer_qos(bool reliable, int depth) { return ros_qos(DATAWRITER_QOS_DEFAULT, reliable, depth); }
+
+static DataReaderQos reader_qos(bool reliable, int depth) { return ros_qos(DATAREADER_QOS_DEFAULT, reliable, depth); }
 
 static int matched(DataWriter* w) {
   PublicationMatchedStatus s;
