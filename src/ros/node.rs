@@ -324,7 +324,8 @@ impl Injected {
     }
 }
 
-/// The rcl_interfaces parameter services on `server`, each answered by `f`.
+/// One rcl_interfaces parameter service, answered by `f` in the request/reply format each request came in
+/// (ros::services).
 fn serve<Req, Resp>(ctx: &Context, fq: &str, name: &str, ty: &str, ps: Arc<ParamServer>, sh: Arc<Shared>, f: fn(&ParamServer, Req) -> Resp) -> Result<()>
 where
     Req: serde::de::DeserializeOwned + Send + 'static,
