@@ -6,7 +6,8 @@
 #
 #   launch_scripts/eval_leaderboard.sh [OTHER_WEIGHTS]   (default: none; the README's "best" is lamps_ft2,
 #                                                           git show eeba129:results/experiments/weights/lamps_ft2.*)
-# About 15 min per model run on a 2-core CPU; finished runs are skipped, so the script can be rerun to go on.
+# 20–110 min per model run on a 2-core CPU. Finished runs are skipped and each run keeps its finished routes in
+# runs/leaderboard_routes/, so the script can be stopped and rerun to go on (clear that folder after changing code).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -21,7 +22,8 @@ done
 run() { # name weights set seed [world args]
   [ -f "$OUT/$1_$3_seed$4.json" ] && return
   echo "== $1 on $3, seed $4"
-  "$BIN" sim eval --agent model --weights "$2" --set "$3" --seed "$4" --jobs 2 --infer-every 2 --lambda none "${@:5}" --out "$OUT/$1_$3_seed$4.json" | tail -1
+  "$BIN" sim eval --agent model --weights "$2" --set "$3" --seed "$4" --jobs 2 --infer-every 2 --lambda none "${@:5}" \
+    --route-dir "runs/leaderboard_routes/$1_$3_seed$4" --out "$OUT/$1_$3_seed$4.json" | tail -1
 }
 for seed in 0 1; do
   for set in test long; do

@@ -63,6 +63,10 @@ pub struct EvalArgs {
     /// Write the highest-σ²_s frames (BEV, candidates, speeds, yaws) here as JSON, for `tools/gallery.py`.
     #[arg(long)]
     gallery: Option<PathBuf>,
+    /// Keep each finished route in this folder and reuse it on a rerun with the same settings and weights, so
+    /// that a stopped evaluation goes on where it was (clear it after changing the code).
+    #[arg(long)]
+    route_dir: Option<PathBuf>,
     #[command(flatten)]
     world: WorldArgs,
 }
@@ -99,6 +103,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         creep_after_s: a.creep_after_s,
         creep_reset_m: a.creep_reset_m,
         model,
+        route_dir: a.route_dir,
     };
     let outcome = endfuser::sim::eval::run(&cfg)?;
     if let Some(t) = outcome.results.get("timing_ms") {

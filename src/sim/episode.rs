@@ -337,7 +337,7 @@ impl Episode {
 /// A red light's or a stop sign's line this close along the route (m) counts as one ahead in [`FrameContext`].
 pub const RULE_AHEAD_M: f64 = 20.0;
 
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FrameContext {
     pub junction: bool,
     pub agents: Agents,
@@ -346,7 +346,7 @@ pub struct FrameContext {
 }
 
 /// Which interactions with other agents a frame has (several can hold at once).
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Agents {
     pub leader: bool,
     pub pedestrian: bool,

@@ -113,6 +113,10 @@ pub struct EvalConfig {
     pub creep_reset_m: f64,
     /// Required for [`AgentKind::Model`].
     pub model: Option<ModelSpec>,
+    /// Keep each finished route here and reuse it when a rerun has the same settings and weights, so that a long
+    /// evaluation that is stopped goes on where it was. The key does not cover the code: clear the folder after
+    /// changing the simulator or the model.
+    pub route_dir: Option<std::path::PathBuf>,
 }
 
 /// What an evaluation produced.
@@ -132,6 +136,48 @@ pub struct EvalOutcome {
 
 type RouteOutput = (RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>));
 
+/// A finished route in [`EvalConfig::route_dir`], with the settings it was driven under.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct StoredRoute {
+    key: String,
+    output: RouteOutput,
+}
+
+/// The CPU's model name: another CPU's kernels round differently, so a seed drives differently there.
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|s| s.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|m| m.trim().to_string())).unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+/// What a stored route must have been driven with to be reused: every setting, the weights file's length and
+/// content hash, the crate version and the CPU.
+fn route_key(cfg: &EvalConfig) -> Result<String> {
+    use std::hash::{Hash, Hasher};
+    let weights = match cfg.model.as_ref().map(|m| &m.load.source) {
+        Some(crate::model::WeightsSource::File(path)) => {
+            let bytes = std::fs::read(path)?;
+            let mut h = std::collections::hash_map::DefaultHasher::new();
+            bytes.hash(&mut h);
+            format!("{} bytes, hash {:016x}", bytes.len(), h.finish())
+        }
+        _ => String::new(),
+    };
+    let settings = EvalConfig { route_dir: None, ..cfg.clone() };
+    Ok(format!("{} | {} | {settings:?} | {weights}", env!("CARGO_PKG_VERSION"), cpu_model()))
+}
+
+fn load_route(path: &std::path::Path, key: &str) -> Option<RouteOutput> {
+    let stored: StoredRoute = serde_json::from_slice(&std::fs::read(path).ok()?).ok()?;
+    (stored.key == key).then_some(stored.output)
+}
+
+fn store_route(path: &std::path::Path, key: &str, output: &RouteOutput) -> Result<()> {
+    // Written whole and renamed, so that a route cut off mid-write is driven again rather than misread.
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, serde_json::to_vec(&StoredRoute { key: key.to_string(), output: output.clone() })?)?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
 /// Drive the set; seeded, so a rerun gives the same numbers.
 pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
     let t0 = std::time::Instant::now();
@@ -150,36 +196,28 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
         AgentKind::Expert => "rule-based expert (privileged)".into(),
     };
     let n = set.len();
-    let results = parallel(n * reps, if model_agent { cfg.jobs } else { 2 }, "routes", |i| -> Result<RouteOutput> {
-        let (rep, (town, route, ref kinds)) = (i / n, set[i % n].clone());
-        let base = EpisodeConfig::evaluation(town, route, kinds.clone());
-        let ep_cfg = EpisodeConfig { vehicles: cfg.vehicles.unwrap_or(base.vehicles), walkers: cfg.walkers.unwrap_or(base.walkers), noise: cfg.noise, route_targets: cfg.route_targets, ..base };
-        let mut ep = Episode::new(ep_cfg);
-        let name = format!("town{town}_route{route}_rep{rep}");
-        let none = |_: usize| Needs::default();
-        match (cfg.agent, &spec) {
-            (AgentKind::Model, Some(spec)) => {
-                let (model, _) = spec.load.load()?;
-                let mut sampling = spec.sampling.resolve(&model);
-                sampling.seed = Some(spec.sampling.seed + rep as i64 * 1_000_003 + i as i64);
-                let mut pl = planning.clone();
-                pl.seed = planning.seed + (rep * 1000 + i) as u64;
-                let pipe = Pipeline::new(model, sampling, Default::default(), pl)?;
-                let mut agent = ModelAgent::new(pipe, cfg.infer_every, name.clone());
-                drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
-                Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s], agent.gallery)))
-            }
-            // The privileged agents log no uncertainty, time no model and keep no gallery.
-            _ => {
-                let mut agent: Box<dyn Agent> = match cfg.agent {
-                    AgentKind::Oracle => Box::new(WaypointOracle::new(&ep, planning.controller.clone(), cfg.infer_every)),
-                    _ => Box::new(ExpertAgent::new(&ep)),
-                };
-                drive(&mut ep, agent.as_mut(), &none, &mut |_, _, _| Ok(()))?;
-                Ok((ep.summary(name, 0), (vec![], [0.0; 3], vec![])))
-            }
+    let key = match &cfg.route_dir {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)?;
+            route_key(cfg)?
         }
+        None => String::new(),
+    };
+    let reused = std::sync::atomic::AtomicUsize::new(0);
+    let results = parallel(n * reps, if model_agent { cfg.jobs } else { 2 }, "routes", |i| -> Result<RouteOutput> {
+        let (rep, (town, route, _)) = &(i / n, set[i % n].clone());
+        let stored = cfg.route_dir.as_ref().map(|d| d.join(format!("town{town}_route{route}_rep{rep}.json")));
+        if let Some(output) = stored.as_deref().and_then(|p| load_route(p, &key)) {
+            reused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            return Ok(output);
+        }
+        let output = drive_route(cfg, &spec, &set, i)?;
+        if let Some(p) = &stored {
+            store_route(p, &key, &output)?;
+        }
+        Ok(output)
     })?;
+
     let (rows, extra): (Vec<RouteSummary>, Vec<(Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>)>) = results.into_iter().unzip();
     let mut logs = vec![];
     let mut times = vec![];
@@ -210,11 +248,48 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
     res["noise"] = json!(cfg.noise);
     res["route_targets"] = json!(cfg.route_targets);
     res["wall_s"] = json!(t0.elapsed().as_secs_f64());
+    // Reused routes add no wall time, so a resumed evaluation's wall_s covers only the routes it drove.
+    res["routes_reused"] = json!(reused.into_inner());
+    res["cpu"] = json!(cpu_model());
     if model_agent {
         // Where the time goes, per 20 Hz tick / per inference frame (summed over the parallel jobs).
         res["timing_ms"] = json!({"lidar_per_tick": 1e3 * total(0) / ticks.max(1.0), "camera_per_frame": 1e3 * total(1) / frames.max(1) as f64, "pipeline_per_frame": 1e3 * total(2) / frames.max(1) as f64, "jobs": cfg.jobs, "infer_every": cfg.infer_every});
     }
     Ok(EvalOutcome { results: res, rows, logs, gallery, routes: set, origin })
+}
+
+/// Drive route `i` of the repeated set (repetition `i / n`, route `i % n`) with its own seeded sampling.
+fn drive_route(cfg: &EvalConfig, spec: &Option<ModelSpec>, set: &[EvalRoute], i: usize) -> Result<RouteOutput> {
+    let n = set.len();
+    let planning = &cfg.planning;
+    let (rep, (town, route, kinds)) = (i / n, set[i % n].clone());
+    let base = EpisodeConfig::evaluation(town, route, kinds.clone());
+    let ep_cfg = EpisodeConfig { vehicles: cfg.vehicles.unwrap_or(base.vehicles), walkers: cfg.walkers.unwrap_or(base.walkers), noise: cfg.noise, route_targets: cfg.route_targets, ..base };
+    let mut ep = Episode::new(ep_cfg);
+    let name = format!("town{town}_route{route}_rep{rep}");
+    let none = |_: usize| Needs::default();
+    match (cfg.agent, &spec) {
+        (AgentKind::Model, Some(spec)) => {
+            let (model, _) = spec.load.load()?;
+            let mut sampling = spec.sampling.resolve(&model);
+            sampling.seed = Some(spec.sampling.seed + rep as i64 * 1_000_003 + i as i64);
+            let mut pl = planning.clone();
+            pl.seed = planning.seed + (rep * 1000 + i) as u64;
+            let pipe = Pipeline::new(model, sampling, Default::default(), pl)?;
+            let mut agent = ModelAgent::new(pipe, cfg.infer_every, name.clone());
+            drive(&mut ep, &mut agent as &mut dyn Agent, &none, &mut |_, _, _| Ok(()))?;
+            Ok((ep.summary(name, agent.log.len()), (agent.log, [ep.lidar_s, ep.camera_s, agent.model_s], agent.gallery)))
+        }
+        // The privileged agents log no uncertainty, time no model and keep no gallery.
+        _ => {
+            let mut agent: Box<dyn Agent> = match cfg.agent {
+                AgentKind::Oracle => Box::new(WaypointOracle::new(&ep, planning.controller.clone(), cfg.infer_every)),
+                _ => Box::new(ExpertAgent::new(&ep)),
+            };
+            drive(&mut ep, agent.as_mut(), &none, &mut |_, _, _| Ok(()))?;
+            Ok((ep.summary(name, 0), (vec![], [0.0; 3], vec![])))
+        }
+    }
 }
 
 impl EvalOutcome {
@@ -303,6 +378,52 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn a_rerun_reuses_stored_routes_only_when_the_settings_match() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = |vehicles: Option<usize>| EvalConfig {
+            agent: AgentKind::Expert,
+            set: EvalSet::Test,
+            routes: Some(2),
+            vehicles,
+            walkers: None,
+            noise: SensorNoise::default(),
+            route_targets: RouteTargets::default(),
+            reps: 1,
+            jobs: 2,
+            infer_every: 1,
+            planning: PlanningConfig::default(),
+            naive_kmh: 0.0,
+            creep_after_s: 55.0,
+            creep_reset_m: 0.0,
+            model: None,
+            route_dir: Some(dir.path().to_path_buf()),
+        };
+        let rows = |o: &EvalOutcome| serde_json::to_string(&o.rows).unwrap();
+        let fresh = run(&cfg(None)).unwrap();
+        assert_eq!(fresh.results["routes_reused"], 0);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+        let again = run(&cfg(None)).unwrap();
+        assert_eq!(again.results["routes_reused"], 2);
+        assert_eq!(rows(&again), rows(&fresh));
+        assert_eq!(again.results["driving_score"], fresh.results["driving_score"]);
+        // Other settings drive the routes again (and replace what was stored).
+        let other = run(&cfg(Some(0))).unwrap();
+        assert_eq!(other.results["routes_reused"], 0);
+        assert_ne!(rows(&other), rows(&fresh));
+        // A route cut off mid-write is driven again, not misread.
+        let first = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+        let bytes = std::fs::read(&first).unwrap();
+        std::fs::write(&first, &bytes[..bytes.len() / 2]).unwrap();
+        let partial = run(&cfg(Some(0))).unwrap();
+        assert_eq!(partial.results["routes_reused"], 1);
+        assert_eq!(rows(&partial), rows(&other));
+        // Without a folder nothing is stored or reused.
+        let plain = run(&EvalConfig { route_dir: None, ..cfg(None) }).unwrap();
+        assert_eq!(plain.results["routes_reused"], 0);
+        assert_eq!(rows(&plain), rows(&fresh));
     }
 
     #[test]

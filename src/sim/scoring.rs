@@ -257,7 +257,7 @@ pub fn infraction_score(infractions: &[(f64, Infraction)], outside_lanes_percent
 /// Time stood still, split by the nearest reason the privileged expert has to wait (an obstacle within
 /// [`StandingTime::NEAR_M`] of the bumper, or a pedestrian near the route). `free` is standing with none of them: a
 /// stop the expert would not make, the time a closed-loop agent loses to a false stop or a missed restart.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct StandingTime {
     pub red_light: f64,
     pub vehicle: f64,
@@ -317,7 +317,7 @@ impl StandingTime {
 }
 
 
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct RouteSummary {
     pub name: String,
     pub town_seed: u64,

@@ -8,7 +8,7 @@ use crate::preprocess::{CloudView, Encoding, ImageView};
 use anyhow::Result;
 
 /// One inference frame of the uncertainty log.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct UncertaintyRecord {
     pub route: String,
     pub t: f64,
@@ -31,7 +31,7 @@ pub struct UncertaintyRecord {
 }
 
 /// A high-variance frame kept for the gallery: the BEV the model saw, its candidates and Algorithm 1's outputs.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct GalleryFrame {
     pub route: String,
     pub t: f64,
