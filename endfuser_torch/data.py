@@ -20,9 +20,8 @@ What mirrors what on the Rust side:
   order, then, with `twins`, every frame's camera-shift twin in the same order).
 
 Bit for bit, not just close: three Rust-side details would otherwise leave float or grey-level differences, and
-each is reproduced here. The measurements' numbers are parsed as serde_json parses them without `float_roundtrip`
-(one multiplication or division by a power of ten, an ulp off the correctly rounded value for about 15 % of them);
-the ego-matrix inverse and products follow nalgebra's operation order; and the camera JPEGs are decoded as zune-jpeg
+each is reproduced here. The measurements' numbers are parsed as the Rust build's serde_json parses them (with
+`float_roundtrip`: correctly rounded, as Python's `float`); the ego-matrix inverse and products follow nalgebra's operation order; and the camera JPEGs are decoded as zune-jpeg
 (the `image` crate's decoder) decodes them, whose integer IDCT differs from libjpeg-turbo's (PIL) by a grey level or
 a few on about 0.2 % of the values (`read_rgb`: "exact", needs `jpeglib`, or "pil").
 
@@ -73,80 +72,22 @@ LIDAR_SIDE = 256
 
 # ---------------------------------------------------------------- small readers
 _U64_MAX = 2**64 - 1
-_POW10 = [float(f"1e{k}") for k in range(309)]
 
 
-def _digits_overflow(sig: int, digit: int) -> bool:
-    """serde_json's `overflow!(sig * 10 + digit, u64::MAX)`."""
-    return sig >= _U64_MAX // 10 and (sig > _U64_MAX // 10 or digit > _U64_MAX % 10)
-
-
-def _serde_f64_from_parts(negative: bool, sig: int, exponent: int) -> float:
-    """serde_json's `f64_from_parts` without `float_roundtrip` (the Rust build's): the u64 significand as f64, then
-    one multiplication or division by a power of ten, which is not always the correctly rounded value."""
-    f = float(sig)
-    while True:
-        if abs(exponent) < len(_POW10):
-            if exponent >= 0:
-                f *= _POW10[exponent]
-                if math.isinf(f):
-                    raise ValueError("number out of range")
-            else:
-                f /= _POW10[-exponent]
-            break
-        if f == 0.0:
-            break
-        if exponent >= 0:
-            raise ValueError("number out of range")
-        f /= 1e308
-        exponent += 308
-    return -f if negative else f
-
-
-def _serde_number(s: str, is_float: bool):
-    """A JSON number token read as the Rust reader's serde_json reads it, so that every label computed from the
-    measurements is bit for bit the Rust one: ints stay ints while they fit (u64, or i64 when negative), anything
-    else takes serde_json's float path (digits past u64 dropped, `_serde_f64_from_parts`)."""
-    negative = s.startswith("-")
-    body = s[1:] if negative else s
-    mant, _, exp_s = body.replace("E", "e").partition("e")
-    int_s, _, frac_s = mant.partition(".")
-    sig, exponent, full = 0, 0, False
-    for c in int_s:
-        d = ord(c) - 48
-        if not full and _digits_overflow(sig, d):
-            full = True
-        if full:
-            exponent += 1
-        else:
-            sig = sig * 10 + d
-    if not is_float and not full:
-        if not negative:
-            return sig
-        return -float(sig) if sig == 0 or sig > 2**63 else -sig
-    for c in frac_s:
-        d = ord(c) - 48
-        if _digits_overflow(sig, d):
-            break
-        sig = sig * 10 + d
-        exponent -= 1
-    if exp_s:
-        exp_neg = exp_s.startswith("-")
-        digits = exp_s.lstrip("+-")
-        e = int(digits)
-        if e > 2**31 - 1:
-            if sig != 0 and not exp_neg:
-                raise ValueError("number out of range")
-            return -0.0 if negative else 0.0
-        exponent = max(min(exponent - e if exp_neg else exponent + e, 2**31 - 1), -2**31)
-    return _serde_f64_from_parts(negative, sig, exponent)
+def _serde_int(s: str):
+    """A JSON integer token as serde_json reads it: an int while it fits u64 (i64 when negative; `-0` is −0.0), else
+    the correctly rounded float (the Rust build has serde_json's `float_roundtrip`, as Python's `float` rounds)."""
+    v = int(s)
+    if s.startswith("-"):
+        return -0.0 if v == 0 else (v if v >= -(2**63) else float(s))
+    return v if v <= _U64_MAX else float(s)
 
 
 def read_gz_json(path: Path):
     """A gzip-compressed JSON file (measurements, results), its numbers parsed as the Rust reader's serde_json
-    parses them (`_serde_number`)."""
+    parses them: floats correctly rounded, integers by `_serde_int`."""
     with gzip.open(path, "rt", encoding="utf-8") as f:
-        return json.load(f, parse_float=lambda t: _serde_number(t, True), parse_int=lambda t: _serde_number(t, False))
+        return json.load(f, parse_float=float, parse_int=_serde_int)
 
 
 def _num(v) -> Optional[float]:
