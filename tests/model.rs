@@ -59,7 +59,7 @@ fn tfpp_backbone_names_shapes_and_parameter_count() {
 fn tfpp_backbone_file_loads_strictly_and_errors_name_tensors() {
     let _rng = torch_rng_lock();
     let dir = tempfile::tempdir().unwrap();
-    let model = Model::new_init(&Config::tfpp(), Device::Cpu, 0).unwrap();
+    let mut model = Model::new_init(&Config::tfpp(), Device::Cpu, 0).unwrap();
     let good = dir.path().join("tfpp_backbone.safetensors");
     write_tfpp_file(&good, None, None);
     model.load_backbone(&good).expect("a file with exactly the TSV's names loads");

@@ -31,7 +31,7 @@ pub struct FeaturesArgs {
 }
 
 pub fn run(a: FeaturesArgs) -> Result<()> {
-    let (model, _) = a.model.load()?;
+    let (mut model, _) = a.model.load()?;
     if let Some(b) = &a.backbone {
         model.load_backbone(b)?;
     }

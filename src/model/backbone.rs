@@ -54,6 +54,16 @@ pub struct TransfuserBackbone {
 }
 
 impl TransfuserBackbone {
+    /// Fold both encoders' BatchNorms into their convolutions (inference only).
+    pub fn fold_batchnorm(&mut self) {
+        self.image_encoder.fold_batchnorm();
+        self.lidar_encoder.fold_batchnorm();
+    }
+
+    pub fn is_folded(&self) -> bool {
+        self.image_encoder.stem.is_folded()
+    }
+
     pub fn new(p: nn::Path, cfg: &BackboneConfig) -> Self {
         let image_encoder = RegNet::new(&p / "image_encoder", 3, &cfg.image_encoder);
         let lidar_encoder = RegNet::new(&p / "lidar_encoder", 1, &cfg.lidar_encoder);

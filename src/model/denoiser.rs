@@ -6,7 +6,7 @@
 //! ([`FrameMemory`]) and shared by every candidate and every DDIM step. Candidates never get a copy of the memory:
 //! all N·8 waypoint queries of a frame attend to the one memory in a single attention call.
 use super::config::DenoiserConfig;
-use super::layers::{attention, layer_norm, linear_gpt};
+use super::layers::{attention, attention_heads, layer_norm, linear_gpt, merge_heads};
 use tch::{nn, nn::Module, Kind, Tensor};
 
 /// `nn.MultiheadAttention` parameter layout: packed `in_proj_weight` (3d × d) / `in_proj_bias`, then `out_proj`.
@@ -36,9 +36,12 @@ impl MultiheadAttention {
         x.linear(&self.in_proj_weight.narrow(0, i * self.d, self.d), Some(&self.in_proj_bias.narrow(0, i * self.d, self.d)))
     }
 
+    /// Query, key and value in one projection with the packed weight, as `nn.MultiheadAttention` does.
     fn self_attention(&self, x: &Tensor) -> Tensor {
-        let o = attention(&self.project(x, 0), &self.project(x, 1), &self.project(x, 2), self.n_heads);
-        self.out_proj.forward(&o)
+        let (b, t, d) = x.size3().unwrap();
+        let qkv = x.linear(&self.in_proj_weight, Some(&self.in_proj_bias)).view([b, t, 3, self.n_heads, d / self.n_heads]).permute([2, 0, 3, 1, 4]);
+        let o = attention_heads(&qkv.get(0), &qkv.get(1), &qkv.get(2));
+        self.out_proj.forward(&merge_heads(&o))
     }
 }
 

@@ -229,8 +229,13 @@ impl Model {
     }
 
     /// Load a TF++ backbone checkpoint (bare TF++ keys, as in `tfpp_backbone_state_dict.tsv`) into `backbone.*`.
-    pub fn load_backbone(&self, path: &Path) -> Result<(), WeightsError> {
-        weights::load_strict(&self.vs, path, "backbone.")
+    /// A folded model is folded again from the new weights.
+    pub fn load_backbone(&mut self, path: &Path) -> Result<(), WeightsError> {
+        weights::load_strict(&self.vs, path, "backbone.")?;
+        if self.net.backbone.is_folded() {
+            self.net.backbone.fold_batchnorm();
+        }
+        Ok(())
     }
 
     /// Write `weights` and its YAML sidecar.
@@ -255,6 +260,12 @@ impl Model {
                 tch::Cuda::cudnn_set_benchmark(true);
             }
         }
+    }
+
+    /// Fold the backbone's BatchNorms into its convolutions for inference. Training must not: the folded weights
+    /// are copies that an optimiser step would not update.
+    pub fn fold_for_inference(&mut self) {
+        self.net.backbone.fold_batchnorm();
     }
 
     /// Trainable parameter count under `prefix` (buffers excluded).
@@ -301,6 +312,7 @@ impl LoadOptions {
             model.net.set_runtime(|r| r.bf16_on_cpu = true);
         }
         model.apply_runtime();
+        model.fold_for_inference();
         Ok((model, origin))
     }
 }

@@ -20,10 +20,14 @@ impl SqueezeExcite {
 }
 
 impl Module for SqueezeExcite {
+    /// The 1×1 convolutions act on a 1×1 map, so they run as matrix products: libtorch sends a 1×1 input to its
+    /// slow generic convolution.
     fn forward(&self, x: &Tensor) -> Tensor {
-        let s = x.mean_dim([2i64, 3].as_slice(), true, None);
-        let g = self.fc2.forward(&self.fc1.forward(&s).relu()).sigmoid();
-        x * g
+        let (b, c) = (x.size()[0], x.size()[1]);
+        let s = x.mean_dim([2i64, 3].as_slice(), false, None);
+        let fc = |conv: &nn::Conv2D, v: &Tensor| v.linear(&conv.ws.flatten(1, -1), conv.bs.as_ref());
+        let g = fc(&self.fc2, &fc(&self.fc1, &s).relu()).sigmoid();
+        x * g.view([b, c, 1, 1])
     }
 }
 
@@ -49,6 +53,14 @@ impl Bottleneck {
             se: SqueezeExcite::new(&p / "se", c_out, se_rd),
             conv3: ConvNormAct::new(&p / "conv3", c_out, c_out, 1, 1, 1, false),
             downsample,
+        }
+    }
+}
+
+impl Bottleneck {
+    fn fold_batchnorm(&mut self) {
+        for c in [&mut self.conv1, &mut self.conv2, &mut self.conv3].into_iter().chain(self.downsample.as_mut()) {
+            c.fold_batchnorm();
         }
     }
 }
@@ -101,5 +113,11 @@ impl RegNet {
             stages.push(Stage { blocks });
         }
         Self { stem, stages }
+    }
+
+    /// Fold every BatchNorm into its convolution (inference only; see [`ConvNormAct::fold_batchnorm`]).
+    pub fn fold_batchnorm(&mut self) {
+        self.stem.fold_batchnorm();
+        self.stages.iter_mut().flat_map(|s| s.blocks.iter_mut()).for_each(Bottleneck::fold_batchnorm);
     }
 }

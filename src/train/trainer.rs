@@ -214,7 +214,7 @@ fn init_model(cfg: &TrainConfig, device: Device, resume: bool, ckpt: &Path, stat
         return Ok((Model::load(ckpt, device)?, st));
     }
     let mc = Config::preset(&cfg.preset).with_context(|| format!("unknown preset `{}` (have {:?})", cfg.preset, Config::PRESETS))?;
-    let m = Model::new_init(&mc, device, cfg.seed as i64)?;
+    let mut m = Model::new_init(&mc, device, cfg.seed as i64)?;
     if let Some(b) = &cfg.init_backbone {
         m.load_backbone(b)?;
     }

@@ -69,7 +69,10 @@ def test_tfpp_backbone_matches_timm_reference(tmp_path):
     got = load_file(tmp_path / "out.safetensors")
     with torch.no_grad():
         want = model.backbone(x["image"], x["lidar"])
-    backbone_errors(got, want)
+    errs = backbone_errors(got, want)
+    # fp32 parity, with the BatchNorms folded into the convolutions for inference.
+    worst = max(errs, key=errs.get)
+    assert errs[worst] <= 1e-5, f"{worst}: relative error {errs[worst]:.1e}"
 
 
 @pytest.mark.parametrize("name,steps", [("lite", 2), ("lite", 4), ("lite_bev", 2)])
