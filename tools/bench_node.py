@@ -1,9 +1,13 @@
-"""Node benchmark against an independent Cyclone DDS peer: sensor-in → candidates-out latency and RSS over time.
+"""Node benchmark against an independent Cyclone DDS peer: sensor-in → control-out and → candidates-out latency, CPU
+and RSS over time.
 
 Publishes a 1024×256 bgra8 image, a 30k-point cloud, speed and a target point at --rate Hz, and measures for every
 candidate set: end-to-end latency (camera publish → candidates received, both on this machine's monotonic clock),
 the node's own pipeline time (`inference_time_ms`: preprocessing + model + planning), and their difference, the
-ROS-side overhead (DDS transport both ways, decoding, sync, queueing, message building). Samples the node's RSS.
+ROS-side overhead (DDS transport both ways, decoding, sync, queueing, message building). For every control that
+carries a sent frame's stamp (one from a fresh plan; the gate's brakes carry the node's clock) it measures camera
+publish → control received, and so the rate of control from fresh plans and the share of frames dropped. Reports the
+node's and this harness's own CPU use (they share the machine's cores) and samples the node's RSS.
 
 Must run in its own network namespace:
     unshare -n bash -c 'ip link set lo up && .venv/bin/python tools/bench_node.py --seconds 600'
@@ -25,6 +29,7 @@ ap.add_argument("--rate", type=float, default=20.0)
 ap.add_argument("--seconds", type=float, default=60.0)
 ap.add_argument("--warmup", type=float, default=10.0, help="seconds excluded from the statistics and the RSS baseline")
 ap.add_argument("--torch-threads", type=int, default=1)
+ap.add_argument("--weights", default=str(rp.ROOT / "weights" / "lite.safetensors"), help="the model the node runs (\"random\": untrained lite)")
 ap.add_argument("--json", default=str(rp.ROOT / "results" / "bench_node.json"))
 a = ap.parse_args()
 assert rp.in_own_netns(), "run me inside my own network namespace (see the docstring)"
@@ -34,7 +39,8 @@ tmp.mkdir(parents=True, exist_ok=True)
 peer = rp.Peer(tmp)
 peer.running = False  # this script reads candidates through a listener instead of the polling thread
 P = peer.msg
-node, _log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), "-p", "init_random_preset:=lite",
+model = ["-p", "init_random_preset:=lite"] if a.weights == "random" else ["-p", f"weights:={a.weights}"]
+node, _log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), *model,
                            "-p", f"expected_rate_hz:={a.rate}", "-p", f"torch_threads:={a.torch_threads}")
 
 sent = {}  # camera stamp → publish monotonic time
@@ -53,6 +59,19 @@ class OnCandidates(Listener):
                     rows.append((t_pub, (now - t_pub) * 1e3, s.inference_time_ms, s.num_candidates))
 
 
+controls = []  # (camera publish time, camera → control latency ms) for controls from a plan
+
+
+class OnControl(Listener):
+    def on_data_available(self, reader):
+        now = time.monotonic()
+        for s in rp.valid(reader.take(N=10)):
+            with lock:
+                t_pub = sent.get(rp.key(s.header.stamp))
+                if t_pub is not None:
+                    controls.append((t_pub, (now - t_pub) * 1e3))
+
+
 last_diag = []
 
 
@@ -65,6 +84,7 @@ class OnDiag(Listener):
 qos = rp.reliable(50)
 diag_reader = peer.reader("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", qos, listener=OnDiag())
 reader = peer.reader("/endfuser/candidates", "endfuser_msgs/msg/TrajectoryCandidates", qos, listener=OnCandidates())
+control_reader = peer.reader(*rp.OUTPUTS["control"], rp.reliable(10), listener=OnControl())
 
 h, w, n = 256, 1024, 30000
 rng = np.random.default_rng(0)
@@ -73,7 +93,14 @@ pts = np.concatenate([rng.uniform(-30, 30, (n, 2)), rng.uniform(-2.5, 0.5, (n, 1
 field = lambda nm, o: P("sensor_msgs/msg/PointField", name=nm, offset=o, datatype=7, count=1)  # noqa: E731
 fields = [field("x", 0), field("y", 4), field("z", 8), field("intensity", 12)]
 
+def cpu_seconds(pid):
+    """User + system CPU seconds of a process, all its threads."""
+    f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
 rss = []
+cpu_at_warmup = None
 t_start = time.monotonic()
 period = 1.0 / a.rate
 i = 0
@@ -84,6 +111,8 @@ while True:
         break
     if t_next > now:
         time.sleep(t_next - now)
+    if cpu_at_warmup is None and now - t_start >= a.warmup:
+        cpu_at_warmup = (time.monotonic(), cpu_seconds(os.getpid()), cpu_seconds(node.pid))
     stamp = time.time_ns()
     hdr = lambda f: peer.header(stamp, f)  # noqa: E731
     cam = P("sensor_msgs/msg/Image", header=hdr("ego_vehicle/rgb_front"), height=h, width=w, encoding="bgra8", is_bigendian=0, step=4 * w, data=img)
@@ -100,6 +129,7 @@ while True:
         kb = int(next(l for l in open(f"/proc/{node.pid}/status") if l.startswith("VmRSS")).split()[1])
         rss.append((time.monotonic() - t_start, kb))
     i += 1
+cpu_end = (time.monotonic(), cpu_seconds(os.getpid()), cpu_seconds(node.pid))
 time.sleep(1.0)
 inference = {kv.key: kv.value for st in last_diag[0].status if st.name.endswith(": inference") for kv in st.values}
 rp.stop_node(node)
@@ -112,10 +142,19 @@ over = e2e - pipe
 base = next(kb for t, kb in rss if t >= a.warmup)
 growth = (rss[-1][1] - base) / base * 100
 pct = lambda v, q: float(np.percentile(v, q))  # noqa: E731
+ctl = np.array([lat for t, lat in controls if t >= warm])
+wall = cpu_end[0] - cpu_at_warmup[0]
+cpu = {"harness_pct_of_one_core": 100 * (cpu_end[1] - cpu_at_warmup[1]) / wall, "node_pct_of_one_core": 100 * (cpu_end[2] - cpu_at_warmup[2]) / wall,
+       "cores": os.cpu_count(), "model": next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "unknown")}
 out = {
     "rate_hz": a.rate, "seconds": a.seconds, "warmup_s": a.warmup, "torch_threads": a.torch_threads,
     "frames_in": frames_in, "candidate_sets_out": int(len(r)), "output_rate_hz": len(r) / (a.seconds - a.warmup),
     "num_candidates": int(r[0, 2]),
+    "weights": a.weights,
+    "controls_from_plans": int(len(ctl)), "control_rate_hz": len(ctl) / (a.seconds - a.warmup),
+    "frames_dropped_pct": 100 * (1 - len(ctl) / max(frames_in, 1)),
+    "control_ms": {"p50": pct(ctl, 50), "p95": pct(ctl, 95), "p99": pct(ctl, 99)},
+    "cpu": cpu,
     "e2e_ms": {"p50": pct(e2e, 50), "p95": pct(e2e, 95)},
     "pipeline_ms": {"p50": pct(pipe, 50), "p95": pct(pipe, 95)},
     "overhead_ms": {"p50": pct(over, 50), "p95": pct(over, 95)},
@@ -124,6 +163,9 @@ out = {
 }
 print(f"{a.rate:.0f} Hz input for {a.seconds:.0f} s ({a.warmup:.0f} s warm-up excluded): {frames_in} frames in, "
       f"{len(r)} candidate sets (N={out['num_candidates']}) out = {out['output_rate_hz']:.1f} Hz")
+print(f"control from fresh plans: {len(ctl)} = {out['control_rate_hz']:.2f} Hz, {out['frames_dropped_pct']:.2f} % of frames dropped; "
+      f"camera → control ms p50 {out['control_ms']['p50']:.1f}, p95 {out['control_ms']['p95']:.1f}, p99 {out['control_ms']['p99']:.1f}")
+print(f"CPU {cpu['model']} ({cpu['cores']} cores): node {cpu['node_pct_of_one_core']:.0f} % of one core, this harness {cpu['harness_pct_of_one_core']:.0f} %")
 print(f"{'ms':>22} {'p50':>8} {'p95':>8}")
 for k in ["e2e_ms", "pipeline_ms", "overhead_ms"]:
     print(f"{k:>22} {out[k]['p50']:8.2f} {out[k]['p95']:8.2f}")
