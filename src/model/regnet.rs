@@ -55,9 +55,7 @@ impl Bottleneck {
             downsample,
         }
     }
-}
 
-impl Bottleneck {
     fn fold_batchnorm(&mut self) {
         for c in [&mut self.conv1, &mut self.conv2, &mut self.conv3].into_iter().chain(self.downsample.as_mut()) {
             c.fold_batchnorm();
