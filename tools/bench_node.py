@@ -28,7 +28,8 @@ ap = argparse.ArgumentParser()
 ap.add_argument("--rate", type=float, default=20.0)
 ap.add_argument("--seconds", type=float, default=60.0)
 ap.add_argument("--warmup", type=float, default=10.0, help="seconds excluded from the statistics and the RSS baseline")
-ap.add_argument("--torch-threads", type=int, default=1)
+ap.add_argument("--torch-threads", type=int, default=0, help="the node's torch_threads (0, its default: all cores)")
+ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE", help="another node parameter (repeatable)")
 ap.add_argument("--weights", default=str(rp.ROOT / "weights" / "lite.safetensors"), help="the model the node runs (\"random\": untrained lite)")
 ap.add_argument("--json", default=str(rp.ROOT / "results" / "bench_node.json"))
 a = ap.parse_args()
@@ -41,7 +42,8 @@ peer.running = False  # this script reads candidates through a listener instead 
 P = peer.msg
 model = ["-p", "init_random_preset:=lite"] if a.weights == "random" else ["-p", f"weights:={a.weights}"]
 node, _log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), *model,
-                           "-p", f"expected_rate_hz:={a.rate}", "-p", f"torch_threads:={a.torch_threads}")
+                           "-p", f"expected_rate_hz:={a.rate}", "-p", f"torch_threads:={a.torch_threads}",
+                           *[x for p in a.param for x in ("-p", p)])
 
 sent = {}  # camera stamp → publish monotonic time
 rows = []
@@ -147,7 +149,7 @@ wall = cpu_end[0] - cpu_at_warmup[0]
 cpu = {"harness_pct_of_one_core": 100 * (cpu_end[1] - cpu_at_warmup[1]) / wall, "node_pct_of_one_core": 100 * (cpu_end[2] - cpu_at_warmup[2]) / wall,
        "cores": os.cpu_count(), "model": next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "unknown")}
 out = {
-    "rate_hz": a.rate, "seconds": a.seconds, "warmup_s": a.warmup, "torch_threads": a.torch_threads,
+    "rate_hz": a.rate, "seconds": a.seconds, "warmup_s": a.warmup, "torch_threads": a.torch_threads, "params": a.param,
     "frames_in": frames_in, "candidate_sets_out": int(len(r)), "output_rate_hz": len(r) / (a.seconds - a.warmup),
     "num_candidates": int(r[0, 2]),
     "weights": a.weights,

@@ -26,6 +26,10 @@ pub struct ModelArgs {
     /// Override the config's runtime.bf16_on_cpu.
     #[arg(long)]
     pub bf16: bool,
+    /// Split each frame over two threads (the backbone's two branches, two halves of the candidates), each with
+    /// --threads intra-op threads: runtime.parallel_on_cpu.
+    #[arg(long)]
+    pub parallel: bool,
 }
 
 impl ModelArgs {
@@ -39,7 +43,7 @@ impl ModelArgs {
             Some(preset) => WeightsSource::InitRandom { preset: preset.clone(), seed: 0 },
             None => WeightsSource::File(self.weights.clone().unwrap_or_else(|| PathBuf::from(DEFAULT_WEIGHTS))),
         };
-        Ok(LoadOptions { source, device, force_bf16_on_cpu: self.bf16 })
+        Ok(LoadOptions { source, device, force_bf16_on_cpu: self.bf16, parallel_on_cpu: self.parallel.then_some(true) })
     }
 
     /// The model and a line saying where its weights came from.

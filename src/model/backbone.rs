@@ -126,6 +126,12 @@ impl TransfuserBackbone {
 
     /// image: (B, 3, H, W) RGB in 0..255; lidar: (B, 1, 256, 256) BEV histogram.
     pub fn forward(&self, image: &Tensor, lidar: &Tensor) -> BackboneOutput {
+        self.forward_with(image, lidar, false)
+    }
+
+    /// [`Self::forward`], the two encoders' stem and stages side by side on two threads when `parallel`
+    /// ([`super::parallel::join`]; the fusion joins them after each stage). Identical results.
+    pub fn forward_with(&self, image: &Tensor, lidar: &Tensor, parallel: bool) -> BackboneOutput {
         // Normalise in fp32, then run in the weights' dtype (fp16 when half precision is on).
         let kind = self.dtype();
         let image = image.to_kind(Kind::Float);
@@ -136,13 +142,19 @@ impl TransfuserBackbone {
         }
         .to_kind(kind);
         let mut lid = lidar.to_kind(kind);
-        img = self.image_encoder.stem.forward(&img);
-        lid = self.lidar_encoder.stem.forward(&lid);
+        let branches = |img: Tensor, lid: Tensor, image_part: &dyn Module, lidar_part: &dyn Module| -> (Tensor, Tensor) {
+            if parallel {
+                let (l, i) = super::parallel::join(&(lidar_part, lid), |(m, x)| m.forward(x), || image_part.forward(&img));
+                (i, l)
+            } else {
+                (image_part.forward(&img), lidar_part.forward(&lid))
+            }
+        };
+        (img, lid) = branches(img, lid, &self.image_encoder.stem, &self.lidar_encoder.stem);
         let mut stage_image = Vec::with_capacity(4);
         let mut stage_lidar = Vec::with_capacity(4);
         for i in 0..4 {
-            img = self.image_encoder.stages[i].forward(&img);
-            lid = self.lidar_encoder.stages[i].forward(&lid);
+            (img, lid) = branches(img, lid, &self.image_encoder.stages[i], &self.lidar_encoder.stages[i]);
             (img, lid) = self.fuse(i, &img, &lid);
             stage_image.push(img.shallow_clone());
             stage_lidar.push(lid.shallow_clone());

@@ -118,11 +118,15 @@ pub struct RuntimeConfig {
     pub cudnn_benchmark: bool,
     /// Run the network in bfloat16 on CPU (fast where oneDNN has AMX / AVX-512-BF16; slower elsewhere).
     pub bf16_on_cpu: bool,
+    /// On CPU, run the backbone's image and LiDAR branches, and two halves of the candidates, side by side on two
+    /// threads (the caller's and a helper with as many intra-op threads). Same results, except for the rounding of
+    /// matrix products over half the rows (see `docs/model.md`).
+    pub parallel_on_cpu: bool,
 }
 
 impl Default for RuntimeConfig {
     fn default() -> Self {
-        Self { half_on_cuda: false, cudnn_benchmark: false, bf16_on_cpu: false }
+        Self { half_on_cuda: false, cudnn_benchmark: false, bf16_on_cpu: false, parallel_on_cpu: false }
     }
 }
 

@@ -8,6 +8,7 @@ pub mod denoiser;
 pub mod diffusion;
 pub mod fusion;
 pub mod layers;
+pub mod parallel;
 pub mod regnet;
 pub mod weights;
 
@@ -125,7 +126,7 @@ impl EnDfuser {
 
     /// image (B, 3, H, W) RGB 0..255, lidar (B, 1, 256, 256), target_point (B, 2) m CARLA ego, speed (B, 1) m/s.
     pub fn encode(&self, image: &Tensor, lidar: &Tensor, target_point: &Tensor, speed: &Tensor) -> FrameEncoding {
-        let backbone = self.backbone.forward(image, lidar);
+        let backbone = self.backbone.forward_with(image, lidar, self.parallel(image.device()));
         let tokens = self.memory_tokens(&backbone.lidar_features, target_point, speed);
         FrameEncoding { memory: self.denoiser.frame_memory(tokens), backbone }
     }
@@ -151,8 +152,25 @@ impl EnDfuser {
             Some(z) => z.to_device(dev).to_kind(Kind::Float),
             None => Tensor::randn([bm * n, w, 2], (Kind::Float, dev)),
         };
+        if self.parallel(dev) && bm == 1 && n >= 2 {
+            // Candidates are independent through every step: half of them on the helper thread.
+            let parts = x_t.split_with_sizes([n / 2, n - n / 2], 0);
+            let (a, b) = parallel::join(&(self, memory, sampler, &parts[0]), |(m, mem, s, x)| m.sample_from(mem, x.shallow_clone(), s), || self.sample_from(memory, parts[1].shallow_clone(), sampler));
+            return Tensor::cat(&[a, b], 0);
+        }
+        self.sample_from(memory, x_t, sampler)
+    }
+
+    /// DDIM from x_t (Bm·N, 8, 2) to metres.
+    fn sample_from(&self, memory: &FrameMemory, x_t: Tensor, sampler: &DdimSampler) -> Tensor {
+        let (bm, dev) = (memory.batch(), memory.tokens.device());
         let x0 = sampler.sample(x_t, |x, k| self.predict_x0(memory, x, &Tensor::full([bm], k, (Kind::Int64, dev))));
         self.denormalize(&x0)
+    }
+
+    /// Whether to split a frame's work over two threads ([`config::RuntimeConfig::parallel_on_cpu`]).
+    fn parallel(&self, dev: Device) -> bool {
+        self.cfg.runtime.parallel_on_cpu && dev == Device::Cpu
     }
 
     /// Centre and half-width of the normalisation: (2,) for the global range, (n_waypoints, 2) per waypoint.
@@ -290,6 +308,8 @@ pub struct LoadOptions {
     pub device: Device,
     /// Run in bf16 on the CPU whatever the config's `runtime.bf16_on_cpu` says.
     pub force_bf16_on_cpu: bool,
+    /// Override the config's `runtime.parallel_on_cpu`.
+    pub parallel_on_cpu: Option<bool>,
 }
 
 impl LoadOptions {
@@ -310,6 +330,9 @@ impl LoadOptions {
         };
         if self.force_bf16_on_cpu {
             model.net.set_runtime(|r| r.bf16_on_cpu = true);
+        }
+        if let Some(p) = self.parallel_on_cpu {
+            model.net.set_runtime(|r| r.parallel_on_cpu = p);
         }
         model.apply_runtime();
         model.fold_for_inference();

@@ -365,7 +365,7 @@ fn build_pipeline(params: &NodeParams) -> Result<Pipeline> {
     } else {
         WeightsSource::InitRandom { preset: params.init_random_preset.clone(), seed: params.seed }
     };
-    let (model, origin) = LoadOptions { source, device, force_bf16_on_cpu: false }.load().context("parameter `weights` (or `init_random_preset` for untrained weights)")?;
+    let (model, origin) = LoadOptions { source, device, force_bf16_on_cpu: false, parallel_on_cpu: Some(params.parallel_on_cpu) }.load().context("parameter `weights` (or `init_random_preset` for untrained weights)")?;
     if !params.init_random_preset.is_empty() {
         log::warn!("running {origin}: not a driving policy");
     }
@@ -427,7 +427,10 @@ struct Loops {
 fn spawn_inference(pipeline: Pipeline, l: Loops, side: Arc<SideOutputs>, injected: Arc<Mutex<Injected>>, params: &NodeParams) -> Result<std::sync::mpsc::Receiver<()>> {
     let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
     let base = params.base_frame.clone();
-    let threads = params.torch_threads;
+    let threads = match params.torch_threads {
+        0 if params.parallel_on_cpu => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)) as i64,
+        t => t,
+    };
     std::thread::Builder::new().name("inference".into()).spawn(move || {
         if threads > 0 {
             tch::set_num_threads(threads as i32); // OpenMP settings are per calling thread

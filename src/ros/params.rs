@@ -16,6 +16,8 @@ pub struct NodeParams {
     /// libtorch intra-op threads for inference (0 = libtorch's default, all cores). Set it lower when the node
     /// shares the machine with other busy processes.
     pub torch_threads: i64,
+    /// Split each frame over two inference threads ([`crate::model::config::RuntimeConfig::parallel_on_cpu`]).
+    pub parallel_on_cpu: bool,
     pub num_candidates: i64,
     pub ddim_steps: i64,
     pub eta: f64,
@@ -102,6 +104,7 @@ impl Default for NodeParams {
             init_random_preset: String::new(),
             device: "cpu".into(),
             torch_threads: 0,
+            parallel_on_cpu: true,
             num_candidates: 128,
             ddim_steps: 2,
             eta: 0.0,
@@ -298,7 +301,8 @@ pub const SPECS: &[ParamSpec] = &[
     p("weights", ANY_STR, "safetensors weights (with the YAML sidecar beside them)"),
     p("init_random_preset", Contract::Str { choices: &[], may_be_empty: true }, "a model preset (lite, tfpp, ...): run it with UNTRAINED seeded weights instead of `weights` (tests, demos)"),
     p("device", ANY_STR, "cpu | cuda | cuda:N"),
-    p("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads; 0 = all cores"),
+    p("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads per inference thread; 0 = all cores, shared between the two under parallel_on_cpu"),
+    p("parallel_on_cpu", Contract::Bool, "CPU: the backbone's two branches and two halves of the candidates side by side on two inference threads"),
     dynamic("num_candidates", Contract::Int { min: 2, max: 1024 }, "trajectory candidates N (the variance needs 2)"),
     dynamic("ddim_steps", Contract::Int { min: 1, max: 100 }, "DDIM steps S"),
     dynamic("eta", Contract::Double { min: 0.0, max: 1.0 }, "DDIM eta (0 = deterministic)"),
