@@ -9,7 +9,7 @@
     init_random_preset: ""          # e.g. lite: UNTRAINED seeded weights, for tests only
     device: cpu                     # cpu | cuda | cuda:N
     torch_threads: 0                # libtorch intra-op threads per inference thread; 0 = all cores, shared
-    parallel_on_cpu: true           # two inference threads: the backbone's two branches, two halves of the candidates
+    parallel_on_cpu: true           # two inference threads: the backbone's two branches, two halves of the candidates (lite; false for tfpp)
     num_candidates: 128
     ddim_steps: 2
     eta: 0.0

@@ -302,7 +302,7 @@ pub const SPECS: &[ParamSpec] = &[
     p("init_random_preset", Contract::Str { choices: &[], may_be_empty: true }, "a model preset (lite, tfpp, ...): run it with UNTRAINED seeded weights instead of `weights` (tests, demos)"),
     p("device", ANY_STR, "cpu | cuda | cuda:N"),
     p("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads per inference thread; 0 = all cores, shared between the two under parallel_on_cpu"),
-    p("parallel_on_cpu", Contract::Bool, "CPU: the backbone's two branches and two halves of the candidates side by side on two inference threads"),
+    p("parallel_on_cpu", Contract::Bool, "CPU: the backbone's two branches and two halves of the candidates side by side on two inference threads (lite; tfpp runs faster without)"),
     dynamic("num_candidates", Contract::Int { min: 2, max: 1024 }, "trajectory candidates N (the variance needs 2)"),
     dynamic("ddim_steps", Contract::Int { min: 1, max: 100 }, "DDIM steps S"),
     dynamic("eta", Contract::Double { min: 0.0, max: 1.0 }, "DDIM eta (0 = deterministic)"),
