@@ -13,7 +13,6 @@ feed-forward.)
 """
 import argparse
 import json
-import platform
 import statistics
 import subprocess
 import sys
@@ -30,17 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from endfuser_torch import model as M  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "tools"))
+from machine import cpu_label  # noqa: E402
+
 BIN = ROOT / "target" / "release" / "endfuser"
-
-
-def cpu_model():
-    try:
-        info = open("/proc/cpuinfo").read().splitlines()
-        name = next(line.split(":", 1)[1].strip() for line in info if line.startswith("model name"))
-        flags = next(line.split(":", 1)[1].split() for line in info if line.startswith("flags"))
-        return f"{name} ({', '.join(f for f in ('avx2', 'fma', 'avx512f', 'avx512_bf16', 'amx_bf16') if f in flags)})"
-    except (OSError, StopIteration):
-        return platform.processor()
 
 
 def median_s(f, runs=15, warmup=3):
@@ -111,7 +103,7 @@ def main():
     peak = attainable()
     gemm = max(v for k, v in peak.items() if k.startswith("gemm"))
     conv = max(v for k, v in peak.items() if k.startswith("conv"))
-    res = {"cpu": cpu_model(), "threads": a.threads, "attainable_gflops": peak, "stages": []}
+    res = {"cpu": cpu_label(), "threads": a.threads, "attainable_gflops": peak, "stages": []}
     for preset, only, runs in [("lite", "2,128", 20), ("tfpp", "2,128", 3)]:
         cfg = yaml.safe_load(subprocess.run([str(BIN), "config", preset], capture_output=True, text=True, check=True).stdout)
         ms = bench(preset, only, a.threads, runs)

@@ -27,17 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from endfuser_torch import model as ref  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "tools"))
+from machine import cpu  # noqa: E402
+
 BIN = ROOT / "target" / "release" / "endfuser"
-
-
-def cpu():
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            name = line.split(":", 1)[1].strip()
-        if line.startswith("flags"):
-            flags = set(line.split(":", 1)[1].split())
-            return name, sorted(flags & {"avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"})
-    return "unknown", []
 
 
 def main():

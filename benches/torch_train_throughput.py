@@ -10,7 +10,6 @@ total of cores (--cores, split over the processes).
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -21,16 +20,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def cpu_model():
-    try:
-        name = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-        flags = next(line.split(":", 1)[1].split() for line in open("/proc/cpuinfo") if line.startswith("flags"))
-        isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-        return f"{name} ({', '.join(isa)})"
-    except (OSError, StopIteration):
-        return platform.processor()
+sys.path.insert(0, str(ROOT / "tools"))
+from machine import cpu_label  # noqa: E402
 
 
 def run(a, procs, out):
@@ -81,7 +72,7 @@ def main():
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
-    res = {"cpu": cpu_model(), "device": a.device, "batch_size": a.batch_size, "steps": a.steps, "loader": loader_memory(a), "runs": []}
+    res = {"cpu": cpu_label(), "device": a.device, "batch_size": a.batch_size, "steps": a.steps, "loader": loader_memory(a), "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
         for p in a.procs:
             res["runs"].append(run(a, p, Path(tmp) / f"p{p}"))

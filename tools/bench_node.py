@@ -23,6 +23,7 @@ import numpy as np
 from cyclonedds.core import Listener
 
 import ros_peer as rp
+from machine import cpu_label
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--rate", type=float, default=20.0)
@@ -147,7 +148,7 @@ pct = lambda v, q: float(np.percentile(v, q))  # noqa: E731
 ctl = np.array([lat for t, lat in controls if t >= warm])
 wall = cpu_end[0] - cpu_at_warmup[0]
 cpu = {"harness_pct_of_one_core": 100 * (cpu_end[1] - cpu_at_warmup[1]) / wall, "node_pct_of_one_core": 100 * (cpu_end[2] - cpu_at_warmup[2]) / wall,
-       "cores": os.cpu_count(), "model": next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "unknown")}
+       "cores": os.cpu_count(), "model": cpu_label()}
 out = {
     "rate_hz": a.rate, "seconds": a.seconds, "warmup_s": a.warmup, "torch_threads": a.torch_threads, "params": a.param,
     "frames_in": frames_in, "candidate_sets_out": int(len(r)), "output_rate_hz": len(r) / (a.seconds - a.warmup),

@@ -10,7 +10,6 @@ move σ²_s far less than resampling the candidates does.
 import argparse
 import json
 import os
-import platform
 import subprocess
 import tempfile
 from pathlib import Path
@@ -19,6 +18,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
+
+from machine import cpu_label
 
 
 def run(binary, *args):
@@ -32,13 +33,6 @@ def sigma2_s(cands):
     """σ²_s of (N, 8, 2) candidates (metres): unbiased variance of ‖wp₁ − wp₃‖ · 2."""
     speeds = np.linalg.norm(cands[:, 1] - cands[:, 3], axis=1) * 2.0
     return float(np.var(speeds, ddof=1))
-
-
-def cpu_model():
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def main():
@@ -77,7 +71,7 @@ def main():
                          "sigma2_s_ref": v_ref, "sigma2_s_abs_change": abs(v_new - v_ref), "sigma2_s_resampling_change": abs(v_res - v_ref)})
     col = lambda k: np.array([r[k] for r in rows])  # noqa: E731
     summary = {
-        "cpu": cpu_model(), "ref": str(a.ref), "new": str(a.new), "weights": a.weights, "frames": len(rows), "candidates": a.candidates,
+        "cpu": cpu_label(), "ref": str(a.ref), "new": str(a.new), "weights": a.weights, "frames": len(rows), "candidates": a.candidates,
         "bit_identical_frames": int(col("bit_identical").sum()),
         "memory_rel_err_max": float(col("memory_rel_err").max()),
         "candidates_max_abs_m": float(col("candidates_max_abs_m").max()),

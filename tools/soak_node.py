@@ -15,7 +15,6 @@ Must run in its own network namespace (tools/soak.sh does):
 import argparse
 import json
 import os
-import platform
 import threading
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import ros_peer as rp
+from machine import cpu_label
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--minutes", type=float, default=30.0)
@@ -65,7 +65,7 @@ node, log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.ya
                           "-p", f"plan_timeout_s:={PLAN_TIMEOUT}")
 rp.wait_for(lambda: got["diagnostics"] or node.poll() is not None, 60, "the node's first diagnostics")
 assert node.poll() is None, "".join(log)
-cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+cpu = cpu_label()
 print(f"CPU: {cpu}; {os.cpu_count()} cores; {a.minutes:.0f} min at 20 Hz")
 
 P = peer.msg
