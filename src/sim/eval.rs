@@ -205,8 +205,7 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
     };
     let reused = std::sync::atomic::AtomicUsize::new(0);
     let results = parallel(n * reps, if model_agent { cfg.jobs } else { 2 }, "routes", |i| -> Result<RouteOutput> {
-        let (rep, (town, route, _)) = &(i / n, set[i % n].clone());
-        let stored = cfg.route_dir.as_ref().map(|d| d.join(format!("town{town}_route{route}_rep{rep}.json")));
+        let stored = cfg.route_dir.as_ref().map(|d| d.join(format!("{}.json", route_name(&set, i))));
         if let Some(output) = stored.as_deref().and_then(|p| load_route(p, &key)) {
             reused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             return Ok(output);
@@ -258,15 +257,21 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
     Ok(EvalOutcome { results: res, rows, logs, gallery, routes: set, origin })
 }
 
+/// Route `i` of the repeated set (repetition `i / n`, route `i % n`): the name of its row and of its stored file.
+fn route_name(set: &[EvalRoute], i: usize) -> String {
+    let (town, route, _) = &set[i % set.len()];
+    format!("town{town}_route{route}_rep{}", i / set.len())
+}
+
 /// Drive route `i` of the repeated set (repetition `i / n`, route `i % n`) with its own seeded sampling.
 fn drive_route(cfg: &EvalConfig, spec: &Option<ModelSpec>, set: &[EvalRoute], i: usize) -> Result<RouteOutput> {
-    let n = set.len();
+    let rep = i / set.len();
     let planning = &cfg.planning;
-    let (rep, (town, route, kinds)) = (i / n, set[i % n].clone());
-    let base = EpisodeConfig::evaluation(town, route, kinds.clone());
+    let (town, route, kinds) = &set[i % set.len()];
+    let base = EpisodeConfig::evaluation(*town, *route, kinds.clone());
     let ep_cfg = EpisodeConfig { vehicles: cfg.vehicles.unwrap_or(base.vehicles), walkers: cfg.walkers.unwrap_or(base.walkers), noise: cfg.noise, route_targets: cfg.route_targets, ..base };
     let mut ep = Episode::new(ep_cfg);
-    let name = format!("town{town}_route{route}_rep{rep}");
+    let name = route_name(set, i);
     let none = |_: usize| Needs::default();
     match (cfg.agent, &spec) {
         (AgentKind::Model, Some(spec)) => {
