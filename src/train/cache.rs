@@ -95,7 +95,6 @@ impl Cache {
         let bar = indicatif::ProgressBar::new(routes.len() as u64);
         bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} routes {{elapsed_precise}} eta {{eta}}")).unwrap());
         let next = std::sync::atomic::AtomicUsize::new(0);
-        type Part = (Vec<Tensor>, Vec<Tensor>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<Option<Tensor>>, Vec<Situation>);
         let parts: std::sync::Mutex<Vec<(usize, Result<(Part, Part)>)>> = Default::default();
         std::thread::scope(|sc| {
             for _ in 0..jobs.max(1) {
@@ -111,15 +110,15 @@ impl Cache {
                             let (mut part, mut twins): (Part, Part) = Default::default();
                             for (s, twin) in load_route_with(&routes[i], shifted)? {
                                 // One situation per frame: a twin's is its frame's, so the twins keep none.
-                                part.6.push(s.situation);
+                                part.situations.push(s.situation);
                                 for (s, p) in std::iter::once((s, &mut part)).chain(twin.map(|t| (t, &mut twins))) {
                                     let (img, bev) = pre.process(&s)?;
-                                    p.0.push(img);
-                                    p.1.push(bev);
-                                    p.2.extend(s.target_point);
-                                    p.3.push(s.speed);
-                                    p.4.extend(s.waypoints.iter().flatten());
-                                    p.5.push(s.bev_semantics.as_ref().map(|b| Tensor::from_slice(b).view([BEV_SIDE as i64, BEV_SIDE as i64])));
+                                    p.images.push(img);
+                                    p.bevs.push(bev);
+                                    p.target_points.extend(s.target_point);
+                                    p.speeds.push(s.speed);
+                                    p.waypoints.extend(s.waypoints.iter().flatten());
+                                    p.bev_labels.push(s.bev_semantics.as_ref().map(|b| Tensor::from_slice(b).view([BEV_SIDE as i64, BEV_SIDE as i64])));
                                 }
                             }
                             Ok((part, twins))
@@ -133,41 +132,30 @@ impl Cache {
         bar.finish();
         let mut parts = parts.into_inner().unwrap();
         parts.sort_by_key(|p| p.0);
-        let (mut imgs, mut bevs, mut tps, mut sps, mut wps, mut sem, mut sits) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+        let mut all = Part::default();
         let mut all_twins = vec![];
         for (_, p) in parts {
             let (p, twins) = p?;
-            imgs.extend(p.0);
-            bevs.extend(p.1);
-            tps.extend(p.2);
-            sps.extend(p.3);
-            wps.extend(p.4);
-            sem.extend(p.5);
-            sits.extend(p.6);
+            all.append(p);
             all_twins.push(twins);
         }
-        if imgs.is_empty() {
+        if all.images.is_empty() {
             bail!("{what}: the routes have no usable frames (each needs more than {} saved frames)", SKIP_FIRST + PRED_LEN + 1);
         }
-        let frames = imgs.len() as i64;
+        let frames = all.images.len() as i64;
         for t in all_twins {
-            imgs.extend(t.0);
-            bevs.extend(t.1);
-            tps.extend(t.2);
-            sps.extend(t.3);
-            wps.extend(t.4);
-            sem.extend(t.5);
+            all.append(t);
         }
-        let n = imgs.len() as i64;
+        let n = all.images.len() as i64;
         Ok(Self {
-            images: stack_draining(imgs),
-            bevs: stack_draining(bevs),
-            target_points: Tensor::from_slice(&tps).view([n, 2]),
-            speeds: Tensor::from_slice(&sps).view([n, 1]),
-            waypoints: Tensor::from_slice(&wps).view([n, PRED_LEN as i64, 2]),
+            images: stack_draining(all.images),
+            bevs: stack_draining(all.bevs),
+            target_points: Tensor::from_slice(&all.target_points).view([n, 2]),
+            speeds: Tensor::from_slice(&all.speeds).view([n, 1]),
+            waypoints: Tensor::from_slice(&all.waypoints).view([n, PRED_LEN as i64, 2]),
             // All or nothing: a dataset with labels on only some frames cannot supervise every batch.
-            bev_labels: sem.iter().all(Option::is_some).then(|| stack_draining(sem.into_iter().flatten().collect())),
-            situations: sits,
+            bev_labels: all.bev_labels.iter().all(Option::is_some).then(|| stack_draining(all.bev_labels.into_iter().flatten().collect())),
+            situations: all.situations,
             frames,
             has_shifted: shifted,
         })
@@ -183,6 +171,29 @@ impl Cache {
     }
 }
 
+/// The samples of some routes, in the order they are loaded; a camera-shift twin keeps no situation of its own.
+#[derive(Default)]
+struct Part {
+    images: Vec<Tensor>,
+    bevs: Vec<Tensor>,
+    target_points: Vec<f32>,
+    speeds: Vec<f32>,
+    waypoints: Vec<f32>,
+    bev_labels: Vec<Option<Tensor>>,
+    situations: Vec<Situation>,
+}
+
+impl Part {
+    fn append(&mut self, other: Part) {
+        self.images.extend(other.images);
+        self.bevs.extend(other.bevs);
+        self.target_points.extend(other.target_points);
+        self.speeds.extend(other.speeds);
+        self.waypoints.extend(other.waypoints);
+        self.bev_labels.extend(other.bev_labels);
+        self.situations.extend(other.situations);
+    }
+}
 
 #[cfg(test)]
 mod tests {
