@@ -8,7 +8,7 @@ over all runs.
 - `--preset lite`: the backbone, and the decoder (memory tokens + 2 DDIM steps over N = 128 candidates), against
   `bench --only 2,128`'s backbone and decoder stages.
 
-    .venv/bin/python benches/side_by_side.py [--preset tfpp] [--threads 2] [--rounds 4] [--runs 5] [--json results/tfpp_side_by_side_cpu.json]
+    .venv/bin/python benches/side_by_side.py [--preset tfpp] [--threads 2] [--rounds 4] [--runs 5] [--json results/side_by_side_tfpp_cpu.json]
     .venv/bin/python benches/side_by_side.py --preset lite --variant "--threads 2" --variant "--threads 1 --parallel"
 """
 import argparse

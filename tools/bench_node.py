@@ -168,7 +168,7 @@ print(f"{a.rate:.0f} Hz input for {a.seconds:.0f} s ({a.warmup:.0f} s warm-up ex
       f"{len(r)} candidate sets (N={out['num_candidates']}) out = {out['output_rate_hz']:.1f} Hz")
 print(f"control from fresh plans: {len(ctl)} = {out['control_rate_hz']:.2f} Hz, {out['frames_dropped_pct']:.2f} % of frames dropped; "
       f"camera → control ms p50 {out['control_ms']['p50']:.1f}, p95 {out['control_ms']['p95']:.1f}, p99 {out['control_ms']['p99']:.1f}")
-print(f"CPU {cpu['model']} ({cpu['cores']} cores): node {cpu['node_pct_of_one_core']:.0f} % of one core, this harness {cpu['harness_pct_of_one_core']:.0f} %")
+print(f"CPU {cpu['model']}, {cpu['cores']} cores: node {cpu['node_pct_of_one_core']:.0f} % of one core, this harness {cpu['harness_pct_of_one_core']:.0f} %")
 print(f"{'ms':>22} {'p50':>8} {'p95':>8}")
 for k in ["e2e_ms", "pipeline_ms", "overhead_ms"]:
     print(f"{k:>22} {out[k]['p50']:8.2f} {out[k]['p95']:8.2f}")

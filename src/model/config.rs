@@ -119,8 +119,8 @@ pub struct RuntimeConfig {
     /// Run the network in bfloat16 on CPU (fast where oneDNN has AMX / AVX-512-BF16; slower elsewhere).
     pub bf16_on_cpu: bool,
     /// On CPU, run the backbone's image and LiDAR branches, and two halves of the candidates, side by side on two
-    /// threads (the caller's and a helper with as many intra-op threads). Same results, except for the rounding of
-    /// matrix products over half the rows (see `docs/model.md`).
+    /// threads (the caller's and a helper with as many intra-op threads). The same bits as one thread
+    /// (`model::parallel`'s test).
     pub parallel_on_cpu: bool,
 }
 

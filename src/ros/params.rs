@@ -13,8 +13,8 @@ pub struct NodeParams {
     /// Non-empty: run this preset with UNTRAINED seeded weights instead of `weights` (tests, demos).
     pub init_random_preset: String,
     pub device: String,
-    /// libtorch intra-op threads for inference (0 = libtorch's default, all cores). Set it lower when the node
-    /// shares the machine with other busy processes.
+    /// libtorch intra-op threads per inference thread (0 = all cores, split between the two inference threads under
+    /// `parallel_on_cpu`). Set it lower when the node shares the machine with other busy processes.
     pub torch_threads: i64,
     /// Split each frame over two inference threads ([`crate::model::config::RuntimeConfig::parallel_on_cpu`]).
     pub parallel_on_cpu: bool,
