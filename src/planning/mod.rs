@@ -5,10 +5,12 @@
 //! produces them; the Twist is converted to REP-103 here because it is a ROS-facing quantity.
 pub mod creep;
 pub mod pid;
+pub mod route;
 pub mod uncertainty;
 
 pub use creep::{Creep, CreepConfig};
 pub use pid::{ControlOutput, Controller, ControllerConfig, VehicleControl};
+pub use route::{route_target, Commands, RoadOption};
 pub use uncertainty::Uncertainty;
 
 use rand::{Rng, SeedableRng};
@@ -295,35 +297,6 @@ pub fn medoid(cands: &[Trajectory]) -> usize {
         .unwrap()
 }
 
-/// TF++ `RoutePlanner.run_step`: pop the waypoints already passed (the farthest one within `min_d`, looking no
-/// further than `max_d` along the route), then target the next one.
-pub fn route_target(route: &mut std::collections::VecDeque<[f64; 2]>, ego: [f64; 2], min_d: f64, max_d: f64) -> Option<[f64; 2]> {
-    match route.len() {
-        0 => return None,
-        1 => return Some(route[0]),
-        _ => {}
-    }
-    let d = |p: [f64; 2]| (p[0] - ego[0]).hypot(p[1] - ego[1]);
-    let (mut to_pop, mut farthest, mut cum) = (0, f64::NEG_INFINITY, 0.0);
-    for i in 1..route.len() {
-        if cum > max_d {
-            break;
-        }
-        cum += (route[i][0] - route[i - 1][0]).hypot(route[i][1] - route[i - 1][1]);
-        let di = d(route[i]);
-        if di <= min_d && di > farthest {
-            farthest = di;
-            to_pop = i;
-        }
-    }
-    for _ in 0..to_pop {
-        if route.len() > 2 {
-            route.pop_front();
-        }
-    }
-    Some(route[1])
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -437,19 +410,6 @@ mod tests {
         assert!(moving_draws > 0);
         assert_eq!("median".parse::<SpeedSource>(), Ok(SpeedSource::Median));
         assert!("mode".parse::<SpeedSource>().is_err());
-    }
-
-    #[test]
-    fn route_planner_pops_passed_points() {
-        let mut r: std::collections::VecDeque<[f64; 2]> = [[0.0, 0.0], [5.0, 0.0], [10.0, 0.0], [40.0, 0.0], [70.0, 0.0]].into();
-        // At x=0: 5 m is within 7.5 → pop up to it; target is the one after: 10 m.
-        assert_eq!(route_target(&mut r, [0.0, 0.0], 7.5, 50.0), Some([10.0, 0.0]));
-        assert_eq!(r.len(), 4);
-        // At x=9: 10 m point is 1 m away → popped; target 40.
-        assert_eq!(route_target(&mut r, [9.0, 0.0], 7.5, 50.0), Some([40.0, 0.0]));
-        // Never pops below two points.
-        assert_eq!(route_target(&mut r, [69.0, 0.0], 7.5, 50.0), Some([70.0, 0.0]));
-        assert_eq!(r.len(), 2);
     }
 
     #[test]

@@ -539,7 +539,7 @@ impl Shared {
         };
         let target = newest_direct.or_else(|| {
             let p = pose?;
-            let w = route_target(&mut i.route, [p.x, p.y], self.route_min, self.route_max)?;
+            let w = route_target(&mut i.route, |w| *w, [p.x, p.y], self.route_min, self.route_max)?;
             Some(to_vehicle(w, p))
         });
         (target, i.speed.map(|s| s.0), pose)

@@ -182,7 +182,7 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
             "target_point": [tp_e[0], tp_e[1]],
             "target_point_next": [tpn_e[0], tpn_e[1]],
             "aim_wp": [aim[0], aim[1]], "route": dense,
-            "command": 4, "next_command": 4,
+            "command": obs.command.code(), "next_command": obs.next_command.code(),
             "target_speed": ctl.target_speed, "steer": ctl.steer, "throttle": ctl.throttle, "brake": ctl.hazard_brake,
             "control_brake": ctl.brake > 0.0, "angle": angle,
             "junction": in_junction, "vehicle_hazard": sit.leader.is_some_and(|l| l.0 < 8.0) || sit.hazard_in.is_some_and(|d| d < 8.0),

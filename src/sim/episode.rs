@@ -9,7 +9,7 @@ use super::sensors::{Camera, Lidar};
 use super::town::{Town, TownConfig};
 use super::scoring::Infraction;
 use super::world::World;
-use crate::planning::route_target;
+use crate::planning::{route_target, Commands, RoadOption};
 use anyhow::Result;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -43,13 +43,15 @@ pub enum RouteTargets {
 
 
 /// A route's target points: about `TARGET_SPACING_M` apart, and with [`RouteTargets::Junctions`] also at every
-/// junction's entry and exit.
-pub fn route_targets(route: &super::world::EgoRoute, placement: RouteTargets) -> Vec<[f64; 2]> {
+/// junction's entry and exit. Each has the road option of the dense route there, as in CARLA's global plan: a
+/// junction's crossing (entry included, exit not) has the turn, everything else LANEFOLLOW.
+pub fn route_targets(route: &super::world::EgoRoute, placement: RouteTargets) -> Vec<([f64; 2], RoadOption)> {
     let keep: Vec<usize> = match placement {
         RouteTargets::Uniform => vec![],
         RouteTargets::Junctions => route.entries.iter().flat_map(|e| [e.line, e.exit]).collect(),
     };
-    Town::target_points_keeping(&route.route, TARGET_SPACING_M, &keep)
+    let option = |k: usize| route.entries.iter().find(|e| e.line <= k && k < e.exit).map_or(RoadOption::LaneFollow, |e| e.turn);
+    Town::target_indices_keeping(&route.route, TARGET_SPACING_M, &keep).into_iter().map(|k| (route.route[k], option(k))).collect()
 }
 
 /// The target points' spacing (the paper: "30 meters apart on average").
@@ -57,8 +59,8 @@ pub const TARGET_SPACING_M: f64 = 30.0;
 
 /// TF++'s `RoutePlanner` on a route's remaining target points (`route_planner_min_distance` 7.5 m,
 /// `route_planner_max_distance` 50 m): the target for a car at `ego` (world frame).
-pub(crate) fn planner_target(planner: &mut VecDeque<[f64; 2]>, ego: [f64; 2]) -> Option<[f64; 2]> {
-    route_target(planner, ego, 7.5, 50.0)
+pub(crate) fn planner_target<T: Copy>(planner: &mut VecDeque<T>, xy: impl Fn(&T) -> [f64; 2], ego: [f64; 2]) -> Option<T> {
+    route_target(planner, xy, ego, 7.5, 50.0)
 }
 
 #[derive(Debug, Clone)]
@@ -117,6 +119,9 @@ pub struct Observation {
     /// Target point (world frame), from the route with TF++'s route planner.
     pub target_world: [f64; 2],
     pub target_next_world: [f64; 2],
+    /// TF++'s driving command and next command ([`Commands`]).
+    pub command: RoadOption,
+    pub next_command: RoadOption,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
@@ -148,7 +153,11 @@ pub struct Episode {
     pub lidar: Lidar,
     /// Target points about 30 m apart (the route as a leaderboard agent gets it), world frame.
     pub targets: Vec<[f64; 2]>,
-    planner: VecDeque<[f64; 2]>,
+    /// Each target point's road option.
+    pub target_options: Vec<RoadOption>,
+    /// Indices into `targets` not yet passed.
+    planner: VecDeque<usize>,
+    commands: Commands,
     rng: rand_chacha::ChaCha8Rng,
     /// The previous half sweep, world frame + intensity (so it can be moved into any later ego frame).
     prev_half: Vec<[f64; 4]>,
@@ -175,14 +184,16 @@ impl Episode {
         let mut world = World::new(town, cfg.vehicles, cfg.walkers, &j, cfg.route_seed ^ 0x5eed);
         world.light_heads_visible = !cfg.noise.hide_light_heads;
         let scenarios = scenarios::plan(&mut world, &cfg.scenarios);
-        let targets = route_targets(&world.ego_route, cfg.route_targets);
+        let (targets, target_options): (Vec<_>, Vec<_>) = route_targets(&world.ego_route, cfg.route_targets).into_iter().unzip();
         if cfg.max_seconds <= 0.0 {
             cfg.max_seconds = route_timeout_s(world.ego_route.length_m());
         }
         let lidar = Lidar { range_noise: cfg.noise.lidar_range_m, ..Default::default() };
         Self {
-            planner: targets.iter().copied().collect(),
+            planner: (0..target_options.len()).collect(),
             targets,
+            target_options,
+            commands: Commands::default(),
             rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.route_seed),
             world,
             camera: Camera::default(),
@@ -222,9 +233,20 @@ impl Episode {
     pub fn observe(&mut self, needs: Needs) -> Observation {
         let pose = self.pose();
         let ego = [pose.x, pose.y];
-        let target_world = planner_target(&mut self.planner, ego).unwrap_or(*self.targets.last().unwrap());
-        let target_next_world = self.planner.get(2).copied().unwrap_or(target_world);
-        let mut obs = Observation { pose, speed: self.world.ego.v, target_world, target_next_world, ..Default::default() };
+        let targets = &self.targets;
+        let k = planner_target(&mut self.planner, |&i| targets[i], ego).unwrap_or(targets.len() - 1);
+        let k_next = self.planner.get(2).copied().unwrap_or(k);
+        let (target_world, target_next_world) = (targets[k], targets[k_next]);
+        self.commands.update(target_world, self.target_options[k], self.target_options[k_next]);
+        let mut obs = Observation {
+            pose,
+            speed: self.world.ego.v,
+            target_world,
+            target_next_world,
+            command: self.commands.command(),
+            next_command: self.commands.next_command(),
+            ..Default::default()
+        };
         if !(needs.lidar || needs.camera) {
             return obs;
         }

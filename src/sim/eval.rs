@@ -370,7 +370,7 @@ mod tests {
             for e in &ep.world.ego_route.entries {
                 let mut tp = r[0];
                 for p in &r[walked..=e.line] {
-                    tp = planner_target(&mut planner, *p).unwrap();
+                    tp = planner_target(&mut planner, |w| *w, *p).unwrap();
                 }
                 walked = e.line + 1;
                 let h0 = heading(r, e.line);
@@ -443,6 +443,45 @@ mod tests {
         // target inside the junction or still before it.
         assert_eq!(short(&junctions), 0);
         assert!(short(&uniform) > 0);
+    }
+
+    /// The car placed on each dense point of every evaluation route in turn: the command it is given there.
+    /// With targets at the junctions it is the crossing's turn from the entry on (the target is then the exit), and
+    /// LANEFOLLOW 10 m before the entry; the turns agree with the left-turn scenarios' own test of the junction
+    /// geometry.
+    #[test]
+    fn the_command_is_the_turn_while_crossing_a_junction() {
+        use crate::planning::RoadOption;
+        let (mut turns, mut lefts) = (std::collections::HashMap::new(), 0);
+        for (town, route, sc) in eval_set() {
+            let mut ep = Episode::new(EpisodeConfig { vehicles: 0, walkers: 0, route_targets: RouteTargets::Junctions, ..EpisodeConfig::evaluation(town, route, sc) });
+            let r = ep.world.ego_route.route.clone();
+            let commands: Vec<RoadOption> = r
+                .iter()
+                .map(|p| {
+                    (ep.world.ego.x, ep.world.ego.y) = (p[0], p[1]);
+                    ep.observe(Default::default()).command
+                })
+                .collect();
+            let entries = ep.world.ego_route.entries.clone();
+            for (n, e) in entries.iter().enumerate() {
+                assert_eq!(commands[e.line], e.turn, "town {town} route {route} entry {n}");
+                let before = e.line.saturating_sub(10);
+                if n == 0 || entries[n - 1].exit + 10 < before {
+                    assert_eq!(commands[before], RoadOption::LaneFollow, "town {town} route {route} entry {n}");
+                }
+                *turns.entry(e.turn).or_insert(0) += 1;
+            }
+            for &(e, _, _) in &ep.world.ego_route.lefts {
+                assert_eq!(entries[e].turn, RoadOption::Left);
+                lefts += 1;
+            }
+        }
+        eprintln!("turns {turns:?}, {lefts} unprotected lefts");
+        for t in [RoadOption::Left, RoadOption::Right, RoadOption::Straight] {
+            assert!(turns.get(&t).copied().unwrap_or(0) >= 5, "{t:?}: {turns:?}");
+        }
+        assert!(lefts > 0);
     }
 
     /// Drive every evaluation route with the agent `make` builds for it; the routes' summaries.

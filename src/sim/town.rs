@@ -592,7 +592,12 @@ impl Town {
     /// `keep`, where the count restarts: the leaderboard's `downsample_route`, which keeps every point where the road
     /// option changes (a junction's entry and exit) and the points at most 50 m apart between them.
     pub fn target_points_keeping(dense: &[[f64; 2]], spacing: f64, keep: &[usize]) -> Vec<[f64; 2]> {
-        let mut out = vec![dense[0]];
+        Self::target_indices_keeping(dense, spacing, keep).into_iter().map(|i| dense[i]).collect()
+    }
+
+    /// The dense-route indices of [`Town::target_points_keeping`]'s points.
+    pub fn target_indices_keeping(dense: &[[f64; 2]], spacing: f64, keep: &[usize]) -> Vec<usize> {
+        let mut out = vec![0];
         let mut acc = 0.0;
         let mut keep = keep.iter().copied().peekable();
         for (i, w) in dense.windows(2).enumerate() {
@@ -602,12 +607,12 @@ impl Town {
                 kept |= keep.next() == Some(i + 1);
             }
             if acc >= spacing || kept {
-                out.push(w[1]);
+                out.push(i + 1);
                 acc = 0.0;
             }
         }
-        if out.last() != dense.last() {
-            out.push(*dense.last().unwrap());
+        if dense[*out.last().unwrap()] != dense[dense.len() - 1] {
+            out.push(dense.len() - 1);
         }
         out
     }

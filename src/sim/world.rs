@@ -5,6 +5,7 @@ use super::scoring::{route_completion, CollisionTest, Contact, Infraction, LaneG
 use super::dynamics::{advance_progress, idm_accel, phase_group, Bicycle, LightCycle, LightState, Situation};
 use super::geometry::{Box3, Class, Scene};
 use super::town::{arc_lengths, JunctionControl, Town};
+use crate::planning::RoadOption;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
@@ -25,6 +26,8 @@ pub struct Entry {
     pub node: usize,
     pub link: usize,
     pub control: JunctionControl,
+    /// The road option of the crossing, from the lane heading at the entry to the one at the exit.
+    pub turn: RoadOption,
 }
 
 /// Entries of a dense route through the junction sequence `junctions` (the first junction is the start, so it has
@@ -39,7 +42,12 @@ pub fn junction_entries(town: &Town, route: &[[f64; 2]], junctions: &[usize]) ->
         let inside = |p: &[f64; 2]| (p[0] - node[0]).hypot(p[1] - node[1]) <= r;
         let Some(line) = (from..route.len()).find(|&i| inside(&route[i])) else { continue };
         let exit = (line..route.len()).find(|&i| !inside(&route[i])).unwrap_or(route.len() - 1);
-        out.push(Entry { line, exit, node: w[1], link, control: town.control(w[1], link) });
+        let heading = |i: usize| {
+            let i = i.min(route.len() - 2);
+            (route[i + 1][1] - route[i][1]).atan2(route[i + 1][0] - route[i][0])
+        };
+        let turn = RoadOption::of_turn(heading(line), heading(exit));
+        out.push(Entry { line, exit, node: w[1], link, control: town.control(w[1], link), turn });
         from = exit;
     }
     out
