@@ -46,6 +46,8 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from .model import command_one_hot
+
 # ---------------------------------------------------------------- constants (src/dataset/mod.rs, lidar.rs)
 SKIP_FIRST = 10  # TF++'s loader skips the first 10 saved frames
 PRED_LEN = 8  # future waypoints per label: one saved frame (4 Hz) each
@@ -485,6 +487,7 @@ class TfppDataset(torch.utils.data.Dataset):
 
     Items are dicts of tensors: `image` (3, H, W) uint8 RGB at `image_hw`; `lidar` (1, 256, 256) float32, the
     histogram counts / 5; `target_point` (2,), `speed` (1,), `waypoints` (8, 2) float32 (CARLA ego frame, m, m/s);
+    `command` (6,) float32, the one-hot of the measurements' `command` (TF++'s RoadOption of the previous target point);
     with BEV labels, `bev` (256, 256) int64 class ids with −100 outside the camera-visible mask.
 
     Index scheme (the Rust cache's rows): items 0..frames are the plain frames of every route in route order; with
@@ -505,7 +508,7 @@ class TfppDataset(torch.utils.data.Dataset):
         self.image_hw = (int(image_hw[0]), int(image_hw[1]))
         self.twins = bool(twins)
         self.jpeg = jpeg
-        dirs, frames, tps, speeds, wps, shifts = [], [], [], [], [], []
+        dirs, frames, tps, speeds, commands, wps, shifts = [], [], [], [], [], [], []
         for route in routes:
             ms = read_measurements(route)
             where = str(route.dir)
@@ -518,6 +521,9 @@ class TfppDataset(torch.utils.data.Dataset):
                 speed = _num(_get(m, "speed"))
                 if speed is None:
                     raise ValueError(f"{where}: frame {i} has no speed")
+                command = _get(m, "command")
+                if not isinstance(command, int) or isinstance(command, bool):
+                    raise ValueError(f"{where}: frame {i} has no integer command (TF++'s RoadOption code)")
                 if self.twins:
                     sh = [_num(_get(m, k)) for k in ("augmentation_translation", "augmentation_rotation")]
                     if None in sh:
@@ -528,6 +534,7 @@ class TfppDataset(torch.utils.data.Dataset):
                 frames.append(i)
                 tps.append([math.nan if v is None else v for v in tp])
                 speeds.append(speed)
+                commands.append(command)
                 wps.append(frame_labels(ms, i, where))
         if not dirs:
             raise ValueError(f"the routes have no usable frames (each needs more than {SKIP_FIRST + PRED_LEN + 1} saved frames)")
@@ -537,6 +544,7 @@ class TfppDataset(torch.utils.data.Dataset):
         self.frame_of = np.array(frames, np.int64)
         self.target_points = np.array(tps, np.float64).astype(np.float32)
         self.speeds = np.array(speeds, np.float64).astype(np.float32)
+        self.commands = command_one_hot(commands)
         self.waypoints = np.stack(wps).astype(np.float32)
         self.shifts = np.array(shifts, np.float64).astype(np.float32) if self.twins else None
         self.frames = len(dirs)
@@ -589,6 +597,7 @@ class TfppDataset(torch.utils.data.Dataset):
             "lidar": torch.from_numpy(lidar_histogram(points)).float() / LIDAR_MAX_HITS,
             "target_point": torch.from_numpy(np.array(tp, np.float32)),
             "speed": torch.tensor([self.speeds[frame]], dtype=torch.float32),
+            "command": self.commands[frame].clone(),
             "waypoints": torch.from_numpy(np.array(wps, np.float32)),
         }
         if self.bev:

@@ -41,11 +41,13 @@ def gate_inputs(cfg, frames, count=2, seed=0):
     for i in range(count):
         if frames is not None and len(frames) > 0:
             it = frames[(i * max(len(frames) // count, 1)) % len(frames)]
-            x = {"image": it["image"][None].float(), "lidar": it["lidar"][None], "target_point": it["target_point"][None], "speed": it["speed"][None]}
+            x = {"image": it["image"][None].float(), "lidar": it["lidar"][None], "target_point": it["target_point"][None], "speed": it["speed"][None],
+                 "command": it["command"][None]}
         else:
             h, w = cfg["backbone"]["image_size"]
             x = {"image": torch.rand(1, 3, h, w, generator=g) * 255, "lidar": torch.randint(0, 6, (1, 1, 256, 256), generator=g).float() / 5,
-                 "target_point": torch.tensor([[15.0, -2.0]]), "speed": torch.tensor([[4.0]])}
+                 "target_point": torch.tensor([[15.0, -2.0]]), "speed": torch.tensor([[4.0]]),
+                 "command": M.command_one_hot([1 + i])}  # LEFT, then RIGHT: a command model is checked on two
         x["noise"] = torch.randn(CANDIDATES, 8, 2, generator=g)
         out.append(x)
     return out
@@ -72,7 +74,7 @@ def export(net, cfg, out, frames=None):
                     raise ParityError(f"export: the Rust runtime cannot load {out}: {r.stderr.strip()}")
                 got = load_file(res)
                 with torch.no_grad():
-                    mem = net.encode(x["image"], x["lidar"], x["target_point"], x["speed"])
+                    mem = net.encode(x["image"], x["lidar"], x["target_point"], x["speed"], x["command"])
                     cand = M.ddim(net, mem, x["noise"], STEPS)
                 for name, want in [("memory", mem), ("candidates", cand)]:
                     if got[name].shape != want.shape:

@@ -197,11 +197,23 @@ def step_emb(k, d):
     return torch.cat([a.sin(), a.cos()], -1)
 
 
+COMMANDS = 6  # TF++'s RoadOption one-hot: LEFT, RIGHT, STRAIGHT, LANEFOLLOW, CHANGELANELEFT, CHANGELANERIGHT
+
+
+def command_one_hot(codes):
+    """TF++ `command_to_one_hot` on CARLA RoadOption codes (B,): 1..6 → index code − 1; VOID (−1) and any other
+    negative value → LANEFOLLOW; anything else → index 3 as well. Returns (B, 6) float32."""
+    codes = torch.as_tensor(codes, dtype=torch.int64).reshape(-1)
+    idx = torch.where((codes >= 1) & (codes <= COMMANDS), codes - 1, torch.full_like(codes, 3))
+    return F.one_hot(idx, COMMANDS).float()
+
+
 class Cond(nn.Module):
-    def __init__(self, d):
+    def __init__(self, d, use_command=False):
         super().__init__()
         self.tp_mlp = nn.Sequential(nn.Linear(2, d), nn.Mish(), nn.Linear(d, d))
-        self.speed_mlp = nn.Sequential(nn.Linear(1, d), nn.Mish(), nn.Linear(d, d))
+        # TF++'s extra-sensor token: speed, and with `use_discrete_command` the command one-hot after it.
+        self.speed_mlp = nn.Sequential(nn.Linear(1 + COMMANDS * use_command, d), nn.Mish(), nn.Linear(d, d))
         # index 0 stands for the parameter-free sinusoidal embedding
         self.step_mlp = nn.Sequential(nn.Identity(), nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
         self.cond_pos_emb = nn.Parameter(torch.zeros(1, 3, d))
@@ -221,6 +233,10 @@ class Denoiser(nn.Module):
         self.head = nn.Linear(d, 2)
 
 
+def uses_command(cfg) -> bool:
+    return bool(cfg["denoiser"].get("use_discrete_command", False))
+
+
 class EnDfuserRef(nn.Module):
     def __init__(self, cfg, use_timm=False):
         super().__init__()
@@ -228,7 +244,7 @@ class EnDfuserRef(nn.Module):
         d = cfg["denoiser"]["d_model"]
         self.backbone = Backbone(cfg, use_timm)
         self.change_channel = nn.Conv2d(cfg["backbone"]["lidar_encoder"]["widths"][3], d, 1)
-        self.cond = Cond(d)
+        self.cond = Cond(d, uses_command(cfg))
         self.denoiser = Denoiser(cfg["denoiser"])
         if cfg.get("aux", {}).get("bev_semantic", False):
             # TF++ LidarCenterNet.bev_semantic_decoder.
@@ -238,13 +254,19 @@ class EnDfuserRef(nn.Module):
     def bev_semantic(self, bev_features):
         return F.interpolate(self.bev_semantic_decoder(bev_features), size=(256, 256), mode="bilinear", align_corners=False)
 
-    def memory(self, lidar_features, tp, speed):
+    def memory(self, lidar_features, tp, speed, command=None):
+        """command: (B, 6) one-hot (`command_one_hot`), used only by a model with `use_discrete_command`."""
         dc = self.cfg["denoiser"]
         d = dc["d_model"]
         h, w = self.cfg["backbone"]["lidar_anchors"]
         bev = (self.change_channel(lidar_features) + sine_pos(h, w, d // 2).to(lidar_features)).flatten(2).transpose(1, 2)
         tpt = self.cond.tp_mlp(tp * dc["tp_scale"])
-        spt = self.cond.speed_mlp(speed * dc["speed_scale"])
+        sp = speed * dc["speed_scale"]
+        if uses_command(self.cfg):
+            if command is None:
+                raise ValueError("this model has use_discrete_command: pass the (B, 6) command one-hot")
+            sp = torch.cat([sp, command.to(sp)], 1)
+        spt = self.cond.speed_mlp(sp)
         return torch.cat([bev, torch.stack([tpt, spt], 1) + self.cond.cond_pos_emb[:, :2]], 1)
 
     def predict_x0(self, mem, x_t, k):
@@ -259,9 +281,9 @@ class EnDfuserRef(nn.Module):
 
 
     # ------------------------------------------------------------ batched paths of the trainer
-    def encode(self, image, lidar, tp, speed):
+    def encode(self, image, lidar, tp, speed, command=None):
         """Memory tokens (B, T, d) of a batch: one backbone pass per frame, shared by all its noises and steps."""
-        return self.memory(self.backbone(image, lidar)["lidar_features"], tp, speed)
+        return self.memory(self.backbone(image, lidar)["lidar_features"], tp, speed, command)
 
     def predict_x0_batch(self, mem, x_t, k):
         """mem (B, T, d); k (B,) int64, one diffusion step per frame; x_t (B·m, 8, 2), row i·m + j being frame i's

@@ -54,6 +54,8 @@ def parse_args(argv=None):
     ap.add_argument("--out", type=Path, default=Path("runs/torch"))
     ap.add_argument("--preset", default="lite", help="model preset, from `endfuser config PRESET` (the presets' one home)")
     ap.add_argument("--config", type=Path, help="a model config YAML instead of a preset")
+    ap.add_argument("--discrete-command", action="store_true",
+                    help="feed the planner TF++'s driving command next to the speed (denoiser.use_discrete_command)")
     ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--batch-size", type=int, default=16, help="the global batch: split evenly over the processes")
     ap.add_argument("--noises-per-frame", type=int, default=4)
@@ -131,11 +133,15 @@ def color_augment(img, d, amount):
 # ---------------------------------------------------------------------------------------------- model
 def model_config(a):
     if a.config:
-        return yaml.safe_load(a.config.read_text())
-    r = subprocess.run([str(BIN), "config", a.preset], capture_output=True, text=True)
-    if r.returncode != 0:
-        sys.exit(f"endfuser config {a.preset}: {r.stderr.strip()}")
-    return yaml.safe_load(r.stdout)
+        cfg = yaml.safe_load(a.config.read_text())
+    else:
+        r = subprocess.run([str(BIN), "config", a.preset], capture_output=True, text=True)
+        if r.returncode != 0:
+            sys.exit(f"endfuser config {a.preset}: {r.stderr.strip()}")
+        cfg = yaml.safe_load(r.stdout)
+    if a.discrete_command:
+        cfg["denoiser"]["use_discrete_command"] = True
+    return cfg
 
 
 def init_model(cfg, seed):
@@ -158,10 +164,10 @@ class TrainStep(nn.Module):
         super().__init__()
         self.net, self.freeze_backbone = net, freeze_backbone
 
-    def forward(self, image, lidar, tp, speed, wps, k, eps, bev=None):
+    def forward(self, image, lidar, tp, speed, command, wps, k, eps, bev=None):
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
             bb = self.net.backbone(image, lidar)
-        mem = self.net.memory(bb["lidar_features"], tp, speed)
+        mem = self.net.memory(bb["lidar_features"], tp, speed, command)
         out = {"x0": M.x0_loss(self.net, mem.float(), wps, k, eps.to(mem.dtype)).float()}
         if bev is not None:
             logits = self.net.bev_semantic(bb["bev_features"])
@@ -190,8 +196,8 @@ def validate(a, net, val_set, device):
     s2 = []
     for start in range(0, n, 8):
         items = [val_set[i] for i in range(start, min(start + 8, n))]
-        b = {k: torch.stack([it[k] for it in items]).to(device) for k in ("image", "lidar", "target_point", "speed", "waypoints")}
-        mem = net.encode(b["image"].float(), b["lidar"], b["target_point"], b["speed"])
+        b = {k: torch.stack([it[k] for it in items]).to(device) for k in ("image", "lidar", "target_point", "speed", "command", "waypoints")}
+        mem = net.encode(b["image"].float(), b["lidar"], b["target_point"], b["speed"], b["command"])
         k = torch.randint(net.cfg["diffusion"]["train_steps"], (len(items),), generator=g).to(device)
         loss += M.x0_loss(net, mem, b["waypoints"], k, torch.randn(len(items), 8, 2, generator=g).to(device)).item() * len(items)
         c = M.ddim_batch(net, mem, torch.randn(len(items) * a.val_candidates, 8, 2, generator=g).to(device), a.val_steps)
@@ -308,7 +314,7 @@ def main(argv=None):
             image = color_augment(b["image"].float(), d, a.color_jitter)
             speed = (b["speed"] + d["speed"]).clamp_min(0) if a.speed_noise > 0 else b["speed"]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=a.bf16):
-                parts = ddp(image, b["lidar"], b["target_point"], speed, b["waypoints"], d["k"], d["eps"], b.get("bev") if bev else None)
+                parts = ddp(image, b["lidar"], b["target_point"], speed, b["command"], b["waypoints"], d["k"], d["eps"], b.get("bev") if bev else None)
             loss = parts["x0"] + a.bev_semantic_weight * parts["bev"] if bev else parts["x0"]
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -52,5 +52,6 @@
       target_point: ~/target_point
       route: /carla/ego_vehicle/waypoints
       speed: /carla/ego_vehicle/speedometer
+      command: ~/command              # std_msgs/Int8, read only by a model with use_discrete_command
       odometry: /carla/ego_vehicle/odometry
       control: /carla/ego_vehicle/vehicle_control_cmd   # output: carla_msgs/CarlaEgoVehicleControl

@@ -2,7 +2,7 @@
 //! Algorithm 1 / safety rule / PID. Owns the model, the reusable buffers and the planner state.
 use crate::frames::{XyCarla, XyRos};
 use crate::model::{DdimSampler, Model};
-use crate::planning::{trajectories, Plan, Planner, PlanningConfig, Trajectory};
+use crate::planning::{trajectories, Plan, Planner, PlanningConfig, RoadOption, Trajectory};
 use crate::preprocess::{CloudStats, CloudView, ImagePreprocessor, ImageView, LidarConfig, LidarPreprocessor, Pose2, PreprocessError};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -36,6 +36,9 @@ pub struct SensorFrame<'a> {
     pub target: XyRos,
     /// Ego speed, m/s.
     pub speed: f64,
+    /// TF++'s driving command (the road option of the previous target point); only a model with
+    /// `use_discrete_command` reads it.
+    pub command: RoadOption,
     /// Sensor time (s, sim or wall clock) for the time-based overrides (TF++'s creep); `None` skips them.
     pub stamp_s: Option<f64>,
 }
@@ -173,11 +176,12 @@ impl Pipeline {
         let tp: XyCarla = frame.target.into();
         let tp = Tensor::from_slice(&tp.as_array()).view([1, 2]).to_device(dev);
         let speed = Tensor::from_slice(&[frame.speed as f32]).view([1, 1]).to_device(dev);
+        let command = crate::model::command_one_hot(&[frame.command.code()], dev);
         self.sync();
         let t1 = Instant::now();
 
         let (candidates, t2, t3) = tch::no_grad(|| -> Result<_, PipelineError> {
-            let enc = self.model.net.encode(&image, &lidar, &tp, &speed);
+            let enc = self.model.net.encode(&image, &lidar, &tp, &speed, &command);
             self.sync();
             let t2 = Instant::now();
             let n = self.sampling.num_candidates;

@@ -1,6 +1,6 @@
 //! Model structure and weight-file tests: TF++ names and shapes, strict loading, reproducible sampling, and the
 //! candidate batch sharing one memory.
-use endfuser::model::{Config, DdimSampler, Model, WeightsError};
+use endfuser::model::{command_one_hot, Config, DdimSampler, Model, WeightsError};
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
@@ -102,7 +102,7 @@ fn tfpp_forward_shapes() {
     let tp = Tensor::from_slice(&[10.0f32, -2.0]).view([1, 2]);
     let sp = Tensor::from_slice(&[3.0f32]).view([1, 1]);
     tch::no_grad(|| {
-        let enc = model.net.encode(&image, &lidar, &tp, &sp);
+        let enc = model.net.encode(&image, &lidar, &tp, &sp, &command_one_hot(&[1], Device::Cpu));
         let b = &enc.backbone;
         let img_hw = [[64, 256], [32, 128], [16, 64], [8, 32]];
         let lid_hw = [[64, 64], [32, 32], [16, 16], [8, 8]];
@@ -119,6 +119,30 @@ fn tfpp_forward_shapes() {
         let c = model.net.sample(&enc.memory, 4, &sampler, None);
         assert_eq!(c.size(), vec![4, 8, 2]);
     });
+}
+
+/// TF++'s extra-sensor token: with `use_discrete_command` the speed token reads [speed, 6-way one-hot] and only
+/// it changes with the command; without, the command is ignored bit for bit. The switch is in the sidecar only
+/// when on, so sidecars written before it existed still describe their models.
+#[test]
+fn the_command_enters_the_speed_token_only_when_the_model_has_it() {
+    let _rng = torch_rng_lock();
+    let (img, lid, tp, sp) = lite_inputs();
+    let memory = |m: &Model, code: i64| tch::no_grad(|| m.net.encode(&img, &lid, &tp, &sp, &command_one_hot(&[code], Device::Cpu)).memory.tokens);
+    let plain = Model::new_init(&Config::lite(), Device::Cpu, 5).unwrap();
+    assert!(memory(&plain, 1).equal(&memory(&plain, 2)));
+    assert_eq!(plain.vs.variables()["cond.speed_mlp.0.weight"].size(), vec![96, 1]);
+    let mut cfg = Config::lite();
+    cfg.denoiser.use_discrete_command = true;
+    let with = Model::new_init(&cfg, Device::Cpu, 5).unwrap();
+    assert_eq!(with.vs.variables()["cond.speed_mlp.0.weight"].size(), vec![96, 7]);
+    let (left, right, void, follow) = (memory(&with, 1), memory(&with, 2), memory(&with, -1), memory(&with, 4));
+    // Tokens 0..64 are the BEV grid, 64 the target point, 65 the speed (+ command) token.
+    assert!(left.narrow(1, 0, 65).equal(&right.narrow(1, 0, 65)));
+    assert!((left.narrow(1, 65, 1) - right.narrow(1, 65, 1)).abs().max().double_value(&[]) > 1e-4);
+    assert!(void.equal(&follow), "VOID is coded as LANEFOLLOW");
+    assert!(!serde_yaml::to_string(&Config::lite()).unwrap().contains("use_discrete_command"));
+    assert!(serde_yaml::to_string(&Config::tfpp()).unwrap().contains("use_discrete_command: true"));
 }
 
 fn lite_inputs() -> (Tensor, Tensor, Tensor, Tensor) {
@@ -139,7 +163,7 @@ fn same_seed_same_candidates_on_cpu() {
     let sampler = DdimSampler::new(&model.net.schedule, 2, 0.0, true).unwrap();
     let run = |seed: i64| {
         tch::no_grad(|| {
-            let enc = model.net.encode(&img, &lid, &tp, &sp);
+            let enc = model.net.encode(&img, &lid, &tp, &sp, &command_one_hot(&[4], Device::Cpu));
             tch::manual_seed(seed);
             model.net.sample(&enc.memory, 128, &sampler, None)
         })
@@ -161,7 +185,7 @@ fn candidates_share_one_memory_and_do_not_interact() {
     let (img, lid, tp, sp) = lite_inputs();
     let sampler = DdimSampler::new(&model.net.schedule, 4, 0.0, true).unwrap();
     tch::no_grad(|| {
-        let enc = model.net.encode(&img, &lid, &tp, &sp);
+        let enc = model.net.encode(&img, &lid, &tp, &sp, &command_one_hot(&[4], Device::Cpu));
         // The memory is per frame, not per candidate.
         assert_eq!(enc.memory.tokens.size()[0], 1);
         tch::manual_seed(3);

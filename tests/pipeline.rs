@@ -5,7 +5,7 @@ use common::torch_rng_lock;
 use endfuser::frames::XyRos;
 use endfuser::model::{Config, Model};
 use endfuser::pipeline::{Pipeline, PipelineError, SamplingConfig, SensorFrame};
-use endfuser::planning::PlanningConfig;
+use endfuser::planning::{PlanningConfig, RoadOption};
 use endfuser::preprocess::{CloudView, Encoding, ImageView, LidarConfig, PreprocessError};
 use endfuser::preprocess::lidar;
 use endfuser::scene;
@@ -42,6 +42,7 @@ impl SceneData {
             pose: None,
             target,
             speed,
+            command: RoadOption::LaneFollow,
             stamp_s: None,
         }
     }

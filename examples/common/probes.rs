@@ -18,20 +18,20 @@ pub fn speed_response(model: &Model, val: &Cache, frames: i64, candidates: i64, 
     let n = val.len().min(frames);
     let sampler = DdimSampler::new(&model.net.schedule, steps, 0.0, model.net.config().diffusion.clip_sample)?;
     // The backbone does not see the speed: its features (and the target points) once per batch, for every speed.
-    let batches: Vec<(Tensor, Tensor, Tensor)> = (0..n)
+    let batches: Vec<(Tensor, Tensor, Tensor, Tensor)> = (0..n)
         .step_by(8)
         .map(|start| {
             let idx: Vec<i64> = (start..(start + 8).min(n)).collect();
             let b = batch(val, &idx, model.device, max_hits, None);
-            (lidar_features(model, &b), b.tp.shallow_clone(), b.speed.shallow_clone())
+            (lidar_features(model, &b), b.tp.shallow_clone(), b.speed.shallow_clone(), b.command.shallow_clone())
         })
         .collect();
     let mut out = vec![];
     for &v in speeds {
         tch::manual_seed(11);
         let mut planned = 0.0;
-        for (features, tp, speed) in &batches {
-            let c = sample_flat_from(model, features, tp, &speed.full_like(v), candidates, &sampler)?;
+        for (features, tp, speed, command) in &batches {
+            let c = sample_flat_from(model, features, tp, &speed.full_like(v), command, candidates, &sampler)?;
             planned += trajectories(&c).map(|t| candidate_speed(&t)).sum::<f64>() / candidates as f64;
         }
         out.push((v, planned / n as f64));
@@ -138,7 +138,7 @@ pub fn target_response(model: &Model, val: &Cache, frames: &[i64], rewrites: &[T
         let mut plans: Vec<Vec<Trajectory>> = vec![];
         for r in rewrites {
             tch::manual_seed(17 + i as i64);
-            plans.push(frame_means(&sample_flat_from(model, &features, &r.apply(&b.tp), &b.speed, candidates, &sampler)?, candidates));
+            plans.push(frame_means(&sample_flat_from(model, &features, &r.apply(&b.tp), &b.speed, &b.command, candidates, &sampler)?, candidates));
         }
         let targets: Vec<f32> = Vec::try_from(b.tp.to_device(Device::Cpu).flatten(0, -1))?;
         for (f, label) in label_trajectories(&b)?.iter().enumerate() {

@@ -4,7 +4,7 @@ use anyhow::Result;
 use clap::Args;
 use endfuser::frames::XyRos;
 use endfuser::pipeline::{Pipeline, SamplingConfig, SensorFrame, StageTimes};
-use endfuser::planning::{quantile_sorted, PlanningConfig};
+use endfuser::planning::{quantile_sorted, PlanningConfig, RoadOption};
 use endfuser::preprocess::lidar::{pack_xyzi, xyzi_fields};
 use endfuser::preprocess::{CloudView, Encoding, ImageView, LidarConfig};
 use endfuser::scene;
@@ -49,6 +49,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         pose: None,
         target: XyRos { x: 20.0, y: 1.0 },
         speed: 4.0,
+        command: RoadOption::LaneFollow,
         stamp_s: None,
     };
     let mut configs: Vec<(i64, i64)> = vec![(2, 128), (4, 128), (8, 128), (16, 128), (2, 1), (2, 256)];

@@ -19,7 +19,8 @@ pub struct FeaturesArgs {
     #[arg(long)]
     metric_loss: bool,
     /// safetensors with `image` (1,3,H,W; RGB 0..255), `lidar` (1,1,256,256), `target_point` (1,2; CARLA ego, m),
-    /// `speed` (1,1; m/s) and optionally `noise` (N,8,2) for the DDIM run. A batch of B frames is allowed without
+    /// `speed` (1,1; m/s), `command` (1,6; the one-hot of TF++'s driving command, needed by a model with
+    /// `use_discrete_command`, else LANEFOLLOW) and optionally `noise` (N,8,2) for the DDIM run. A batch of B frames is allowed without
     /// `noise`. With `waypoints` (B,8,2; CARLA ego, m), `k` (B; int64 diffusion steps) and `eps` (B·m,8,2; row i·m + j
     /// is frame i's j-th noise) also the trainer's x0 loss on them, as `x0_loss`.
     #[arg(long)]
@@ -38,12 +39,16 @@ pub fn run(a: FeaturesArgs) -> Result<()> {
     let inputs: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&a.inputs).with_context(|| format!("reading {}", a.inputs.display()))?.into_iter().collect();
     let get = |k: &str| inputs.get(k).map(|t| t.to_device(model.device)).with_context(|| format!("{}: no tensor `{k}`", a.inputs.display()));
     let (image, lidar, tp, speed) = (get("image")?, get("lidar")?, get("target_point")?, get("speed")?);
+    let command = match inputs.contains_key("command") || model.net.uses_command() {
+        true => get("command").context("the model reads the driving command (denoiser.use_discrete_command)")?,
+        false => endfuser::model::command_one_hot(&vec![4; image.size()[0] as usize], model.device),
+    };
     let s = a.sampling.overrides().resolve(&model);
     let d = &model.net.config().diffusion;
     let sampler = DdimSampler::new(&model.net.schedule, s.ddim_steps, s.eta, d.clip_sample)?;
     let mut out: Vec<(String, Tensor)> = vec![];
     tch::no_grad(|| -> Result<()> {
-        let enc = model.net.encode(&image, &lidar, &tp, &speed);
+        let enc = model.net.encode(&image, &lidar, &tp, &speed, &command);
         for (i, (im, li)) in enc.backbone.stage_image.iter().zip(&enc.backbone.stage_lidar).enumerate() {
             out.push((format!("stage{i}.image"), im.shallow_clone()));
             out.push((format!("stage{i}.lidar"), li.shallow_clone()));

@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use endfuser::frames::{carla_xy_to_ros, yaw_carla_to_ros, XyRos};
 use endfuser::pipeline::{Pipeline, SensorFrame};
-use endfuser::planning::{Trajectory, WAYPOINT_DT};
+use endfuser::planning::{RoadOption, Trajectory, WAYPOINT_DT};
 use endfuser::preprocess::lidar::{xyz_f32_fields, Extrinsics};
 use endfuser::preprocess::{files, CloudView, Encoding, ImageView, LidarConfig};
 use serde_json::json;
@@ -29,6 +29,10 @@ pub struct InferArgs {
     /// Ego speed, m/s.
     #[arg(long, default_value_t = 0.0)]
     speed: f64,
+    /// TF++'s driving command, a CARLA road option by name (left, right, straight, lane_follow, change_lane_left,
+    /// change_lane_right, void) or code (−1, 1..6). Read only by a model with `use_discrete_command`.
+    #[arg(long, default_value = "lane_follow", allow_hyphen_values = true)]
+    command: RoadOption,
     #[command(flatten)]
     sampling: SamplingArgs,
     #[arg(long, short)]
@@ -66,6 +70,7 @@ pub fn run(a: InferArgs) -> Result<()> {
         pose: None,
         target: XyRos { x: tp[0] as f32, y: tp[1] as f32 },
         speed: a.speed,
+        command: a.command,
         stamp_s: None,
     };
     let r = pipe.run(&frame)?;

@@ -20,7 +20,8 @@ pub struct SamplesArgs {
     #[arg(long)]
     shifted: bool,
     /// safetensors: `image` (N,3,H,W u8 RGB), `lidar` (N,1,256,256 f32, the model input), `target_point` (N,2),
-    /// `speed` (N,1), `waypoints` (N,8,2) (CARLA ego frame, m, m/s), `bev_semantics` (N,256,256 u8) when labelled.
+    /// `speed` (N,1), `command` (N,6; the one-hot driving command), `waypoints` (N,8,2) (CARLA ego frame, m, m/s),
+    /// `bev_semantics` (N,256,256 u8) when labelled.
     #[arg(long)]
     out: PathBuf,
 }
@@ -36,6 +37,7 @@ pub fn run(a: SamplesArgs) -> Result<()> {
         ("lidar".into(), c.bevs.to_kind(Kind::Float) / max_hits),
         ("target_point".into(), c.target_points),
         ("speed".into(), c.speeds),
+        ("command".into(), c.commands),
         ("waypoints".into(), c.waypoints),
     ];
     if let Some(b) = c.bev_labels {

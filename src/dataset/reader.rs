@@ -60,6 +60,8 @@ pub struct RawSample {
     pub points: Vec<[f32; 3]>,
     pub target_point: [f32; 2],
     pub speed: f32,
+    /// TF++'s driving command: the CARLA road-option code of the previous target point (`command`).
+    pub command: i64,
     pub waypoints: [[f32; 2]; PRED_LEN],
     /// TF++ BEV semantic label (`bev_semantics/%04d.png`, 256 × 256 class ids, LiDAR-histogram orientation), when the
     /// dataset has it.
@@ -171,6 +173,7 @@ impl RawSample {
             points: self.points.iter().map(|p| { let q = mv([p[0], p[1]]); [q[0], q[1], p[2]] }).collect(),
             target_point: mv(self.target_point),
             speed: self.speed,
+            command: self.command,
             waypoints: self.waypoints.map(mv),
             bev_semantics,
             situation: self.situation,
@@ -252,6 +255,7 @@ fn samples_of(route: &Route, ms: &[serde_json::Value]) -> Result<Vec<RawSample>>
                 points: read_laz(&dir.join(format!("lidar/{i:04}.laz")))?,
                 target_point: f2("target_point")?,
                 speed: m["speed"].as_f64().with_context(|| format!("{}: frame {i} has no speed", dir.display()))? as f32,
+                command: m["command"].as_i64().with_context(|| format!("{}: frame {i} has no integer command (TF++'s road-option code)", dir.display()))?,
                 waypoints: frame_labels(ms, i, dir)?,
                 bev_semantics: read_bev_semantics(&dir.join(format!("bev_semantics/{i:04}.png")))?,
                 situation: Situation::of(m),

@@ -79,6 +79,11 @@ pub struct DenoiserConfig {
     pub tp_scale: f64,
     /// Ego speed enters the embedding as (m/s) · speed_scale.
     pub speed_scale: f64,
+    /// TF++'s `use_discrete_command`: the speed token's input is [speed · speed_scale, the 6-way one-hot of the
+    /// driving command] (TF++'s extra-sensor token), so the planner knows which way to take at a junction where the
+    /// target point alone leaves it open until late. Off: speed only.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub use_discrete_command: bool,
 }
 
 /// Diffusion process and sampler defaults.
@@ -171,6 +176,8 @@ impl Config {
                 n_waypoints: crate::planning::HORIZON as i64,
                 tp_scale: 1.0 / 32.0,
                 speed_scale: 1.0 / 10.0,
+                // The paper's backbone is TF++ with the discrete command.
+                use_discrete_command: true,
             },
             diffusion: DiffusionConfig::default_paper(),
             aux: AuxConfig { bev_semantic: true },
@@ -213,6 +220,7 @@ impl Config {
                 n_waypoints: crate::planning::HORIZON as i64,
                 tp_scale: 1.0 / 32.0,
                 speed_scale: 1.0 / 10.0,
+                use_discrete_command: false,
             },
             diffusion: DiffusionConfig::default_paper(),
             aux: AuxConfig::default(),

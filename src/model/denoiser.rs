@@ -1,7 +1,8 @@
 //! The planning half of EnDfuser: conditioning tokens ("enriched BEV features", Fig. 1b) and the diffusion
 //! transformer decoder (Fig. 1c, after Chi et al.'s `TransformerForDiffusion`).
 //!
-//! Memory = [64 BEV tokens | target-point token | speed token | diffusion-step token]. Everything except the step
+//! Memory = [64 BEV tokens | target-point token | speed token | diffusion-step token]; with
+//! `use_discrete_command` the speed token also carries the driving command, as TF++'s extra-sensor token does. Everything except the step
 //! token depends only on the frame, so its cross-attention keys and values are projected once per frame
 //! ([`FrameMemory`]) and shared by every candidate and every DDIM step. Candidates never get a copy of the memory:
 //! all N·8 waypoint queries of a frame attend to the one memory in a single attention call.
@@ -113,7 +114,10 @@ pub fn step_embedding(k: &Tensor, d: i64) -> Tensor {
     Tensor::cat(&[arg.sin(), arg.cos()], -1)
 }
 
-/// Target point, speed and diffusion-step embeddings.
+/// Width of TF++'s command one-hot (`command_to_one_hot`).
+pub const COMMANDS: i64 = 6;
+
+/// Target point, speed (with the command) and diffusion-step embeddings.
 #[derive(Debug)]
 pub struct Conditioning {
     tp_mlp: Mlp2,
@@ -124,6 +128,7 @@ pub struct Conditioning {
     d: i64,
     tp_scale: f64,
     speed_scale: f64,
+    use_command: bool,
 }
 
 impl Conditioning {
@@ -131,20 +136,23 @@ impl Conditioning {
         let d = cfg.d_model;
         Self {
             tp_mlp: Mlp2::new(&p / "tp_mlp", 2, d, d, 0),
-            speed_mlp: Mlp2::new(&p / "speed_mlp", 1, d, d, 0),
+            speed_mlp: Mlp2::new(&p / "speed_mlp", 1 + COMMANDS * i64::from(cfg.use_discrete_command), d, d, 0),
             // Index 0 of Chi's Sequential is the parameter-free SinusoidalPosEmb, hence `.1` and `.3`.
             step_mlp: Mlp2::new(&p / "step_mlp", d, 4 * d, d, 1),
             cond_pos_emb: p.zeros("cond_pos_emb", &[1, 3, d]),
             d,
             tp_scale: cfg.tp_scale,
             speed_scale: cfg.speed_scale,
+            use_command: cfg.use_discrete_command,
         }
     }
 
-    /// (B, 2) target point in metres (CARLA ego frame) and (B, 1) speed in m/s → (B, 2, d) tokens.
-    pub fn frame_tokens(&self, target_point: &Tensor, speed: &Tensor) -> Tensor {
+    /// (B, 2) target point in metres (CARLA ego frame), (B, 1) speed in m/s and (B, 6) command one-hot
+    /// ([`crate::planning::RoadOption::one_hot`]; read only with `use_discrete_command`) → (B, 2, d) tokens.
+    pub fn frame_tokens(&self, target_point: &Tensor, speed: &Tensor, command: &Tensor) -> Tensor {
         let tp = self.tp_mlp.forward(&(target_point * self.tp_scale));
-        let sp = self.speed_mlp.forward(&(speed * self.speed_scale));
+        let speed = speed * self.speed_scale;
+        let sp = self.speed_mlp.forward(&if self.use_command { Tensor::cat(&[speed, command.to_kind(target_point.kind())], 1) } else { speed });
         Tensor::stack(&[tp, sp], 1) + self.cond_pos_emb.narrow(1, 0, 2)
     }
 

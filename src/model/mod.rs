@@ -45,6 +45,12 @@ pub fn sine_position_encoding(h: i64, w: i64, num_pos_feats: i64) -> Tensor {
     Tensor::from_slice(&out).view([1, 2 * num_pos_feats, h, w])
 }
 
+/// (B, 6) one-hot of CARLA road-option codes, as TF++'s `command_to_one_hot` codes them.
+pub fn command_one_hot(codes: &[i64], device: Device) -> Tensor {
+    let v: Vec<f32> = codes.iter().flat_map(|&c| crate::planning::RoadOption::one_hot(c)).collect();
+    Tensor::from_slice(&v).view([codes.len() as i64, denoiser::COMMANDS]).to_device(device)
+}
+
 /// Everything computed once per frame.
 pub struct FrameEncoding {
     pub backbone: BackboneOutput,
@@ -109,25 +115,31 @@ impl EnDfuser {
         &self.cfg
     }
 
+    /// Whether the planner reads the driving command ([`config::DenoiserConfig::use_discrete_command`]).
+    pub fn uses_command(&self) -> bool {
+        self.cfg.denoiser.use_discrete_command
+    }
+
     /// Change runtime switches (they shape no weight).
     pub fn set_runtime(&mut self, f: impl FnOnce(&mut config::RuntimeConfig)) {
         f(&mut self.cfg.runtime);
     }
 
     /// BEV memory tokens from the final LiDAR-branch features: 1×1 conv to d, + sine position, flattened
-    /// row-major (token = row·W + col), then the TP and speed tokens. (B, 64 + 2, d).
-    pub fn memory_tokens(&self, lidar_features: &Tensor, target_point: &Tensor, speed: &Tensor) -> Tensor {
+    /// row-major (token = row·W + col), then the TP and speed (+ command) tokens. (B, 64 + 2, d).
+    pub fn memory_tokens(&self, lidar_features: &Tensor, target_point: &Tensor, speed: &Tensor, command: &Tensor) -> Tensor {
         let kind = self.backbone.dtype();
         let bev = self.change_channel.forward(lidar_features) + self.bev_pos.to_kind(kind);
         let bev = bev.flatten(2, 3).transpose(1, 2);
-        let cond = self.cond.frame_tokens(&target_point.to_kind(kind), &speed.to_kind(kind));
+        let cond = self.cond.frame_tokens(&target_point.to_kind(kind), &speed.to_kind(kind), command);
         Tensor::cat(&[bev, cond], 1)
     }
 
-    /// image (B, 3, H, W) RGB 0..255, lidar (B, 1, 256, 256), target_point (B, 2) m CARLA ego, speed (B, 1) m/s.
-    pub fn encode(&self, image: &Tensor, lidar: &Tensor, target_point: &Tensor, speed: &Tensor) -> FrameEncoding {
+    /// image (B, 3, H, W) RGB 0..255, lidar (B, 1, 256, 256), target_point (B, 2) m CARLA ego, speed (B, 1) m/s,
+    /// command (B, 6) one-hot of TF++'s driving command ([`command_one_hot`]).
+    pub fn encode(&self, image: &Tensor, lidar: &Tensor, target_point: &Tensor, speed: &Tensor, command: &Tensor) -> FrameEncoding {
         let backbone = self.backbone.forward_with(image, lidar, self.parallel(image.device()));
-        let tokens = self.memory_tokens(&backbone.lidar_features, target_point, speed);
+        let tokens = self.memory_tokens(&backbone.lidar_features, target_point, speed, command);
         FrameEncoding { memory: self.denoiser.frame_memory(tokens), backbone }
     }
 

@@ -58,7 +58,7 @@ mod tests {
         let noise = Tensor::randn([128, 8, 2], opts);
         let run = |m: &crate::model::Model| {
             tch::no_grad(|| {
-                let enc = m.net.encode(&image, &lidar, &tp, &speed);
+                let enc = m.net.encode(&image, &lidar, &tp, &speed, &crate::model::command_one_hot(&[4], Device::Cpu));
                 let sampler = DdimSampler::new(&m.net.schedule, 2, 0.0, m.net.config().diffusion.clip_sample).unwrap();
                 (enc.backbone.lidar_features.shallow_clone(), enc.backbone.image_grid.shallow_clone(), m.net.sample(&enc.memory, 128, &sampler, Some(&noise)))
             })

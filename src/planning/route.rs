@@ -31,6 +31,19 @@ impl RoadOption {
         Self::ALL.into_iter().find(|o| o.code() == code)
     }
 
+    /// The snake_case name, as serde writes it and [`str::parse`] reads it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Void => "void",
+            Self::Left => "left",
+            Self::Right => "right",
+            Self::Straight => "straight",
+            Self::LaneFollow => "lane_follow",
+            Self::ChangeLaneLeft => "change_lane_left",
+            Self::ChangeLaneRight => "change_lane_right",
+        }
+    }
+
     /// TF++'s `command_to_one_hot` of a code: 1..=6 set index code − 1; VOID and every other code count as
     /// LANEFOLLOW (index 3).
     pub fn one_hot(code: i64) -> [f32; 6] {
@@ -51,6 +64,18 @@ impl RoadOption {
         } else {
             Self::Right
         }
+    }
+}
+
+impl std::str::FromStr for RoadOption {
+    type Err = String;
+
+    /// A name ([`RoadOption::name`], case-insensitive) or a CARLA code.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let by_name = Self::ALL.into_iter().find(|o| o.name().eq_ignore_ascii_case(s.trim()));
+        by_name.or_else(|| s.trim().parse().ok().and_then(Self::from_code)).ok_or_else(|| {
+            format!("`{s}` is no CARLA road option (names {:?}, or codes -1, 1..6)", Self::ALL.map(Self::name))
+        })
     }
 }
 
@@ -146,6 +171,21 @@ mod tests {
             assert_eq!(RoadOption::from_code(o.code()), Some(o));
         }
         assert_eq!(RoadOption::from_code(0), None);
+    }
+
+    #[test]
+    fn parses_names_and_codes_and_names_what_it_refuses() {
+        for o in RoadOption::ALL {
+            assert_eq!(o.name().parse::<RoadOption>(), Ok(o));
+            assert_eq!(o.code().to_string().parse::<RoadOption>(), Ok(o));
+            // serde and the parser agree on the names.
+            assert_eq!(serde_json::to_string(&o).unwrap(), format!("\"{}\"", o.name()));
+        }
+        assert_eq!("LEFT".parse::<RoadOption>(), Ok(RoadOption::Left));
+        for bad in ["0", "7", "north", ""] {
+            let e = bad.parse::<RoadOption>().unwrap_err();
+            assert!(e.contains(&format!("`{bad}`")) && e.contains("lane_follow"), "{e}");
+        }
     }
 
     #[test]

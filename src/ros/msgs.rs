@@ -77,6 +77,12 @@ pub struct Float32 {
     pub data: f32,
 }
 
+/// std_msgs/Int8
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Int8 {
+    pub data: i8,
+}
+
 /// std_msgs/String
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct StringMsg {

@@ -488,6 +488,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
 
     // Model first: a bad weights file or config stops start-up with the file and tensor named.
     let pipeline = build_pipeline(&params)?;
+    let pipeline_uses_command = pipeline.model.net.uses_command();
     let dynamic = Dynamic::from_params(&params);
     if params.lock_safety_parameters {
         log::info!("safety parameters (safety_rule, safety_lambda, input_timeout_s, plan_timeout_s) are read-only at run time");
@@ -538,6 +539,11 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let tp_sub = node.create_subscription::<PointStamped>(&topic(&node, &params.topic_target_point, "geometry_msgs", "PointStamped", &reliable(5))?, None)?;
     let route_sub = node.create_subscription::<Path>(&topic(&node, &params.topic_route, "nav_msgs", "Path", &latched)?, None)?;
     let speed_sub = node.create_subscription::<Float32>(&topic(&node, &params.topic_speed, "std_msgs", "Float32", &SENSOR_QOS)?, None)?;
+    // Latched like the route: a route follower publishes the command when it changes.
+    let command_sub = match pipeline_uses_command {
+        true => Some(node.create_subscription::<Int8>(&topic(&node, &params.topic_command, "std_msgs", "Int8", &latched)?, None)?),
+        false => None,
+    };
     let clock_sub = node.create_subscription::<Clock>(&topic(&node, "/clock", "rosgraph_msgs", "Clock", &SENSOR_QOS)?, None)?;
     let odom_sub = node.create_subscription::<Odometry>(&topic(&node, &params.topic_odometry, "nav_msgs", "Odometry", &SENSOR_QOS)?, None)?;
     // tf2's QoS: /tf reliable keep-last 100; /tf_static reliable, transient local (latched mounts).
@@ -554,7 +560,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         let hint = if home.is_some() { " (did the shell expand `~`? quote the rule: -r '~/...:=...')" } else { "" };
         log::warn!("remap rule `{from}:={to}` matches no topic of this node{hint}; its topics: {}", names.borrow().join(", "));
     }
-    let shared = Arc::new(Shared::new(&params));
+    let shared = Arc::new(Shared::new(&params).requiring_command(pipeline_uses_command));
     let injected = Arc::new(Mutex::new(Injected::default()));
     let param_server = parameter_server(&ctx, &mut node, &params, &fq, clock.clone(), dyn_shared.clone())?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
@@ -583,6 +589,9 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         subscribe!(tp_sub, "target_point", |m, sh| sh.on_target(m));
         subscribe!(route_sub, "route", |m, sh| sh.on_route(m));
         subscribe!(speed_sub, "speed", |m, sh| sh.on_speed(m));
+        if let Some(sub) = command_sub {
+            subscribe!(sub, "command", |m, sh| sh.on_command(m));
+        }
         subscribe!(odom_sub, "odometry", |m, sh| sh.on_odometry(m));
         subscribe!(tf_sub, "tf", |m, sh| sh.on_tf(m));
         subscribe!(tf_static_sub, "tf_static", |m, sh| sh.on_tf(m));
@@ -667,10 +676,11 @@ fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, side: &Side
             applied = Some(d.clone());
         }
         let stamp = img.header.stamp.max(cloud.header.stamp);
-        let (target, speed, pose) = sh.guidance();
-        let (Some(target), Some(speed)) = (target, speed) else {
-            sh.frame_failed("no target point or speed yet".into());
-            ctl.on_failure(sh, &d, "no target point or speed yet".into());
+        let (target, speed, pose, command) = sh.guidance();
+        let (Some(target), Some(speed), Some(command)) = (target, speed, command) else {
+            let why = if command.is_none() { "no driving command yet (the model reads topics.command)" } else { "no target point or speed yet" };
+            sh.frame_failed(why.into());
+            ctl.on_failure(sh, &d, why.into());
             sh.set_busy(false);
             continue;
         };
@@ -686,6 +696,7 @@ fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, side: &Side
             pose,
             target,
             speed,
+            command,
             stamp_s: Some(stamp.as_secs_f64()),
         };
         let fault = std::mem::take(&mut *lock(inj));

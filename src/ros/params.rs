@@ -90,6 +90,9 @@ pub struct NodeParams {
     pub topic_route: String,
     #[serde(rename = "topics.speed")]
     pub topic_speed: String,
+    /// TF++'s driving command (std_msgs/Int8, a CARLA road-option code), for a model that reads it.
+    #[serde(rename = "topics.command")]
+    pub topic_command: String,
     #[serde(rename = "topics.odometry")]
     pub topic_odometry: String,
     /// The control output: carla-ros-bridge's control topic for the `ego_vehicle` role by default.
@@ -141,6 +144,7 @@ impl Default for NodeParams {
             topic_target_point: "~/target_point".into(),
             topic_route: "/carla/ego_vehicle/waypoints".into(),
             topic_speed: "/carla/ego_vehicle/speedometer".into(),
+            topic_command: "~/command".into(),
             topic_odometry: "/carla/ego_vehicle/odometry".into(),
             topic_control: "/carla/ego_vehicle/vehicle_control_cmd".into(),
         }
@@ -339,6 +343,7 @@ pub const SPECS: &[ParamSpec] = &[
     p("topics.target_point", TOPIC, "geometry_msgs/PointStamped"),
     p("topics.route", TOPIC, "nav_msgs/Path"),
     p("topics.speed", TOPIC, "std_msgs/Float32"),
+    p("topics.command", TOPIC, "std_msgs/Int8, latched: TF++'s driving command (CARLA road-option code), for a model with use_discrete_command"),
     p("topics.odometry", TOPIC, "nav_msgs/Odometry"),
     p("topics.control", TOPIC, "output: carla_msgs/CarlaEgoVehicleControl"),
 ];

@@ -7,7 +7,7 @@ use super::params::NodeParams;
 use super::safety::InferenceActivity;
 use super::tf::TfBuffer;
 use crate::frames::XyRos;
-use crate::planning::route_target;
+use crate::planning::{route_target, RoadOption};
 use crate::preprocess::{CloudView, Encoding, ImageView, PointField as PF, Pose2, PreprocessError};
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Condvar, Mutex};
@@ -22,6 +22,9 @@ pub struct Inputs {
     pub camera_at: Option<Arrival>,
     pub lidar_at: Option<Arrival>,
     pub speed: Option<(f64, Arrival)>,
+    /// TF++'s driving command: latched like the route (kept until replaced, across clock faults too), since it
+    /// changes only where the route turns.
+    pub command: Option<(RoadOption, Arrival)>,
     /// Target point already in the vehicle frame (REP-103).
     pub target_vehicle: Option<(XyRos, Arrival)>,
     /// Target point in the world frame (map/odom), needs odometry.
@@ -109,6 +112,8 @@ pub struct Shared {
     camera_frame: String,
     lidar_param: nalgebra::Isometry3<f64>,
     mounts: Mutex<Mounts>,
+    /// The model reads the driving command: without one it must not drive.
+    needs_command: bool,
 }
 
 /// Where the sensors' mounts came from, for the diagnostics.
@@ -201,7 +206,23 @@ impl Shared {
                 nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(iso.translation.vector.cast::<f64>()), iso.rotation.cast::<f64>())
             },
             mounts: Mutex::default(),
+            needs_command: false,
         }
+    }
+
+    /// Make the driving command a required input (a model with `use_discrete_command`).
+    pub fn requiring_command(mut self, on: bool) -> Self {
+        self.needs_command = on;
+        self
+    }
+
+    /// `~/command`: a CARLA road-option code; any other value is malformed and changes nothing.
+    pub fn on_command(&self, m: Int8) {
+        let Some(c) = RoadOption::from_code(m.data as i64) else {
+            return self.malformed("command", "unknown_code", &format!("{} is no CARLA road option (-1, 1..6)", m.data));
+        };
+        let now = self.now();
+        lock(&self.inputs).command = Some((c, now));
     }
 
     /// `/tf` and `/tf_static`: a transform that cannot be one is malformed; the rest of its message is kept.
@@ -523,7 +544,9 @@ impl Shared {
     }
 
     /// The target point in the vehicle frame, the speed, and the pose, for planning now.
-    pub fn guidance(&self) -> (Option<XyRos>, Option<f64>, Option<Pose2>) {
+    /// Target point (REP-103 vehicle frame), speed, pose, and the driving command: LANEFOLLOW for a model that does
+    /// not read it, `None` while a model that does has none.
+    pub fn guidance(&self) -> (Option<XyRos>, Option<f64>, Option<Pose2>, Option<RoadOption>) {
         let mut i = lock(&self.inputs);
         let pose = i.pose.map(|p| p.0);
         let to_vehicle = |w: [f64; 2], p: Pose2| {
@@ -542,7 +565,8 @@ impl Shared {
             let w = route_target(&mut i.route, |w| *w, [p.x, p.y], self.route_min, self.route_max)?;
             Some(to_vehicle(w, p))
         });
-        (target, i.speed.map(|s| s.0), pose)
+        let command = if self.needs_command { i.command.map(|c| c.0) } else { Some(RoadOption::LaneFollow) };
+        (target, i.speed.map(|s| s.0), pose, command)
     }
 
     /// Names of required inputs that are missing, older than `timeout` seconds, or from before a clock fault.
@@ -569,6 +593,9 @@ impl Shared {
         let route_ok = !i.route.is_empty() && !old(i.pose.map(|p| p.1));
         if !tp_fresh && !route_ok {
             v.push("target_point");
+        }
+        if self.needs_command && i.command.is_none() {
+            v.push("command");
         }
         v
     }
@@ -623,6 +650,11 @@ impl Shared {
                 ("odometry_age_s".into(), age(i.pose.map(|p| p.1))),
                 ("pose_source".into(), i.pose_source.unwrap_or("none").to_string()),
                 ("route_points".into(), i.route.len().to_string()),
+                ("command".into(), match (self.needs_command, i.command) {
+                    (false, _) => "unused".into(),
+                    (true, None) => "none".into(),
+                    (true, Some((c, t))) => format!("{} ({:.3} s ago)", c.name(), now - t),
+                }),
             ]
         };
         let s = lock(&self.stats);
@@ -815,7 +847,7 @@ mod tests {
         assert!((pose.x - 100.0).abs() < 1e-9 && (pose.y - 50.0).abs() < 1e-9 && (pose.yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-9, "{pose:?}");
         // A world-frame target 10 m further along +y is 10 m straight ahead.
         lock(&by_tf.inputs).target_world = Some(([100.0, 60.0], by_tf.now()));
-        let (tp, _, _) = by_tf.guidance();
+        let (tp, ..) = by_tf.guidance();
         let tp = tp.unwrap();
         assert!((tp.x - 10.0).abs() < 1e-4 && tp.y.abs() < 1e-4, "{tp:?}");
         // A transform that cannot be one is malformed too, and changes nothing.
@@ -866,7 +898,7 @@ mod tests {
             twist: TwistWithCovariance { twist: Twist { linear: Vector3 { x: 3.0, ..Default::default() }, ..Default::default() }, covariance: [0.0; 36] },
         });
         sh.on_target(PointStamped { header: Header { frame_id: "map".into(), ..Default::default() }, point: Point { x: 10.0, y: 15.0, z: 0.0 } });
-        let (t, v, _) = sh.guidance();
+        let (t, v, ..) = sh.guidance();
         let t = t.unwrap();
         assert!((t.x - 10.0).abs() < 1e-5 && t.y.abs() < 1e-5, "{t:?}");
         assert_eq!(v, Some(3.0));
@@ -875,6 +907,32 @@ mod tests {
         assert_eq!(sh.guidance().0, Some(XyRos { x: 4.0, y: 2.0 }));
         sh.on_target(PointStamped { header: Header { frame_id: "camera".into(), ..Default::default() }, point: Point::default() });
         assert_eq!(sh.stats.lock().unwrap().malformed.get("target_point"), Some(&1));
+    }
+
+    /// The driving command is required only by a model that reads it: until one arrives the inputs are stale (the
+    /// gate brakes) and guidance has none; a code CARLA does not define is malformed and changes nothing; the last
+    /// one stays (latched), whatever its age.
+    #[test]
+    fn a_command_model_needs_a_command_and_refuses_unknown_codes() {
+        let plain = Shared::new(&NodeParams::default());
+        assert!(!plain.stale_inputs(0.5).contains(&"command"));
+        assert_eq!(plain.guidance().3, Some(RoadOption::LaneFollow));
+        let sh = Shared::new(&NodeParams::default()).requiring_command(true);
+        assert!(sh.stale_inputs(0.5).contains(&"command"));
+        assert_eq!(sh.guidance().3, None);
+        sh.on_command(Int8 { data: 1 });
+        assert!(!sh.stale_inputs(0.5).contains(&"command"));
+        assert_eq!(sh.guidance().3, Some(RoadOption::Left));
+        for bad in [0, 7, -2, 127] {
+            sh.on_command(Int8 { data: bad });
+        }
+        assert_eq!(sh.guidance().3, Some(RoadOption::Left), "a bad code changes nothing");
+        assert_eq!(sh.stats.lock().unwrap().malformed.get("command"), Some(&4));
+        sh.on_command(Int8 { data: -1 });
+        assert_eq!(sh.guidance().3, Some(RoadOption::Void));
+        let ctx = DiagContext { node: "n", hw: "cpu", device: "cpu", expected_hz: 20.0, input_timeout_s: 0.5, plan_timeout_s: 0.2, lambda: None, plan_age_s: None, params_accepted: 0, params_refused: 0 };
+        let diag = format!("{:?}", sh.diagnostics(&ctx));
+        assert!(diag.contains("void ("), "{diag}");
     }
 
     /// Property test of the input state machine with the control gate: random arrivals (with stamp jitter, some

@@ -15,6 +15,8 @@ pub struct Cache {
     /// (N, 2) CARLA ego, m; (N, 1) m/s; (N, 8, 2) CARLA ego, m.
     pub target_points: Tensor,
     pub speeds: Tensor,
+    /// (N, 6) one-hot of TF++'s driving command (the measurements' `command`).
+    pub commands: Tensor,
     pub waypoints: Tensor,
     /// (N, 256, 256) u8 BEV semantic class ids, when every frame (and twin) has its label.
     pub bev_labels: Option<Tensor>,
@@ -117,6 +119,7 @@ impl Cache {
                                     p.bevs.push(bev);
                                     p.target_points.extend(s.target_point);
                                     p.speeds.push(s.speed);
+                                    p.commands.push(s.command);
                                     p.waypoints.extend(s.waypoints.iter().flatten());
                                     p.bev_labels.push(s.bev_semantics.as_ref().map(|b| Tensor::from_slice(b).view([BEV_SIDE as i64, BEV_SIDE as i64])));
                                 }
@@ -152,6 +155,7 @@ impl Cache {
             bevs: stack_draining(all.bevs),
             target_points: Tensor::from_slice(&all.target_points).view([n, 2]),
             speeds: Tensor::from_slice(&all.speeds).view([n, 1]),
+            commands: crate::model::command_one_hot(&all.commands, tch::Device::Cpu),
             waypoints: Tensor::from_slice(&all.waypoints).view([n, PRED_LEN as i64, 2]),
             // All or nothing: a dataset with labels on only some frames cannot supervise every batch.
             bev_labels: all.bev_labels.iter().all(Option::is_some).then(|| stack_draining(all.bev_labels.into_iter().flatten().collect())),
@@ -178,6 +182,7 @@ struct Part {
     bevs: Vec<Tensor>,
     target_points: Vec<f32>,
     speeds: Vec<f32>,
+    commands: Vec<i64>,
     waypoints: Vec<f32>,
     bev_labels: Vec<Option<Tensor>>,
     situations: Vec<Situation>,
@@ -189,6 +194,7 @@ impl Part {
         self.bevs.extend(other.bevs);
         self.target_points.extend(other.target_points);
         self.speeds.extend(other.speeds);
+        self.commands.extend(other.commands);
         self.waypoints.extend(other.waypoints);
         self.bev_labels.extend(other.bev_labels);
         self.situations.extend(other.situations);

@@ -19,6 +19,11 @@ pub struct TrainConfig {
     pub out: PathBuf,
     #[arg(long, default_value_t = defaults().preset)]
     pub preset: String,
+    /// Feed the planner TF++'s driving command (the data's `command`) next to the speed, on top of the preset
+    /// (`denoiser.use_discrete_command`).
+    #[serde(default)]
+    #[arg(long)]
+    pub discrete_command: bool,
     #[arg(long, default_value_t = defaults().epochs)]
     pub epochs: usize,
     #[arg(long, default_value_t = defaults().batch_size)]
@@ -179,6 +184,7 @@ impl Default for TrainConfig {
             val_every_nth_route: 10,
             out: "runs/lite".into(),
             preset: "lite".into(),
+            discrete_command: false,
             epochs: 10,
             batch_size: 16,
             noises_per_frame: 4,

@@ -10,6 +10,8 @@ pub struct Batch {
     pub lidar: Tensor,
     pub tp: Tensor,
     pub speed: Tensor,
+    /// (B, 6) one-hot driving command.
+    pub command: Tensor,
     pub wps: Tensor,
     /// (B, 256, 256) int64 BEV class ids, `IGNORE` outside the camera's view.
     pub bev: Option<Tensor>,
@@ -41,6 +43,7 @@ pub fn batch(c: &Cache, idx: &[i64], dev: Device, max_hits: f64, visible: Option
         lidar: (c.bevs.index_select(0, &i).to_kind(Kind::Float) / max_hits).to_device(dev),
         tp: c.target_points.index_select(0, &i).to_device(dev),
         speed: c.speeds.index_select(0, &i).to_device(dev),
+        command: c.commands.index_select(0, &i).to_device(dev),
         wps: c.waypoints.index_select(0, &i).to_device(dev),
         bev,
     }
@@ -65,7 +68,7 @@ impl Losses {
 }
 
 pub fn loss(model: &Model, b: &Batch, m: i64, metric: bool) -> Losses {
-    loss_on(model, &model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed), b, m, metric)
+    loss_on(model, &model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed, &b.command), b, m, metric)
 }
 
 /// [`loss`] on a batch already encoded (validation samples candidates from the same encoding).

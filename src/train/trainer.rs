@@ -213,7 +213,8 @@ fn init_model(cfg: &TrainConfig, device: Device, resume: bool, ckpt: &Path, stat
         log::info!("resuming from {} (epoch {}, step {})", ckpt.display(), st.epoch, st.step);
         return Ok((Model::load(ckpt, device)?, st));
     }
-    let mc = Config::preset(&cfg.preset).with_context(|| format!("unknown preset `{}` (have {:?})", cfg.preset, Config::PRESETS))?;
+    let mut mc = Config::preset(&cfg.preset).with_context(|| format!("unknown preset `{}` (have {:?})", cfg.preset, Config::PRESETS))?;
+    mc.denoiser.use_discrete_command |= cfg.discrete_command;
     let mut m = Model::new_init(&mc, device, cfg.seed as i64)?;
     if let Some(b) = &cfg.init_backbone {
         m.load_backbone(b)?;

@@ -127,7 +127,7 @@ pub fn validate(model: &Model, val: &Cache, cfg: &TrainConfig, max_hits: f64) ->
         let idx: Vec<i64> = (start..(start + chunk).min(n)).collect();
         let b = batch(val, &idx, dev, max_hits, Some(&visible));
         tch::no_grad(|| -> Result<()> {
-            let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed);
+            let enc = model.net.encode(&b.image, &b.lidar, &b.tp, &b.speed, &b.command);
             let l = loss_on(model, &enc, &b, 1, cfg.metric_loss);
             losses += f64::try_from(&l.x0)? * idx.len() as f64;
             if let (Some(bl), Some(logits), Some(labels)) = (&l.bev, &l.bev_logits, &b.bev) {
@@ -193,7 +193,7 @@ pub fn split_routes(cfg: &TrainConfig) -> Result<(Vec<Route>, Vec<Route>)> {
 /// `candidates` DDIM candidates for every frame of a batch, without gradients, as flat CPU values (frame-major,
 /// 16 per candidate): what the offline probes score.
 pub fn sample_flat(model: &Model, b: &Batch, candidates: i64, sampler: &DdimSampler) -> Result<Vec<f32>> {
-    sample_flat_from(model, &lidar_features(model, b), &b.tp, &b.speed, candidates, sampler)
+    sample_flat_from(model, &lidar_features(model, b), &b.tp, &b.speed, &b.command, candidates, sampler)
 }
 
 /// The backbone's LiDAR features for a batch, without gradients: all the planner needs of the sensors.
@@ -201,11 +201,11 @@ pub fn lidar_features(model: &Model, b: &Batch) -> Tensor {
     tch::no_grad(|| model.net.backbone.forward(&b.image, &b.lidar).lidar_features)
 }
 
-/// [`sample_flat`] from the backbone's LiDAR features, computed once for a batch whose target point or speed a
-/// probe rewrites (the backbone sees neither).
-pub fn sample_flat_from(model: &Model, lidar_features: &Tensor, tp: &Tensor, speed: &Tensor, candidates: i64, sampler: &DdimSampler) -> Result<Vec<f32>> {
+/// [`sample_flat`] from the backbone's LiDAR features, computed once for a batch whose target point, speed or
+/// command a probe rewrites (the backbone sees none of them).
+pub fn sample_flat_from(model: &Model, lidar_features: &Tensor, tp: &Tensor, speed: &Tensor, command: &Tensor, candidates: i64, sampler: &DdimSampler) -> Result<Vec<f32>> {
     let c = tch::no_grad(|| {
-        let memory = model.net.denoiser.frame_memory(model.net.memory_tokens(lidar_features, tp, speed));
+        let memory = model.net.denoiser.frame_memory(model.net.memory_tokens(lidar_features, tp, speed, command));
         model.net.sample(&memory, candidates, sampler, None)
     });
     Ok(Vec::try_from(c.to_device(Device::Cpu).flatten(0, -1))?)

@@ -47,7 +47,7 @@ def compare(ds, rust, rows, visible):
         assert s["image"].dtype == torch.uint8 and s["image"].shape == rust["image"][k].shape
         diffs.append((s["image"].int() - rust["image"][k].int()).abs().flatten())
         assert torch.equal(s["lidar"], rust["lidar"][k]), f"row {k}: lidar differs on {(s['lidar'] != rust['lidar'][k]).sum()} cells"
-        for name in ("target_point", "speed", "waypoints"):
+        for name in ("target_point", "speed", "command", "waypoints"):
             err = (s[name] - rust[name][k]).abs().max().item()
             assert err <= 1e-5, f"row {k}: {name} off by {err}"
             assert torch.equal(s[name], rust[name][k]), f"row {k}: {name} not bit-exact (max {err:.3g})"

@@ -1,5 +1,6 @@
 """Parity of the Rust/tch model with an independent PyTorch implementation (endfuser_torch/model.py), tensor by tensor,
 through the `endfuser features` tool."""
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -104,3 +105,46 @@ def test_lite_memory_and_ddim_candidates_match(tmp_path, name, steps):
         assert "bev_semantic" not in got and "bev_features" not in got
     # The candidates are not all the same: the test would catch a sampler that ignores the noise.
     assert cands.std(0).mean() > 1e-3
+
+
+def test_command_model_matches_and_reads_the_command(tmp_path):
+    """TF++'s extra-sensor token (`use_discrete_command`): speed and the 6-way command one-hot, in both runtimes. The
+    memory and the candidates match for two commands, and the command changes the speed token and nothing else."""
+    cfg = preset("lite")
+    cfg["denoiser"]["use_discrete_command"] = True
+    model = ref.EnDfuserRef(cfg).eval()
+    assert model.cond.speed_mlp[0].in_features == 7
+    ref.randomize_(model, 6)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, tmp_path / "m.safetensors")
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(cfg))
+    mems = {}
+    for code in (1, 2):
+        x = inputs(cfg, 7, noise_n=8)
+        x["command"] = ref.command_one_hot([code])
+        save_file(x, tmp_path / "in.safetensors")
+        endfuser("features", "--weights", tmp_path / "m.safetensors", "--inputs", tmp_path / "in.safetensors",
+                 "--output", tmp_path / "out.safetensors", "--steps", 2)
+        got = load_file(tmp_path / "out.safetensors")
+        with torch.no_grad():
+            mem = model.encode(x["image"], x["lidar"], x["target_point"], x["speed"], x["command"])
+            cands = ref.ddim(model, mem, x["noise"], 2)
+        close("memory", got["memory"], mem)
+        close("candidates", got["candidates"], cands)
+        mems[code] = mem
+    assert torch.equal(mems[1][:, :65], mems[2][:, :65])
+    assert (mems[1][:, 65] - mems[2][:, 65]).abs().max() > 1e-3
+    # Without the command the Rust runtime refuses instead of guessing one.
+    x = inputs(cfg, 7)
+    save_file(x, tmp_path / "in.safetensors")
+    r = subprocess.run([str(BIN), "features", "--weights", str(tmp_path / "m.safetensors"), "--inputs", str(tmp_path / "in.safetensors"),
+                        "--output", str(tmp_path / "out.safetensors")], capture_output=True, text=True)
+    assert r.returncode != 0 and "no tensor `command`" in r.stderr and "use_discrete_command" in r.stderr, r.stderr
+
+
+def test_command_one_hot_is_tfpps():
+    """`command_to_one_hot`: codes 1..6 at index code − 1; VOID (−1) and anything else at LANEFOLLOW's index 3."""
+    got = ref.command_one_hot([1, 2, 3, 4, 5, 6, -1, 0, 9])
+    want = torch.zeros(9, 6)
+    for row, idx in enumerate([0, 1, 2, 3, 4, 5, 3, 3, 3]):
+        want[row, idx] = 1
+    assert torch.equal(got, want)

@@ -25,11 +25,12 @@ torch.set_num_threads(2)
 
 
 
-@pytest.mark.parametrize("m", [1, 3])
-def test_x0_loss_equals_the_rust_trainers(tmp_path, m):
+@pytest.mark.parametrize("m,command", [(1, False), (3, False), (3, True)])
+def test_x0_loss_equals_the_rust_trainers(tmp_path, m, command):
     """`endfuser features` evaluates the Rust trainer's loss (src/train/loss.rs `x0_loss`) on given labels, steps and
-    noises; the PyTorch loss on the same weights and inputs must agree."""
+    noises; the PyTorch loss on the same weights and inputs must agree (also for a model that reads the command)."""
     cfg = preset("lite")
+    cfg["denoiser"]["use_discrete_command"] = command
     net = ref.EnDfuserRef(cfg).eval()
     ref.randomize_(net, 11)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, tmp_path / "m.safetensors")
@@ -41,13 +42,14 @@ def test_x0_loss_equals_the_rust_trainers(tmp_path, m):
          "target_point": torch.randn(b, 2, generator=g) * 10, "speed": torch.rand(b, 1, generator=g) * 8,
          "waypoints": torch.cumsum(torch.rand(b, 8, 2, generator=g), 1) * 2,
          # steps across the whole schedule, the ends included
-         "k": torch.tensor([0, 57, cfg["diffusion"]["train_steps"] - 1]), "eps": torch.randn(b * m, 8, 2, generator=g)}
+         "k": torch.tensor([0, 57, cfg["diffusion"]["train_steps"] - 1]), "eps": torch.randn(b * m, 8, 2, generator=g),
+         "command": ref.command_one_hot([1, 3, 2])}
     save_file(x, tmp_path / "in.safetensors")
     subprocess.run([str(BIN), "features", "--weights", str(tmp_path / "m.safetensors"), "--inputs", str(tmp_path / "in.safetensors"),
                     "--output", str(tmp_path / "out.safetensors")], check=True, capture_output=True)
     rust = load_file(tmp_path / "out.safetensors")["x0_loss"].item()
     with torch.no_grad():
-        mem = net.encode(x["image"], x["lidar"], x["target_point"], x["speed"])
+        mem = net.encode(x["image"], x["lidar"], x["target_point"], x["speed"], x["command"])
         torch_loss = ref.x0_loss(net, mem, x["waypoints"], x["k"], x["eps"]).item()
         # The tolerance discriminates: another noise draw moves the loss by far more than it allows.
         other = ref.x0_loss(net, mem, x["waypoints"], x["k"], torch.randn(b * m, 8, 2, generator=g)).item()
@@ -135,12 +137,15 @@ def test_a_resumed_run_continues_the_killed_one_step_for_step(tiny_data, tmp_pat
 
 def test_a_frozen_converted_backbone_stays_as_loaded_and_bf16_trains(tiny_data, tmp_path):
     """--init-backbone + --freeze-backbone (the cheap way to tfpp weights: train only the planning part on a converted
-    TF++ backbone), here with a lite backbone in TF++ names, under bf16 autocast."""
+    TF++ backbone), here with a lite backbone in TF++ names, under bf16 autocast, for a model that reads the driving
+    command (the paper's TF++ has it)."""
     shipped = load_file(ROOT / "weights" / "lite.safetensors")
     backbone = {k[len("backbone."):]: v for k, v in shipped.items() if k.startswith("backbone.")}
     save_file(backbone, tmp_path / "backbone.safetensors")
-    c = train(tiny_data, tmp_path / "frozen", "--max-steps", 3, "--init-backbone", tmp_path / "backbone.safetensors", "--freeze-backbone", "--bf16")
+    c = train(tiny_data, tmp_path / "frozen", "--max-steps", 3, "--init-backbone", tmp_path / "backbone.safetensors", "--freeze-backbone", "--bf16",
+              "--discrete-command")
     w = c["model"]
+    assert w["cond.speed_mlp.0.weight"].shape[1] == 7, "speed and the 6-way command one-hot"
     assert all(torch.equal(w["backbone." + k], v) for k, v in backbone.items()), "a frozen backbone does not move"
     from endfuser_torch import train as T
 
@@ -149,3 +154,22 @@ def test_a_frozen_converted_backbone_stays_as_loaded_and_bf16_trains(tiny_data, 
     assert all(not torch.equal(w[k], w0[k]) for k in planning if k.endswith("weight")), "the planning part trains"
     # AdamW holds state for the trainable (planning) weights only.
     assert len(c["optimizer"]["state"]) == sum(1 for k in planning if "running_" not in k)
+
+
+def test_the_export_is_gated_by_the_rust_runtime(tmp_path):
+    """endfuser_torch.export writes safetensors + sidecar only if `endfuser features` on them reproduces the PyTorch
+    memory and candidates; a sidecar that describes another network (here: one without the command input) is
+    refused and both files are removed."""
+    from endfuser_torch import export as E
+
+    cfg = preset("lite")
+    cfg["denoiser"]["use_discrete_command"] = True
+    net = ref.EnDfuserRef(cfg).eval()
+    ref.randomize_(net, 12)
+    errs = E.export(net, cfg, tmp_path / "ok.safetensors")
+    assert (tmp_path / "ok.safetensors").exists() and (tmp_path / "ok.yaml").exists()
+    assert errs and max(errs.values()) <= E.RTOL
+    wrong = {**cfg, "denoiser": {**cfg["denoiser"], "use_discrete_command": False}}
+    with pytest.raises(E.ParityError, match="cannot load"):
+        E.export(net, wrong, tmp_path / "bad.safetensors")
+    assert not (tmp_path / "bad.safetensors").exists() and not (tmp_path / "bad.yaml").exists()

@@ -91,6 +91,7 @@ impl Agent for ModelAgent {
             pose: None,
             target: XyRos { x: tp[0] as f32, y: tp[1] as f32 },
             speed: obs.speed,
+            command: obs.command,
             stamp_s: Some(ep.world.time),
         };
         let t0 = std::time::Instant::now();
