@@ -68,6 +68,8 @@ def parse_args(argv=None):
     ap.add_argument("--shift-augment", type=float, default=0.5, help="chance of the camera-shift twin per sample (0 = off)")
     ap.add_argument("--speed-noise", type=float, default=1.0, help="std (m/s) of the noise on the ego-speed input")
     ap.add_argument("--bev-semantic-weight", type=float, default=0.0)
+    ap.add_argument("--bev-semantic-balance", type=float, default=0.0,
+                    help="instead of a fixed weight: keep the weighted BEV loss at this fraction of the x0 loss (LossBalance)")
     ap.add_argument("--init-backbone", type=Path, help="TF++ backbone safetensors (TF++ names), e.g. from convert_tfpp")
     ap.add_argument("--freeze-backbone", action="store_true", help="train only the planning part on a fixed backbone")
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward passes (AMP)")
@@ -175,6 +177,24 @@ class TrainStep(nn.Module):
         return out
 
 
+class LossBalance:
+    """The Rust trainer's `train::balance::LossBalance`: weight = ratio · m_x0 / m_aux, with m the moving averages
+    (decay 0.98, started at the first step's values) of the two detached losses, the global batch's under DDP."""
+    DECAY = 0.98
+
+    def __init__(self, ratio, ema=None):
+        self.ratio, self.ema = ratio, ema
+
+    def weight(self, x0, aux):
+        if self.ema is None:
+            m0, ma = x0, aux
+        else:
+            m0 = self.DECAY * self.ema[0] + (1 - self.DECAY) * x0
+            ma = self.DECAY * self.ema[1] + (1 - self.DECAY) * aux
+        self.ema = [m0, ma]
+        return self.ratio * m0 / ma if ma > 0 and math.isfinite(ma) and math.isfinite(m0) else 0.0
+
+
 def lr_at_epoch(a, epoch):
     return a.lr * a.lr_gamma ** sum(1 for m in a.lr_milestones if m <= epoch)
 
@@ -249,9 +269,11 @@ def main(argv=None):
 
     train_routes, val_routes = D.split_routes(a.data, a.val_data, all_routes=a.all_routes, frame_stride=a.frame_stride)
     hw = cfg["backbone"]["image_size"]
-    bev = a.bev_semantic_weight > 0
+    if a.bev_semantic_weight > 0 and a.bev_semantic_balance > 0:
+        sys.exit("--bev-semantic-weight and --bev-semantic-balance both given: pass one")
+    bev = a.bev_semantic_weight > 0 or a.bev_semantic_balance > 0
     if bev and not cfg.get("aux", {}).get("bev_semantic"):
-        sys.exit(f"--bev-semantic-weight {a.bev_semantic_weight}, but the model has no BEV semantic head (aux.bev_semantic)")
+        sys.exit("a BEV semantic loss is asked for, but the model has no BEV semantic head (aux.bev_semantic)")
     train_set = D.TfppDataset(train_routes, hw, twins=a.shift_augment > 0, bev=bev, jpeg=a.jpeg)
     val_set = D.TfppDataset(val_routes, hw, twins=False, bev=False, jpeg=a.jpeg)
     frames = train_set.frames
@@ -264,14 +286,14 @@ def main(argv=None):
     if a.freeze_backbone:
         net.backbone.requires_grad_(False)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=a.lr, weight_decay=a.weight_decay, amsgrad=True)
-    pos = {"epoch": 0, "step": 0, "step_in_epoch": 0, "wall_s": 0.0}
+    pos = {"epoch": 0, "step": 0, "step_in_epoch": 0, "wall_s": 0.0, "bev_balance_ema": None}
     ckpt = a.out / "checkpoint.pt"
     metrics = a.out / "metrics.jsonl"
     if a.resume and ckpt.exists():
         c = torch.load(ckpt, map_location=device, weights_only=True)
         net.load_state_dict(c["model"])
         opt.load_state_dict(c["optimizer"])
-        pos = {k: c[k] for k in pos}
+        pos = {k: c.get(k, v) for k, v in pos.items()}
         if lead:
             trim_metrics(metrics, pos["step"])
             print(f"resuming from {ckpt} at epoch {pos['epoch']}, step {pos['step']}", file=sys.stderr)
@@ -279,6 +301,7 @@ def main(argv=None):
         metrics.unlink(missing_ok=True)
         (a.out / "train_args.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()}, indent=2, default=str))
         (a.out / "config.yaml").write_text(yaml.safe_dump(cfg))
+    balance = LossBalance(a.bev_semantic_balance, pos["bev_balance_ema"]) if a.bev_semantic_balance > 0 else None
     step_module = TrainStep(net, a.freeze_backbone)
     ddp = torch.nn.parallel.DistributedDataParallel(step_module, device_ids=[local] if device.type == "cuda" else None) if world > 1 else step_module
     per = a.batch_size // world
@@ -315,7 +338,15 @@ def main(argv=None):
             speed = (b["speed"] + d["speed"]).clamp_min(0) if a.speed_noise > 0 else b["speed"]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=a.bf16):
                 parts = ddp(image, b["lidar"], b["target_point"], speed, b["command"], b["waypoints"], d["k"], d["eps"], b.get("bev") if bev else None)
-            loss = parts["x0"] + a.bev_semantic_weight * parts["bev"] if bev else parts["x0"]
+            bev_weight = a.bev_semantic_weight
+            if balance is not None:
+                cur = torch.stack([parts["x0"].detach(), parts["bev"].detach()]).float()
+                if world > 1:
+                    dist.all_reduce(cur)
+                    cur /= world
+                bev_weight = balance.weight(*cur.tolist())
+                pos["bev_balance_ema"] = balance.ema
+            loss = parts["x0"] + bev_weight * parts["bev"] if bev else parts["x0"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -339,6 +370,7 @@ def main(argv=None):
                            "samples_per_s": 10 * a.batch_size / (time.time() - t_step)}
                     if bev:
                         row["bev_loss"] = run_bev / count
+                        row["bev_weight"] = bev_weight
                     log.write(json.dumps(row) + "\n")
                     log.flush()
                     t_step = time.time()

@@ -200,6 +200,17 @@ fn the_bev_semantic_head_trains_on_collected_labels_and_bad_setups_are_errors() 
     assert!(ce.is_finite() && ce > 0.0 && (0.0..=1.0).contains(&miou), "{ce} {miou}");
     let names: Vec<String> = tch::Tensor::read_safetensors(&w).unwrap().into_iter().map(|(n, _)| n).collect();
     assert!(names.iter().any(|n| n == "bev_semantic_decoder.2.weight") && names.iter().any(|n| n == "backbone.up_conv4.weight"), "{names:?}");
+    // Balanced instead of fixed: the moving averages of both losses are in the run state (for resume), and their
+    // ratio gives the weight; both ways at once is an error.
+    let balanced = endfuser::train::TrainConfig { bev_semantic_weight: 0.0, bev_semantic_balance: 0.5, ..cfg("lite_bev", "d") };
+    endfuser::train::train(&balanced, tch::Device::Cpu, false).unwrap();
+    let st: endfuser::train::RunState = serde_json::from_str(&std::fs::read_to_string(runs.path().join("d/state.json")).unwrap()).unwrap();
+    let [m0, ma] = st.bev_balance_ema.expect("the balance's averages are saved");
+    // Early in training: an x0 loss well under 1, and the 11-way cross-entropy above ln 11 = 2.4.
+    assert!(m0 > 0.0 && m0 < 1.0 && ma > 2.4 && ma.is_finite(), "{m0} {ma}");
+    let both = endfuser::train::TrainConfig { bev_semantic_balance: 0.5, ..cfg("lite_bev", "e") };
+    let err = endfuser::train::train(&both, tch::Device::Cpu, false).unwrap_err().to_string();
+    assert!(err.contains("both given"), "{err}");
     // Data without the labels (collected before they existed): an error naming the missing labels.
     for r in find_routes(&[dir.path().into()], true).unwrap() {
         std::fs::remove_dir_all(r.dir.join("bev_semantics")).unwrap();

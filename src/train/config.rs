@@ -87,6 +87,12 @@ pub struct TrainConfig {
     #[serde(default)]
     #[arg(long, default_value_t = defaults().bev_semantic_weight)]
     pub bev_semantic_weight: f64,
+    /// Instead of a fixed --bev-semantic-weight: weight the BEV semantic loss every step so that, weighted, it stays
+    /// at this fraction of the x0 loss (0.5 = half; moving averages of both losses, [`super::balance::LossBalance`]);
+    /// 0 = off.
+    #[serde(default)]
+    #[arg(long, default_value_t = defaults().bev_semantic_balance)]
+    pub bev_semantic_balance: f64,
     /// Extra copies per epoch of every pull-away frame (the car stands and the expert drives off), against the
     /// missed restarts of a model that learned to stop; 0 = off.
     #[serde(default)]
@@ -204,6 +210,7 @@ impl Default for TrainConfig {
             jobs: 2,
             ema_decay: 0.0,
             bev_semantic_weight: 0.0,
+            bev_semantic_balance: 0.0,
             oversample_pull_away: 0,
             oversample_turns: 0,
             turn_min_deg: default_turn_min_deg(),
@@ -225,6 +232,9 @@ pub struct RunState {
     pub epoch: usize,
     pub step: u64,
     pub wall_s: f64,
+    /// The moving averages of `--bev-semantic-balance` (x0, BEV) after the last step.
+    #[serde(default)]
+    pub bev_balance_ema: Option<[f64; 2]>,
 }
 
 fn default_turn_min_deg() -> f64 {

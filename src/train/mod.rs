@@ -6,6 +6,7 @@
 //! one k per frame, as the sampler uses one step per frame): the backbone is the expensive part on a CPU.
 pub mod adamw;
 pub mod augment;
+pub mod balance;
 pub mod cache;
 pub mod checkpoint;
 pub mod config;

@@ -1,6 +1,7 @@
 //! The training loop: data, model and optimiser set-up, epochs with progress bars, per-epoch validation,
 //! checkpoints (each committed whole) and exact resume.
 use super::augment::{color_augment, noisy_speed};
+use super::balance::LossBalance;
 use super::cache::{Cache, Preprocessor};
 use super::adamw;
 use super::checkpoint;
@@ -65,15 +66,22 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
     let val_set = Cache::build(&val_routes, hw, cfg.jobs, "validation")?;
     let max_hits = Preprocessor::new(hw).max_hits() as f64;
     // The BEV semantic loss needs the head and the labels; asking for it without either is an error, not a no-op.
-    let visible = (cfg.bev_semantic_weight > 0.0).then(|| visible_mask(device));
-    if visible.is_some() {
+    let bev_flag = match (cfg.bev_semantic_weight > 0.0, cfg.bev_semantic_balance > 0.0) {
+        (true, true) => bail!("--bev-semantic-weight and --bev-semantic-balance both given: pass one"),
+        (true, false) => Some(format!("--bev-semantic-weight {}", cfg.bev_semantic_weight)),
+        (false, true) => Some(format!("--bev-semantic-balance {}", cfg.bev_semantic_balance)),
+        (false, false) => None,
+    };
+    let visible = bev_flag.is_some().then(|| visible_mask(device));
+    if let Some(flag) = &bev_flag {
         if !model.net.config().aux.bev_semantic {
-            bail!("--bev-semantic-weight {} but preset `{}` has no BEV semantic head (aux.bev_semantic); pass --bev-semantic-weight 0", cfg.bev_semantic_weight, cfg.preset);
+            bail!("{flag} but preset `{}` has no BEV semantic head (aux.bev_semantic); leave the BEV loss off", cfg.preset);
         }
         if train_set.bev_labels.is_none() {
-            bail!("--bev-semantic-weight {} but some training frames under {:?} have no bev_semantics/ label (collected before the labels existed?); recollect or pass --bev-semantic-weight 0", cfg.bev_semantic_weight, cfg.data);
+            bail!("{flag} but some training frames under {:?} have no bev_semantics/ label (collected before the labels existed?); recollect or leave the BEV loss off", cfg.data);
         }
     }
+    let mut balance = (cfg.bev_semantic_balance > 0.0).then(|| LossBalance::new(cfg.bev_semantic_balance, state.bev_balance_ema));
     log::info!("{} training frames from {} routes, {} validation frames from {} routes", train_set.len(), routes.len(), val_set.len(), val_routes.len());
 
     let opt_path = cfg.out.join("optimizer.safetensors");
@@ -123,7 +131,12 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             b.image = color_augment(&b.image, cfg.color_jitter);
             b.speed = noisy_speed(&b.speed, cfg.speed_noise);
             let parts = loss(&model, &b, cfg.noises_per_frame, cfg.metric_loss);
-            let l = parts.total(cfg.bev_semantic_weight);
+            let bev_weight = match (&mut balance, &parts.bev) {
+                (Some(bal), Some(bl)) => bal.weight(f64::try_from(&parts.x0)?, f64::try_from(bl)?),
+                _ => cfg.bev_semantic_weight,
+            };
+            state.bev_balance_ema = balance.as_ref().and_then(|b| b.ema);
+            let l = parts.total(bev_weight);
             opt.backward_step(&l);
             if let Some((_, e)) = &ema {
                 e.update();
@@ -146,6 +159,7 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
                 let mut row = serde_json::json!({"kind": "train", "epoch": state.epoch, "step": state.step, "loss": sum / count as f64, "wall_s": wall0 + t0.elapsed().as_secs_f64()});
                 if parts.bev.is_some() {
                     row["bev_loss"] = serde_json::json!(bev_sum / count as f64);
+                    row["bev_weight"] = serde_json::json!(bev_weight);
                 }
                 writeln!(metrics, "{row}")?;
             }

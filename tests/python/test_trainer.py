@@ -105,11 +105,29 @@ def test_two_process_ddp_equals_one_process_with_the_same_global_batch(tiny_data
     assert control > 0.1
 
 
+def test_the_loss_balance_by_hand():
+    """The same numbers as the Rust trainer's `train::balance` test."""
+    from endfuser_torch.train import LossBalance
+
+    b = LossBalance(0.5)
+    assert abs(b.weight(0.02, 1.0) - 0.01) < 1e-15
+    assert abs(b.weight(0.01, 0.5) - 0.01) < 1e-15
+    assert abs(b.ema[0] - 0.0198) < 1e-15 and abs(b.ema[1] - 0.99) < 1e-15
+    b = LossBalance(0.5)
+    for _ in range(2000):
+        w = b.weight(0.004, 0.8)
+    assert abs(w * 0.8 - 0.5 * 0.004) < 1e-12
+    assert LossBalance(0.5).weight(0.01, 0.0) == 0.0
+
+
 def test_a_resumed_run_continues_the_killed_one_step_for_step(tiny_data, tmp_path):
-    # 12 steps cross the end of the first epoch (9 steps of 4 frames) and its validation.
-    whole = train(tiny_data, tmp_path / "whole", "--max-steps", 12, "--epochs", 2, "--checkpoint-every", 4)
+    # 12 steps cross the end of the first epoch (9 steps of 4 frames) and its validation. With the BEV head and its
+    # balanced weight, whose moving averages must resume too.
+    extra = ("--max-steps", 12, "--epochs", 2, "--checkpoint-every", 4, "--preset", "lite_bev", "--bev-semantic-balance", 0.5)
+    whole = train(tiny_data, tmp_path / "whole", *extra)
+    assert whole["bev_balance_ema"] is not None
     out = tmp_path / "killed"
-    p = train(tiny_data, out, "--max-steps", 12, "--epochs", 2, "--checkpoint-every", 4, wait=False)
+    p = train(tiny_data, out, *extra, wait=False)
     ck = out / "checkpoint.pt"
     deadline = time.time() + 300
     while time.time() < deadline and p.poll() is None:
@@ -121,7 +139,8 @@ def test_a_resumed_run_continues_the_killed_one_step_for_step(tiny_data, tmp_pat
     p.wait()
     killed_at = torch.load(ck, weights_only=True)["step"]
     assert 4 <= killed_at < 12
-    resumed = train(tiny_data, out, "--max-steps", 12, "--epochs", 2, "--checkpoint-every", 4, "--resume")
+    resumed = train(tiny_data, out, *extra, "--resume")
+    assert resumed["bev_balance_ema"] == whole["bev_balance_ema"]
     assert resumed["step"] == whole["step"] == 12 and resumed["epoch"] == whole["epoch"] == 1
     diff = max((resumed["model"][k].double() - whole["model"][k].double()).abs().max().item() for k in whole["model"] if whole["model"][k].is_floating_point())
     print(f"killed after step {killed_at}, resumed to 12: max |Δw| = {diff:.1e}")
