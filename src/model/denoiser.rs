@@ -2,10 +2,10 @@
 //! transformer decoder (Fig. 1c, after Chi et al.'s `TransformerForDiffusion`).
 //!
 //! Memory = [64 BEV tokens | target-point token | speed token | diffusion-step token]; with
-//! `use_discrete_command` the speed token also carries the driving command, as TF++'s extra-sensor token does. Everything except the step
-//! token depends only on the frame, so its cross-attention keys and values are projected once per frame
-//! ([`FrameMemory`]) and shared by every candidate and every DDIM step. Candidates never get a copy of the memory:
-//! all N·8 waypoint queries of a frame attend to the one memory in a single attention call.
+//! `use_discrete_command` the speed token also carries the driving command, as TF++'s extra-sensor token does.
+//! Everything except the step token depends only on the frame, so its cross-attention keys and values are projected
+//! once per frame ([`FrameMemory`]) and shared by every candidate and every DDIM step. Candidates never get a copy
+//! of the memory: all N·8 waypoint queries of a frame attend to the one memory in a single attention call.
 use super::config::DenoiserConfig;
 use super::layers::{attention, attention_heads, layer_norm, linear_gpt, merge_heads};
 use tch::{nn, nn::Module, Kind, Tensor};

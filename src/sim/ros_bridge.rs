@@ -3,8 +3,10 @@
 //! camera image (bgra8) on the bridge's topics, all stamped with the tick's sim time, then waits for a
 //! CarlaEgoVehicleControl stamped at or after that time (the endfuser node stamps its control with the sensor stamp) and
 //! steps the world with it. A tick not answered within a second is published again (an agent that joined late,
-//! a lost message); one not answered within `control_timeout_s` brakes and counts as missed. The route goes out once, latched, on `/carla/ego_vehicle/waypoints`. At the end the
-//! leaderboard score is written as JSON.
+//! a lost message); one not answered within `control_timeout_s` brakes and counts as missed. The route goes out
+//! once, latched, on `/carla/ego_vehicle/waypoints`. Playing the route follower that knows the global plan, it also
+//! publishes TF++'s driving command, latched, whenever it changes (`topic_command`). At the end the leaderboard
+//! score is written as JSON.
 use super::episode::{Control, Episode, EpisodeConfig, Needs, SensorNoise};
 use super::geometry::EgoPose;
 use super::scenarios::ScenarioKind;
@@ -30,7 +32,7 @@ pub struct SimNodeParams {
     pub walkers: i64,
     /// Comma-separated scenario kinds (`red-light-runner,cut-in,...`), empty for none.
     pub scenarios: String,
-    /// Sim-time limit; 0 = the route timeout (route length / 2 m/s + 30 s).
+    /// Sim-time limit; 0 = the leaderboard's route timeout for the route's length.
     pub max_seconds: f64,
     /// Wall seconds to wait for the agent's control each tick; then the tick brakes and counts as missed.
     pub control_timeout_s: f64,
@@ -41,6 +43,8 @@ pub struct SimNodeParams {
     /// Where to write the score JSON at the end (empty: don't).
     pub result_file: String,
     pub topic_control: String,
+    /// TF++'s driving command (std_msgs/Int8, a CARLA road-option code), the planning node's `~/command`.
+    pub topic_command: String,
 }
 
 impl Default for SimNodeParams {
@@ -59,6 +63,7 @@ impl Default for SimNodeParams {
             result_file: String::new(),
             // The planning node's default, so that the two meet without remapping.
             topic_control: crate::ros::params::NodeParams::default().topic_control,
+            topic_command: "/endfuser/command".into(),
         }
     }
 }
@@ -123,6 +128,8 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let cam_pub = node.create_publisher::<M::Image>(&topic(&node, "/carla/ego_vehicle/rgb_front/image", "sensor_msgs", "Image", &sensor)?, None)?;
     let latched = qos(true, 1).durability(Durability::TransientLocal);
     let route_pub = node.create_publisher::<M::Path>(&topic(&node, "/carla/ego_vehicle/waypoints", "nav_msgs", "Path", &latched)?, None)?;
+    let command_pub = node.create_publisher::<M::Int8>(&topic(&node, &p.topic_command, "std_msgs", "Int8", &latched)?, None)?;
+    let mut command_sent = None;
     let control_sub = node.create_subscription::<M::CarlaEgoVehicleControl>(&topic(&node, &p.topic_control, "carla_msgs", "CarlaEgoVehicleControl", &qos(true, 10))?, None)?;
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
@@ -142,6 +149,10 @@ pub fn run(argv: Vec<String>) -> Result<()> {
             let now = stamp(t);
             let h = |f: &str| M::Header { stamp: now, frame_id: f.into() };
             let obs = ep.observe(Needs { lidar: true, camera: true });
+            if command_sent != Some(obs.command) {
+                command_pub.publish(M::Int8 { data: obs.command.code() as i8 })?;
+                command_sent = Some(obs.command);
+            }
             let publish = || -> Result<()> {
                 clock_pub.publish(M::Clock { clock: now })?;
                 speed_pub.publish(M::Float32 { data: obs.speed as f32 })?;

@@ -45,6 +45,8 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
     rel = rp.reliable(50)
     readers = {k: peer.reader(n, ty, best if k == "clock" else rel) for k, (n, ty) in BRIDGE.items()}
     ctrl_w = peer.writer("/carla/ego_vehicle/vehicle_control_cmd", "carla_msgs/msg/CarlaEgoVehicleControl", rel)
+    command_r = peer.reader("/endfuser/command", "std_msgs/msg/Int8", rp.reliable(1, latched=True))
+    commands = []
     ticks, seconds = 60, 3.0
     sim, log, result = start_sim(tmp_path, "max_seconds:=3.0", "vehicles:=2", "walkers:=0", "startup_timeout_s:=30.0")
     got = {k: [] for k in BRIDGE}
@@ -53,6 +55,7 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
     def take_all():
         for k, r in readers.items():
             got[k].extend(rp.valid(r.take(N=50)))
+        commands.extend(m.data for m in rp.valid(command_r.take(N=10)))
 
     try:
         deadline = time.monotonic() + 120
@@ -77,6 +80,9 @@ def test_a_cyclone_agent_steps_the_world_tick_by_tick(tmp_path):
             sim.kill()
     res = json.loads(result.read_text())
     assert res["sim"]["ticks"] == ticks and res["sim"]["controls_received"] == ticks and res["sim"]["ticks_missed"] == 0, res["sim"]
+    # The driving command, latched, as a route follower publishes it: a CARLA road-option code, sent on change only.
+    assert commands and all(c in (-1, 1, 2, 3, 4, 5, 6) for c in commands), commands
+    assert all(a != b for a, b in zip(commands, commands[1:])), commands
     # Synchronous stepping: /clock advances by exactly 0.05 s per tick (best effort may drop a message, never
     # reorder or skip sim time without a control).
     clocks = np.unique([c.clock.sec + c.clock.nanosec * 1e-9 for c in got["clock"]])
