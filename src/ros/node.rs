@@ -427,8 +427,10 @@ struct Loops {
 fn spawn_inference(pipeline: Pipeline, l: Loops, side: Arc<SideOutputs>, injected: Arc<Mutex<Injected>>, params: &NodeParams) -> Result<std::sync::mpsc::Receiver<()>> {
     let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
     let base = params.base_frame.clone();
+    // The split over two inference threads runs on the CPU only (`EnDfuser::parallel`); on CUDA all cores stay.
+    let split = params.parallel_on_cpu && pipeline.model.device == tch::Device::Cpu;
     let threads = match params.torch_threads {
-        0 if params.parallel_on_cpu => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)) as i64,
+        0 if split => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)) as i64,
         t => t,
     };
     std::thread::Builder::new().name("inference".into()).spawn(move || {

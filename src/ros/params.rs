@@ -14,7 +14,7 @@ pub struct NodeParams {
     pub init_random_preset: String,
     pub device: String,
     /// libtorch intra-op threads per inference thread (0 = all cores, split between the two inference threads under
-    /// `parallel_on_cpu`). Set it lower when the node shares the machine with other busy processes.
+    /// `parallel_on_cpu` on a CPU). Set it lower when the node shares the machine with other busy processes.
     pub torch_threads: i64,
     /// Split each frame over two inference threads ([`crate::model::config::RuntimeConfig::parallel_on_cpu`]).
     pub parallel_on_cpu: bool,
@@ -305,7 +305,7 @@ pub const SPECS: &[ParamSpec] = &[
     p("weights", ANY_STR, "safetensors weights (with the YAML sidecar beside them)"),
     p("init_random_preset", Contract::Str { choices: &[], may_be_empty: true }, "a model preset (lite, tfpp, ...): run it with UNTRAINED seeded weights instead of `weights` (tests, demos)"),
     p("device", ANY_STR, "cpu | cuda | cuda:N"),
-    p("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads per inference thread; 0 = all cores, shared between the two under parallel_on_cpu"),
+    p("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads per inference thread; 0 = all cores, shared between the two under parallel_on_cpu on a CPU"),
     p("parallel_on_cpu", Contract::Bool, "CPU: the backbone's two branches and two halves of the candidates side by side on two inference threads (lite; tfpp runs faster without)"),
     dynamic("num_candidates", Contract::Int { min: 2, max: 1024 }, "trajectory candidates N (the variance needs 2)"),
     dynamic("ddim_steps", Contract::Int { min: 1, max: 100 }, "DDIM steps S"),
