@@ -210,8 +210,8 @@ mod tests {
         let top = s.list_parameters(&ListParametersRequest { prefixes: vec![], depth: 1 }).result;
         assert!(top.names.iter().all(|n| !n.contains('.')) && top.names.contains(&"weights".to_string()));
         let topics = s.list_parameters(&ListParametersRequest { prefixes: vec!["topics".into()], depth: 0 }).result;
-        // The six inputs and the control output, and no other parameter.
-        assert_eq!(topics.names.len(), 7);
+        // The seven inputs and the control output, and no other parameter.
+        assert_eq!(topics.names.len(), 8);
         assert!(topics.names.iter().all(|n| n.starts_with("topics.")) && topics.names.contains(&"topics.control".to_string()));
         let v = s.get_parameters(&GetParametersRequest { names: vec!["num_candidates".into(), "nope".into()] }).values;
         assert_eq!((v[0].ptype, v[0].int_value, v[1].ptype), (raw::ParameterType::INTEGER, 128, raw::ParameterType::NOT_SET));
