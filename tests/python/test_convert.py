@@ -225,6 +225,7 @@ def test_converted_backbone_matches_reference(tfpp, converted, tmp_path):
         "lidar": torch.randint(0, 6, (1, 1, 256, 256), generator=torch.Generator().manual_seed(24)).float() / 5.0,
         "target_point": torch.tensor([[18.0, -3.5]]),
         "speed": torch.tensor([[4.2]]),
+        "command": ref.command_one_hot([4]),  # the tfpp preset reads TF++'s driving command
     }
     save_file(x, tmp_path / "in.safetensors")
     endfuser("features", "--init-random", "tfpp", "--backbone", converted, "--inputs", tmp_path / "in.safetensors",

@@ -31,6 +31,8 @@ def inputs(cfg, seed, noise_n=None):
         "lidar": torch.randint(0, 6, (1, 1, 256, 256), generator=g).float() / 5.0,
         "target_point": torch.tensor([[18.0, -3.5]]),
         "speed": torch.tensor([[4.2]]),
+        # Read only by a model with use_discrete_command (the tfpp preset); the others ignore it.
+        "command": ref.command_one_hot([4]),
     }
     if noise_n:
         t["noise"] = torch.randn(noise_n, 8, 2, generator=g)
@@ -135,6 +137,7 @@ def test_command_model_matches_and_reads_the_command(tmp_path):
     assert (mems[1][:, 65] - mems[2][:, 65]).abs().max() > 1e-3
     # Without the command the Rust runtime refuses instead of guessing one.
     x = inputs(cfg, 7)
+    del x["command"]
     save_file(x, tmp_path / "in.safetensors")
     r = subprocess.run([str(BIN), "features", "--weights", str(tmp_path / "m.safetensors"), "--inputs", str(tmp_path / "in.safetensors"),
                         "--output", str(tmp_path / "out.safetensors")], capture_output=True, text=True)
