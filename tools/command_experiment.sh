@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The cheap first test of TF++'s driving command (docs/experiments.md): fine-tune the shipped weights on data whose
+# target points sit at junction entries and exits, once with the command input (tools/add_command_input.py, zero
+# columns to start) and once without as the control, then score both closed loop on the held-out set with junction
+# targets. One seed; every step is skipped when its output exists, and the evaluations keep their finished routes,
+# so a stopped run goes on where it was.
+#
+#   tools/command_experiment.sh [OUT]          (default runs/command_experiment)
+#
+# Sizes (environment): ROUTES=40 TOWNS=12 SECONDS=200 (the shipped recipe's collection), EVAL_ROUTES (default: the
+# whole set), SEED=0, TRAIN_ARGS (extra `endfuser train` arguments). About 5 h on a 2-core CPU at the defaults.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+OUT=${1:-runs/command_experiment}
+ROUTES=${ROUTES:-40} TOWNS=${TOWNS:-12} SECONDS_PER_ROUTE=${SECONDS:-200} SEED=${SEED:-0}
+BIN=target/release/endfuser
+[ -x "$BIN" ] || ./launch_scripts/setup.sh
+mkdir -p "$OUT"
+if [ ! -f "$OUT/data/collect_summary.json" ]; then
+  "$BIN" sim collect --out "$OUT/data" --routes "$ROUTES" --towns "$TOWNS" --seed 0 --seconds "$SECONDS_PER_ROUTE" --scenarios 2 \
+    --jobs 2 --hide-light-heads --route-targets junctions
+fi
+[ -f "$OUT/start_command.safetensors" ] || .venv/bin/python tools/add_command_input.py weights/lite.safetensors "$OUT/start_command.safetensors"
+for arm in command control; do
+  start=weights/lite.safetensors
+  [ "$arm" = command ] && start="$OUT/start_command.safetensors"
+  # shellcheck disable=SC2086
+  [ -f "$OUT/ft_$arm/final.safetensors" ] || launch_scripts/finetune.sh "$start" "$OUT/data" "$OUT/ft_$arm" ${TRAIN_ARGS:-}
+done
+for arm in command control; do
+  [ -f "$OUT/eval_$arm.json" ] && continue
+  "$BIN" sim eval --agent model --weights "$OUT/ft_$arm/final.safetensors" --seed "$SEED" --jobs 2 --infer-every 2 --lambda none \
+    --hide-light-heads --route-targets junctions ${EVAL_ROUTES:+--routes "$EVAL_ROUTES"} \
+    --route-dir "$OUT/routes_$arm" --out "$OUT/eval_$arm.json" | tail -1
+done
