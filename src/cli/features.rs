@@ -5,6 +5,7 @@ use super::common::{ModelArgs, SamplingArgs};
 use anyhow::{Context, Result};
 use clap::Args;
 use endfuser::model::DdimSampler;
+use endfuser::planning::RoadOption;
 use std::path::PathBuf;
 use tch::{Device, Tensor};
 
@@ -20,8 +21,8 @@ pub struct FeaturesArgs {
     metric_loss: bool,
     /// safetensors with `image` (1,3,H,W; RGB 0..255), `lidar` (1,1,256,256), `target_point` (1,2; CARLA ego, m),
     /// `speed` (1,1; m/s), `command` (1,6; the one-hot of TF++'s driving command, needed by a model with
-    /// `use_discrete_command`, else LANEFOLLOW) and optionally `noise` (N,8,2) for the DDIM run. A batch of B frames is allowed without
-    /// `noise`. With `waypoints` (B,8,2; CARLA ego, m), `k` (B; int64 diffusion steps) and `eps` (B·m,8,2; row i·m + j
+    /// `use_discrete_command`, else LANEFOLLOW) and optionally `noise` (N,8,2) for the DDIM run. A batch of B frames
+    /// is allowed without `noise`. With `waypoints` (B,8,2; CARLA ego, m), `k` (B; int64 diffusion steps) and `eps` (B·m,8,2; row i·m + j
     /// is frame i's j-th noise) also the trainer's x0 loss on them, as `x0_loss`.
     #[arg(long)]
     inputs: PathBuf,
@@ -39,9 +40,10 @@ pub fn run(a: FeaturesArgs) -> Result<()> {
     let inputs: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&a.inputs).with_context(|| format!("reading {}", a.inputs.display()))?.into_iter().collect();
     let get = |k: &str| inputs.get(k).map(|t| t.to_device(model.device)).with_context(|| format!("{}: no tensor `{k}`", a.inputs.display()));
     let (image, lidar, tp, speed) = (get("image")?, get("lidar")?, get("target_point")?, get("speed")?);
-    let command = match inputs.contains_key("command") || model.net.uses_command() {
-        true => get("command").context("the model reads the driving command (denoiser.use_discrete_command)")?,
-        false => endfuser::model::command_one_hot(&vec![4; image.size()[0] as usize], model.device),
+    let command = if inputs.contains_key("command") || model.net.uses_command() {
+        get("command").context("the model reads the driving command (denoiser.use_discrete_command)")?
+    } else {
+        endfuser::model::command_one_hot(&vec![RoadOption::LaneFollow.code(); image.size()[0] as usize], model.device)
     };
     let s = a.sampling.overrides().resolve(&model);
     let d = &model.net.config().diffusion;

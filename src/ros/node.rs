@@ -542,9 +542,10 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let route_sub = node.create_subscription::<Path>(&topic(&node, &params.topic_route, "nav_msgs", "Path", &latched)?, None)?;
     let speed_sub = node.create_subscription::<Float32>(&topic(&node, &params.topic_speed, "std_msgs", "Float32", &SENSOR_QOS)?, None)?;
     // Latched like the route: a route follower publishes the command when it changes.
-    let command_sub = match pipeline_uses_command {
-        true => Some(node.create_subscription::<Int8>(&topic(&node, &params.topic_command, "std_msgs", "Int8", &latched)?, None)?),
-        false => None,
+    let command_sub = if pipeline_uses_command {
+        Some(node.create_subscription::<Int8>(&topic(&node, &params.topic_command, "std_msgs", "Int8", &latched)?, None)?)
+    } else {
+        None
     };
     let clock_sub = node.create_subscription::<Clock>(&topic(&node, "/clock", "rosgraph_msgs", "Clock", &SENSOR_QOS)?, None)?;
     let odom_sub = node.create_subscription::<Odometry>(&topic(&node, &params.topic_odometry, "nav_msgs", "Odometry", &SENSOR_QOS)?, None)?;
