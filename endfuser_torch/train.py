@@ -338,22 +338,19 @@ def main(argv=None):
             speed = (b["speed"] + d["speed"]).clamp_min(0) if a.speed_noise > 0 else b["speed"]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=a.bf16):
                 parts = ddp(image, b["lidar"], b["target_point"], speed, b["command"], b["waypoints"], d["k"], d["eps"], b.get("bev") if bev else None)
+            # The global batch's losses, for the log and for the balance (which must weigh alike on every rank).
+            logged = torch.stack([parts["x0"].detach(), parts["bev"].detach() if bev else parts["x0"].detach() * 0]).float()
+            if world > 1:
+                dist.all_reduce(logged)
+                logged /= world
             bev_weight = a.bev_semantic_weight
             if balance is not None:
-                cur = torch.stack([parts["x0"].detach(), parts["bev"].detach()]).float()
-                if world > 1:
-                    dist.all_reduce(cur)
-                    cur /= world
-                bev_weight = balance.weight(*cur.tolist())
+                bev_weight = balance.weight(*logged.tolist())
                 pos["bev_balance_ema"] = balance.ema
             loss = parts["x0"] + bev_weight * parts["bev"] if bev else parts["x0"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            logged = torch.stack([parts["x0"].detach(), parts["bev"].detach() if bev else parts["x0"].detach() * 0])
-            if world > 1:
-                dist.all_reduce(logged)
-                logged /= world
             if not math.isfinite(logged[0].item()):
                 sys.exit(f"the loss became {logged[0].item()} at step {pos['step']}")
             run_sum += logged[0].item()

@@ -131,8 +131,11 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             b.image = color_augment(&b.image, cfg.color_jitter);
             b.speed = noisy_speed(&b.speed, cfg.speed_noise);
             let parts = loss(&model, &b, cfg.noises_per_frame, cfg.metric_loss);
-            let bev_weight = match (&mut balance, &parts.bev) {
-                (Some(bal), Some(bl)) => bal.weight(f64::try_from(&parts.x0)?, f64::try_from(bl)?),
+            // `loss` stays the x0 loss (comparable with runs without the auxiliary head); the BEV loss is logged apart.
+            let lv = f64::try_from(&parts.x0)?;
+            let bv = parts.bev.as_ref().map(f64::try_from).transpose()?;
+            let bev_weight = match (&mut balance, bv) {
+                (Some(bal), Some(bv)) => bal.weight(lv, bv),
                 _ => cfg.bev_semantic_weight,
             };
             state.bev_balance_ema = balance.as_ref().and_then(|b| b.ema);
@@ -145,12 +148,8 @@ pub fn train(cfg: &TrainConfig, device: Device, resume: bool) -> Result<PathBuf>
             if !total.is_finite() {
                 bail!("loss became {total} at step {}", state.step);
             }
-            // `loss` stays the x0 loss (comparable with runs without the auxiliary head); the BEV loss is logged apart.
-            let lv = f64::try_from(&parts.x0)?;
             sum += lv;
-            if let Some(bl) = &parts.bev {
-                bev_sum += f64::try_from(bl)?;
-            }
+            bev_sum += bv.unwrap_or(0.0);
             count += 1;
             state.step += 1;
             bar.inc(1);
