@@ -7,18 +7,18 @@
 #
 #   tools/command_experiment.sh [OUT]          (default runs/command_experiment)
 #
-# Sizes (environment): ROUTES=40 TOWNS=12 SECONDS=200 (the shipped recipe's collection), EVAL_ROUTES (default: the
+# Sizes (environment): ROUTES=40 TOWNS=12 ROUTE_SECONDS=200 (the shipped recipe's collection), EVAL_ROUTES (default: the
 # whole set), SEED=0, TRAIN_ARGS (extra `endfuser train` arguments). About 5 h on a 2-core CPU at the defaults.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 OUT=${1:-runs/command_experiment}
-ROUTES=${ROUTES:-40} TOWNS=${TOWNS:-12} SECONDS_PER_ROUTE=${SECONDS:-200} SEED=${SEED:-0}
+ROUTES=${ROUTES:-40} TOWNS=${TOWNS:-12} ROUTE_SECONDS=${ROUTE_SECONDS:-200} SEED=${SEED:-0}
 BIN=target/release/endfuser
 [ -x "$BIN" ] || ./launch_scripts/setup.sh
 mkdir -p "$OUT"
 if [ ! -f "$OUT/data/collect_summary.json" ]; then
-  "$BIN" sim collect --out "$OUT/data" --routes "$ROUTES" --towns "$TOWNS" --seed 0 --seconds "$SECONDS_PER_ROUTE" --scenarios 2 \
+  "$BIN" sim collect --out "$OUT/data" --routes "$ROUTES" --towns "$TOWNS" --seed 0 --seconds "$ROUTE_SECONDS" --scenarios 2 \
     --jobs 2 --hide-light-heads --route-targets junctions
 fi
 [ -f "$OUT/start_command.safetensors" ] || .venv/bin/python tools/add_command_input.py weights/lite.safetensors "$OUT/start_command.safetensors"
