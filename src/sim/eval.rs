@@ -149,7 +149,8 @@ fn cpu_model() -> String {
 }
 
 /// What a stored route must have been driven with to be reused: every setting, the weights file's length and
-/// content hash, the crate version and the CPU.
+/// content hash, the crate version and the CPU. Not how many routes the run takes: route i is driven the same in a
+/// run of the first 10 as in one of the whole set, so a short run can be extended.
 fn route_key(cfg: &EvalConfig) -> Result<String> {
     use std::hash::{Hash, Hasher};
     let weights = match cfg.model.as_ref().map(|m| &m.load.source) {
@@ -161,7 +162,7 @@ fn route_key(cfg: &EvalConfig) -> Result<String> {
         }
         _ => String::new(),
     };
-    let settings = EvalConfig { route_dir: None, ..cfg.clone() };
+    let settings = EvalConfig { route_dir: None, routes: None, ..cfg.clone() };
     Ok(format!("{} | {} | {settings:?} | {weights}", env!("CARGO_PKG_VERSION"), cpu_model()))
 }
 
@@ -429,6 +430,14 @@ mod tests {
         let plain = run(&EvalConfig { route_dir: None, ..cfg(None) }).unwrap();
         assert_eq!(plain.results["routes_reused"], 0);
         assert_eq!(rows(&plain), rows(&fresh));
+        // A run of fewer or more routes reuses those it shares, driven as they were.
+        let shorter = run(&EvalConfig { routes: Some(1), ..cfg(Some(0)) }).unwrap();
+        assert_eq!(shorter.results["routes_reused"], 1);
+        assert_eq!(serde_json::to_string(&shorter.rows[0]).unwrap(), serde_json::to_string(&other.rows[0]).unwrap());
+        let longer = run(&EvalConfig { routes: Some(3), ..cfg(Some(0)) }).unwrap();
+        assert_eq!(longer.results["routes_reused"], 2);
+        assert_eq!(serde_json::to_string(&longer.rows[..2]).unwrap(), rows(&other));
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);
     }
 
     #[test]
