@@ -7,13 +7,14 @@
 #
 #   tools/command_experiment.sh [OUT]          (default runs/command_experiment)
 #
-# Sizes (environment): ROUTES=40 TOWNS=12 ROUTE_SECONDS=200 (the shipped recipe's collection), EVAL_ROUTES (default: the
-# whole set), SEED=0, TRAIN_ARGS (extra `endfuser train` arguments). About 5 h on a 2-core CPU at the defaults.
+# Sizes (environment): ROUTES=40 TOWNS=12 ROUTE_SECONDS=200 (the shipped recipe's collection), EVAL_FIRST=10 (the
+# first pass of the evaluation), EVAL_ROUTES (default: the whole set), SEED=0, TRAIN_ARGS (extra `endfuser train`
+# arguments). About 5 h on a 2-core CPU at the defaults.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 OUT=${1:-runs/command_experiment}
-ROUTES=${ROUTES:-40} TOWNS=${TOWNS:-12} ROUTE_SECONDS=${ROUTE_SECONDS:-200} SEED=${SEED:-0}
+ROUTES=${ROUTES:-40} TOWNS=${TOWNS:-12} ROUTE_SECONDS=${ROUTE_SECONDS:-200} SEED=${SEED:-0} EVAL_FIRST=${EVAL_FIRST:-10}
 BIN=target/release/endfuser
 [ -x "$BIN" ] || ./launch_scripts/setup.sh
 mkdir -p "$OUT"
@@ -28,9 +29,12 @@ for arm in command control; do
   # shellcheck disable=SC2086
   [ -f "$OUT/ft_$arm/final.safetensors" ] || launch_scripts/finetune.sh "$start" "$OUT/data" "$OUT/ft_$arm" ${TRAIN_ARGS:-}
 done
-for arm in command control; do
-  [ -f "$OUT/eval_$arm.json" ] && continue
-  "$BIN" sim eval --agent model --weights "$OUT/ft_$arm/final.safetensors" --seed "$SEED" --jobs 2 --infer-every 2 --lambda none \
-    --hide-light-heads --route-targets junctions ${EVAL_ROUTES:+--routes "$EVAL_ROUTES"} \
-    --route-dir "$OUT/routes_$arm" --out "$OUT/eval_$arm.json" | tail -1
-done
+# Both arms on the first EVAL_FIRST routes, then both on the whole set (the routes already driven are reused), so a
+# run stopped in between still has the two arms on the same routes.
+eval_arm() { # arm out [sim eval args]
+  [ -f "$2" ] && return
+  "$BIN" sim eval --agent model --weights "$OUT/ft_$1/final.safetensors" --seed "$SEED" --jobs 2 --infer-every 2 --lambda none \
+    --hide-light-heads --route-targets junctions --route-dir "$OUT/routes_$1" --out "$2" "${@:3}" | tail -1
+}
+for arm in command control; do eval_arm "$arm" "$OUT/eval_${arm}_first$EVAL_FIRST.json" --routes "$EVAL_FIRST"; done
+for arm in command control; do eval_arm "$arm" "$OUT/eval_$arm.json" ${EVAL_ROUTES:+--routes "$EVAL_ROUTES"}; done
