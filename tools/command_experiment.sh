@@ -34,7 +34,8 @@ done
 eval_arm() { # arm out [sim eval args]
   [ -f "$2" ] && return
   "$BIN" sim eval --agent model --weights "$OUT/ft_$1/final.safetensors" --seed "$SEED" --jobs 2 --infer-every 2 --lambda none \
-    --hide-light-heads --route-targets junctions --route-dir "$OUT/routes_$1" --out "$2" "${@:3}" | tail -1
+    --hide-light-heads --route-targets junctions --route-dir "$OUT/routes_$1" --out "$2" \
+    --uncertainty-log "${2%.json}.csv" "${@:3}" | tail -1
 }
 for arm in command control; do eval_arm "$arm" "$OUT/eval_${arm}_first$EVAL_FIRST.json" --routes "$EVAL_FIRST"; done
 for arm in command control; do eval_arm "$arm" "$OUT/eval_$arm.json" ${EVAL_ROUTES:+--routes "$EVAL_ROUTES"}; done
