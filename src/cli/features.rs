@@ -22,8 +22,8 @@ pub struct FeaturesArgs {
     /// safetensors with `image` (1,3,H,W; RGB 0..255), `lidar` (1,1,256,256), `target_point` (1,2; CARLA ego, m),
     /// `speed` (1,1; m/s), `command` (1,6; the one-hot of TF++'s driving command, needed by a model with
     /// `use_discrete_command`, else LANEFOLLOW) and optionally `noise` (N,8,2) for the DDIM run. A batch of B frames
-    /// is allowed without `noise`. With `waypoints` (B,8,2; CARLA ego, m), `k` (B; int64 diffusion steps) and `eps` (B·m,8,2; row i·m + j
-    /// is frame i's j-th noise) also the trainer's x0 loss on them, as `x0_loss`.
+    /// is allowed without `noise`. With `waypoints` (B,8,2; CARLA ego, m), `k` (B; int64 diffusion steps) and `eps`
+    /// (B·m,8,2; row i·m + j is frame i's j-th noise) also the trainer's x0 loss on them, as `x0_loss`.
     #[arg(long)]
     inputs: PathBuf,
     #[arg(long)]
