@@ -30,16 +30,30 @@ def frames_by_route(stem):
     return routes
 
 
-def infraction_times(stem, kind):
-    """Route name -> the times (s) of its infractions of `kind` (e.g. "CollisionVehicle"), from STEM.json; routes
-    without one are left out."""
+# Ego-speed bands (m/s, lower edges) for speed-matched comparisons: σ²_s grows with speed.
+SPEED_BANDS = [0.0, 1.0, 3.0, 5.0, 7.0]
+
+
+def speed_band(speed):
+    """Index of the band of SPEED_BANDS that holds `speed` (a logged speed, never negative)."""
+    return max(i for i, lo in enumerate(SPEED_BANDS) if speed >= lo)
+
+
+def infractions_in(results, kind):
+    """Route name -> the times (s) of its infractions of `kind` (e.g. "CollisionVehicle"), from a results JSON
+    already read; routes without one are left out."""
     out = defaultdict(list)
-    for pr in json.load(open(f"{stem}.json"))["per_route"]:
+    for pr in results["per_route"]:
         for inf in pr["infractions"]:
             m = re.match(rf"{kind} at ([\d.]+) s", inf)
             if m:
                 out[pr["name"]].append(float(m.group(1)))
     return dict(out)
+
+
+def infraction_times(stem, kind):
+    """infractions_in for STEM.json."""
+    return infractions_in(json.load(open(f"{stem}.json")), kind)
 
 
 def deviation_times(stem):

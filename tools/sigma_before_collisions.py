@@ -12,30 +12,25 @@ usage: tools/sigma_before_collisions.py RESULTS.json UNCERTAINTY.csv[.gz] OUT_ST
 (`sim eval --out RESULTS.json --uncertainty-log UNCERTAINTY.csv`)"""
 import csv
 import json
-import re
 import sys
 from collections import defaultdict
 from pathlib import Path
 
-from eval_logs import open_log
+from eval_logs import infractions_in, open_log, speed_band
 
 WINDOW_S = 5.0
 AFTER_S = 1.0
 BIN_S = 0.5
 MERGE_S = 5.0
 KINDS = ("CollisionVehicle", "CollisionPedestrian", "CollisionStatic")
-SPEED_BANDS = (1.0, 3.0, 5.0, 7.0)
-
-
-def band(speed):
-    return sum(speed >= b for b in SPEED_BANDS)
 
 
 def collisions(results):
     """(route, time, kind) of every collision, repeated contacts merged."""
+    times = {kind: infractions_in(results, kind) for kind in KINDS}
     out = []
     for pr in results["per_route"]:
-        events = sorted((float(m.group(2)), m.group(1)) for inf in pr["infractions"] if (m := re.match(rf"({'|'.join(KINDS)}) at ([\d.]+) s", inf)))
+        events = sorted((t, kind) for kind in KINDS for t in times[kind].get(pr["name"], []))
         last = -1e9
         for t, kind in events:
             if t - last >= MERGE_S:
@@ -51,7 +46,7 @@ def analyse(results, rows):
     by_band = defaultdict(list)
     for fs in frames.values():
         for _, v, s in fs:
-            by_band[band(v)].append(s)
+            by_band[speed_band(v)].append(s)
     band_mean = {b: sum(v) / len(v) for b, v in by_band.items()}
     nbins = int(round((WINDOW_S + AFTER_S) / BIN_S))
     offsets = [-WINDOW_S + (i + 0.5) * BIN_S for i in range(nbins)]
@@ -66,7 +61,7 @@ def analyse(results, rows):
             i = int((t - tc + WINDOW_S) // BIN_S)
             if 0 <= i < nbins:
                 obs[i].append(s)
-                exp[i].append(band_mean[band(v)])
+                exp[i].append(band_mean[speed_band(v)])
         mean = lambda v: sum(v) / len(v) if v else None  # noqa: E731
         used.append({"route": route, "t": tc, "kind": kind, "observed": [mean(v) for v in obs], "expected": [mean(v) for v in exp]})
 

@@ -23,7 +23,7 @@ import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
-from eval_logs import open_log
+from eval_logs import SPEED_BANDS, open_log, speed_band
 
 import matplotlib
 
@@ -48,13 +48,6 @@ def parts_of(row):
     if row["junction"] == "true":
         p.add("junction")
     return p
-
-
-SPEED_BANDS = [0.0, 1.0, 3.0, 5.0, 7.0]
-
-
-def band(speed):
-    return max(i for i, lo in enumerate(SPEED_BANDS) if speed >= lo)
 
 
 def category(parts):
@@ -96,7 +89,7 @@ def main():
                 hi += 1
             c = category(set().union(*(g["parts"] for g in frames[lo:hi])))
             base[c] += 1
-            base_by_band[band(f["speed"])][c] += 1
+            base_by_band[speed_band(f["speed"])][c] += 1
     n_frames = sum(base.values())
 
     ranked = sorted(((f["s2"], name, i) for name, frames in routes.items() for i, f in enumerate(frames)), reverse=True)
@@ -125,7 +118,7 @@ def main():
         e["behaviour"] = behaviour(e)
     spikes = Counter(e["category"] for e in events)
     # The base rate at the events' speeds: each band's category shares, weighted by how many events fall in it.
-    event_bands = Counter(band(e["speed"]) for e in events)
+    event_bands = Counter(speed_band(e["speed"]) for e in events)
     matched = Counter()
     for b, n in event_bands.items():
         total = sum(base_by_band[b].values())
