@@ -7,42 +7,46 @@
 #   tools/trainer_comparison.sh [OUT]          (default runs/trainer_comparison)
 #
 # Environment: DATA (default runs/train_lite/data; collected with train_lite.sh's command when missing), PROCS (2:
-# torchrun processes, gloo), WORKERS (2 loader processes per process); for a smoke run, EPOCHS (7), EVAL_ROUTES
-# (default: the whole set) and TRAIN_ARGS (extra `endfuser_torch.train` arguments). Every step is skipped when its
-# output exists and the training resumes from its last checkpoint, so a stopped run goes on where it was. About 3 h
-# on a 2-core CPU: collection 14 min, training about 45 min, two evaluations 55 min each.
+# torchrun processes, gloo), WORKERS (2 loader processes per process), SEEDS (the sampling seeds to score, "0 1");
+# for a smoke run, EPOCHS (7), EVAL_ROUTES (default: the whole set) and TRAIN_ARGS (extra `endfuser_torch.train`
+# arguments). Every step is skipped when its output exists and the training resumes from its last checkpoint, so a
+# stopped run goes on where it was; the data is collected only while the training still needs it, and its summary is
+# kept in OUT. About 3 h on a 2-core CPU: collection 14 min, training about 45 min, two evaluations 55 min each.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 OUT=${1:-runs/trainer_comparison}
-DATA=${DATA:-runs/train_lite/data} PROCS=${PROCS:-2} WORKERS=${WORKERS:-2} EPOCHS=${EPOCHS:-7}
+DATA=${DATA:-runs/train_lite/data} PROCS=${PROCS:-2} WORKERS=${WORKERS:-2} EPOCHS=${EPOCHS:-7} SEEDS=${SEEDS:-0 1}
 BIN=target/release/endfuser
 [ -x "$BIN" ] || ./launch_scripts/setup.sh
 source launch_scripts/env.sh
 mkdir -p "$OUT"
-if [ ! -f "$DATA/collect_summary.json" ]; then
-  "$BIN" sim collect --out "$DATA" --routes 40 --towns 12 --seed 0 --seconds 200 --scenarios 2 --jobs 2 --hide-light-heads
-fi
 if [ ! -f "$OUT/torch/final.safetensors" ]; then
+  if [ ! -f "$DATA/collect_summary.json" ]; then
+    "$BIN" sim collect --out "$DATA" --routes 40 --towns 12 --seed 0 --seconds 200 --scenarios 2 --jobs 2 --hide-light-heads
+  fi
+  cp "$DATA/collect_summary.json" "$OUT/collect_summary.json"
   resume=$( [ -f "$OUT/torch/checkpoint.pt" ] && echo --resume || true )
   # shellcheck disable=SC2086
   .venv/bin/torchrun --standalone --nproc_per_node="$PROCS" -m endfuser_torch.train --data "$DATA" --out "$OUT/torch" \
     --preset lite --epochs "$EPOCHS" --batch-size 16 --noises-per-frame 4 --seed 0 --workers "$WORKERS" --threads 1 \
     --checkpoint-every 100 $resume ${TRAIN_ARGS:-}
 fi
-for seed in 0 1; do
+for seed in $SEEDS; do
   [ -f "$OUT/torch_test_seed$seed.json" ] && continue
   "$BIN" sim eval --agent model --weights "$OUT/torch/final.safetensors" --set test --seed "$seed" --jobs 2 --infer-every 2 \
     --lambda none --hide-light-heads ${EVAL_ROUTES:+--routes "$EVAL_ROUTES"} --route-dir "$OUT/routes_seed$seed" \
     --out "$OUT/torch_test_seed$seed.json" | tail -1
 done
-.venv/bin/python - "$OUT" "$DATA" <<'PY'
+.venv/bin/python - "$OUT" <<'PY'
 import json, statistics, sys
 from pathlib import Path
-out, data = Path(sys.argv[1]), Path(sys.argv[2])
-routes = json.loads((data / "collect_summary.json").read_text())
-print(f"data: {data}, {sum(r['frames'] for r in routes)} frames, expert DS {statistics.mean(r['driving_score'] for r in routes):.1f} "
-      "(the shipped weights' collection: 15125 frames, expert DS 97.8)")
+out = Path(sys.argv[1])
+summary = out / "collect_summary.json"
+if summary.exists():
+    routes = json.loads(summary.read_text())
+    print(f"data: {sum(r['frames'] for r in routes)} frames, expert DS {statistics.mean(r['driving_score'] for r in routes):.1f} "
+          "(the shipped weights' collection: 15125 frames, expert DS 97.8)")
 rows = {"Rust (`endfuser train`, shipped weights)": [Path(f"results/leaderboard/lite_test_seed{s}.json") for s in (0, 1)],
         "PyTorch (`endfuser_torch.train`)": [out / f"torch_test_seed{s}.json" for s in (0, 1)]}
 print("| trainer | DS | RC | IS | DS per seed |\n|---|---|---|---|---|")
