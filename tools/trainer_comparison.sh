@@ -11,7 +11,7 @@
 # for a smoke run, EPOCHS (7), EVAL_ROUTES (default: the whole set) and TRAIN_ARGS (extra `endfuser_torch.train`
 # arguments). Every step is skipped when its output exists and the training resumes from its last checkpoint, so a
 # stopped run goes on where it was; the data is collected only while the training still needs it, and its summary is
-# kept in OUT. About 3 h on a 2-core CPU: collection 14 min, training about 45 min, two evaluations 55 min each.
+# kept in OUT. 1 h 40 min on the project's 2-core CPU: collection 8 min, training 38 min, evaluations 25 and 26 min.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -49,11 +49,13 @@ if summary.exists():
           "(the shipped weights' collection: 15125 frames, expert DS 97.8)")
 rows = {"Rust (`endfuser train`, shipped weights)": [Path(f"results/leaderboard/lite_test_seed{s}.json") for s in (0, 1)],
         "PyTorch (`endfuser_torch.train`)": [out / f"torch_test_seed{s}.json" for s in (0, 1)]}
-print("| trainer | DS | RC | IS | DS per seed |\n|---|---|---|---|---|")
+print("| trainer | DS | RC | IS | DS per seed | veh / static / red / timeouts per km |\n|---|---|---|---|---|---|")
 for name, files in rows.items():
     runs = [json.loads(f.read_text()) for f in files if f.exists()]
     cell = lambda k, nd: (f"{statistics.mean(r[k] for r in runs):.{nd}f} ± {statistics.stdev(r[k] for r in runs):.{nd}f}"
                           if len(runs) > 1 else "—")
     per_seed = ", ".join(f"{r['driving_score']:.1f}" for r in runs)
-    print(f"| {name} | {cell('driving_score', 1)} | {cell('route_completion', 1)} | {cell('infraction_score', 2)} | {per_seed} |")
+    km = " / ".join(f"{statistics.mean(r['per_km'][k] for r in runs):.2f}" if runs else "—"
+                    for k in ("collisions_vehicle", "collisions_static", "red_light", "timeouts"))
+    print(f"| {name} | {cell('driving_score', 1)} | {cell('route_completion', 1)} | {cell('infraction_score', 2)} | {per_seed} | {km} |")
 PY
