@@ -47,15 +47,12 @@ if summary.exists():
     routes = json.loads(summary.read_text())
     print(f"data: {sum(r['frames'] for r in routes)} frames, expert DS {statistics.mean(r['driving_score'] for r in routes):.1f} "
           "(the shipped weights' collection: 15125 frames, expert DS 97.8)")
+sys.path.insert(0, "tools")
+from leaderboard_table import per_km, scores  # the README leaderboard's cells: mean ± std over the seeds
 rows = {"Rust (`endfuser train`, shipped weights)": [Path(f"results/leaderboard/lite_test_seed{s}.json") for s in (0, 1)],
         "PyTorch (`endfuser_torch.train`)": [out / f"torch_test_seed{s}.json" for s in (0, 1)]}
-print("| trainer | DS | RC | IS | DS per seed | veh / static / red / timeouts per km |\n|---|---|---|---|---|---|")
+print("| trainer | DS / RC / IS (seeds) | DS per seed | veh / static / red / timeouts per km |\n|---|---|---|---|")
 for name, files in rows.items():
-    runs = [json.loads(f.read_text()) for f in files if f.exists()]
-    cell = lambda k, nd: (f"{statistics.mean(r[k] for r in runs):.{nd}f} ± {statistics.stdev(r[k] for r in runs):.{nd}f}"
-                          if len(runs) > 1 else "—")
-    per_seed = ", ".join(f"{r['driving_score']:.1f}" for r in runs)
-    km = " / ".join(f"{statistics.mean(r['per_km'][k] for r in runs):.2f}" if runs else "—"
-                    for k in ("collisions_vehicle", "collisions_static", "red_light", "timeouts"))
-    print(f"| {name} | {cell('driving_score', 1)} | {cell('route_completion', 1)} | {cell('infraction_score', 2)} | {per_seed} | {km} |")
+    per_seed = ", ".join(f"{json.loads(f.read_text())['driving_score']:.1f}" for f in files if f.exists())
+    print(f"| {name} | {scores(files)} | {per_seed} | {per_km(files)} |")
 PY
