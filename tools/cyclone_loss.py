@@ -5,12 +5,12 @@ The Fast DDS counterpart is tests/interop/test_fastdds.py, which prints the same
 
     unshare -n bash -c 'ip link set lo up && .venv/bin/python tools/cyclone_loss.py [SECONDS]'
 """
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import ros_peer as rp
+from cli import positional
 
 
 def main(seconds=12.0):
@@ -37,4 +37,5 @@ def main(seconds=12.0):
 
 
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 12.0)
+    argv = positional(__doc__, 0, 1)
+    main(float(argv[0]) if argv else 12.0)

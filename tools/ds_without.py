@@ -7,7 +7,7 @@ reported one, or the script stops.
 
 usage: tools/ds_without.py STEM...   (reads STEM.json from `sim eval --out`; prints a Markdown table)"""
 import json
-import sys
+from cli import positional
 
 PENALTY = {"collisions_pedestrian": 0.5, "collisions_vehicle": 0.6, "collisions_static": 0.65, "red_lights": 0.7, "stop_signs": 0.8}
 OUTSIDE = "outside lanes"
@@ -50,6 +50,4 @@ def main(stems):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) < 2:
-        raise SystemExit(__doc__)
-    main(sys.argv[1:])
+    main(positional(__doc__, 1))

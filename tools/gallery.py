@@ -3,7 +3,8 @@
 saw (forward up, ego at the centre, the selected candidate in magenta), and Gaussian KDEs (Scott's bandwidth) of
 the candidate speeds and yaws with the selected candidate marked. Usage: tools/gallery.py gallery.json out.png [n]"""
 import json
-import sys
+
+from cli import positional
 
 import matplotlib
 
@@ -11,7 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-frames = json.load(open(sys.argv[1]))[: int(sys.argv[3]) if len(sys.argv) > 3 else 6]
+argv = positional(__doc__, 2, 3)
+frames = json.load(open(argv[0]))[: int(argv[2]) if len(argv) > 2 else 6]
 
 
 def kde(x, grid):
@@ -43,5 +45,5 @@ for row, f in zip(axes, frames):
         ax.set(xlabel=f"candidate {key.split('_')[0].rstrip('s')} ({unit})", ylabel="density")
         ax.legend(fontsize=8)
 fig.tight_layout()
-fig.savefig(sys.argv[2], dpi=90)
-print(f"wrote {sys.argv[2]}")
+fig.savefig(argv[1], dpi=90)
+print(f"wrote {argv[1]}")

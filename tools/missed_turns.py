@@ -19,6 +19,7 @@ usage: tools/missed_turns.py STEM...   (with several, also a table of all their 
 import math
 import sys
 
+from cli import positional
 from eval_logs import deviation_times, frames_by_route
 
 TURN_DEG, DROP_DEG, BEFORE_S, AFTER_S, MISSED_WITHIN_S, RED_BEFORE_S, RED_AFTER_S = 45.0, 5.0, 2.0, 4.0, 8.0, 5.0, 1.0
@@ -131,4 +132,4 @@ def main(stems):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main(positional(__doc__, 1))

@@ -3,14 +3,16 @@
 metrics (minADE / minFDE over the candidates, ADE of the selected one, σ²_s), and the auxiliary BEV semantic loss and
 mIoU when the run has them. Usage: tools/plot_training.py metrics.jsonl out.png"""
 import json
-import sys
+
+from cli import positional
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-rows = [json.loads(line) for line in open(sys.argv[1])]
+argv = positional(__doc__, 2, 2)
+rows = [json.loads(line) for line in open(argv[0])]
 train = [r for r in rows if r["kind"] == "train"]
 val = [r for r in rows if r["kind"] == "val"]
 bev = any("bev_loss" in r for r in train)
@@ -37,5 +39,5 @@ if bev:
     ax[3].set(xlabel="step", title="auxiliary BEV semantics (camera-visible pixels)")
     ax[3].legend()
 fig.tight_layout()
-fig.savefig(sys.argv[2], dpi=110)
-print(f"wrote {sys.argv[2]}")
+fig.savefig(argv[1], dpi=110)
+print(f"wrote {argv[1]}")

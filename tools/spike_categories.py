@@ -19,10 +19,10 @@ events in it: 0–1, 1–3, 3–5, 5–7, 7+ m/s).
 Usage: tools/spike_categories.py uncertainty.csv[.gz] out_stem [events]   → out_stem.md, out_stem.json, out_stem.png"""
 import csv
 import json
-import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
+from cli import positional
 from eval_logs import SPEED_BANDS, open_log, speed_band
 
 import matplotlib
@@ -64,8 +64,9 @@ def category(parts):
 
 
 def main():
-    log, stem = Path(sys.argv[1]), Path(sys.argv[2])
-    n_events = int(sys.argv[3]) if len(sys.argv) > 3 else 100
+    argv = positional(__doc__, 2, 3)
+    log, stem = Path(argv[0]), Path(argv[1])
+    n_events = int(argv[2]) if len(argv) > 2 else 100
     routes = defaultdict(list)
     reader = csv.DictReader(open_log(log))
     for r in reader:

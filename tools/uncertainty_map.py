@@ -6,7 +6,6 @@ bins, printed and saved as JSON.
 Usage: tools/uncertainty_map.py uncertainty.csv out.png [summary.json]"""
 import csv
 import json
-import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -17,7 +16,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
 
-log = Path(sys.argv[1])
+from cli import positional  # noqa: E402
+
+argv = positional(__doc__, 2, 3)
+log = Path(argv[0])
 rows = list(csv.DictReader(open(log)))
 for r in rows:
     for k in ("t", "x", "y", "speed", "sigma2_s", "sigma2_yaw"):
@@ -51,7 +53,7 @@ for ax, town in zip(axes.flat, towns):
 for ax in list(axes.flat)[len(towns):]:
     ax.axis("off")
 fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.6, label="σ²_s  (m/s)²")
-fig.savefig(sys.argv[2], dpi=100, bbox_inches="tight")
+fig.savefig(argv[1], dpi=100, bbox_inches="tight")
 
 groups = defaultdict(list)
 for r in rows:
@@ -70,6 +72,6 @@ for lo, hi in [(0, 1), (1, 3), (3, 5), (5, 99)]:
     by_speed[f"{lo}-{hi}"] = {"junction_or_interaction": {"frames": len(ji), "mean": float(np.mean(ji)) if ji else None}, "straight": {"frames": len(st), "mean": float(np.mean(st)) if st else None}, "ratio": float(np.mean(ji) / np.mean(st)) if ji and st and np.mean(st) > 0 else None}
 summary["by_ego_speed"] = by_speed
 print(json.dumps(summary, indent=2))
-if len(sys.argv) > 3:
-    Path(sys.argv[3]).write_text(json.dumps(summary, indent=2))
-print(f"wrote {sys.argv[2]}")
+if len(argv) > 2:
+    Path(argv[2]).write_text(json.dumps(summary, indent=2))
+print(f"wrote {argv[1]}")
