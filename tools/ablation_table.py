@@ -7,8 +7,9 @@ Writes the Markdown table and the pooled numbers as JSON next to it.
 Usage: tools/ablation_table.py out.md"""
 import json
 import statistics
-import sys
 from pathlib import Path
+
+from cli import positional
 
 ROWS = [("EnDfuser lite, no rule", "results/eval_lite.json"), ("+ safety rule λ = 0.3", "results/eval_lite_lambda0.3.json"),
         ("+ safety rule λ = 0.4", "results/eval_lite_lambda0.4.json"), ("+ naïve −1 km/h", "results/eval_lite_naive1kmh.json"),
@@ -68,4 +69,4 @@ def main(out):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main(positional(__doc__, 1, 1)[0])

@@ -8,9 +8,9 @@ several at the same place.
 usage: tools/collision_kinds.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or
  the committed STEM_uncertainty.csv.gz; prints a Markdown table)"""
 import json
-import sys
 from collections import Counter
 
+from cli import positional
 from eval_logs import frames_by_route, infraction_times
 
 NEAR_S = 0.3
@@ -26,7 +26,7 @@ def kind(frame):
 
 print("| run | vehicle collisions | per km | " + " | ".join(KINDS) + " | not in the log |")
 print("|---|---:|---:|" + "---:|" * (len(KINDS) + 1))
-for stem in sys.argv[1:]:
+for stem in positional(__doc__, 1):
     routes = frames_by_route(stem)
     km = json.load(open(f"{stem}.json"))["km_driven"]
     counts = Counter()

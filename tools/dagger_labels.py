@@ -11,8 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cli import positional
+
 SKIP_FIRST, PRED_LEN = 10, 8  # the trainer's sample range (src/train/data.rs)
-root = Path(sys.argv[1])
+argv = positional(__doc__, 1, 2)
+root = Path(argv[0])
 rows, dropped, routes = [], 0, 0
 for res in sorted(root.rglob("results.json.gz")):
     d = res.parent
@@ -48,5 +51,5 @@ g = out["last_waypoint_gap_m"]
 print(f"{routes} routes, {out['frames']} frames, {out['dropped_unclean_rollout_percent']:.1f} % dropped (the rollout hit something or left the route)")
 print(f"expert vs driven 8th waypoint: median {g['median']:.2f} m, mean {g['mean']:.2f} m, > 0.5 m {g['over_0.5_percent']:.1f} %, > 2 m {g['over_2_percent']:.1f} %; lateral > 0.5 m {out['lateral_gap_over_0.5_percent']:.1f} %")
 print(f"stops (8th waypoint < 1 m): expert {out['expert_stops']}, model {out['model_stopped']}; the expert stops where the model drove on: {out['expert_stops_model_drove_on']}, the reverse: {out['model_stopped_expert_drives']}")
-if len(sys.argv) > 2:
-    Path(sys.argv[2]).write_text(json.dumps(out, indent=2))
+if len(argv) > 1:
+    Path(argv[1]).write_text(json.dumps(out, indent=2))

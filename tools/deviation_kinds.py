@@ -5,11 +5,10 @@ uncertainty log's per-frame junction flag). A wrong turn shows up a few seconds 
 
 usage: tools/deviation_kinds.py STEM...   (reads STEM.json from `sim eval --out` and its `--uncertainty-log`, STEM.csv or the
  committed STEM_uncertainty.csv.gz)"""
-import sys
-
+from cli import positional
 from eval_logs import deviation_times, frames_by_route
 
-for stem in sys.argv[1:]:
+for stem in positional(__doc__, 1):
     routes = frames_by_route(stem)
     gaps = []
     for name, t in deviation_times(stem).items():

@@ -11,8 +11,9 @@ eval_leaderboard.sh). A missing run shows as —.
 """
 import json
 import statistics
-import sys
 from pathlib import Path
+
+from cli import positional
 
 
 def load(p):
@@ -57,4 +58,5 @@ def table(res):
 
 
 if __name__ == "__main__":
-    print(table(Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).resolve().parent.parent / "results"))
+    argv = positional(__doc__, 0, 1)
+    print(table(Path(argv[0]) if argv else Path(__file__).resolve().parent.parent / "results"))

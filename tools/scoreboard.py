@@ -21,10 +21,10 @@ kept out by not being listed.
 import json
 import re
 import statistics
-import sys
 from pathlib import Path
 
 from ablation_table import cell, stats
+from cli import positional
 
 ROOT = Path(__file__).resolve().parent.parent
 RES = ROOT / "results"
@@ -171,6 +171,4 @@ def main(out_md, out_png, res=RES):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) not in (3, 4):
-        sys.exit(__doc__)
-    main(*sys.argv[1:])
+    main(*positional(__doc__, 2, 3))

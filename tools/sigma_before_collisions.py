@@ -12,10 +12,10 @@ usage: tools/sigma_before_collisions.py RESULTS.json UNCERTAINTY.csv[.gz] OUT_ST
 (`sim eval --out RESULTS.json --uncertainty-log UNCERTAINTY.csv`)"""
 import csv
 import json
-import sys
 from collections import defaultdict
 from pathlib import Path
 
+from cli import positional
 from eval_logs import infractions_in, open_log, speed_band
 
 WINDOW_S = 5.0
@@ -133,13 +133,12 @@ def write(res, stem):
 
 
 def main():
-    if len(sys.argv) != 4:
-        sys.exit(__doc__)
-    results = json.load(open(sys.argv[1]))
-    rows = list(csv.DictReader(open_log(sys.argv[2])))
+    results_json, log, stem = positional(__doc__, 3, 3)
+    results = json.load(open(results_json))
+    rows = list(csv.DictReader(open_log(log)))
     res = analyse(results, rows)
-    write(res, sys.argv[3])
-    print(Path(f"{sys.argv[3]}.md").read_text())
+    write(res, stem)
+    print(Path(f"{stem}.md").read_text())
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Every analysis script that takes positional arguments answers --help and a wrong count with its usage, not a
 traceback."""
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ SCRIPTS = sorted(p for p in TOOLS.glob("*.py") if "from cli import positional" i
 
 
 def test_the_scripts_use_it():
-    assert len(SCRIPTS) >= 7
+    assert len(SCRIPTS) >= 14
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
@@ -22,5 +23,5 @@ def test_help_and_a_wrong_count(script):
     doc = ast.get_docstring(ast.parse(script.read_text()))
     assert ok.stderr.strip() == doc.strip()
     bad = subprocess.run([sys.executable, str(script), *["x"] * 9], capture_output=True, text=True, timeout=60)
-    if "main(positional(__doc__, 1))" not in script.read_text():  # those take any number of runs
+    if re.search(r"positional\(__doc__, \d+, \d+\)", script.read_text()):  # the others take any number of runs
         assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr
