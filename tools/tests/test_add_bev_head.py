@@ -1,8 +1,5 @@
 """tools/add_bev_head.py on the shipped lite weights: the Rust runtime loads the result, plans exactly as the shipped
 weights do, and its new BEV head computes what PyTorch computes on the same file."""
-import subprocess
-from pathlib import Path
-
 import pytest
 import torch
 import yaml
@@ -10,15 +7,7 @@ from safetensors.torch import load_file, save_file
 
 import add_bev_head as A
 from endfuser_torch import model as M
-
-ROOT = Path(__file__).resolve().parents[2]
-BIN = ROOT / "target" / "release" / "endfuser"
-
-
-def features(weights, inputs, out):
-    subprocess.run([str(BIN), "features", "--weights", str(weights), "--inputs", str(inputs), "--output", str(out), "--steps", "2"],
-                   check=True, capture_output=True)
-    return load_file(out)
+from rust_runtime import ROOT, features
 
 
 def rel(got, want):

@@ -1,22 +1,11 @@
 """tools/add_command_input.py on the shipped lite weights: the Rust runtime loads the result as a command model, and
 for every command it computes what the shipped weights compute (the new columns are zero)."""
-import subprocess
-from pathlib import Path
-
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
 import add_command_input as A
-
-ROOT = Path(__file__).resolve().parents[2]
-BIN = ROOT / "target" / "release" / "endfuser"
-
-
-def features(weights, inputs, out):
-    subprocess.run([str(BIN), "features", "--weights", str(weights), "--inputs", str(inputs), "--output", str(out), "--steps", "2"],
-                   check=True, capture_output=True)
-    return load_file(out)
+from rust_runtime import ROOT, features
 
 
 def test_the_warm_start_computes_what_the_shipped_weights_do(tmp_path):
