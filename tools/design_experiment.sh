@@ -16,8 +16,8 @@
 # SEED=0 (the evaluation's; files of other seeds end in _seedN), TRAIN_ARGS (extra `endfuser train` arguments for
 # every arm). The start: START (default weights/lite.safetensors, with its sidecar) and HIDE_LIGHT_HEADS (1: the
 # world without lamps the shipped weights were trained in; 0 for weights trained with lamps, such as lamps_ft2), for
-# the collection and the evaluations alike. On a 2-core CPU: collection about 12 min, each fine-tune 25-30 min (bev
-# arms a quarter more), each evaluation of the whole set 15-55 min, depending on how long the model stands.
+# the collection and the evaluations alike. Measured on a 2-core CPU from lamps_ft2: collection 12 min, a fine-tune
+# 24 min (a bev arm 30), an evaluation 12.5 min per 10 routes (longer for a model that stands more).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
