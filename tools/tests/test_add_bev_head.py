@@ -7,11 +7,8 @@ from safetensors.torch import load_file, save_file
 
 import add_bev_head as A
 from endfuser_torch import model as M
-from rust_runtime import ROOT, features
-
-
-def rel(got, want):
-    return ((got - want).abs().max() / want.abs().max()).item()
+from endfuser_torch.export import rel_err
+from rust_runtime import ROOT, features, lite_inputs
 
 
 def test_the_warm_start_plans_as_before_and_its_head_matches_pytorch(tmp_path):
@@ -19,9 +16,7 @@ def test_the_warm_start_plans_as_before_and_its_head_matches_pytorch(tmp_path):
     A.add_bev_head(ROOT / "weights" / "lite.safetensors", start, seed=3)
     cfg = yaml.safe_load(start.with_suffix(".yaml").read_text())
     assert cfg["aux"]["bev_semantic"] and cfg["backbone"]["bev_fpn"] and cfg["backbone"]["bev_channels"] == 32
-    g = torch.Generator().manual_seed(0)
-    x = {"image": torch.rand(1, 3, 128, 512, generator=g) * 255, "lidar": torch.randint(0, 6, (1, 1, 256, 256), generator=g).float() / 5,
-         "target_point": torch.tensor([[14.0, 5.0]]), "speed": torch.tensor([[3.0]]), "noise": torch.randn(16, 8, 2, generator=g)}
+    x = lite_inputs()
     save_file(x, tmp_path / "in.safetensors")
     want = features(ROOT / "weights" / "lite.safetensors", tmp_path / "in.safetensors", tmp_path / "want.safetensors")
     got = features(start, tmp_path / "in.safetensors", tmp_path / "got.safetensors")
@@ -32,7 +27,7 @@ def test_the_warm_start_plans_as_before_and_its_head_matches_pytorch(tmp_path):
     with torch.no_grad():
         bev = net.bev_semantic(net.backbone(x["image"], x["lidar"])["bev_features"])
     assert bev.abs().max() > 0
-    assert rel(got["bev_semantic"], bev) <= 1e-5
+    assert rel_err(got["bev_semantic"], bev) <= 1e-5
     # The head is the seed's: another seed gives other weights.
     A.add_bev_head(ROOT / "weights" / "lite.safetensors", tmp_path / "other.safetensors", seed=4)
     key = "bev_semantic_decoder.2.weight"

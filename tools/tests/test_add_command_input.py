@@ -5,16 +5,15 @@ import torch
 from safetensors.torch import load_file, save_file
 
 import add_command_input as A
-from rust_runtime import ROOT, features
+from endfuser_torch.export import rel_err
+from rust_runtime import ROOT, features, lite_inputs
 
 
 def test_the_warm_start_computes_what_the_shipped_weights_do(tmp_path):
     A.add_command_input(ROOT / "weights" / "lite.safetensors", tmp_path / "cmd.safetensors")
     sd = load_file(tmp_path / "cmd.safetensors")
     assert sd[A.KEY].shape == (96, 7) and torch.all(sd[A.KEY][:, 1:] == 0)
-    g = torch.Generator().manual_seed(0)
-    x = {"image": torch.rand(1, 3, 128, 512, generator=g) * 255, "lidar": torch.randint(0, 6, (1, 1, 256, 256), generator=g).float() / 5,
-         "target_point": torch.tensor([[14.0, 5.0]]), "speed": torch.tensor([[3.0]]), "noise": torch.randn(16, 8, 2, generator=g)}
+    x = lite_inputs()
     save_file(x, tmp_path / "plain.safetensors")
     want = features(ROOT / "weights" / "lite.safetensors", tmp_path / "plain.safetensors", tmp_path / "want.safetensors")
     for code in (1, 2, 4):
@@ -23,7 +22,7 @@ def test_the_warm_start_computes_what_the_shipped_weights_do(tmp_path):
         save_file({**x, "command": one_hot}, tmp_path / "in.safetensors")
         got = features(tmp_path / "cmd.safetensors", tmp_path / "in.safetensors", tmp_path / "got.safetensors")
         for name in ("memory", "candidates"):
-            err = ((got[name] - want[name]).abs().max() / want[name].abs().max()).item()
+            err = rel_err(got[name], want[name])
             assert err <= 1e-6, f"command {code}: {name} differs by {err:.1e} relative"
     # A second pass refuses: the model already reads the command.
     with pytest.raises(SystemExit, match="already reads"):
