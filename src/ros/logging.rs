@@ -17,6 +17,24 @@ use std::sync::{Mutex, OnceLock};
 const DEPENDENCY_LEVEL: &str = "error";
 /// Dependencies whose level `--log-level NAME:=LEVEL` can set.
 const DEPENDENCIES: [&str; 2] = ["rustdds", "ros2_client"];
+/// Dependency records that their crate logs as ERROR but that are harmless to the node, logged at DEBUG instead
+/// (the README names them), so that a user can read ERROR as a fault. Each: the target, and what its message holds.
+const HARMLESS: [(&str, &[&str]); 3] = [
+    // ros2-client 0.12's node subscribes `/clock` for its own use with builtin_interfaces/Time, and the node's own
+    // subscription has rosgraph_msgs/Clock, the type ROS 2 uses: rustdds sees one topic with two types in one
+    // participant. The node's subscription is the one that reads the clock.
+    ("rustdds::discovery::discovery_db", &["Inconsistent topic update", "rosgraph_msgs::msg::dds_::Clock_", "builtin_interfaces::msg::dds_::Time_"]),
+    // At shutdown: ros2-client's spin task has already stopped when the node is dropped.
+    ("ros2_client::node", &["Cannot notify spin task to stop"]),
+    // At shutdown: the multicast group is left after the interface can no longer route it (a namespace's loopback).
+    ("rustdds::network::udp_listener", &["leave_multicast_group"]),
+];
+
+/// Whether a record is one of [`HARMLESS`].
+fn harmless(target: &str, msg: &str) -> bool {
+    HARMLESS.iter().any(|(t, parts)| target == *t && parts.iter().all(|p| msg.contains(p)))
+}
+
 /// Records waiting for `/rosout`.
 const QUEUE: usize = 1000;
 /// rcl's `/rosout` QoS: reliable, transient local, the last 1000 records, each kept 10 s, so that a console started
@@ -107,6 +125,13 @@ impl Log for NodeLogger {
 
     fn log(&self, r: &Record) {
         if !self.inner.matches(r) {
+            return;
+        }
+        if r.level() <= Level::Warn && !r.target().starts_with("endfuser") && harmless(r.target(), &r.args().to_string()) {
+            let lowered = Record::builder().args(*r.args()).level(Level::Debug).target(r.target()).module_path(r.module_path()).file(r.file()).line(r.line()).build();
+            if self.inner.matches(&lowered) {
+                self.inner.log(&lowered);
+            }
             return;
         }
         self.inner.log(r);
@@ -202,6 +227,16 @@ pub fn logger_name(namespace: &str, node: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn harmless_dependency_errors_and_only_those_are_lowered() {
+        assert!(harmless("rustdds::discovery::discovery_db", r#"Inconsistent topic update from GUID {01}: type was: "rosgraph_msgs::msg::dds_::Clock_" new type: "builtin_interfaces::msg::dds_::Time_""#));
+        assert!(!harmless("rustdds::discovery::discovery_db", r#"Inconsistent topic update from GUID {01}: type was: "sensor_msgs::msg::dds_::Image_" new type: "std_msgs::msg::dds_::String_""#));
+        assert!(harmless("ros2_client::node", "Cannot notify spin task to stop: Closed(..)"));
+        assert!(harmless("rustdds::network::udp_listener", "leave_multicast_group: Os { code: 19 }"));
+        assert!(!harmless("rustdds::network::udp_listener", "join_multicast_group: Os { code: 19 }"));
+        assert!(!harmless("endfuser::ros::node", "leave_multicast_group"));
+    }
 
     #[test]
     fn log_level_arguments_as_rcl_reads_them() {
