@@ -5,7 +5,7 @@
 # Every parameter has a type and a range (`describe_parameters` reports them); sets outside them are refused.
 /**:
   ros__parameters:
-    weights: weights/lite.safetensors
+    weights: weights/lite_lamps.safetensors
     init_random_preset: ""          # e.g. lite: UNTRAINED seeded weights, for tests only
     device: cpu                     # cpu | cuda | cuda:N
     torch_threads: 0                # libtorch intra-op threads per inference thread; 0 = all cores, shared
@@ -19,6 +19,8 @@
     selection: random               # random | medoid | mean
     creep_after_s: 55.0             # TF++ creep: standing this long (s) -> 1 s at throttle 0.4 unless blocked; 0 = off
     creep_reset_m: 0.0              # metres driven before that clock restarts; 0 = TF++ (any motion above 0.1 m/s)
+    creep_pinned_s: 2.0             # held this long with the throttle on (by what it hit) -> back off; 0 = off
+    creep_back_off_s: 2.0           # back-off: reverse this long, wheels turned away from the plan; 0 = TF++
     input_timeout_s: 0.5            # older inputs -> brake + ERROR
     plan_timeout_s: 0.3             # a plan on sensor data older than this -> brake + ERROR (tfpp on CPU: ~2.5)
     lock_safety_parameters: true    # the four safety parameters are read-only at run time

@@ -2,7 +2,8 @@
 //! Algorithm 1 / safety rule / PID. Owns the model, the reusable buffers and the planner state.
 use crate::frames::{XyCarla, XyRos};
 use crate::model::{DdimSampler, Model};
-use crate::planning::{trajectories, Plan, Planner, PlanningConfig, RoadOption, Trajectory};
+use crate::planning::creep::{Override, BACK_OFF_TWIST_MPS};
+use crate::planning::{trajectories, Plan, Planner, PlanningConfig, RoadOption, Trajectory, Twist};
 use crate::preprocess::{CloudStats, CloudView, ImagePreprocessor, ImageView, LidarConfig, LidarPreprocessor, Pose2, PreprocessError};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -202,7 +203,12 @@ impl Pipeline {
         let candidates: Vec<Trajectory> = trajectories(&candidates).collect();
         let mut plan = self.planner.plan(&candidates, frame.speed);
         if let Some(t) = frame.stamp_s {
-            plan.creeping = self.creep.apply(t, frame.speed, cloud.safety_box, &mut plan.control);
+            let aim = plan.aim_point;
+            let points = crate::planning::creep::Surroundings { ahead: cloud.safety_box, behind: cloud.rear_box, aim_bearing: (aim[1] as f64).atan2(aim[0] as f64) };
+            plan.creep = self.creep.apply(t, frame.speed, points, &mut plan.control);
+            if plan.creep == Override::BackOff {
+                plan.twist = Twist { linear_x: if plan.control.reverse { -BACK_OFF_TWIST_MPS } else { 0.0 }, angular_z: 0.0 };
+            }
         }
         let t4 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;

@@ -4,10 +4,11 @@ use clap::Args;
 use endfuser::model::{parse_device, LoadOptions, Model, WeightsSource};
 use endfuser::planning::{PlanningConfig, Selection, SpeedSource};
 use endfuser::pipeline::SamplingOverrides;
+use endfuser::sim::episode::{RouteTargets, SensorNoise};
 use std::path::PathBuf;
 
 /// The weights the tools use when none are given.
-pub const DEFAULT_WEIGHTS: &str = "weights/lite.safetensors";
+pub const DEFAULT_WEIGHTS: &str = "weights/lite_lamps.safetensors";
 
 #[derive(Args, Clone)]
 pub struct ModelArgs {
@@ -105,4 +106,30 @@ impl SamplingArgs {
 pub fn parse_floats<const N: usize>(s: &str, what: &str) -> Result<[f64; N]> {
     let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().with_context(|| format!("{what}: `{s}`"))?;
     v.try_into().map_err(|_| anyhow::anyhow!("{what}: expected {N} comma-separated numbers, got `{s}`"))
+}
+
+/// How the world is made and sensed, beyond the route and traffic: sensor noise and ablations, and where the
+/// route's target points go (`sim collect` and `sim eval` share these).
+#[derive(Args, Clone, Copy)]
+pub struct WorldArgs {
+    /// Std of Gaussian LiDAR range noise, m (0: noiseless).
+    #[arg(long, default_value_t = 0.0)]
+    lidar_noise: f64,
+    /// Std of Gaussian camera pixel noise, 8-bit levels (0: noiseless).
+    #[arg(long, default_value_t = 0.0)]
+    camera_noise: f64,
+    /// Render no traffic-light heads (an ablation: the lights still govern traffic and the expert, the sensors do
+    /// not see their lamps).
+    #[arg(long)]
+    hide_light_heads: bool,
+    /// Where the route's target points go: `uniform` (about every 30 m, wherever that falls; the shipped data and
+    /// Table 1) or `junctions` (also at every junction's entry and exit, as the leaderboard's global plan keeps them).
+    #[arg(long, value_enum, default_value_t = RouteTargets::Uniform)]
+    pub route_targets: RouteTargets,
+}
+
+impl WorldArgs {
+    pub fn noise(&self) -> SensorNoise {
+        SensorNoise { lidar_range_m: self.lidar_noise, camera_levels: self.camera_noise, hide_light_heads: self.hide_light_heads }
+    }
 }

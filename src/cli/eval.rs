@@ -1,12 +1,11 @@
-//! `endfuser sim eval`: closed-loop evaluation on the held-out (or development) routes, through
-//! [`endfuser::sim::eval`].
-use super::common::{ModelArgs, SamplingArgs};
-use super::sim::WorldArgs;
-use anyhow::Result;
+//! `endfuser sim eval` and `sim merge`: closed-loop evaluation on the held-out (or development) routes, whole or
+//! in shards, through [`endfuser::sim::eval`].
+use super::common::{ModelArgs, SamplingArgs, WorldArgs};
+use anyhow::{Context, Result};
 use clap::Args;
 use endfuser::planning::{ControllerConfig, CreepConfig};
-use endfuser::sim::eval::{AgentKind, EvalConfig, EvalSet, ModelSpec};
-use std::path::PathBuf;
+use endfuser::sim::eval::{AgentKind, EvalConfig, EvalOutcome, EvalSet, ModelSpec, Shard, ShardOutput};
+use std::path::{Path, PathBuf};
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -41,6 +40,12 @@ pub struct EvalArgs {
     /// 0.1 m/s restarts it, so a crawl of a few cm at a time never creeps).
     #[arg(long, default_value_t = 0.0)]
     creep_reset_m: f64,
+    /// The back-off from what holds the car: after this many seconds of throttle without moving, reverse; 0 = off.
+    #[arg(long, default_value_t = CreepConfig::default().pinned_s)]
+    pinned_s: f64,
+    /// How long a back-off reverses (s), also when a creep is blocked by points ahead; 0 = TF++'s creep alone.
+    #[arg(long, default_value_t = CreepConfig::default().back_off_s)]
+    back_off_s: f64,
     /// Repetitions with different sampling seeds (seed, seed + 1, …); the table reports mean ± std.
     #[arg(long, default_value_t = 1)]
     reps: usize,
@@ -67,8 +72,28 @@ pub struct EvalArgs {
     /// that a stopped evaluation goes on where it was (clear it after changing the code).
     #[arg(long)]
     route_dir: Option<PathBuf>,
+    /// Drive only shard K of N (K from 0: the route runs whose number is K modulo N), as one task of a job array,
+    /// and write what it drove to --out for `sim merge`, instead of the results.
+    #[arg(long, value_name = "K/N")]
+    shard: Option<Shard>,
     #[command(flatten)]
     world: WorldArgs,
+}
+
+/// `sim merge`: the results of a sharded evaluation, the same as one unsharded run of its settings gives.
+#[derive(Args)]
+pub struct MergeArgs {
+    /// The shards' files (`sim eval --shard K/N --out FILE`), all N of them, in any order.
+    #[arg(required = true)]
+    shards: Vec<PathBuf>,
+    #[arg(long, default_value = "results/eval_merged.json")]
+    out: PathBuf,
+    /// As `sim eval --uncertainty-log`.
+    #[arg(long)]
+    uncertainty_log: Option<PathBuf>,
+    /// As `sim eval --gallery`.
+    #[arg(long)]
+    gallery: Option<PathBuf>,
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
@@ -76,7 +101,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let mut planning = a.sampling.planning();
     planning.naive_speed_reduction = a.naive_kmh / 3.6;
     planning.controller.brake_speed = a.brake_speed;
-    planning.creep = CreepConfig { reset_m: a.creep_reset_m, ..CreepConfig::after(a.creep_after_s) };
+    planning.creep = CreepConfig { reset_m: a.creep_reset_m, pinned_s: a.pinned_s, back_off_s: a.back_off_s, ..CreepConfig::after(a.creep_after_s) };
     let model = match a.agent {
         AgentKind::Model => {
             let load = a.model.options()?;
@@ -104,24 +129,53 @@ pub fn run(a: EvalArgs) -> Result<()> {
         creep_reset_m: a.creep_reset_m,
         model,
         route_dir: a.route_dir,
+        shard: a.shard,
     };
+    if let Some(shard) = a.shard {
+        let out = endfuser::sim::eval::run_shard(&cfg)?;
+        write_json(&a.out, &out)?;
+        println!("shard {}/{}: {} route runs in {:.1} s; wrote {}", shard.index, shard.count, out.len(), t0.elapsed().as_secs_f64(), a.out.display());
+        return Ok(());
+    }
     let outcome = endfuser::sim::eval::run(&cfg)?;
+    write_outcome(&outcome, &a.out, a.uncertainty_log.as_deref(), a.gallery.as_deref())?;
+    println!("evaluation took {:.1} s; wrote {} and {}", t0.elapsed().as_secs_f64(), a.out.display(), a.out.with_extension("md").display());
+    Ok(())
+}
+
+pub fn merge(a: MergeArgs) -> Result<()> {
+    let shards = a
+        .shards
+        .iter()
+        .map(|p| -> Result<ShardOutput> { serde_json::from_slice(&std::fs::read(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{} is no `sim eval --shard` output", p.display())) })
+        .collect::<Result<Vec<_>>>()?;
+    let outcome = endfuser::sim::eval::merge(shards)?;
+    write_outcome(&outcome, &a.out, a.uncertainty_log.as_deref(), a.gallery.as_deref())?;
+    println!("merged {} shards; wrote {} and {}", a.shards.len(), a.out.display(), a.out.with_extension("md").display());
+    Ok(())
+}
+
+fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    std::fs::write(path, serde_json::to_string_pretty(value)?).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The results JSON at `out`, its Markdown table beside it (printed too), and the logs asked for.
+fn write_outcome(outcome: &EvalOutcome, out: &Path, uncertainty_log: Option<&Path>, gallery: Option<&Path>) -> Result<()> {
     if let Some(t) = outcome.results.get("timing_ms") {
         println!("timing: {t}");
     }
-    if let Some(d) = a.out.parent() {
-        std::fs::create_dir_all(d)?;
-    }
-    std::fs::write(&a.out, serde_json::to_string_pretty(&outcome.results)?)?;
-    let md = outcome.markdown(a.agent);
-    std::fs::write(a.out.with_extension("md"), &md)?;
+    write_json(out, &outcome.results)?;
+    let md = outcome.markdown();
+    std::fs::write(out.with_extension("md"), &md)?;
     print!("{md}");
-    if let Some(path) = &a.uncertainty_log {
+    if let Some(path) = uncertainty_log {
         outcome.write_uncertainty_log(path)?;
     }
-    if let Some(path) = &a.gallery {
+    if let Some(path) = gallery {
         outcome.write_gallery(path)?;
     }
-    println!("evaluation took {:.1} s; wrote {} and {}", t0.elapsed().as_secs_f64(), a.out.display(), a.out.with_extension("md").display());
     Ok(())
 }

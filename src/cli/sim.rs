@@ -1,38 +1,11 @@
 //! `endfuser sim town|sample|collect|drive`: the synthetic world's pictures, TF++-layout data collection and the
 //! world as a ROS 2 node (`sim eval` is in `eval.rs`).
-use super::common::ModelArgs;
+use super::common::{ModelArgs, WorldArgs};
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use endfuser::sim::collect::{collect_routes, CameraShift, CollectPlan};
-use endfuser::sim::episode::{RouteTargets, SensorNoise};
 use endfuser::sim::{geometry::EgoPose, pictures, town::{Town, TownConfig}};
 use std::path::{Path, PathBuf};
-
-/// How the world is made and sensed, beyond the route and traffic: sensor noise and ablations, and where the
-/// route's target points go (`sim collect` and `sim eval` share these).
-#[derive(Args, Clone, Copy)]
-pub struct WorldArgs {
-    /// Std of Gaussian LiDAR range noise, m (0: noiseless).
-    #[arg(long, default_value_t = 0.0)]
-    lidar_noise: f64,
-    /// Std of Gaussian camera pixel noise, 8-bit levels (0: noiseless).
-    #[arg(long, default_value_t = 0.0)]
-    camera_noise: f64,
-    /// Render no traffic-light heads (an ablation: the lights still govern traffic and the expert, the sensors do
-    /// not see their lamps).
-    #[arg(long)]
-    hide_light_heads: bool,
-    /// Where the route's target points go: `uniform` (about every 30 m, wherever that falls; the shipped data and
-    /// Table 1) or `junctions` (also at every junction's entry and exit, as the leaderboard's global plan keeps them).
-    #[arg(long, value_enum, default_value_t = RouteTargets::Uniform)]
-    pub route_targets: RouteTargets,
-}
-
-impl WorldArgs {
-    pub fn noise(&self) -> SensorNoise {
-        SensorNoise { lidar_range_m: self.lidar_noise, camera_levels: self.camera_noise, hide_light_heads: self.hide_light_heads }
-    }
-}
 
 /// Who drives `sim collect`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -59,6 +32,9 @@ pub enum SimCmd {
     Collect(CollectArgs),
     /// Drive the standard evaluation routes (held-out towns) and write the results JSON + Markdown table.
     Eval(super::eval::EvalArgs),
+    /// The results of a sharded evaluation from its shards' files (`sim eval --shard K/N`): the same JSON and table
+    /// as one unsharded run.
+    Merge(super::eval::MergeArgs),
     /// PNG of a rendered sample at a route start: the camera image above the LiDAR BEV.
     Sample {
         #[arg(long, default_value_t = 0)]
@@ -188,6 +164,7 @@ pub fn run(cmd: SimCmd) -> Result<()> {
         }
         SimCmd::Collect(a) => collect(a),
         SimCmd::Eval(a) => super::eval::run(a),
+        SimCmd::Merge(a) => super::eval::merge(a),
         SimCmd::Sample { seed, out } => {
             let town = Town::generate(TownConfig { seed, ..Default::default() });
             let r = town.lane_route(&town.random_route(seed * 1000, 3));

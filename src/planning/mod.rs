@@ -8,7 +8,7 @@ pub mod pid;
 pub mod route;
 pub mod uncertainty;
 
-pub use creep::{Creep, CreepConfig};
+pub use creep::{Creep, CreepConfig, Override};
 pub use pid::{ControlOutput, Controller, ControllerConfig, VehicleControl};
 pub use route::{route_target, Commands, RoadOption};
 pub use uncertainty::Uncertainty;
@@ -197,8 +197,8 @@ pub struct Plan {
     pub control: VehicleControl,
     pub twist: Twist,
     pub aim_point: [f32; 2],
-    /// TF++'s creep override replaced the controller's throttle / brake this frame.
-    pub creeping: bool,
+    /// Whether TF++'s creep or the back-off replaced the controller's output this frame.
+    pub creep: Override,
 }
 
 /// Stateful planner: owns the PID windows and the selection RNG.
@@ -255,7 +255,7 @@ impl Planner {
             control: out.control,
             twist,
             aim_point: out.aim_point,
-            creeping: false,
+            creep: Override::None,
         }
     }
 

@@ -96,6 +96,8 @@ pub struct VehicleControl {
     pub steer: f64,
     pub throttle: f64,
     pub brake: f64,
+    /// Reverse gear (the creep rule's back-off only).
+    pub reverse: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -137,7 +139,7 @@ impl Controller {
             angle = 0.0; // still enters the PID window
         }
         let steer = self.turn.step(angle).clamp(-1.0, 1.0);
-        ControlOutput { control: VehicleControl { steer, throttle, brake: if brake { 1.0 } else { 0.0 } }, brake, aim_index: idx, aim_point: aim }
+        ControlOutput { control: VehicleControl { steer, throttle, brake: if brake { 1.0 } else { 0.0 }, reverse: false }, brake, aim_index: idx, aim_point: aim }
     }
 }
 

@@ -194,6 +194,9 @@ pub struct CloudStats {
     pub binned: usize,
     /// Points of this sweep in TF++'s creep safety box ahead of the bumper ([`crate::planning::creep::in_safety_box`]).
     pub safety_box: usize,
+    /// Points of this sweep and the previous one in the box mirrored behind the rear bumper
+    /// ([`crate::planning::creep::in_rear_box`]): both halves, since either may be the one that looks back.
+    pub rear_box: usize,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -281,6 +284,7 @@ impl LidarPreprocessor {
             };
             self.current.iter().for_each(&mut add);
             stats.safety_box = self.current.iter().filter(|p| crate::planning::creep::in_safety_box(p.x, p.y, p.z)).count();
+            stats.rear_box = self.current.iter().chain(&self.previous).filter(|p| crate::planning::creep::in_rear_box(p.x, p.y, p.z)).count();
             if merge {
                 if let (Some(prev_pose), Some(now)) = (self.previous_pose, pose) {
                     // p_now = T_now⁻¹ · T_prev · p_prev (exact rigid motion between the two ego poses).

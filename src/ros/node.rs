@@ -126,7 +126,7 @@ struct ControlOut {
 impl ControlOut {
     fn publish(&self, c: &Command, stamp: Time) {
         let header = Header { stamp, frame_id: self.base.clone() };
-        if let Err(e) = self.vehicle_control.publish(CarlaEgoVehicleControl { header, throttle: c.throttle, steer: c.steer, brake: c.brake, ..Default::default() }) {
+        if let Err(e) = self.vehicle_control.publish(CarlaEgoVehicleControl { header, throttle: c.throttle, steer: c.steer, brake: c.brake, reverse: c.reverse, ..Default::default() }) {
             log::debug!("vehicle_control publish: {e:?}");
         }
         let _ = self.cmd_vel.publish(Twist { linear: Vector3 { x: c.linear_x, ..Default::default() }, angular: Vector3 { z: c.angular_z, ..Default::default() } });
@@ -373,7 +373,7 @@ fn build_pipeline(params: &NodeParams) -> Result<Pipeline> {
     let lidar = LidarConfig { extrinsics: Extrinsics { translation: [e[0], e[1], e[2]], rpy: [e[3], e[4], e[5]] }, merge_previous_sweep: params.lidar_merge_previous_sweep, ..Default::default() };
     let dynamic = Dynamic::from_params(params);
     let sampling = SamplingConfig { num_candidates: dynamic.num_candidates, ddim_steps: dynamic.ddim_steps, eta: dynamic.eta, seed: Some(params.seed) };
-    let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, creep: crate::planning::CreepConfig { reset_m: params.creep_reset_m, ..crate::planning::CreepConfig::after(params.creep_after_s) }, ..Default::default() };
+    let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, creep: crate::planning::CreepConfig { reset_m: params.creep_reset_m, pinned_s: params.creep_pinned_s, back_off_s: params.creep_back_off_s, ..crate::planning::CreepConfig::after(params.creep_after_s) }, ..Default::default() };
     Ok(Pipeline::new(model, sampling, lidar, planning)?)
 }
 
@@ -724,7 +724,7 @@ fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, side: &Side
         match outcome {
             Ok(Ok(r)) => {
                 let p = &r.plan;
-                let command = Command { throttle: p.control.throttle as f32, steer: p.control.steer as f32, brake: p.control.brake as f32, linear_x: p.twist.linear_x, angular_z: p.twist.angular_z };
+                let command = Command { throttle: p.control.throttle as f32, steer: p.control.steer as f32, brake: p.control.brake as f32, reverse: p.control.reverse, linear_x: p.twist.linear_x, angular_z: p.twist.angular_z };
                 // Control first; everything else after, from its own thread.
                 ctl.on_plan(sh, &d, Planned { command, sensor_at: pf.ready_at }, stamp);
                 let ms = r.times.total_ms();

@@ -65,6 +65,10 @@ pub struct NodeParams {
     pub creep_after_s: f64,
     /// Metres driven before a standstill's creep clock restarts (0 = TF++: any frame above 0.1 m/s).
     pub creep_reset_m: f64,
+    /// The back-off from what holds the car (`planning::creep`): seconds of throttle without moving before it
+    /// reverses, and how long it reverses; either 0 turns it off (TF++'s creep alone).
+    pub creep_pinned_s: f64,
+    pub creep_back_off_s: f64,
     /// TF++ RoutePlanner distances (m).
     #[serde(rename = "route.min_distance")]
     pub route_min_distance: f64,
@@ -103,7 +107,7 @@ pub struct NodeParams {
 impl Default for NodeParams {
     fn default() -> Self {
         Self {
-            weights: "weights/lite.safetensors".into(),
+            weights: "weights/lite_lamps.safetensors".into(),
             init_random_preset: String::new(),
             device: "cpu".into(),
             torch_threads: 0,
@@ -133,6 +137,8 @@ impl Default for NodeParams {
             lidar_merge_previous_sweep: false,
             creep_after_s: 55.0,
             creep_reset_m: 0.0,
+            creep_pinned_s: 2.0,
+            creep_back_off_s: 2.0,
             route_min_distance: 7.5,
             route_max_distance: 50.0,
             camera_max_pixels: 4_194_304,
@@ -332,6 +338,8 @@ pub const SPECS: &[ParamSpec] = &[
     p("lidar.merge_previous_sweep", Contract::Bool, "merge the previous half sweep, moved by odometry"),
     p("creep_after_s", Contract::Double { min: 0.0, max: 3600.0 }, "TF++ creep after standing this long (s); 0 = off"),
     p("creep_reset_m", Contract::Double { min: 0.0, max: 1000.0 }, "metres driven before the creep clock restarts"),
+    p("creep_pinned_s", Contract::Double { min: 0.0, max: 60.0 }, "held this long (s) with the throttle on -> back off; 0 = off"),
+    p("creep_back_off_s", Contract::Double { min: 0.0, max: 10.0 }, "back-off: reverse this long (s) unless points are behind; 0 = TF++"),
     p("route.min_distance", Contract::Double { min: 0.0, max: 1000.0 }, "TF++ route planner min distance (m)"),
     p("route.max_distance", Contract::Double { min: 0.0, max: 10000.0 }, "TF++ route planner max distance (m)"),
     p("limits.camera_max_pixels", Contract::Int { min: 1, max: crate::preprocess::image::MAX_IMAGE_SIDE as i64 * crate::preprocess::image::MAX_IMAGE_SIDE as i64 }, "larger images are malformed"),

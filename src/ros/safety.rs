@@ -16,6 +16,8 @@ pub struct Command {
     pub throttle: f32,
     pub steer: f32,
     pub brake: f32,
+    /// Reverse gear: the creep rule's back-off.
+    pub reverse: bool,
     /// Twist: forward speed (m/s) and yaw rate (rad/s, REP-103).
     pub linear_x: f64,
     pub angular_z: f64,
@@ -23,7 +25,7 @@ pub struct Command {
 
 impl Command {
     /// Throttle 0, brake 1, steer 0, Twist zero.
-    pub const BRAKE: Command = Command { throttle: 0.0, steer: 0.0, brake: 1.0, linear_x: 0.0, angular_z: 0.0 };
+    pub const BRAKE: Command = Command { throttle: 0.0, steer: 0.0, brake: 1.0, reverse: false, linear_x: 0.0, angular_z: 0.0 };
 
     pub fn is_full_brake(&self) -> bool {
         *self == Self::BRAKE
@@ -154,7 +156,7 @@ impl Gate {
 mod tests {
     use super::*;
 
-    const DRIVE: Command = Command { throttle: 0.5, steer: 0.1, brake: 0.0, linear_x: 3.0, angular_z: 0.05 };
+    const DRIVE: Command = Command { throttle: 0.5, steer: 0.1, brake: 0.0, reverse: false, linear_x: 3.0, angular_z: 0.05 };
     const IDLE: InferenceActivity = InferenceActivity { busy_since: None, exited: false };
 
     #[test]

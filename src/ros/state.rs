@@ -945,7 +945,7 @@ mod tests {
         use rand::{Rng, SeedableRng};
         use std::sync::atomic::{AtomicU64, Ordering};
         use std::sync::Arc;
-        const DRIVE: Command = Command { throttle: 0.3, steer: 0.0, brake: 0.0, linear_x: 2.0, angular_z: 0.0 };
+        const DRIVE: Command = Command { throttle: 0.3, steer: 0.0, brake: 0.0, reverse: false, linear_x: 2.0, angular_z: 0.0 };
         let (input_timeout, plan_timeout) = (0.5, 0.3);
         let mut checked = [0usize; 2];
         for seed in 0..200u64 {

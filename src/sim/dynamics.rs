@@ -10,7 +10,10 @@ pub struct Bicycle {
     pub x: f64,
     pub y: f64,
     pub yaw: f64,
+    /// Speed (m/s, never negative), along the heading or, in reverse, against it.
     pub v: f64,
+    /// Rolling backwards (in reverse gear).
+    pub backward: bool,
 }
 
 /// Vehicle constants of the ego model.
@@ -23,11 +26,26 @@ pub const DRAG: f64 = 0.05; // 1/s, rolling + air, linearised
 impl Bicycle {
     /// One step of `dt` seconds. steer ∈ [−1, 1] is positive to the RIGHT (CARLA), so the yaw rate is negative.
     pub fn step(&mut self, throttle: f64, brake: f64, steer: f64, dt: f64) {
-        let a = MAX_ACCEL * throttle.clamp(0.0, 1.0) - MAX_DECEL * brake.clamp(0.0, 1.0) - DRAG * self.v;
+        self.step_in_gear(throttle, brake, steer, false, dt);
+    }
+
+    /// [`Self::step`] in forward or reverse gear. Against the way the car rolls, the throttle brakes until it
+    /// stands; then the car moves the new way.
+    pub fn step_in_gear(&mut self, throttle: f64, brake: f64, steer: f64, reverse: bool, dt: f64) {
+        let (mut throttle, mut brake) = (throttle.clamp(0.0, 1.0), brake.clamp(0.0, 1.0));
+        if reverse != self.backward {
+            if self.v > 0.0 {
+                (brake, throttle) = (brake.max(throttle), 0.0);
+            } else {
+                self.backward = reverse;
+            }
+        }
+        let a = MAX_ACCEL * throttle - MAX_DECEL * brake - DRAG * self.v;
         let delta = -steer.clamp(-1.0, 1.0) * MAX_STEER_RAD;
-        self.x += self.v * self.yaw.cos() * dt;
-        self.y += self.v * self.yaw.sin() * dt;
-        self.yaw += self.v / WHEELBASE * delta.tan() * dt;
+        let v = if self.backward { -self.v } else { self.v };
+        self.x += v * self.yaw.cos() * dt;
+        self.y += v * self.yaw.sin() * dt;
+        self.yaw += v / WHEELBASE * delta.tan() * dt;
         self.v = (self.v + a * dt).max(0.0);
     }
 }
@@ -219,18 +237,39 @@ mod tests {
     #[test]
     fn bicycle_by_hand() {
         // Coasting straight: x advances by v·dt, speed decays by the drag only.
-        let mut b = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 10.0 };
+        let mut b = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 10.0, backward: false };
         b.step(0.0, 0.0, 0.0, 0.05);
         assert!((b.x - 0.5).abs() < 1e-12 && b.y == 0.0);
         assert!((b.v - (10.0 - DRAG * 10.0 * 0.05)).abs() < 1e-12);
         // Full right steer at constant speed: yaw rate = −v/L·tan(δmax).
-        let mut b = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 5.0 };
+        let mut b = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 5.0, backward: false };
         b.step(DRAG * 5.0 / MAX_ACCEL, 0.0, 1.0, 0.1);
         assert!((b.yaw - (-5.0 / WHEELBASE * MAX_STEER_RAD.tan() * 0.1)).abs() < 1e-12);
         // Full brake stops without going backwards.
-        let mut b = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 1.0 };
+        let mut b = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 1.0, backward: false };
         b.step(0.0, 1.0, 0.0, 0.5);
         assert_eq!(b.v, 0.0);
+    }
+
+    #[test]
+    fn reverse_gear_by_hand() {
+        // From a standstill in reverse: the speed builds as forward, the car moves against its heading, and a
+        // left steer (negative, CARLA) turns the nose right (yaw falls) as the rear swings left.
+        let mut b = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 0.0, backward: false };
+        b.step_in_gear(0.5, 0.0, -1.0, true, 0.1);
+        assert!(b.backward && (b.v - MAX_ACCEL * 0.5 * 0.1).abs() < 1e-12 && b.x == 0.0);
+        let v = b.v;
+        b.step_in_gear(0.5, 0.0, -1.0, true, 0.1);
+        assert!((b.x + v * 0.1).abs() < 1e-12, "{}", b.x);
+        assert!((b.yaw - (-v / WHEELBASE * MAX_STEER_RAD.tan() * 0.1)).abs() < 1e-12, "{}", b.yaw);
+        // Forward throttle while rolling back brakes until the car stands; only then does it drive forward.
+        let mut b = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 1.0, backward: true };
+        b.step_in_gear(1.0, 0.0, 0.0, false, 0.05);
+        assert!(b.backward && (b.v - (1.0 - MAX_DECEL * 0.05 - DRAG * 1.0 * 0.05)).abs() < 1e-12 && b.x < 0.0);
+        for _ in 0..10 {
+            b.step_in_gear(1.0, 0.0, 0.0, false, 0.05);
+        }
+        assert!(!b.backward && b.v > 0.0);
     }
 
     #[test]
@@ -279,7 +318,7 @@ mod tests {
         let route = town.lane_route(&j);
         let junctions: Vec<[f64; 2]> = j.iter().map(|&n| town.nodes[n]).collect();
         let yaw = (route[1][1] - route[0][1]).atan2(route[1][0] - route[0][0]);
-        let mut ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0 };
+        let mut ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0, backward: false };
         let mut ex = Expert::new(ExpertConfig::default(), route.clone(), junctions);
         let log = drive(&mut ex, &mut ego, 20 * 200, |_, _| Situation::default());
         assert!(ex.done(), "route completed in {} s", log.len() as f64 * 0.05);
@@ -293,7 +332,7 @@ mod tests {
     fn expert_stops_at_red_and_keeps_its_distance() {
         // Straight road along x.
         let route: Vec<[f64; 2]> = (0..400).map(|i| [i as f64, 0.0]).collect();
-        let mut ego = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 8.0 };
+        let mut ego = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 8.0, backward: false };
         let mut ex = Expert::new(ExpertConfig::default(), route.clone(), vec![]);
         // Red light with its stop line at x = 60 until t = 20 s.
         let log = drive(&mut ex, &mut ego, 20 * 30, |b, t| Situation { red_light_in: (t < 20.0 && b.x < 60.0).then(|| 60.0 - b.x - 2.0), ..Default::default() });
@@ -301,7 +340,7 @@ mod tests {
         assert!(at_15.v < 0.1 && at_15.x < 60.0 && at_15.x > 50.0, "stopped before the line: {at_15:?}");
         assert!(log.last().unwrap().1.x > 100.0, "drives on after green");
         // A leader at 5 m/s: the gap settles near the IDM equilibrium s0 + v·T and never closes below s0.
-        let mut ego = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 8.0 };
+        let mut ego = Bicycle { x: 0.0, y: 0.0, yaw: 0.0, v: 8.0, backward: false };
         let mut ex = Expert::new(ExpertConfig::default(), route, vec![]);
         let lead0 = 40.0;
         let log = drive(&mut ex, &mut ego, 20 * 40, |b, t| Situation { leader: Some((lead0 + 5.0 * t - b.x - 4.5, 5.0)), ..Default::default() });

@@ -130,6 +130,7 @@ pub struct Control {
     pub brake: f64,
     /// CARLA convention: positive steers right.
     pub steer: f64,
+    pub reverse: bool,
 }
 
 /// An agent's decision; the expert also says what it saw and aimed at (the dataset's labels).
@@ -280,12 +281,14 @@ impl Episode {
 
     /// Apply the control for one 20 Hz tick.
     pub fn step(&mut self, c: Control) {
-        self.km += self.world.ego.v * DT / 1000.0;
+        if !self.world.ego.backward {
+            self.km += self.world.ego.v * DT / 1000.0; // a back-off is no distance driven
+        }
         if self.world.ego.v <= STILL_SPEED {
             self.standing.add(&self.world.ego_situation(), DT);
         }
         scenarios::fire(&mut self.world, &mut self.scenarios);
-        self.world.step(c.throttle, c.brake, c.steer, DT);
+        self.world.step(c.throttle, c.brake, c.steer, c.reverse, DT);
         if self.world.ego.v >= BLOCKED_SPEED {
             self.still_since = self.world.time;
         } else if self.world.time - self.still_since > BLOCKED_S {

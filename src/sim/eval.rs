@@ -20,7 +20,7 @@ use serde_json::json;
 pub type EvalRoute = (u64, u64, Vec<ScenarioKind>);
 
 /// Which routes to drive.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum EvalSet {
     /// The held-out evaluation routes (towns 100–103): the reported numbers.
@@ -42,7 +42,7 @@ impl EvalSet {
 }
 
 /// Who drives.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum AgentKind {
     /// The rule-based expert (privileged).
@@ -117,6 +117,8 @@ pub struct EvalConfig {
     /// evaluation that is stopped goes on where it was. The key does not cover the code: clear the folder after
     /// changing the simulator or the model.
     pub route_dir: Option<std::path::PathBuf>,
+    /// Drive only this share of the route runs ([`run_shard`]); `None`: all of them.
+    pub shard: Option<Shard>,
 }
 
 /// What an evaluation produced.
@@ -132,6 +134,7 @@ pub struct EvalOutcome {
     pub routes: Vec<EvalRoute>,
     /// Where the weights came from (or what the privileged agent is).
     pub origin: String,
+    pub agent: AgentKind,
 }
 
 type RouteOutput = (RouteSummary, (Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>));
@@ -148,10 +151,10 @@ fn cpu_model() -> String {
     std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|s| s.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|m| m.trim().to_string())).unwrap_or_else(|| std::env::consts::ARCH.to_string())
 }
 
-/// What a stored route must have been driven with to be reused: every setting, the weights file's length and
-/// content hash, the crate version and the CPU. Not how many routes the run takes: route i is driven the same in a
-/// run of the first 10 as in one of the whole set, so a short run can be extended.
-fn route_key(cfg: &EvalConfig) -> Result<String> {
+/// Every setting a route is driven with, and the weights file's length and content hash: what the routes of one
+/// evaluation share, whichever job drove them. Not how many routes the run takes (route i is driven the same in a
+/// run of the first 10 as in one of the whole set, so a short run can be extended), nor the share a shard drives.
+fn settings_key(cfg: &EvalConfig) -> Result<String> {
     use std::hash::{Hash, Hasher};
     let weights = match cfg.model.as_ref().map(|m| &m.load.source) {
         Some(crate::model::WeightsSource::File(path)) => {
@@ -162,8 +165,14 @@ fn route_key(cfg: &EvalConfig) -> Result<String> {
         }
         _ => String::new(),
     };
-    let settings = EvalConfig { route_dir: None, routes: None, ..cfg.clone() };
-    Ok(format!("{} | {} | {settings:?} | {weights}", env!("CARGO_PKG_VERSION"), cpu_model()))
+    let settings = EvalConfig { route_dir: None, routes: None, shard: None, ..cfg.clone() };
+    Ok(format!("{} | {settings:?} | {weights}", env!("CARGO_PKG_VERSION")))
+}
+
+/// What a stored route must have been driven with to be reused: the settings and the CPU, whose kernels round
+/// differently elsewhere.
+fn route_key(cfg: &EvalConfig) -> Result<String> {
+    Ok(format!("{} | {}", cpu_model(), settings_key(cfg)?))
 }
 
 fn load_route(path: &std::path::Path, key: &str) -> Option<RouteOutput> {
@@ -179,9 +188,74 @@ fn store_route(path: &std::path::Path, key: &str, output: &RouteOutput) -> Resul
     Ok(())
 }
 
+/// One job's share of an evaluation, as in a Slurm job array: of the `reps × routes` route runs, shard `index` of
+/// `count` drives those whose number is `index` modulo `count`. Written `K/N`, K from 0.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    fn owns(self, i: usize) -> bool {
+        i % self.count == self.index
+    }
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (k, n) = s.split_once('/').ok_or_else(|| format!("`{s}` is not K/N"))?;
+        let (index, count) = (k.trim().parse::<usize>().map_err(|e| format!("K in `{s}`: {e}"))?, n.trim().parse::<usize>().map_err(|e| format!("N in `{s}`: {e}"))?);
+        if count == 0 || index >= count {
+            return Err(format!("`{s}`: need 0 <= K < N"));
+        }
+        Ok(Self { index, count })
+    }
+}
+
+/// What one shard drove: its routes' outputs by run number, with everything a merge needs to check that the shards
+/// belong to one evaluation and to write the same results JSON as an unsharded run.
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct ShardOutput {
+    pub shard: Shard,
+    /// [`settings_key`]: equal across the shards of one evaluation.
+    settings: String,
+    agent: AgentKind,
+    set: EvalSet,
+    routes: Option<usize>,
+    reps: usize,
+    origin: String,
+    /// The settings' part of the results JSON.
+    header: serde_json::Value,
+    cpu: String,
+    wall_s: f64,
+    reused: usize,
+    outputs: Vec<(usize, RouteOutput)>,
+}
+
+impl ShardOutput {
+    /// How many route runs the shard drove (or reused).
+    pub fn len(&self) -> usize {
+        self.outputs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.outputs.is_empty()
+    }
+}
+
 /// Drive the set; seeded, so a rerun gives the same numbers.
 pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
+    merge(vec![run_shard(&EvalConfig { shard: None, ..cfg.clone() })?])
+}
+
+/// Drive this job's share of the set ([`EvalConfig::shard`], all of it when none); [`merge`] makes the results.
+pub fn run_shard(cfg: &EvalConfig) -> Result<ShardOutput> {
     let t0 = std::time::Instant::now();
+    let shard = cfg.shard.unwrap_or(Shard::WHOLE);
     let set: Vec<EvalRoute> = cfg.set.routes().into_iter().take(cfg.routes.unwrap_or(usize::MAX)).collect();
     let model_agent = cfg.agent == AgentKind::Model;
     let spec = match (cfg.agent, &cfg.model) {
@@ -204,8 +278,10 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
         }
         None => String::new(),
     };
+    let mine: Vec<usize> = (0..n * reps).filter(|&i| shard.owns(i)).collect();
     let reused = std::sync::atomic::AtomicUsize::new(0);
-    let results = parallel(n * reps, if model_agent { cfg.jobs } else { 2 }, "routes", |i| -> Result<RouteOutput> {
+    let results = parallel(mine.len(), if model_agent { cfg.jobs } else { 2 }, "routes", |j| -> Result<RouteOutput> {
+        let i = mine[j];
         let stored = cfg.route_dir.as_ref().map(|d| d.join(format!("{}.json", route_name(&set, i))));
         if let Some(output) = stored.as_deref().and_then(|p| load_route(p, &key)) {
             reused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -217,8 +293,101 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
         }
         Ok(output)
     })?;
+    let header = json!({
+        "agent": cfg.agent,
+        "weights": origin,
+        "lambda": planning.lambda,
+        "selection": planning.selection,
+        "speed_from": planning.speed_source,
+        "naive_kmh": cfg.naive_kmh,
+        "brake_speed": planning.controller.brake_speed,
+        "creep_after_s": cfg.creep_after_s,
+        "creep_reset_m": cfg.creep_reset_m,
+        "pinned_s": planning.creep.pinned_s,
+        "back_off_s": planning.creep.back_off_s,
+        "repetitions": reps,
+        "routes": n,
+        "set": cfg.set,
+        "scenarios_per_route": set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>(),
+        "noise": cfg.noise,
+        "route_targets": cfg.route_targets,
+        "jobs": cfg.jobs,
+        "infer_every": cfg.infer_every,
+    });
+    Ok(ShardOutput {
+        shard,
+        settings: settings_key(cfg)?,
+        agent: cfg.agent,
+        set: cfg.set,
+        routes: cfg.routes,
+        reps,
+        origin,
+        header,
+        cpu: cpu_model(),
+        wall_s: t0.elapsed().as_secs_f64(),
+        reused: reused.into_inner(),
+        outputs: mine.into_iter().zip(results).collect(),
+    })
+}
 
-    let (rows, extra): (Vec<RouteSummary>, Vec<(Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>)>) = results.into_iter().unzip();
+/// Why shards do not make one evaluation.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum MergeError {
+    #[error("no shards to merge")]
+    Empty,
+    #[error("shard {0} was driven with other settings or weights than shard {1}")]
+    Settings(String, String),
+    #[error("shards of {0} and of {1} jobs do not belong to one evaluation")]
+    Count(usize, usize),
+    #[error("shard {0} is given twice")]
+    Duplicate(String),
+    #[error("shards {0:?} of {1} are missing")]
+    Missing(Vec<usize>, usize),
+    #[error("route run {0} is missing or driven twice")]
+    Runs(usize),
+}
+
+fn shard_name(s: Shard) -> String {
+    format!("{}/{}", s.index, s.count)
+}
+
+/// The results of an evaluation from all its shards: the same JSON, table and logs as one unsharded run gives,
+/// except `wall_s` (the shards' sum), `routes_reused` (theirs summed) and `cpu` (each CPU that drove).
+pub fn merge(mut shards: Vec<ShardOutput>) -> Result<EvalOutcome> {
+    let first = shards.first().ok_or(MergeError::Empty)?;
+    let (count, settings) = (first.shard.count, first.settings.clone());
+    let mut seen = vec![false; count];
+    for s in &shards {
+        if s.shard.count != count {
+            return Err(MergeError::Count(s.shard.count, count).into());
+        }
+        if s.settings != settings {
+            return Err(MergeError::Settings(shard_name(s.shard), shard_name(first.shard)).into());
+        }
+        if std::mem::replace(&mut seen[s.shard.index], true) {
+            return Err(MergeError::Duplicate(shard_name(s.shard)).into());
+        }
+    }
+    let missing: Vec<usize> = (0..count).filter(|&k| !seen[k]).collect();
+    if !missing.is_empty() {
+        return Err(MergeError::Missing(missing, count).into());
+    }
+    shards.sort_by_key(|s| s.shard.index);
+    let first = &shards[0];
+    let (agent, eval_set, routes, reps, origin, header) = (first.agent, first.set, first.routes, first.reps, first.origin.clone(), first.header.clone());
+    let set: Vec<EvalRoute> = eval_set.routes().into_iter().take(routes.unwrap_or(usize::MAX)).collect();
+    let n = set.len();
+    let wall_s: f64 = shards.iter().map(|s| s.wall_s).sum();
+    let reused: usize = shards.iter().map(|s| s.reused).sum();
+    let mut cpus: Vec<String> = shards.iter().map(|s| s.cpu.clone()).collect();
+    cpus.dedup();
+    let mut runs: Vec<(usize, RouteOutput)> = shards.into_iter().flat_map(|s| s.outputs).collect();
+    runs.sort_by_key(|r| r.0);
+    if let Some(bad) = (0..n * reps).find(|&i| runs.get(i).is_none_or(|r| r.0 != i)).or((runs.len() != n * reps).then_some(n * reps)) {
+        return Err(MergeError::Runs(bad).into());
+    }
+
+    let (rows, extra): (Vec<RouteSummary>, Vec<(Vec<UncertaintyRecord>, [f64; 3], Vec<GalleryFrame>)>) = runs.into_iter().map(|r| r.1).unzip();
     let mut logs = vec![];
     let mut times = vec![];
     let mut gallery = vec![];
@@ -230,32 +399,20 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalOutcome> {
     let frames: usize = logs.iter().map(Vec::len).sum();
     let ticks: f64 = rows.iter().map(|r| r.seconds / super::episode::DT).sum();
     let total = |k: usize| times.iter().map(|t| t[k]).sum::<f64>();
-    let per_rep: Vec<serde_json::Value> = rows.chunks(n).map(aggregate).collect();
+    let per_rep: Vec<serde_json::Value> = rows.chunks(n.max(1)).map(aggregate).collect();
     let mut res = if reps == 1 { per_rep[0].clone() } else { mean_std(&per_rep) };
-    res["agent"] = json!(cfg.agent);
-    res["weights"] = json!(origin);
-    res["lambda"] = json!(planning.lambda);
-    res["selection"] = json!(planning.selection);
-    res["speed_from"] = json!(planning.speed_source);
-    res["naive_kmh"] = json!(cfg.naive_kmh);
-    res["brake_speed"] = json!(planning.controller.brake_speed);
-    res["creep_after_s"] = json!(cfg.creep_after_s);
-    res["creep_reset_m"] = json!(cfg.creep_reset_m);
-    res["repetitions"] = json!(reps);
-    res["routes"] = json!(n);
-    res["set"] = json!(cfg.set);
-    res["scenarios_per_route"] = json!(set.iter().map(|s| s.2.iter().map(|k| format!("{k:?}")).collect::<Vec<_>>()).collect::<Vec<_>>());
-    res["noise"] = json!(cfg.noise);
-    res["route_targets"] = json!(cfg.route_targets);
-    res["wall_s"] = json!(t0.elapsed().as_secs_f64());
-    // Reused routes add no wall time, so a resumed evaluation's wall_s covers only the routes it drove.
-    res["routes_reused"] = json!(reused.into_inner());
-    res["cpu"] = json!(cpu_model());
-    if model_agent {
-        // Where the time goes, per 20 Hz tick / per inference frame (summed over the parallel jobs).
-        res["timing_ms"] = json!({"lidar_per_tick": 1e3 * total(0) / ticks.max(1.0), "camera_per_frame": 1e3 * total(1) / frames.max(1) as f64, "pipeline_per_frame": 1e3 * total(2) / frames.max(1) as f64, "jobs": cfg.jobs, "infer_every": cfg.infer_every});
+    for (k, v) in header.as_object().into_iter().flatten().filter(|(k, _)| !matches!(k.as_str(), "jobs" | "infer_every")) {
+        res[k] = v.clone();
     }
-    Ok(EvalOutcome { results: res, rows, logs, gallery, routes: set, origin })
+    res["wall_s"] = json!(wall_s);
+    // Reused routes add no wall time, so a resumed evaluation's wall_s covers only the routes it drove.
+    res["routes_reused"] = json!(reused);
+    res["cpu"] = json!(cpus.join("; "));
+    if agent == AgentKind::Model {
+        // Where the time goes, per 20 Hz tick / per inference frame (summed over the parallel jobs).
+        res["timing_ms"] = json!({"lidar_per_tick": 1e3 * total(0) / ticks.max(1.0), "camera_per_frame": 1e3 * total(1) / frames.max(1) as f64, "pipeline_per_frame": 1e3 * total(2) / frames.max(1) as f64, "jobs": header["jobs"], "infer_every": header["infer_every"]});
+    }
+    Ok(EvalOutcome { results: res, rows, logs, gallery, routes: set, origin, agent })
 }
 
 /// Route `i` of the repeated set (repetition `i / n`, route `i % n`): the name of its row and of its stored file.
@@ -300,7 +457,8 @@ fn drive_route(cfg: &EvalConfig, spec: &Option<ModelSpec>, set: &[EvalRoute], i:
 
 impl EvalOutcome {
     /// The per-route table and the headline line (DS, RC, IS; mean ± std over repetitions).
-    pub fn markdown(&self, agent: AgentKind) -> String {
+    pub fn markdown(&self) -> String {
+        let agent = self.agent;
         let res = &self.results;
         let reps = res["repetitions"].as_u64().unwrap_or(1);
         let f = |k: &str| if reps == 1 { format!("{:.2}", res[k].as_f64().unwrap_or(f64::NAN)) } else { format!("{:.2} ± {:.2}", res[k]["mean"].as_f64().unwrap_or(f64::NAN), res[k]["std"].as_f64().unwrap_or(f64::NAN)) };
@@ -313,12 +471,12 @@ impl EvalOutcome {
     /// Every inference frame's σ²_s with the ego position (CSV), and each town's map next to it
     /// (`<stem>_town<seed>.png` + `.json` with the pixel transform) for `tools/uncertainty_map.py`.
     pub fn write_uncertainty_log(&self, path: &std::path::Path) -> Result<()> {
-        let mut w = String::from("route,t,x,y,speed,sigma2_s,sigma2_yaw,safety_brake,junction,interaction,situation,tp_x,tp_y,plan_end_x,plan_end_y,steer\n");
+        let mut w = String::from("route,t,x,y,speed,sigma2_s,sigma2_yaw,safety_brake,junction,interaction,situation,tp_x,tp_y,plan_end_x,plan_end_y,steer,desired_speed,creep,safety_box\n");
         for r in self.logs.iter().flatten() {
             let ([tx, ty], [ex, ey]) = (r.target_rep103, r.plan_end_rep103);
             w += &format!(
-                "{},{:.2},{:.2},{:.2},{:.3},{:.5},{:.4},{},{},{},{},{tx:.2},{ty:.2},{ex:.2},{ey:.2},{:.3}\n",
-                r.route, r.t, r.x, r.y, r.speed, r.sigma2_s, r.sigma2_yaw, r.safety_brake, r.context.junction, r.context.interaction(), r.context.label(), r.steer
+                "{},{:.2},{:.2},{:.2},{:.3},{:.5},{:.4},{},{},{},{},{tx:.2},{ty:.2},{ex:.2},{ey:.2},{:.3},{:.3},{},{}\n",
+                r.route, r.t, r.x, r.y, r.speed, r.sigma2_s, r.sigma2_yaw, r.safety_brake, r.context.junction, r.context.interaction(), r.context.label(), r.steer, r.desired_speed, r.creep.name(), r.safety_box
             );
         }
         std::fs::write(path, w).with_context(|| format!("writing {}", path.display()))?;
@@ -406,6 +564,7 @@ mod tests {
             creep_reset_m: 0.0,
             model: None,
             route_dir: Some(dir.path().to_path_buf()),
+            shard: None,
         };
         let rows = |o: &EvalOutcome| serde_json::to_string(&o.rows).unwrap();
         let fresh = run(&cfg(None)).unwrap();
@@ -438,6 +597,72 @@ mod tests {
         assert_eq!(longer.results["routes_reused"], 2);
         assert_eq!(serde_json::to_string(&longer.rows[..2]).unwrap(), rows(&other));
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);
+    }
+
+    /// The results of an evaluation without the fields that say how it was run (the time, the reuse, the CPUs).
+    fn scores(o: &EvalOutcome) -> serde_json::Value {
+        let mut r = o.results.clone();
+        for k in ["wall_s", "routes_reused", "cpu"] {
+            r.as_object_mut().unwrap().remove(k);
+        }
+        r
+    }
+
+    #[test]
+    fn shards_merge_into_the_unsharded_results() {
+        let cfg = EvalConfig {
+            agent: AgentKind::Oracle,
+            set: EvalSet::Test,
+            routes: Some(3),
+            vehicles: None,
+            walkers: None,
+            noise: SensorNoise::default(),
+            route_targets: RouteTargets::default(),
+            reps: 1,
+            jobs: 2,
+            infer_every: 2,
+            planning: PlanningConfig::default(),
+            naive_kmh: 0.0,
+            creep_after_s: 55.0,
+            creep_reset_m: 0.0,
+            model: None,
+            route_dir: None,
+            shard: None,
+        };
+        let whole = run(&cfg).unwrap();
+        let shard = |k: usize, n: usize| run_shard(&EvalConfig { shard: Some(Shard { index: k, count: n }), ..cfg.clone() }).unwrap();
+        // Two shards of 3 routes: routes 0 and 2, then route 1; given in either order.
+        let (a, b) = (shard(0, 2), shard(1, 2));
+        assert_eq!((a.len(), b.len()), (2, 1));
+        let merged = merge(vec![b, a]).unwrap();
+        assert_eq!(serde_json::to_string(&merged.rows).unwrap(), serde_json::to_string(&whole.rows).unwrap());
+        assert_eq!(scores(&merged), scores(&whole));
+        assert_eq!(merged.markdown(), whole.markdown());
+        // One shard of one is the whole run.
+        let alone = merge(vec![shard(0, 1)]).unwrap();
+        assert_eq!(scores(&alone), scores(&whole));
+        assert!(whole.results["driving_score"].as_f64().unwrap() > 0.0);
+        // More shards than routes: the empty one merges as nothing.
+        let four: Vec<ShardOutput> = (0..4).map(|k| shard(k, 4)).collect();
+        assert!(four[3].is_empty());
+        assert_eq!(scores(&merge(four).unwrap()), scores(&whole));
+
+        // Shards that are not one evaluation are refused, naming the shard.
+        let err = |v: Vec<ShardOutput>| merge(v).err().expect("refused").downcast::<MergeError>().unwrap();
+        assert_eq!(err(vec![shard(0, 2)]), MergeError::Missing(vec![1], 2));
+        assert_eq!(err(vec![shard(0, 2), shard(0, 2)]), MergeError::Duplicate("0/2".into()));
+        assert_eq!(err(vec![shard(0, 2), shard(1, 3)]), MergeError::Count(3, 2));
+        let other = run_shard(&EvalConfig { shard: Some(Shard { index: 1, count: 2 }), naive_kmh: 1.0, ..cfg.clone() }).unwrap();
+        assert_eq!(err(vec![shard(0, 2), other]), MergeError::Settings("1/2".into(), "0/2".into()));
+        assert_eq!(err(vec![]), MergeError::Empty);
+        // A shard file that lost a route is refused too.
+        let mut cut = shard(1, 2);
+        cut.outputs.clear();
+        assert_eq!(err(vec![shard(0, 2), cut]), MergeError::Runs(1));
+        assert_eq!("3/4".parse::<Shard>(), Ok(Shard { index: 3, count: 4 }));
+        for bad in ["4/4", "1", "a/2", "0/0"] {
+            assert!(bad.parse::<Shard>().is_err(), "{bad}");
+        }
     }
 
     #[test]
@@ -551,7 +776,7 @@ mod tests {
             }
             if self.holding > 0 {
                 self.holding -= 1;
-                d.control = Control { throttle: 0.0, brake: 1.0, steer: 0.0 };
+                d.control = Control { brake: 1.0, ..Default::default() };
             }
             Ok(d)
         }
@@ -680,7 +905,7 @@ mod tests {
             Needs::default()
         }
         fn act(&mut self, _: &Episode, _: &Observation) -> Result<Decision> {
-            Ok(Decision { control: Control { throttle: 0.5, brake: 0.0, steer: 0.0 }, expert: None, perturbed: false })
+            Ok(Decision { control: Control { throttle: 0.5, ..Default::default() }, expert: None, perturbed: false })
         }
     }
 }

@@ -196,7 +196,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
             let control = match got {
                 Some(c) => {
                     received += 1;
-                    Control { throttle: c.throttle as f64, brake: c.brake as f64, steer: c.steer as f64 }
+                    Control { throttle: c.throttle as f64, brake: c.brake as f64, steer: c.steer as f64, reverse: c.reverse }
                 }
                 None => {
                     missed += 1;

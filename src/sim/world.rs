@@ -243,7 +243,7 @@ impl World {
         let entries = junction_entries(&town, &route, junctions);
         let lefts = Self::left_turns(&town, junctions, &entries).into_iter().map(|(e, d)| (e, d, rng.gen_range(2.0..7.0))).collect();
         let yaw = (route[1][1] - route[0][1]).atan2(route[1][0] - route[0][0]);
-        let ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0 };
+        let ego = Bicycle { x: route[0][0], y: route[0][1], yaw, v: 0.0, backward: false };
         let n_entries = entries.len();
         let cum = arc_lengths(&route);
         let ego_route = EgoRoute { junctions: junctions.to_vec(), route, entries, lefts, progress: 0, passed: vec![false; n_entries], halted: vec![false; n_entries], cum, criteria: RouteCriteria::default() };
@@ -459,7 +459,7 @@ impl World {
     }
 
     /// Advance by `dt` with the ego's control; records infractions.
-    pub fn step(&mut self, throttle: f64, brake: f64, steer: f64, dt: f64) {
+    pub fn step(&mut self, throttle: f64, brake: f64, steer: f64, reverse: bool, dt: f64) {
         let obstacles: Vec<Option<(f64, f64)>> = (0..self.vehicles.len()).map(|i| self.vehicle_obstacle(i)).collect();
         let time = self.time;
         for (v, obstacle) in self.vehicles.iter_mut().zip(obstacles) {
@@ -501,7 +501,7 @@ impl World {
             w.t += dt;
         }
         let before = self.ego.clone();
-        self.ego.step(throttle, brake, steer, dt);
+        self.ego.step_in_gear(throttle, brake, steer, reverse, dt);
         // Contacts at the pose the control drove into; then the collision response: the ego stops where it was,
         // as a rigid body stopped by what it hit would, and the episode carries on from there.
         let contacts = self.ego_contacts();
@@ -671,7 +671,7 @@ mod tests {
         for x in [-100.0, -80.0] {
             w.ego.x = x;
             w.ego.y = -1.75;
-            w.step(0.0, 1.0, 0.0, 0.05);
+            w.step(0.0, 1.0, 0.0, false, 0.05);
         }
         assert_eq!(w.static_hits, vec![Class::Pole, Class::Vehicle]);
         assert_eq!(w.infractions.iter().filter(|(_, k)| *k == Infraction::CollisionStatic).count(), 2);
@@ -704,7 +704,7 @@ mod tests {
         for _ in 0..20 * 60 {
             let sit = w.ego_situation();
             let c = ex.step(&w.ego, &sit);
-            w.step(c.throttle, c.brake, c.steer, 0.05);
+            w.step(c.throttle, c.brake, c.steer, false, 0.05);
             let p = w.ego_route.progress;
             if (line as f64 - p as f64) < 15.0 && p <= line {
                 vmin = vmin.min(w.ego.v);
@@ -741,7 +741,7 @@ mod tests {
         let wall = ([ahead[0], ahead[1]], yaw, [0.3, 3.0]);
         let mut stopped_at = None;
         for k in 0..300 {
-            w.step(1.0, 0.0, 0.0, 0.05);
+            w.step(1.0, 0.0, 0.0, false, 0.05);
             let ego_box = ([w.ego.x, w.ego.y], w.ego.yaw, [EGO_HALF[0], EGO_HALF[1]]);
             assert!(!boxes_overlap(ego_box, wall), "tick {k}: the ego is never left inside the wall");
             if w.ego.v == 0.0 && stopped_at.is_none() {
@@ -775,7 +775,7 @@ mod tests {
                     (c.throttle, c.brake) = if w.ego.v < 6.0 { (0.5, 0.0) } else { (0.0, 0.0) };
                     c
                 };
-                w.step(c.throttle, c.brake, c.steer, 0.05);
+                w.step(c.throttle, c.brake, c.steer, false, 0.05);
                 if w.ego_route.progress + 10 > line && w.ego_route.progress <= line {
                     vmin_near_line = vmin_near_line.min(w.ego.v);
                 }
@@ -799,14 +799,14 @@ mod tests {
         let mut town = plus_town();
         town.lights.clear();
         let mut w = World::new(town, 0, 0, &[3, 0, 4], 1);
-        w.ego = Bicycle { x: 0.0, y: -500.0, yaw: 0.0, v: 0.0 }; // out of the way
+        w.ego = Bicycle { x: 0.0, y: -500.0, yaw: 0.0, v: 0.0, backward: false }; // out of the way
         let (ra, rb) = (w.town.lane_route(&[1, 0, 2]), w.town.lane_route(&[3, 0, 4]));
         let (ea, eb) = (junction_entries(&w.town, &ra, &[1, 0, 2]), junction_entries(&w.town, &rb, &[3, 0, 4]));
         let a = w.add_vehicle(Vehicle::new(0, ra.clone(), ea.clone(), ea[0].line as f64 - 20.0, 6.0, 6.0, [0; 3]));
         let b = w.add_vehicle(Vehicle::new(0, rb, eb.clone(), eb[0].line as f64 - 22.0, 6.0, 6.0, [0; 3]));
         let mut waited = false;
         for _ in 0..20 * 20 {
-            w.step(0.0, 1.0, 0.0, 0.05);
+            w.step(0.0, 1.0, 0.0, false, 0.05);
             let (va, vb) = (w.vehicles.iter().find(|v| v.id == a).unwrap(), w.vehicles.iter().find(|v| v.id == b).unwrap());
             let (pa, ya) = va.pose();
             let (pb, yb) = vb.pose();
@@ -848,7 +848,7 @@ mod tests {
             if sit.red_light_in.is_some_and(|d| d < 15.0) && world.ego.v < 1.0 {
                 stopped_at_red = true;
             }
-            world.step(c.throttle, c.brake, c.steer, 0.05);
+            world.step(c.throttle, c.brake, c.steer, false, 0.05);
             if world.ego_route.done() {
                 break;
             }

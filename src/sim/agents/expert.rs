@@ -44,7 +44,7 @@ pub fn expert_rollout(ep: &Episode, ticks_per_point: usize, points: usize) -> Ex
     for tick in 1..=ticks_per_point * points {
         let c = expert.step(&w.ego, &w.ego_situation());
         fire(&mut w, &mut scenarios);
-        w.step(c.throttle, c.brake, c.steer, DT);
+        w.step(c.throttle, c.brake, c.steer, false, DT);
         if tick % ticks_per_point == 0 {
             positions.push([w.ego.x, w.ego.y]);
         }
@@ -61,7 +61,7 @@ impl Agent for ExpertAgent {
     fn act(&mut self, ep: &Episode, _: &Observation) -> Result<Decision> {
         let sit = ep.world.ego_situation();
         let c = self.expert.step(&ep.world.ego, &sit);
-        Ok(Decision { control: Control { throttle: c.throttle, brake: c.brake, steer: c.steer }, expert: Some((sit, c)), perturbed: false })
+        Ok(Decision { control: Control { throttle: c.throttle, brake: c.brake, steer: c.steer, reverse: false }, expert: Some((sit, c)), perturbed: false })
     }
 }
 

@@ -26,6 +26,15 @@ pub struct UncertaintyRecord {
     pub plan_end_rep103: [f64; 2],
     /// The controller's steer, [-1, 1], CARLA sign (positive right).
     pub steer: f64,
+    /// The speed the controller was asked for (m/s, after the safety rule), and whether the creep override or its
+    /// back-off replaced the controller's output: why a standing car stands.
+    #[serde(default)]
+    pub desired_speed: f64,
+    #[serde(default)]
+    pub creep: crate::planning::Override,
+    /// LiDAR points in TF++'s safety box ahead of the bumper.
+    #[serde(default)]
+    pub safety_box: usize,
     /// The privileged situation (junction, agents, rules) the log's junction / interaction / situation columns show.
     pub context: FrameContext,
 }
@@ -113,6 +122,9 @@ impl Agent for ModelAgent {
                     target_rep103: [tp[0], tp[1]],
                     plan_end_rep103: [r.plan.chosen[7][0] as f64, -r.plan.chosen[7][1] as f64],
                     steer: r.plan.control.steer as f64,
+                    desired_speed: r.plan.desired_speed,
+                    creep: r.plan.creep,
+                    safety_box: r.cloud.safety_box,
                     context: ctx,
                 });
                 let v = u.speed_var;
@@ -145,7 +157,7 @@ impl Agent for ModelAgent {
                     });
                 }
                 let c = r.plan.control;
-                Control { throttle: c.throttle, brake: c.brake, steer: c.steer }
+                Control { throttle: c.throttle, brake: c.brake, steer: c.steer, reverse: c.reverse }
             }
             Err(e) => {
                 // A model failure brakes, as the node does.

@@ -51,7 +51,7 @@ impl Agent for WaypointOracle {
             let target = expert.expert.map_or(0.0, |(_, c)| c.target_speed);
             let wps = Self::waypoints(ep, target);
             let c = self.controller.step(&wps, obs.speed, candidate_speed(&wps)).control;
-            self.last = Control { throttle: c.throttle, brake: c.brake, steer: c.steer };
+            self.last = Control { throttle: c.throttle, brake: c.brake, steer: c.steer, reverse: c.reverse };
         }
         Ok(Decision { control: self.last, expert: None, perturbed: false })
     }
