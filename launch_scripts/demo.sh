@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Demo: 1. plan one frame of the generated test scene with `endfuser infer` and summarise the result;
 #       2. run the ROS 2 node against a Cyclone DDS peer that replays a rosbag2 of sensor streams.
-# Uses the shipped weights/lite.safetensors (trained on the synthetic world); without that file it runs the lite
+# Uses the shipped weights/lite_lamps.safetensors (trained on the synthetic world); without that file it runs the lite
 # preset with UNTRAINED (seeded) weights and says so: the numbers then show the machinery, not a driving policy.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -12,7 +12,7 @@ BIN=target/release/endfuser
 OUT=results/demo
 mkdir -p "$OUT"
 "$BIN" scene --out-dir "$OUT"
-if [ -f weights/lite.safetensors ]; then MODEL=(--weights weights/lite.safetensors); else MODEL=(--init-random lite); fi
+if [ -f weights/lite_lamps.safetensors ]; then MODEL=(--weights weights/lite_lamps.safetensors); else MODEL=(--init-random lite); fi
 "$BIN" infer "${MODEL[@]}" --image "$OUT/camera.png" --points "$OUT/lidar.bin" --target 30,0 --speed 4.0 \
   --candidates 128 --steps 2 --seed 0 -o "$OUT/plan.json"
 python3 - "$OUT/plan.json" <<'PY'

@@ -14,7 +14,7 @@ import ros_peer as rp  # noqa: E402
 assert rp.in_own_netns(), "run me inside my own network namespace (launch_scripts/demo.sh)"
 tmp = Path(tempfile.mkdtemp(prefix="endfuser_demo_"))
 peer = rp.Peer(tmp)
-weights = rp.ROOT / "weights" / "lite.safetensors"
+weights = rp.ROOT / "weights" / "lite_lamps.safetensors"
 model = [] if weights.exists() else ["-p", "init_random_preset:=lite"]
 node, log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), *model, "-p", "expected_rate_hz:=10.0")
 deadline = time.monotonic() + 30
@@ -32,7 +32,7 @@ d = peer.take("diagnostics", t0)
 rp.stop_node(node)
 peer.running = False
 if not weights.exists():
-    print("weights/lite.safetensors not found: the node ran the lite preset with UNTRAINED seeded weights")
+    print("weights/lite_lamps.safetensors not found: the node ran the lite preset with UNTRAINED seeded weights")
 sv = np.array([x.speed_variance for x in c])
 print(f"{len(c)} TrajectoryCandidates for {len(sent)} frames, N={c[-1].num_candidates}, {c[-1].ddim_steps} DDIM steps, "
       f"pipeline {np.median([x.inference_time_ms for x in c]):.1f} ms median")
