@@ -174,8 +174,8 @@ impl Pipeline {
         let side = self.lidar_pre.config().bev.side() as i64;
         let (bev, cloud) = self.lidar_pre.process(&frame.cloud, frame.pose).map_err(PipelineError::Cloud)?;
         let lidar = Tensor::from_slice(bev).view([1, 1, side, side]).to_device(dev);
-        let tp: XyCarla = frame.target.into();
-        let tp = Tensor::from_slice(&tp.as_array()).view([1, 2]).to_device(dev);
+        let target: XyCarla = frame.target.into();
+        let tp = Tensor::from_slice(&target.as_array()).view([1, 2]).to_device(dev);
         let speed = Tensor::from_slice(&[frame.speed as f32]).view([1, 1]).to_device(dev);
         let command = crate::model::command_one_hot(&[frame.command.code()], dev);
         self.sync();
@@ -203,8 +203,7 @@ impl Pipeline {
         let candidates: Vec<Trajectory> = trajectories(&candidates).collect();
         let mut plan = self.planner.plan(&candidates, frame.speed);
         if let Some(t) = frame.stamp_s {
-            let aim = plan.aim_point;
-            let points = crate::planning::creep::Surroundings { ahead: cloud.safety_box, behind: cloud.rear_box, aim_bearing: (aim[1] as f64).atan2(aim[0] as f64) };
+            let points = crate::planning::creep::Surroundings { ahead: cloud.safety_box, behind: cloud.rear_box, target_bearing: (target.y as f64).atan2(target.x as f64) };
             plan.creep = self.creep.apply(t, frame.speed, points, &mut plan.control);
             if plan.creep == Override::BackOff {
                 plan.twist = Twist { linear_x: if plan.control.reverse { -BACK_OFF_TWIST_MPS } else { 0.0 }, angular_z: 0.0 };

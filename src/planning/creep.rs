@@ -9,8 +9,8 @@
 //! stands until the route times out. The back-off is this module's addition: a car that applies throttle and does
 //! not move for `pinned_s`, or whose creep is blocked by points ahead, reverses for `back_off_s` at
 //! `back_off_throttle` (carla_msgs' `reverse`), unless LiDAR points fill the mirrored box behind it. It steers away
-//! from the side the plan points to, so that the nose swings towards it, as a driver makes a three-point turn. Then
-//! the planner has room to steer round what it hit.
+//! from the target point's side, so that the nose swings towards it, as a driver makes a three-point turn. Then the
+//! planner has room to steer round what it hit.
 use super::VehicleControl;
 use serde::{Deserialize, Serialize};
 
@@ -101,16 +101,17 @@ pub const BACK_OFF_TWIST_MPS: f64 = 1.0;
 pub struct Surroundings {
     pub ahead: usize,
     pub behind: usize,
-    /// Bearing of the controller's aim point (rad, CARLA sign: positive to the right).
-    pub aim_bearing: f64,
+    /// Bearing of the target point (rad, CARLA sign: positive to the right): where the route goes, also when the
+    /// plan that drove into the obstacle points straight at it.
+    pub target_bearing: f64,
 }
 
 /// Below this speed (m/s) a car with the throttle on counts as held. Higher than the standstill speed: a car held
 /// against an obstacle reads a few centimetres per second (the sim's first tick of each push; CARLA's contact
 /// jitter), while a free car with the PID's throttle passes it within a fraction of a second.
 pub const PINNED_SPEED: f64 = 0.25;
-/// Steer while backing off, away from the plan's side, so that the nose swings towards where the plan points (a
-/// three-point turn); straight when the plan points within [`BACK_OFF_STRAIGHT_RAD`] of ahead.
+/// Steer while backing off, away from the target point's side, so that the nose swings towards it (a three-point
+/// turn); straight when the target lies within [`BACK_OFF_STRAIGHT_RAD`] of ahead.
 pub const BACK_OFF_STEER: f64 = 0.7;
 pub const BACK_OFF_STRAIGHT_RAD: f64 = 0.175;
 
@@ -199,7 +200,7 @@ impl Creep {
     fn back_off(&mut self, now_s: f64, points: Surroundings, control: &mut VehicleControl) -> Override {
         (self.pushing_since, self.creep_until, self.still_since) = (None, None, None);
         self.backing_since = Some(now_s);
-        self.backing_steer = if points.aim_bearing.abs() < BACK_OFF_STRAIGHT_RAD { 0.0 } else { -BACK_OFF_STEER.copysign(points.aim_bearing) };
+        self.backing_steer = if points.target_bearing.abs() < BACK_OFF_STRAIGHT_RAD { 0.0 } else { -BACK_OFF_STEER.copysign(points.target_bearing) };
         self.apply(now_s, 0.0, points, control)
     }
 }
@@ -208,8 +209,8 @@ impl Creep {
 mod tests {
     use super::*;
 
-    const CLEAR: Surroundings = Surroundings { ahead: 0, behind: 0, aim_bearing: 0.0 };
-    const AHEAD: Surroundings = Surroundings { ahead: 3, behind: 0, aim_bearing: 0.0 };
+    const CLEAR: Surroundings = Surroundings { ahead: 0, behind: 0, target_bearing: 0.0 };
+    const AHEAD: Surroundings = Surroundings { ahead: 3, behind: 0, target_bearing: 0.0 };
 
     fn braking() -> VehicleControl {
         VehicleControl { steer: 0.1, throttle: 0.0, brake: 1.0, reverse: false }
@@ -297,10 +298,10 @@ mod tests {
         // Held reads a few cm/s (the sim's first tick of each push): still held. A car that rolls at 0.3 m/s is not.
         assert_eq!(ticks_at(0.11, CreepConfig::default(), 200, |_| AHEAD, pushing()).iter().position(|o| o.0 == Override::BackOff), Some(41));
         assert!(ticks_at(0.3, CreepConfig::default(), 200, |_| AHEAD, pushing()).iter().all(|o| o.0 == Override::None));
-        // The wheels turn away from where the plan points (CARLA sign, positive right), straight within 10°.
+        // The wheels turn away from the target's side (CARLA sign, positive right), straight within 10°.
         for (bearing, steer) in [(0.5, -0.7), (-0.5, 0.7), (0.1, 0.0), (-0.1, 0.0)] {
-            let out = ticks(CreepConfig::default(), 60, |_| Surroundings { aim_bearing: bearing, ..AHEAD }, pushing());
-            assert_eq!(out[45].1, VehicleControl { steer, ..back }, "aim {bearing} rad");
+            let out = ticks(CreepConfig::default(), 60, |_| Surroundings { target_bearing: bearing, ..AHEAD }, pushing());
+            assert_eq!(out[45].1, VehicleControl { steer, ..back }, "target at {bearing} rad");
         }
     }
 
