@@ -88,7 +88,74 @@ pub struct Stats {
     pub panics: u64,
     /// Last 200 frames: (sensor-in → candidates-out, of which waiting for the inference thread, pipeline) in ms.
     pub timing: VecDeque<(f64, f64, f64)>,
+    /// The last 200 gaps between well-formed camera and LiDAR messages as they arrived (wall clock, ms): a
+    /// publisher that falls behind or sends in bursts shows here.
+    pub camera_gaps: Arrivals,
+    pub lidar_gaps: Arrivals,
     last_log: BTreeMap<String, Instant>,
+}
+
+/// Inter-arrival times of one input, by the wall clock.
+#[derive(Debug, Default)]
+pub struct Arrivals {
+    last: Option<Instant>,
+    pub gaps_ms: VecDeque<f64>,
+}
+
+impl Arrivals {
+    fn note(&mut self, now: Instant) {
+        if let Some(t) = self.last.replace(now) {
+            self.gaps_ms.push_back((now - t).as_secs_f64() * 1e3);
+            if self.gaps_ms.len() > 200 {
+                self.gaps_ms.pop_front();
+            }
+        }
+    }
+
+    fn quantile(&self, q: f64) -> Option<f64> {
+        let mut x: Vec<f64> = self.gaps_ms.iter().copied().collect();
+        x.sort_by(f64::total_cmp);
+        (!x.is_empty()).then(|| crate::planning::quantile_sorted(&x, q))
+    }
+}
+
+/// Why the plan rate is below the expected rate: whose fault a stutter is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stutter {
+    /// The rate is as expected.
+    None,
+    /// An input arrives late or in bursts: its inter-arrival p95 is over 1.5 periods, or its worst gap over 3.
+    Input,
+    /// The inputs keep time and the pipeline's p95 is over one period.
+    Planner,
+    /// Neither: the inputs keep time and the planner keeps up (a paused or restarted source, too few frames yet).
+    Unknown,
+}
+
+impl Stutter {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Input => "input",
+            Self::Planner => "planner",
+            Self::Unknown => "unknown",
+        }
+    }
+
+    /// From the plan rate, the expected rate, the inputs' inter-arrival (p95, max) in ms and the pipeline's p95.
+    pub fn classify(rate_hz: f64, expected_hz: f64, inputs: &[Option<(f64, f64)>], pipeline_p95_ms: Option<f64>) -> Self {
+        if rate_hz >= 0.8 * expected_hz {
+            return Self::None;
+        }
+        let period = 1e3 / expected_hz;
+        if inputs.iter().flatten().any(|&(p95, max)| p95 > 1.5 * period || max > 3.0 * period) {
+            Self::Input
+        } else if pipeline_p95_ms.is_some_and(|p| p > period) {
+            Self::Planner
+        } else {
+            Self::Unknown
+        }
+    }
 }
 
 pub struct Shared {
@@ -337,7 +404,11 @@ impl Shared {
         if let Err((class, why)) = self.check_camera(&m) {
             return self.malformed("camera", class, &why);
         }
-        lock(&self.stats).camera_msgs += 1;
+        {
+            let mut s = lock(&self.stats);
+            s.camera_msgs += 1;
+            s.camera_gaps.note(Instant::now());
+        }
         let now = self.now();
         let mut i = lock(&self.inputs);
         i.camera_at = Some(now);
@@ -349,7 +420,11 @@ impl Shared {
         if let Err((class, why)) = self.check_lidar(&m) {
             return self.malformed("lidar", class, &why);
         }
-        lock(&self.stats).lidar_msgs += 1;
+        {
+            let mut s = lock(&self.stats);
+            s.lidar_msgs += 1;
+            s.lidar_gaps.note(Instant::now());
+        }
         let now = self.now();
         let mut i = lock(&self.inputs);
         i.lidar_at = Some(now);
@@ -661,6 +736,22 @@ impl Shared {
         let kv = |k: &str, v: String| KeyValue { key: k.into(), value: v };
         let now = Instant::now();
         let rate = s.done_times.iter().filter(|t| now - **t <= Duration::from_secs(1)).count() as f64;
+        let gaps = |a: &Arrivals| a.quantile(0.95).zip(a.quantile(1.0));
+        let (camera_gaps, lidar_gaps) = (gaps(&s.camera_gaps), gaps(&s.lidar_gaps));
+        let pipeline_p95 = {
+            let mut x: Vec<f64> = s.timing.iter().map(|t| t.2).collect();
+            x.sort_by(f64::total_cmp);
+            (!x.is_empty()).then(|| crate::planning::quantile_sorted(&x, 0.95))
+        };
+        let stutter = Stutter::classify(rate, expected_hz, &[camera_gaps, lidar_gaps], pipeline_p95);
+        let why = match stutter {
+            Stutter::Input => {
+                let (name, (p95, max)) = [("camera", camera_gaps), ("LiDAR", lidar_gaps)].into_iter().filter_map(|(n, g)| g.map(|g| (n, g))).max_by(|a, b| a.1 .0.total_cmp(&b.1 .0)).unwrap_or(("input", (0.0, 0.0)));
+                format!(": the input arrives late or in bursts ({name} inter-arrival p95 {p95:.0} ms, max {max:.0} ms)")
+            }
+            Stutter::Planner => format!(": the planner is slow (pipeline p95 {:.0} ms for a {:.0} ms period)", pipeline_p95.unwrap_or(0.0), 1e3 / expected_hz),
+            _ => String::new(),
+        };
         let (lvl, msg) = if let Some(f) = &s.fault {
             (DiagnosticStatus::ERROR, format!("braking: {f}"))
         } else if s.last_error.is_some() {
@@ -668,7 +759,7 @@ impl Shared {
         } else if s.frames_done == 0 {
             (DiagnosticStatus::STALE, "no frame processed yet".to_string())
         } else if rate < 0.8 * expected_hz && stale.is_empty() {
-            (DiagnosticStatus::WARN, format!("{rate:.0} Hz, below the expected {expected_hz:.0} Hz"))
+            (DiagnosticStatus::WARN, format!("{rate:.0} Hz, below the expected {expected_hz:.0} Hz{why}"))
         } else {
             (DiagnosticStatus::OK, format!("{rate:.0} Hz"))
         };
@@ -683,6 +774,8 @@ impl Shared {
                 kv("rate_hz", format!("{rate:.1}")),
                 kv("expected_rate_hz", format!("{expected_hz:.1}")),
                 kv("frames_done", s.frames_done.to_string()),
+                kv("stutter_cause", stutter.name().into()),
+                kv("pipeline_ms_p95", pct(s.timing.iter().map(|t| t.2), 0.95)),
                 kv("sensor_to_output_ms_p50", pct(s.timing.iter().map(|t| t.0), 0.5)),
                 kv("sensor_to_output_ms_p95", pct(s.timing.iter().map(|t| t.0), 0.95)),
                 kv("overhead_ms_p50", pct(s.timing.iter().map(|t| t.0 - t.2), 0.5)),
@@ -709,6 +802,10 @@ impl Shared {
         values.push(kv("lidar_msgs", s.lidar_msgs.to_string()));
         values.push(kv("sync_drops", s.sync_drops.to_string()));
         values.push(kv("stale_frame_drops", s.stale_frame_drops.to_string()));
+        for (name, a) in [("camera", &s.camera_gaps), ("lidar", &s.lidar_gaps)] {
+            values.push(kv(&format!("{name}_interarrival_ms_p95"), pct(a.gaps_ms.iter().copied(), 0.95)));
+            values.push(kv(&format!("{name}_interarrival_ms_max"), pct(a.gaps_ms.iter().copied(), 1.0)));
+        }
         values.push(kv("malformed_total", malformed_total.to_string()));
         for (t, n) in &s.malformed {
             values.push(kv(&format!("malformed_{t}"), n.to_string()));
@@ -781,6 +878,29 @@ fn pct(v: impl IntoIterator<Item = f64>, q: f64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_stutter_is_put_on_the_input_or_the_planner() {
+        let on_time = Some((52.0, 70.0));
+        // At the expected rate nothing is to blame, whatever the gaps.
+        assert_eq!(Stutter::classify(19.0, 20.0, &[Some((400.0, 900.0))], Some(90.0)), Stutter::None);
+        // A publisher that sends in bursts with stalls (the rclpy harness that also subscribes): p95 or max.
+        assert_eq!(Stutter::classify(6.0, 20.0, &[Some((310.0, 920.0)), on_time], Some(30.0)), Stutter::Input);
+        assert_eq!(Stutter::classify(12.0, 20.0, &[on_time, Some((60.0, 400.0))], Some(30.0)), Stutter::Input);
+        // Inputs on time, the pipeline over the 50 ms period: the planner.
+        assert_eq!(Stutter::classify(12.0, 20.0, &[on_time, on_time], Some(80.0)), Stutter::Planner);
+        // Neither (or nothing measured yet).
+        assert_eq!(Stutter::classify(12.0, 20.0, &[on_time, on_time], Some(30.0)), Stutter::Unknown);
+        assert_eq!(Stutter::classify(0.0, 20.0, &[None, None], None), Stutter::Unknown);
+        // The gaps are the wall-clock distances between arrivals, the last 200.
+        let mut a = Arrivals::default();
+        let t0 = Instant::now();
+        for k in 0..300u64 {
+            a.note(t0 + Duration::from_millis(if k % 2 == 0 { 50 * k } else { 50 * k - 40 }));
+        }
+        assert_eq!(a.gaps_ms.len(), 200);
+        assert!((a.quantile(1.0).unwrap() - 90.0).abs() < 1e-6 && (a.quantile(0.0).unwrap() - 10.0).abs() < 1e-6);
+    }
 
     fn img(t: f64) -> Image {
         Image { header: Header { stamp: Time::from_secs_f64(t), frame_id: "ego_vehicle/rgb_front".into() }, height: 1, width: 1, encoding: "rgb8".into(), step: 3, data: vec![1, 2, 3], ..Default::default() }
