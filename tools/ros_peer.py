@@ -2,7 +2,7 @@
 benchmarks (tools/bench_node.py, tools/soak_node.py) and the interop tests (tests/interop/): Cyclone DDS for
 transport, rosbags for the bag and for the message definitions, nothing taken from the Rust code.
 
-- Message types: rosbags' typestore (ROS 2 jazzy + msg/msg/*.msg + msg/carla_msgs/msg/*.msg) gives the field definitions, and Cyclone DDS
+- Message types: rosbags' typestore (ROS 2 jazzy + msg/<package>/msg/*.msg) gives the field definitions, and Cyclone DDS
   IdlStruct classes with ROS naming (`pkg::msg::dds_::Type_`) are generated from them (`typestore`, `IdlTypes`).
 - `Peer`: a domain participant on loopback-only discovery, writers for the node's inputs and a thread collecting
   every output; `writer` / `reader` for further topics, `dds_writer` for other participants.
@@ -59,11 +59,10 @@ PRIMS = {
 def typestore():
     ts = get_typestore(Stores.ROS2_JAZZY)
     add = {}
-    for f in sorted((ROOT / "msg" / "msg").glob("*.msg")):
-        add.update(get_types_from_msg(f.read_text(), f"endfuser_msgs/msg/{f.stem}"))
-    # The one carla_msgs type the node publishes (carla-ros-bridge's control).
-    for f in sorted((ROOT / "msg" / "carla_msgs" / "msg").glob("*.msg")):
-        add.update(get_types_from_msg(f.read_text(), f"carla_msgs/msg/{f.stem}"))
+    # msg/ holds one ament package per folder: endfuser_msgs, and carla_msgs with the one type of carla-ros-bridge's
+    # the node publishes (its control).
+    for f in sorted(ROOT.glob("msg/*/msg/*.msg")):
+        add.update(get_types_from_msg(f.read_text(), f"{f.parent.parent.name}/msg/{f.stem}"))
     ts.register(add)
     return ts
 

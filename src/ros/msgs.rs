@@ -242,7 +242,7 @@ pub struct DiagnosticArray {
     pub status: Vec<DiagnosticStatus>,
 }
 
-/// endfuser_msgs/TrajectoryCandidates (msg/msg/TrajectoryCandidates.msg)
+/// endfuser_msgs/TrajectoryCandidates (msg/endfuser_msgs/msg/TrajectoryCandidates.msg)
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryCandidates {
     pub header: Header,
@@ -419,7 +419,7 @@ mod tests {
 
     #[test]
     fn custom_structs_match_msg_files() {
-        check::<TrajectoryCandidates>("msg/TrajectoryCandidates.msg");
+        check::<TrajectoryCandidates>("endfuser_msgs/msg/TrajectoryCandidates.msg");
         check::<CarlaEgoVehicleControl>("carla_msgs/msg/CarlaEgoVehicleControl.msg");
     }
 }

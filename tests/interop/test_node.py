@@ -1,5 +1,5 @@
 """The endfuser node against independent ROS 2 peers: Cyclone DDS for transport, rosbags for the bag and for the
-message definitions (built from msg/*.msg), numpy for Algorithm 1. The peer side is tools/ros_peer.py.
+message definitions (built from msg/*/msg/*.msg), numpy for Algorithm 1. The peer side is tools/ros_peer.py.
 
 Run it only inside its own network namespace (launch_scripts/test.sh does `unshare -n`); both sides are also
 configured for loopback-only discovery.
@@ -81,7 +81,7 @@ def test_candidates_rate_stamps_and_speed_variance(world):
     assert m[-1].ns == "selected"
     sv = [m.data for m in peer.take("speed_variance", t0)]
     assert len(sv) >= 0.8 * n_in
-    # The candidates wire format is exactly what rosbags (from msg/*.msg) decodes.
+    # The candidates wire format is exactly what rosbags (from msg/*/msg/*.msg) decodes.
     raw = cands[-1].serialize()
     dec = peer.ts.deserialize_cdr(raw, "endfuser_msgs/msg/TrajectoryCandidates")
     assert dec.num_candidates == 128 and math.isclose(dec.speed_variance, cands[-1].speed_variance)
