@@ -29,6 +29,8 @@ for _endfuser_d in "$_endfuser_prefix"/lib/python3*/site-packages; do
   _endfuser_prepend PYTHONPATH "$_endfuser_d"
 done
 _endfuser_prepend AMENT_PREFIX_PATH "$_endfuser_venv"
+# `python` is then the venv's, the one with rclpy.
+_endfuser_prepend PATH "$_endfuser_venv/bin"
 _endfuser_prepend AMENT_PREFIX_PATH "$_endfuser_prefix"
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export ROS_VERSION=2 ROS_DISTRO="${ROS_DISTRO:-jazzy}"
