@@ -13,6 +13,6 @@ echo "[test] python tests: parity, TF++ converter, loader, PyTorch trainer, data
 (cd tests/python && "$ROOT/.venv/bin/python" -m pytest -q -s)
 echo "[test] analysis tools tests"
 (cd tools/tests && "$ROOT/.venv/bin/python" -m pytest -q -s)
-echo "[test] ROS 2 interop tests (Cyclone DDS, Fast DDS, rosbags) in their own network namespace"
+echo "[test] ROS 2 interop tests (Cyclone DDS, Fast DDS, rclpy, rosbags) in their own network namespace"
 unshare -n bash -c 'ip link set lo up && cd tests/interop && "$0" -m pytest -q -s' "$ROOT/.venv/bin/python"
 echo "[test] all passed"

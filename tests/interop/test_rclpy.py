@@ -1,0 +1,70 @@
+"""rclpy (ROS 2 Jazzy's wheels from PyPI, rmw_fastrtps_cpp) against the node: the README's rclpy example,
+examples/rclpy_subscriber.py, run as a user runs it (after `source launch_scripts/ros_env.sh`, with the messages
+launch_scripts/setup_ros.sh built), while the Cyclone peer of tools/ros_peer.py feeds the node camera, LiDAR, speed
+and target point.
+
+The DDS test runs only inside its own network namespace (launch_scripts/test.sh does `unshare -n`); node and example
+also get ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (ros_peer.NODE_ENV), which both honour.
+"""
+import math
+import re
+import signal
+import subprocess
+
+import pytest
+
+import ros_peer as rp
+
+EXAMPLE = rp.ROOT / "examples" / "rclpy_subscriber.py"
+ROS_ENV = rp.ROOT / "launch_scripts" / "ros_env.sh"
+CANDIDATES = re.compile(r"candidates: (\d+) x (\d+) waypoints, speed variance (\S+), "
+                        r"sample variance of the speeds (\S+), brake (True|False)$")
+
+
+def in_ros_env(command):
+    return ["bash", "-c", f'source "{ROS_ENV}" && {command}']
+
+
+def test_readme_shows_the_example_as_it_is():
+    blocks = re.findall(r"```python\n(.*?)```", (rp.ROOT / "README.md").read_text(), re.S)
+    assert EXAMPLE.read_text() in blocks, "the README's rclpy example differs from examples/rclpy_subscriber.py"
+
+
+@pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+def test_example_prints_the_nodes_candidates(tmp_path):
+    probe = subprocess.run(in_ros_env('python -c "import rclpy; print(rclpy.get_rmw_implementation_identifier())"'),
+                           capture_output=True, text=True, timeout=120)
+    assert probe.returncode == 0, f"rclpy with launch_scripts/ros_env.sh (run launch_scripts/setup_ros.sh):\n{probe.stderr}"
+    assert probe.stdout.strip() == "rmw_fastrtps_cpp"
+
+    peer = rp.Peer(tmp_path)
+    node, log = rp.start_node_ready(peer, "-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1")
+    try:
+        example, out = rp.start_process(in_ros_env(f'exec python "{EXAMPLE}"'))
+        try:
+            with rp.Stream(peer, hz=10.0):
+                rp.wait_for(lambda: sum(line.startswith("candidates:") for line in out) >= 10 or example.poll() is not None,
+                            60, "10 candidate sets printed by the example")
+        finally:
+            example.send_signal(signal.SIGINT)
+            example.wait(10)
+    finally:
+        rp.stop_node(node)
+        peer.running = False
+    text = "".join(out)
+    assert example.returncode == 0, f"the example exited with {example.returncode} (Ctrl-C must end it quietly):\n{text}"
+
+    sets = [CANDIDATES.match(line.strip()) for line in out if line.startswith("candidates:")]
+    assert len(sets) >= 10 and all(sets), f"the example's output:\n{text}\nthe node's log:\n{''.join(log[-20:])}"
+    for m in sets:
+        n, waypoints, var_s, sample_var = int(m[1]), int(m[2]), float(m[3]), float(m[4])
+        assert (n, waypoints) == (128, 8), m[0]
+        # σ²_s is the sample variance (n − 1) of the speeds; the node computes it in f64 and publishes float32, both
+        # rounded to float32's 7 digits.
+        assert math.isclose(var_s, sample_var, rel_tol=1e-6, abs_tol=1e-9), m[0]
+    # ~/speed_variance carries the same σ²_s as the candidate set of its frame (the first or last frame of the run
+    # may reach only one of the two subscriptions).
+    variances = {m[3] for m in sets}
+    on_topic = [line.split(": ")[1].strip() for line in out if line.startswith("speed_variance:")]
+    assert len(on_topic) >= 10, text
+    assert sum(v in variances for v in on_topic) >= len(on_topic) - 2, text
