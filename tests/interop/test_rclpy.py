@@ -43,8 +43,8 @@ def test_example_prints_the_nodes_candidates(tmp_path):
         example, out = rp.start_process(in_ros_env(f'exec python "{EXAMPLE}"'))
         try:
             with rp.Stream(peer, hz=10.0):
-                rp.wait_for(lambda: sum(line.startswith("candidates:") for line in out) >= 10 or example.poll() is not None,
-                            60, "10 candidate sets printed by the example")
+                rp.wait_for(lambda: min(sum(line.startswith(k) for line in out) for k in ("candidates:", "speed_variance:")) >= 10
+                            or example.poll() is not None, 60, "10 candidate sets and 10 speed variances printed by the example")
         finally:
             example.send_signal(signal.SIGINT)
             example.wait(10)
