@@ -15,6 +15,9 @@ EXPORTS_FIX="$ROOT/launch_scripts/ros_wheel_exports.cmake"
 SELF="$ROOT/launch_scripts/setup_ros.sh"
 
 test -x "$PY" || { echo "[setup_ros] no $PY: run launch_scripts/setup.sh" >&2; exit 1; }
+# The wheels on PyPI are built for CPython 3.11 only.
+"$PY" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' \
+  || { echo "[setup_ros] $PY is not Python 3.11, the only one ROS 2 Jazzy's PyPI wheels are built for" >&2; exit 1; }
 # Exact versions, checked offline so that a re-run needs no index.
 if ! "$PY" -c '
 import sys, importlib.metadata as md
@@ -41,7 +44,8 @@ CMAKE_ARGS=(
   -DENDFUSER_PYTHON_INCLUDE_DIR="$("$PY" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
   -DENDFUSER_NUMPY_INCLUDE_DIR="$("$PY" -c 'import numpy; print(numpy.get_include())')"
 )
-# CMake 4 (PyPI's `cmake`, if it comes first on PATH) refuses the cmake_minimum_required(< 3.5) of some wheel configs.
+# CMake 4 (PyPI's `cmake`, if it comes first on PATH) refuses any cmake_minimum_required below 3.5 unless told this;
+# the wheels' configs ask for 3.20, but a dependency's may not (cmake 4.5.1 built both packages without it here).
 if [ "$(cmake --version | sed -n 's/^cmake version \([0-9]*\).*/\1/p')" -ge 4 ]; then
   CMAKE_ARGS+=(-DCMAKE_POLICY_VERSION_MINIMUM=3.5)
 fi
