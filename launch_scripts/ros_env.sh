@@ -20,8 +20,8 @@ if [ ! -d "$_endfuser_venv/share/rclpy" ] || [ ! -f "$_endfuser_prefix/share/end
   return 1
 fi
 
-# Libraries: the wheels' (venv lib/, and the ros_*.libs folders auditwheel vendored), then the built messages'
-# typesupport libraries, which rclpy dlopens by name.
+# Libraries, first to last: the built messages' typesupport libraries (rclpy dlopens them by name), the wheels' (venv
+# lib/), and the ros_*.libs folders auditwheel vendored into the wheels.
 for _endfuser_d in "$_endfuser_venv"/lib/python3*/site-packages/ros_*.libs "$_endfuser_venv/lib" "$_endfuser_prefix/lib"; do
   [ -d "$_endfuser_d" ] && _endfuser_prepend LD_LIBRARY_PATH "$_endfuser_d"
 done
@@ -29,9 +29,9 @@ for _endfuser_d in "$_endfuser_prefix"/lib/python3*/site-packages; do
   _endfuser_prepend PYTHONPATH "$_endfuser_d"
 done
 _endfuser_prepend AMENT_PREFIX_PATH "$_endfuser_venv"
+_endfuser_prepend AMENT_PREFIX_PATH "$_endfuser_prefix"
 # `python` is then the venv's, the one with rclpy.
 _endfuser_prepend PATH "$_endfuser_venv/bin"
-_endfuser_prepend AMENT_PREFIX_PATH "$_endfuser_prefix"
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export ROS_VERSION=2 ROS_DISTRO="${ROS_DISTRO:-jazzy}"
 # The wheels' ros_wheels_bootstrapper (a .pth) re-executes every venv python once to set LD_LIBRARY_PATH, in a
