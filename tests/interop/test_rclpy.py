@@ -6,6 +6,7 @@ and target point.
 The DDS test runs only inside its own network namespace (launch_scripts/test.sh does `unshare -n`); node and example
 also get ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (ros_peer.NODE_ENV), which both honour.
 """
+import json
 import math
 import re
 import signal
@@ -68,3 +69,22 @@ def test_example_prints_the_nodes_candidates(tmp_path):
     on_topic = [line.split(": ")[1].strip() for line in out if line.startswith("speed_variance:")]
     assert len(on_topic) >= 10, text
     assert sum(v in variances for v in on_topic) >= len(on_topic) - 2, text
+
+
+@pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+def test_parameters_through_rclpys_async_parameter_client(tmp_path):
+    node, log = rp.start_node("-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1")
+    try:
+        probe = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "tests" / "interop" / "rclpy_params.py"}" /endfuser'),
+                               capture_output=True, text=True, timeout=120)
+    finally:
+        rp.stop_node(node)
+    assert probe.returncode == 0, f"{probe.stdout}\n{probe.stderr}\nthe node's log:\n{''.join(log[-20:])}"
+    r = json.loads(probe.stdout.strip().splitlines()[-1])
+    assert {"num_candidates", "ddim_steps", "safety_lambda", "weights"} <= set(r["listed"]), r["listed"]
+    assert (r["num_candidates"], r["selection"]) == (128, "random")
+    assert r["range"] == [2, 1024], "the contract's range, as ParameterDescriptor.integer_range"
+    assert r["accepted"] and r["after"] == 64, r
+    assert not r["refused"] and "1024" in r["refused_reason"], r
+    # One event for the accepted set, none for the refused one.
+    assert ["num_candidates", 64] in r["events"] and ["num_candidates", 100000] not in r["events"], r["events"]
