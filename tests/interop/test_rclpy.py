@@ -11,6 +11,7 @@ import math
 import re
 import signal
 import subprocess
+import time
 
 import pytest
 
@@ -88,3 +89,39 @@ def test_parameters_through_rclpys_async_parameter_client(tmp_path):
     assert not r["refused"] and "1024" in r["refused_reason"], r
     # One event for the accepted set, none for the refused one.
     assert ["num_candidates", 64] in r["events"] and ["num_candidates", 100000] not in r["events"], r["events"]
+
+
+@pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+def test_rclpy_sees_the_brake_when_the_lidar_stops_and_on_sigint(tmp_path):
+    peer = rp.Peer(tmp_path)
+    node, log = rp.start_node_ready(peer, "-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1",
+                                    "-p", "expected_rate_hz:=10.0")
+    probe, out = rp.start_process(in_ros_env(f'exec python "{rp.ROOT / "tests" / "interop" / "rclpy_controls.py"}" 60'))
+    try:
+        rp.wait_for(lambda: any('"ready"' in line for line in out) or probe.poll() is not None, 60, "the rclpy probe")
+        with rp.Stream(peer, hz=10.0) as s:
+            time.sleep(3.0)
+            t_stop = time.monotonic()
+            s.skip.add("lidar")
+            time.sleep(2.0)
+            t_sig = time.monotonic()
+            node.send_signal(signal.SIGINT)
+            rc = node.wait(10)
+        time.sleep(1.0)
+    finally:
+        if node.poll() is None:
+            node.kill()
+        peer.running = False
+        probe.send_signal(signal.SIGINT)
+        probe.wait(10)
+    got = [json.loads(line) for line in out if line.startswith('{"t"')]
+    brake = lambda c: c["brake"] == 1.0 and c["throttle"] == 0.0 and c["steer"] == 0.0
+    before = [c for c in got if c["t"] < t_stop]
+    assert any(not brake(c) for c in before), f"rclpy received controls that drive before the LiDAR stopped: {before[-5:]}"
+    # input_timeout_s is 0.5 s: from 1 s after the last cloud on, only full brakes.
+    stopped = [c for c in got if t_stop + 1.0 < c["t"] < t_sig]
+    assert stopped and all(brake(c) for c in stopped), f"{len(stopped)} controls after the LiDAR stopped: {stopped[:5]}"
+    assert rc == 0, "".join(log[-20:])
+    after = [c for c in got if c["t"] > t_sig]
+    assert after and brake(after[-1]), f"the last control rclpy received after SIGINT is a full brake: {after[-3:]}"
+    print(f"rclpy: {len(before)} controls before the dropout, {len(stopped)} brakes during it, {len(after)} after SIGINT")
