@@ -125,3 +125,35 @@ def test_rclpy_sees_the_brake_when_the_lidar_stops_and_on_sigint(tmp_path):
     after = [c for c in got if c["t"] > t_sig]
     assert after and brake(after[-1]), f"the last control rclpy received after SIGINT is a full brake: {after[-3:]}"
     print(f"rclpy: {len(before)} controls before the dropout, {len(stopped)} brakes during it, {len(after)} after SIGINT")
+
+
+@pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+def test_graph_qos_rosout_and_diagnostics_as_rclpy_reports_them(tmp_path):
+    # The node's own log filter (the other tests set RUST_LOG=warn), so that its INFO records reach /rosout.
+    node, log = rp.start_node("-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1", env={"RUST_LOG": None})
+    try:
+        probe = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "tests" / "interop" / "rclpy_graph.py"}" 30'),
+                               capture_output=True, text=True, timeout=120)
+    finally:
+        rp.stop_node(node)
+    assert probe.returncode == 0, f"{probe.stdout}\n{probe.stderr}"
+    g = json.loads(probe.stdout.strip().splitlines()[-1])
+    assert ["endfuser", "/"] in g["nodes"], g["nodes"]
+    want = {
+        "/carla/ego_vehicle/vehicle_control_cmd": "carla_msgs/msg/CarlaEgoVehicleControl",
+        "/endfuser/candidates": "endfuser_msgs/msg/TrajectoryCandidates",
+        "/endfuser/cmd_vel": "geometry_msgs/msg/Twist",
+        "/endfuser/speed_variance": "std_msgs/msg/Float32",
+        "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+        "/rosout": "rcl_interfaces/msg/Log",
+        "/carla/ego_vehicle/rgb_front/image": "sensor_msgs/msg/Image",
+        "/carla/ego_vehicle/lidar": "sensor_msgs/msg/PointCloud2",
+    }
+    for topic, ty in want.items():
+        assert ty in g["topics"].get(topic, []), f"{topic}: {g['topics'].get(topic)}"
+    # The control is reliable; /rosout has rcl's QoS, reliable and transient local.
+    assert g["qos"]["/carla/ego_vehicle/vehicle_control_cmd"] and all(q["reliability"] == "RELIABLE" for q in g["qos"]["/carla/ego_vehicle/vehicle_control_cmd"]), g["qos"]
+    assert {"reliability": "RELIABLE", "durability": "TRANSIENT_LOCAL"} in g["qos"]["/rosout"], g["qos"]
+    # The start-up records, at INFO (20), under the node's logger name, from a console started after them.
+    assert any(r["name"] == "endfuser" and r["level"] == 20 and "running" in r["msg"] for r in g["rosout"]), g["rosout"][:5]
+    assert {"endfuser: inference", "endfuser: inputs", "endfuser: uncertainty"} <= set(g["diagnostics"]), g["diagnostics"]
