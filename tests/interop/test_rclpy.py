@@ -8,6 +8,7 @@ also get ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (ros_peer.NODE_ENV), which both
 """
 import json
 import math
+import statistics
 import re
 import signal
 import subprocess
@@ -157,3 +158,33 @@ def test_graph_qos_rosout_and_diagnostics_as_rclpy_reports_them(tmp_path):
     # The start-up records, at INFO (20), under the node's logger name, from a console started after them.
     assert any(r["name"] == "endfuser" and r["level"] == 20 and "running" in r["msg"] for r in g["rosout"]), g["rosout"][:5]
     assert {"endfuser: inference", "endfuser: inputs", "endfuser: uncertainty"} <= set(g["diagnostics"]), g["diagnostics"]
+
+
+@pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+def test_replay_bag_plays_a_bag_into_the_node_and_records_its_outputs(tmp_path):
+    """launch_scripts/replay_bag.py, as the README shows it, on a 5 s MCAP of 10 Hz sensor streams."""
+    from rosbags.highlevel import AnyReader
+
+    peer = rp.Peer(tmp_path)
+    bag, out = tmp_path / "sensors", tmp_path / "outputs"
+    rp.make_bag(peer.ts, bag, 5.0, time.time_ns())
+    node, log = rp.start_node_ready(peer, "-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1",
+                                    "-p", "expected_rate_hz:=10.0")
+    try:
+        r = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "launch_scripts" / "replay_bag.py"}" "{bag}" --record "{out}"'),
+                           capture_output=True, text=True, timeout=180)
+    finally:
+        rp.stop_node(node)
+        peer.running = False
+    assert r.returncode == 0, f"{r.stdout}\n{r.stderr}\nthe node's log:\n{''.join(log[-20:])}"
+    frames, plans = map(int, re.search(r"frames in (\d+), plans out (\d+)", r.stdout).groups())
+    assert frames == 50 and plans >= 0.95 * frames, r.stdout
+    assert re.search(r"publish jitter p95 [\d.]+ ms, worst stall [\d.]+ ms", r.stdout), r.stdout
+    with AnyReader([out], default_typestore=peer.ts) as reader:
+        conns = [c for c in reader.connections if c.topic == "/endfuser/candidates"]
+        cands = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(connections=conns)]
+    assert len(cands) >= 0.95 * frames
+    for c in cands:
+        assert (c.num_candidates, c.num_waypoints, len(c.waypoints)) == (128, 8, 128 * 8 * 2)
+        assert math.isclose(c.speed_variance, statistics.variance(c.speeds), rel_tol=1e-5, abs_tol=1e-8)
+    print(r.stdout.strip().splitlines()[-5:])
