@@ -66,7 +66,8 @@ pub struct NodeParams {
     /// Metres driven before a standstill's creep clock restarts (0 = TF++: any frame above 0.1 m/s).
     pub creep_reset_m: f64,
     /// The back-off from what holds the car (`planning::creep`): seconds of throttle without moving before it
-    /// reverses, and how long it reverses; either 0 turns it off (TF++'s creep alone).
+    /// reverses, and how long it reverses. A back-off of 0 s is TF++'s creep alone; a pinned time of 0 keeps only the
+    /// back-off from a blocked creep.
     pub creep_pinned_s: f64,
     pub creep_back_off_s: f64,
     /// TF++ RoutePlanner distances (m).
