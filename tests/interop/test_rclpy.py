@@ -28,6 +28,19 @@ def in_ros_env(command):
     return ["bash", "-c", f'source "{ROS_ENV}" && {command}']
 
 
+def probe_against_node(script, *args, env=None):
+    """Start the node (the shipped lite weights, one torch thread), run the rclpy probe `script` of this folder
+    against it, stop the node; the probe's last line, a JSON object."""
+    node, log = rp.start_node("-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1", env=env)
+    try:
+        probe = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "tests" / "interop" / script}" {" ".join(args)}'),
+                               capture_output=True, text=True, timeout=120)
+    finally:
+        rp.stop_node(node)
+    assert probe.returncode == 0, f"{probe.stdout}\n{probe.stderr}\nthe node's log:\n{''.join(log[-20:])}"
+    return json.loads(probe.stdout.strip().splitlines()[-1])
+
+
 def test_readme_shows_the_example_as_it_is():
     blocks = re.findall(r"```python\n(.*?)```", (rp.ROOT / "README.md").read_text(), re.S)
     assert EXAMPLE.read_text() in blocks, "the README's rclpy example differs from examples/rclpy_subscriber.py"
@@ -75,14 +88,7 @@ def test_example_prints_the_nodes_candidates(tmp_path):
 
 @pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 def test_parameters_through_rclpys_async_parameter_client(tmp_path):
-    node, log = rp.start_node("-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1")
-    try:
-        probe = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "tests" / "interop" / "rclpy_params.py"}" /endfuser'),
-                               capture_output=True, text=True, timeout=120)
-    finally:
-        rp.stop_node(node)
-    assert probe.returncode == 0, f"{probe.stdout}\n{probe.stderr}\nthe node's log:\n{''.join(log[-20:])}"
-    r = json.loads(probe.stdout.strip().splitlines()[-1])
+    r = probe_against_node("rclpy_params.py", "/endfuser")
     assert {"num_candidates", "ddim_steps", "safety_lambda", "weights"} <= set(r["listed"]), r["listed"]
     assert (r["num_candidates"], r["selection"]) == (128, "random")
     assert r["range"] == [2, 1024], "the contract's range, as ParameterDescriptor.integer_range"
@@ -131,14 +137,7 @@ def test_rclpy_sees_the_brake_when_the_lidar_stops_and_on_sigint(tmp_path):
 @pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 def test_graph_qos_rosout_and_diagnostics_as_rclpy_reports_them(tmp_path):
     # The node's own log filter (the other tests set RUST_LOG=warn), so that its INFO records reach /rosout.
-    node, log = rp.start_node("-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1", env={"RUST_LOG": None})
-    try:
-        probe = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "tests" / "interop" / "rclpy_graph.py"}" 30'),
-                               capture_output=True, text=True, timeout=120)
-    finally:
-        rp.stop_node(node)
-    assert probe.returncode == 0, f"{probe.stdout}\n{probe.stderr}"
-    g = json.loads(probe.stdout.strip().splitlines()[-1])
+    g = probe_against_node("rclpy_graph.py", "30", env={"RUST_LOG": None})
     assert ["endfuser", "/"] in g["nodes"], g["nodes"]
     want = {
         "/carla/ego_vehicle/vehicle_control_cmd": "carla_msgs/msg/CarlaEgoVehicleControl",
