@@ -459,6 +459,13 @@ def latest_diag(peer, suffix):
     return diag_values(peer.take("diagnostics")[-1], suffix)
 
 
+def next_diag(peer, suffix, since, timeout=3.0):
+    """The first diagnostics received at or after monotonic time `since` (waiting up to `timeout` s for it). At
+    1 Hz, the newest one received after a sleep may have been computed before the event the test waits on."""
+    wait_for(lambda: peer.take("diagnostics", since), timeout, f"diagnostics after t={since:.3f}")
+    return diag_values(peer.take("diagnostics", since)[0], suffix)
+
+
 def wait_for(pred, timeout, what):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

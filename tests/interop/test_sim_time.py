@@ -58,7 +58,8 @@ def test_clock_faults_brake_and_the_clock_task_survives(tmp_path):
             first = gate[0][0]
             assert first - t_stop <= INPUT_TIMEOUT + 0.05 + 0.3, f"first brake {first - t_stop:.3f} s after /clock stopped"
             assert_only_brakes(controls(peer, first, t_stop + 1.5), "clock stopped")
-            st, vals = latest_diag(peer, ": inputs")
+            # The first diagnostics computed after the brake: the newest one may predate it.
+            st, vals = rp.next_diag(peer, ": inputs", first + 0.05)
             assert st.level == 2 and "clock" in st.message, (st.level, st.message)
             clock.run = True
             time.sleep(1.5)
@@ -76,7 +77,7 @@ def test_clock_faults_brake_and_the_clock_task_survives(tmp_path):
             old = [c for tt, c in controls(peer, gate[0]) if index.get(key(c.header.stamp), len(s.sent)) < i_jump - 2]
             assert not old, f"{len(old)} plans on pre-jump inputs drove after the jump"
             assert planned(s, controls(peer, t_jump + 0.8)), "control resumes on inputs after the jump"
-            assert int(latest_diag(peer, ": inputs")[1]["malformed.clock.backwards"]) == back0 + 1
+            assert int(rp.next_diag(peer, ": inputs", gate[0] + 0.05)[1]["malformed.clock.backwards"]) == back0 + 1
 
             # 3. An undecodable /clock message: counted, a brake, and the clock task lives on.
             und0 = int(latest_diag(peer, ": inputs")[1].get("malformed.clock.undecodable", 0))
@@ -85,7 +86,7 @@ def test_clock_faults_brake_and_the_clock_task_survives(tmp_path):
             time.sleep(1.5)
             stamps = {k for _, k in s.sent}
             assert [c for tt, c in controls(peer, t_bad, t_bad + 0.3) if is_brake(c) and key(c.header.stamp) not in stamps], "brake on an undecodable /clock"
-            assert int(latest_diag(peer, ": inputs")[1]["malformed.clock.undecodable"]) == und0 + 1
+            assert int(rp.next_diag(peer, ": inputs", t_bad + 0.1)[1]["malformed.clock.undecodable"]) == und0 + 1
             assert planned(s, controls(peer, t_bad + 0.8)), "the clock task survived: control resumes"
         assert node.poll() is None, "".join(log[-20:])
     finally:
