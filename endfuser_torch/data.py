@@ -1,6 +1,6 @@
-"""A streaming PyTorch loader for TF++-layout datasets (`tfpp.md` §7) that yields exactly the samples the Rust
-trainer's cache (`src/train/cache.rs`) holds, so that a torchrun/DDP trainer trains on the same data as
-`endfuser train`.
+"""A streaming PyTorch loader for TF++-layout datasets (`tfpp.md` §7) that yields exactly the samples the node's
+own preprocessing makes of them (`src/samples.rs`, dumped by `endfuser samples`), so that the trainer trains on what
+the node will see.
 
 Frames: every geometric quantity is in the CARLA ego frame the files store (x forward, y right, z up from the
 ground, metres); yaw is clockwise-positive. The LiDAR histogram and the BEV labels share TF++'s orientation (row ↔ y,
@@ -9,14 +9,14 @@ row 0 = 32 m to the left; column ↔ x, column 0 = 32 m behind).
 What mirrors what on the Rust side:
 - `find_routes`, `sample_range`, `sample_indices`, `frame_labels`, `waypoint_labels`, `into_shifted_frame`: the
   functions of the same names in `src/dataset/reader.rs`;
-- `split_routes`: `src/train/validate.rs` `split_routes` (every 10th route held out, the frame stride on the
-  training routes only);
+- `split_routes`: the split of the Rust trainer that made `weights/lite.safetensors` (every 10th route held out,
+  the frame stride on the training routes only);
 - `resize_image`: `ImagePreprocessor::to_tensor` (libtorch's antialiased bilinear resize on float 0..255), rounded
-  to u8 as the cache stores it;
-- `lidar_histogram`: the cache's trip of the ego-frame points through the node's `LidarPreprocessor` (into the
+  to u8 as the sample set stores it;
+- `lidar_histogram`: the sample set's trip of the ego-frame points through the node's `LidarPreprocessor` (into the
   LiDAR's REP-103 frame, 2.5 m down, and back: the same float32 arithmetic, so the same bins);
-- `camera_visible` / `bev_targets`: `src/dataset/mod.rs` `camera_visible` and `src/train/loss.rs` `bev_targets`;
-- `TfppDataset`: one row of the cache per item, in the cache's order (plain frames of every route in sorted route
+- `camera_visible` / `bev_targets`: `src/dataset/mod.rs` `camera_visible`, and TF++'s ignore index outside it;
+- `TfppDataset`: one row of the sample set per item, in the sample set's order (plain frames of every route in sorted route
   order, then, with `twins`, every frame's camera-shift twin in the same order).
 
 Bit for bit, not just close: three Rust-side details would otherwise leave float or grey-level differences, and
@@ -345,7 +345,7 @@ def lidar_histogram(points: np.ndarray) -> np.ndarray:
     """TF++'s LiDAR BEV histogram (`tfpp.md` §3) of ego-frame points, as hit counts (1, 256, 256) uint8, clipped at
     5 (the model input is counts / 5).
 
-    The Rust cache hands the points to the node's LiDAR preprocessing as a PointCloud2 would carry them: into the
+    The Rust sample set hands the points to the node's LiDAR preprocessing as a PointCloud2 would carry them: into the
     LiDAR's REP-103 frame (y mirrored, 2.5 m down) and back (identity rotation, 2.5 m up). x and y survive that
     exactly, z becomes fl(fl(z − 2.5) + 2.5), which can move a point at the 0.2 m split by one float32 step; this
     repeats that arithmetic so that the bins are the Rust ones. Binning is numpy `histogramdd`'s: half-open cells,
@@ -443,7 +443,7 @@ def read_rgb(path: Path, jpeg: str = "exact") -> np.ndarray:
 
 
 def resize_image(rgb: np.ndarray, image_hw: Sequence[int]) -> torch.Tensor:
-    """(H, W, 3) uint8 RGB → the model-size image (3, h, w) uint8, as the Rust cache stores it: libtorch's
+    """(H, W, 3) uint8 RGB → the model-size image (3, h, w) uint8, as the Rust sample set stores it: libtorch's
     antialiased bilinear resize (`_upsample_bilinear2d_aa`, align_corners false, no scale factors) of the float
     0..255 planes, rounded half to even and clamped; no resize when the size already matches."""
     h, w = int(image_hw[0]), int(image_hw[1])
@@ -483,21 +483,21 @@ def bev_targets(labels: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
 
 # ---------------------------------------------------------------- the dataset
 class TfppDataset(torch.utils.data.Dataset):
-    """The training samples of `routes` (TF++ layout), one per item, equal to the rows of the Rust trainer's cache.
+    """The training samples of `routes` (TF++ layout), one per item, equal to the rows of the Rust sample set.
 
     Items are dicts of tensors: `image` (3, H, W) uint8 RGB at `image_hw`; `lidar` (1, 256, 256) float32, the
     histogram counts / 5; `target_point` (2,), `speed` (1,), `waypoints` (8, 2) float32 (CARLA ego frame, m, m/s);
     `command` (6,) float32, the one-hot of the measurements' `command` (TF++'s RoadOption of the previous target point);
     with BEV labels, `bev` (256, 256) int64 class ids with −100 outside the camera-visible mask.
 
-    Index scheme (the Rust cache's rows): items 0..frames are the plain frames of every route in route order; with
+    Index scheme (the Rust sample set's rows): items 0..frames are the plain frames of every route in route order; with
     `twins`, item i + frames is frame i's camera-shift twin (`rgb_augmented/`, `bev_semantics_augmented/`, the
     target point, waypoints and LiDAR points moved into the shifted frame). A trainer swaps frame i for its twin with
     probability p by asking for i + frames (endfuser_torch.train's epoch plan); `get(i, shifted=True)` does the same by
     frame index.
 
     `bev`: True needs a label for every frame (and twin), False never loads them, None (default) loads them when
-    every frame has one (the Rust cache's all-or-nothing rule). `jpeg`: the camera decode (`read_rgb`), "exact"
+    every frame has one (the Rust sample set's all-or-nothing rule). `jpeg`: the camera decode (`read_rgb`), "exact"
     (the Rust decode bit for bit) or "pil".
     """
 

@@ -1,5 +1,6 @@
-"""Train EnDfuser in PyTorch at scale: the Rust trainer's objective (`endfuser train`) under torchrun /
-DistributedDataParallel, with a loader that streams the TF++ dataset layout from disk.
+"""Train EnDfuser in PyTorch at scale: the project's one trainer, under torchrun / DistributedDataParallel, with a
+loader that streams the TF++ dataset layout from disk. The from-nothing recipe of the default weights runs it
+(endfuser_torch.recipe).
 
     # one process (CPU or one GPU)
     python -m endfuser_torch.train --data DATA --out runs/torch_lite --preset lite
@@ -8,11 +9,11 @@ DistributedDataParallel, with a loader that streams the TF++ dataset layout from
     # the cheap way to tfpp weights: a converted TF++ backbone (endfuser_torch.convert_tfpp), frozen
     torchrun ... -m endfuser_torch.train --preset tfpp --init-backbone tfpp_backbone.safetensors --freeze-backbone ...
 
-What is the same as the Rust trainer: the DDPM x0 loss (one step k per frame, `--noises-per-frame` noisy copies of
+What it keeps of the Rust trainer that made `weights/lite.safetensors` (removed since; see git history): the DDPM x0 loss (one step k per frame, `--noises-per-frame` noisy copies of
 each label per backbone pass, mean squared error in normalised units), AdamW with amsgrad, TF++'s step schedule, the
 colour jitter and ego-speed noise formulas, TF++'s camera-shift twin with probability `--shift-augment`, BatchNorm
 with frozen statistics, the route split and the preprocessing (endfuser_torch.data checks it against the Rust
-cache). What differs: the random streams (the draws are PyTorch's), and each epoch drops its last partial batch so
+sample set). What differs: the random streams (the draws are PyTorch's), and each epoch drops its last partial batch so
 that every step has the full global batch on every process.
 
 Determinism: every random draw comes from generators seeded by (seed, epoch) for the frame order and twin choice and
@@ -49,11 +50,14 @@ BIN = ROOT / "target" / "release" / "endfuser"
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", nargs="+", required=True, type=Path, help="dataset roots (searched for TF++ route folders)")
+    ap.add_argument("--data", nargs="+", action="extend", required=True, type=Path,
+                    help="dataset roots (searched for TF++ route folders); given again, it adds roots")
     ap.add_argument("--val-data", nargs="*", default=[], type=Path, help="validation roots (default: every 10th route of --data)")
     ap.add_argument("--out", type=Path, default=Path("runs/torch"))
     ap.add_argument("--preset", default="lite", help="model preset, from `endfuser config PRESET` (the presets' one home)")
     ap.add_argument("--config", type=Path, help="a model config YAML instead of a preset")
+    ap.add_argument("--init", type=Path,
+                    help="start from these trained weights (.safetensors, config from the .yaml beside them unless --config): a fine-tune")
     ap.add_argument("--discrete-command", action="store_true",
                     help="feed the planner TF++'s driving command next to the speed (denoiser.use_discrete_command)")
     ap.add_argument("--epochs", type=int, default=10)
@@ -64,6 +68,9 @@ def parse_args(argv=None):
     ap.add_argument("--lr-milestones", type=lambda s: [int(x) for x in s.split(",") if x], default=[30, 40])
     ap.add_argument("--lr-gamma", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--oversample-turns", type=int, default=0,
+                    help="extra copies per epoch of every turning frame (target --turn-min-deg or more off the heading); 0 = off")
+    ap.add_argument("--turn-min-deg", type=float, default=30.0, help="the target bearing (°, either side) from which a frame turns")
     ap.add_argument("--color-jitter", type=float, default=0.2)
     ap.add_argument("--shift-augment", type=float, default=0.5, help="chance of the camera-shift twin per sample (0 = off)")
     ap.add_argument("--speed-noise", type=float, default=1.0, help="std (m/s) of the noise on the ego-speed input")
@@ -91,6 +98,10 @@ def parse_args(argv=None):
     a = ap.parse_args(argv)
     if a.frame_stride < 1:
         ap.error("--frame-stride 0 would train on nothing")
+    if a.oversample_turns < 0 or not 0.0 <= a.turn_min_deg <= 180.0:
+        ap.error("--oversample-turns must be ≥ 0 and --turn-min-deg within [0, 180]")
+    if a.init and a.init_backbone:
+        ap.error("--init loads the whole model: --init-backbone would overwrite part of it")
     return a
 
 
@@ -100,15 +111,26 @@ def generator(*key):
     return torch.Generator().manual_seed(int(np.random.SeedSequence(list(key)).generate_state(1, np.uint64)[0] >> 1))
 
 
-def epoch_plan(seed, epoch, frames, has_twins, shift_augment, batch):
-    """The epoch's global batches: a permutation of the frames, each replaced by its camera-shift twin (index
-    + frames) with chance `shift_augment`, cut into full batches."""
+def epoch_plan(seed, epoch, frames, has_twins, shift_augment, batch, extra=None):
+    """The epoch's global batches: a permutation of the frames and of the `extra` frame indices (the oversampled
+    copies), each item replaced by its camera-shift twin (index + frames) with chance `shift_augment`, cut into
+    full batches. Without `extra`, the draws are those of a plain permutation of the frames."""
     g = generator(seed, 1, epoch)
-    order = torch.randperm(frames, generator=g)
+    base = torch.arange(frames) if extra is None or len(extra) == 0 else torch.cat([torch.arange(frames), torch.as_tensor(extra, dtype=torch.long)])
+    n = len(base)
+    order = base[torch.randperm(n, generator=g)]
     if has_twins and shift_augment > 0:
-        order = order + frames * (torch.rand(frames, generator=g) < shift_augment).long()
-    steps = frames // batch
+        order = order + frames * (torch.rand(n, generator=g) < shift_augment).long()
+    steps = n // batch
     return order[: steps * batch].view(steps, batch)
+
+
+def turn_frames(target_points, min_deg):
+    """The frames whose target point lies `min_deg` or more to either side of the heading (CARLA ego frame: x
+    forward, y right), the closed loop's missed turns."""
+    tp = np.asarray(target_points, np.float64)
+    bearing = np.degrees(np.arctan2(tp[:, 1], tp[:, 0]))
+    return np.flatnonzero(np.abs(bearing) >= min_deg)
 
 
 def step_draws(seed, step, batch, m, train_steps, color, speed_noise):
@@ -125,7 +147,7 @@ def step_draws(seed, step, batch, m, train_steps, color, speed_noise):
 
 
 def color_augment(img, d, amount):
-    """The Rust trainer's colour jitter: per-sample contrast and brightness, per-channel gain, clamped to 0..255."""
+    """The colour jitter (the Rust trainer's formula): per-sample contrast and brightness, per-channel gain, clamped to 0..255."""
     if amount <= 0:
         return img
     mean = img.mean((1, 2, 3), keepdim=True)
@@ -136,6 +158,11 @@ def color_augment(img, d, amount):
 def model_config(a):
     if a.config:
         cfg = yaml.safe_load(a.config.read_text())
+    elif a.init:
+        side = a.init.with_suffix(".yaml")
+        if not side.exists():
+            sys.exit(f"--init {a.init}: no config {side} beside it (pass --config)")
+        cfg = yaml.safe_load(side.read_text())
     else:
         r = subprocess.run([str(BIN), "config", a.preset], capture_output=True, text=True)
         if r.returncode != 0:
@@ -178,7 +205,7 @@ class TrainStep(nn.Module):
 
 
 class LossBalance:
-    """The Rust trainer's `train::balance::LossBalance`: weight = ratio · m_x0 / m_aux, with m the moving averages
+    """The BEV loss balance: weight = ratio · m_x0 / m_aux, with m the moving averages
     (decay 0.98, started at the first step's values) of the two detached losses, the global batch's under DDP."""
     DECAY = 0.98
 
@@ -208,7 +235,7 @@ def candidate_speeds(t):
 @torch.no_grad()
 def validate(a, net, val_set, device):
     """Validation loss (one noise per frame), minADE / minFDE over DDIM candidates, ADE of a uniformly drawn
-    candidate (the node's random selection), and the σ²_s distribution: the Rust trainer's `val` numbers."""
+    candidate (the node's random selection), and the σ²_s distribution: the numbers of the Rust trainer's validation, kept for comparison."""
     n = min(len(val_set), a.val_frames)
     g = generator(a.seed, 3)
     rng = np.random.default_rng(a.seed)
@@ -279,10 +306,15 @@ def main(argv=None):
     frames = train_set.frames
 
     net = init_model(cfg, a.seed).to(device)
-    if a.init_backbone:
+    if a.init_backbone or a.init:
         from safetensors.torch import load_file
 
-        net.backbone.load_state_dict(load_file(a.init_backbone), strict=True)
+        if a.init:
+            missing, unexpected = net.load_state_dict(load_file(a.init), strict=False)
+            if missing or unexpected:
+                sys.exit(f"--init {a.init}: tensors missing {missing[:5]}, unexpected {unexpected[:5]}")
+        else:
+            net.backbone.load_state_dict(load_file(a.init_backbone), strict=True)
     if a.freeze_backbone:
         net.backbone.requires_grad_(False)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=a.lr, weight_decay=a.weight_decay, amsgrad=True)
@@ -305,6 +337,12 @@ def main(argv=None):
     step_module = TrainStep(net, a.freeze_backbone)
     ddp = torch.nn.parallel.DistributedDataParallel(step_module, device_ids=[local] if device.type == "cuda" else None) if world > 1 else step_module
     per = a.batch_size // world
+    extra = None
+    if a.oversample_turns > 0:
+        turns = turn_frames(train_set.target_points, a.turn_min_deg)
+        extra = np.tile(turns, a.oversample_turns)
+        if lead:
+            print(f"{len(turns)} turning frames (target {a.turn_min_deg:g}° or more off), {a.oversample_turns} extra copies each per epoch", file=sys.stderr)
     if lead:
         print(f"{frames} training frames from {len(train_routes)} routes, {len(val_set)} validation frames from {len(val_routes)} routes; "
               f"{world} process(es) x {per} frames, {a.workers} loader workers each", file=sys.stderr)
@@ -315,7 +353,7 @@ def main(argv=None):
         epoch = pos["epoch"]
         for g in opt.param_groups:
             g["lr"] = lr_at_epoch(a, epoch)
-        plan = epoch_plan(a.seed, epoch, frames, train_set.twins, a.shift_augment, a.batch_size)
+        plan = epoch_plan(a.seed, epoch, frames, train_set.twins, a.shift_augment, a.batch_size, extra)
         mine = plan[pos["step_in_epoch"]:, rank * per:(rank + 1) * per].tolist()
         loader = torch.utils.data.DataLoader(train_set, batch_sampler=mine, num_workers=a.workers, pin_memory=device.type == "cuda",
                                              persistent_workers=False)

@@ -252,13 +252,6 @@ fn per_waypoint_ranges_normalise_each_waypoint_by_its_own_range() {
     // denormalize undoes it.
     let back = model.net.denormalize(&model.net.normalize(&t));
     assert!((back - &t).abs().max().double_value(&[]) < 1e-5);
-    // `--metric-loss` weights, (half-range / 16 m)²: waypoint 0 has half-ranges 2 and 1.5 m, waypoint 7 9 and 10 m.
-    assert!(lite.net.metric_loss_weights(Device::Cpu).is_none());
-    let w = model.net.metric_loss_weights(Device::Cpu).unwrap();
-    assert_eq!(w.size(), vec![8, 2]);
-    for (k, j, want) in [(0, 0, (2.0f64 / 16.0).powi(2)), (0, 1, (1.5f64 / 16.0).powi(2)), (7, 0, (9.0f64 / 16.0).powi(2)), (7, 1, (10.0f64 / 16.0).powi(2))] {
-        assert!((w.double_value(&[k, j]) - want).abs() < 1e-7, "w[{k}, {j}] = {} vs {want}", w.double_value(&[k, j]));
-    }
 }
 
 #[test]

@@ -3,7 +3,7 @@
 #   1. `endfuser infer` JSON on the generated demo scene (timings removed),
 #   2. `sim eval --agent expert` on the held-out set (wall time removed),
 #   3. a small `sim collect` dataset (every file),
-#   4. a 2-epoch training run on that dataset (weights, checkpoint, metrics without wall times).
+#   4. a 2-epoch endfuser_torch.train run on that dataset, one process (weights, metrics without wall times).
 # Usage: tools/behaviour_check.sh [BIN] [OUT_DIR]; prints one sha256 per artefact and writes OUT_DIR/fingerprint.txt.
 # Compare two builds with `diff a/fingerprint.txt b/fingerprint.txt`.
 set -euo pipefail
@@ -35,15 +35,15 @@ export RUST_LOG=warn
   --target 30,0 --speed 4.0 --candidates 128 --steps 2 --seed 0 -o "$OUT/infer.json"
 "$BIN" sim eval --agent expert --set test --out "$OUT/eval_expert.json" >/dev/null
 "$BIN" sim collect --out "$OUT/data" --routes 4 --towns 2 --seconds 20 --seed 3 --jobs 2 >/dev/null 2>&1
-"$BIN" train --data "$OUT/data" --out "$OUT/run" --epochs 2 --batch-size 8 --val-frames 16 --seed 0 --threads 2 --all-routes \
-  --device cpu >/dev/null 2>&1
+"$PY" -m endfuser_torch.train --data "$OUT/data" --out "$OUT/run" --epochs 2 --batch-size 8 --val-frames 16 --seed 0 --threads 2 \
+  --all-routes --workers 0 --no-export >/dev/null 2>&1
+"$PY" -c 'import sys, torch; from safetensors.torch import save_file
+save_file({k: v.contiguous() for k, v in torch.load(sys.argv[1], weights_only=True)["model"].items()}, sys.argv[2])' "$OUT/run/checkpoint.pt" "$OUT/run/final.safetensors"
 {
   echo "infer $(strip_keys "$OUT/infer.json" timing_ms | sha256sum | cut -c1-16)"
   echo "eval_expert $(strip_keys "$OUT/eval_expert.json" wall_s | sha256sum | cut -c1-16)"
   echo "eval_expert_md $(grep -v -i 'wall\|took' "$OUT/eval_expert.md" | sha256sum | cut -c1-16)"
   echo "collect $(cd "$OUT/data" && find . -type f | LC_ALL=C sort | xargs sha256sum | sha256sum | cut -c1-16) ($(find "$OUT/data" -type f | wc -l) files)"
-  for f in final.safetensors checkpoint.safetensors; do
-    [ -f "$OUT/run/$f" ] && echo "train_$f $(sha256sum < "$OUT/run/$f" | cut -c1-16)"
-  done
-  echo "train_metrics $(strip_keys "$OUT/run/metrics.jsonl" wall_s | sha256sum | cut -c1-16)"
+  echo "train_weights $(sha256sum < "$OUT/run/final.safetensors" | cut -c1-16)"
+  echo "train_metrics $(strip_keys "$OUT/run/metrics.jsonl" wall_s,samples_per_s | sha256sum | cut -c1-16)"
 } | tee "$OUT/fingerprint.txt"

@@ -13,7 +13,7 @@ import numpy as np
 
 from cli import positional
 
-SKIP_FIRST, PRED_LEN = 10, 8  # the trainer's sample range (src/train/data.rs)
+SKIP_FIRST, PRED_LEN = 10, 8  # the sample range (src/dataset/mod.rs)
 argv = positional(__doc__, 1, 2)
 root = Path(argv[0])
 rows, dropped, routes = [], 0, 0

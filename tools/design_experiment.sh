@@ -13,7 +13,7 @@
 #
 # Environment: ARMS (default "command control"), BEV_BALANCE=0.5, ROUTES=40 TOWNS=12 ROUTE_SECONDS=200 (the shipped
 # recipe's collection), EVAL_FIRST=10 (the first pass of the evaluation), EVAL_ROUTES (default: the whole set),
-# SEED=0 (the evaluation's; files of other seeds end in _seedN), TRAIN_ARGS (extra `endfuser train` arguments for
+# SEED=0 (the evaluation's; files of other seeds end in _seedN), TRAIN_ARGS (extra endfuser_torch.train arguments for
 # every arm). The start: START (default weights/lite.safetensors, with its sidecar) and HIDE_LIGHT_HEADS (1: the
 # world without lamps the shipped weights were trained in; 0 for weights trained with lamps, such as lamps_ft2), for
 # the collection and the evaluations alike. Measured on a 2-core CPU from lamps_ft2: collection 12 min, a fine-tune

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Training curves from `endfuser train`'s metrics.jsonl: loss (train, validation) and the per-epoch validation
+"""Training curves from endfuser_torch.train's metrics.jsonl (the format the Rust trainer wrote too): loss (train, validation) and the per-epoch validation
 metrics (minADE / minFDE over the candidates, ADE of the selected one, σ²_s), and the auxiliary BEV semantic loss and
 mIoU when the run has them. Usage: tools/plot_training.py metrics.jsonl out.png"""
 import json

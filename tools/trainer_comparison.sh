@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# The PyTorch trainer against the Rust one on the shipped lite recipe: the same data (train_lite.sh's collection),
+# The PyTorch trainer against the (removed) Rust one on the lite recipe: the same data (the lite collection),
 # the same budget (7 epochs, global batch 16, 4 noises per frame, seed 0), scored closed loop on the held-out set
 # with the two sampling seeds and the protocol of the shipped weights' rows in results/leaderboard/ (leaderboard
-# rules, no safety rule, 10 Hz planning, the world without lamps), then printed side by side with those rows.
+# rules, no safety rule, 10 Hz planning, the world without lamps), then printed side by side with those rows (the Rust
+# trainer's, committed).
 #
 #   tools/trainer_comparison.sh [OUT]          (default runs/trainer_comparison)
 #
-# Environment: DATA (default runs/train_lite/data; collected with train_lite.sh's command when missing), PROCS (2:
+# Environment: DATA (default runs/train_lite/data; collected with the lite command when missing), PROCS (2:
 # torchrun processes, gloo), WORKERS (2 loader processes per process), SEEDS (the sampling seeds to score, "0 1");
 # for a smoke run, EPOCHS (7), EVAL_ROUTES (default: the whole set) and TRAIN_ARGS (extra `endfuser_torch.train`
 # arguments). Every step is skipped when its output exists and the training resumes from its last checkpoint, so a

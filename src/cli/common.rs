@@ -51,7 +51,7 @@ impl ModelArgs {
     pub fn load(&self) -> Result<(Model, String)> {
         let opts = self.options()?;
         opts.load().with_context(|| match &opts.source {
-            WeightsSource::File(_) => "train weights (launch_scripts/train_lite.sh) or pass --init-random <preset> for untrained ones".to_string(),
+            WeightsSource::File(_) => "train weights (python -m endfuser_torch.recipe) or pass --init-random <preset> for untrained ones".to_string(),
             WeightsSource::InitRandom { .. } => "--init-random".to_string(),
         })
     }

@@ -1,6 +1,6 @@
 //! `endfuser features`: the parity tool. Dumps every backbone stage, the LiDAR features, the image grid, the memory
 //! tokens and one DDIM run to safetensors, for the PyTorch comparison in `tests/python/test_parity.py`; given labels,
-//! steps and noises, also the trainer's x0 loss on them, for the PyTorch trainer's.
+//! steps and noises, also the x0 loss (Eq. 3) on them, for the PyTorch trainer's.
 use super::common::{ModelArgs, SamplingArgs};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -16,14 +16,11 @@ pub struct FeaturesArgs {
     /// A TF++ backbone checkpoint (TF++ keys) to load into `backbone.*` after building the model.
     #[arg(long)]
     backbone: Option<PathBuf>,
-    /// Weight the x0 loss per waypoint (`endfuser train --metric-loss`).
-    #[arg(long)]
-    metric_loss: bool,
     /// safetensors with `image` (1,3,H,W; RGB 0..255), `lidar` (1,1,256,256), `target_point` (1,2; CARLA ego, m),
     /// `speed` (1,1; m/s), `command` (1,6; the one-hot of TF++'s driving command, needed by a model with
     /// `use_discrete_command`, else LANEFOLLOW) and optionally `noise` (N,8,2) for the DDIM run. A batch of B frames
     /// is allowed without `noise`. With `waypoints` (B,8,2; CARLA ego, m), `k` (B; int64 diffusion steps) and `eps`
-    /// (B·m,8,2; row i·m + j is frame i's j-th noise) also the trainer's x0 loss on them, as `x0_loss`.
+    /// (B·m,8,2; row i·m + j is frame i's j-th noise) also the x0 loss (Eq. 3) on them, as `x0_loss`.
     #[arg(long)]
     inputs: PathBuf,
     #[arg(long)]
@@ -66,7 +63,7 @@ pub fn run(a: FeaturesArgs) -> Result<()> {
         out.push(("memory".into(), enc.memory.tokens.shallow_clone()));
         if let (Some(wps), Some(k), Some(eps)) = (inputs.get("waypoints"), inputs.get("k"), inputs.get("eps")) {
             let dev = model.device;
-            let l = endfuser::train::loss::x0_loss(&model.net, &enc.memory, &wps.to_device(dev), &k.to_device(dev), &eps.to_device(dev), a.metric_loss);
+            let l = model.net.diffusion_loss(&enc.memory, &wps.to_device(dev), &k.to_device(dev), &eps.to_device(dev));
             out.push(("x0_loss".into(), l.view([1])));
         }
         if image.size()[0] == 1 {

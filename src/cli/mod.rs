@@ -8,7 +8,6 @@ mod infer;
 mod samples;
 mod scene;
 mod sim;
-mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -39,10 +38,8 @@ enum Cmd {
         #[command(subcommand)]
         cmd: sim::SimCmd,
     },
-    /// Dump route folders' training samples as the trainer sees them, to safetensors.
+    /// Dump route folders' training samples after the node's preprocessing, to safetensors.
     Samples(samples::SamplesArgs),
-    /// Train EnDfuser on TF++-layout data (ours from `sim collect`, or the public TF++ dataset).
-    Train(train::TrainArgs),
     /// Print a preset's model config as YAML (the format of the weights sidecar).
     Config {
         #[arg(default_value = "lite")]
@@ -70,7 +67,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Cmd::Sim { cmd } => sim::run(cmd),
         Cmd::Node { args } => endfuser::ros::node::run(args),
         Cmd::Samples(a) => samples::run(a),
-        Cmd::Train(a) => train::run(a),
         Cmd::Config { preset } => config::run(&preset),
     }
 }

@@ -1,10 +1,10 @@
-//! `endfuser samples`: the training samples of TF++-layout route folders exactly as the trainer's cache holds them
-//! (after the node's own image and LiDAR preprocessing), for checking another loader against.
+//! `endfuser samples`: the training samples of TF++-layout route folders after the node's own image and LiDAR
+//! preprocessing ([`endfuser::samples`]), for checking another loader (endfuser_torch.data) against.
 use anyhow::{Context, Result};
 use clap::Args;
 use endfuser::dataset::reader::find_routes;
 use endfuser::model::Config;
-use endfuser::train::cache::{Cache, Preprocessor};
+use endfuser::samples::{Preprocessor, SampleSet};
 use std::path::PathBuf;
 use tch::{Kind, Tensor};
 
@@ -30,7 +30,7 @@ pub fn run(a: SamplesArgs) -> Result<()> {
     let cfg = Config::preset(&a.preset).with_context(|| format!("unknown preset `{}` (have {:?})", a.preset, Config::PRESETS))?;
     let routes = find_routes(&a.routes, true)?;
     let hw = cfg.backbone.image_size;
-    let c = Cache::build_with(&routes, hw, 1, "sample", a.shifted)?;
+    let c = SampleSet::build_with(&routes, hw, 1, "sample", a.shifted)?;
     let max_hits = Preprocessor::new(hw).max_hits() as f64;
     let mut out = vec![
         ("image".to_string(), c.images),

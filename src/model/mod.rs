@@ -196,18 +196,6 @@ impl EnDfuser {
         (Tensor::from_slice(&center).view(shape).to_device(dev), Tensor::from_slice(&half).view(shape).to_device(dev))
     }
 
-    /// (n_waypoints, 2) weights (half-range / global half-range)² that turn a squared error in per-waypoint units
-    /// into one weighted as under the global range; `None` without per-waypoint ranges.
-    pub fn metric_loss_weights(&self, dev: Device) -> Option<Tensor> {
-        let d = &self.cfg.diffusion;
-        if d.waypoint_ranges.is_empty() {
-            return None;
-        }
-        let (_, half) = self.range_tensors(dev);
-        let global = Tensor::from_slice(&[((d.x_range[1] - d.x_range[0]) / 2.0) as f32, ((d.y_range[1] - d.y_range[0]) / 2.0) as f32]).to_device(dev);
-        Some((half / global).square())
-    }
-
     /// Metres (…, 8, 2) → the normalised range [−1, 1] of `diffusion.x_range` / `y_range` (or `waypoint_ranges`).
     pub fn normalize(&self, traj_m: &Tensor) -> Tensor {
         let (c, h) = self.range_tensors(traj_m.device());
@@ -219,12 +207,14 @@ impl EnDfuser {
         traj_n * h + c
     }
 
-    /// Eq. (3): ‖τ⁰ − τ_θ(√ᾱ_k τ⁰ + √(1−ᾱ_k) ε, O, k)‖², in normalised units, averaged. One k per sample.
+    /// Eq. (3): ‖τ⁰ − τ_θ(√ᾱ_k τ⁰ + √(1−ᾱ_k) ε, O, k)‖², in normalised units, averaged: the objective
+    /// endfuser_torch trains, for its parity test. `traj_m` (B, 8, 2; metres), one step `k` (B) per frame and
+    /// m = eps.rows / B noises `eps` (B·m, 8, 2) per frame, row `i·m + j` being frame `i`'s `j`-th.
     pub fn diffusion_loss(&self, memory: &FrameMemory, traj_m: &Tensor, k: &Tensor, eps: &Tensor) -> Tensor {
-        let x0 = self.normalize(traj_m);
-        let x_t = self.schedule.add_noise(&x0, eps, k);
-        let pred = self.predict_x0(memory, &x_t, k);
-        (pred - x0).square().mean(Kind::Float)
+        let m = eps.size()[0] / traj_m.size()[0];
+        let x0 = self.normalize(traj_m).repeat_interleave_self_int(m, Some(0), None);
+        let x_t = self.schedule.add_noise(&x0, eps, &k.repeat_interleave_self_int(m, Some(0), None));
+        (self.predict_x0(memory, &x_t, k) - x0).square().mean(Kind::Float)
     }
 }
 

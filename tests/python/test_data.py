@@ -1,5 +1,5 @@
-"""The streaming PyTorch loader (endfuser_torch/data.py) against the Rust trainer's cache: a tiny `sim collect`
-dataset is dumped by `endfuser samples` (the cache's tensors, plain frames then camera-shift twins) and every sample
+"""The streaming PyTorch loader (endfuser_torch/data.py) against the Rust sample set (src/samples.rs): a tiny `sim collect`
+dataset is dumped by `endfuser samples` (its tensors, plain frames then camera-shift twins) and every sample
 the loader yields is compared with its row; the route split is checked on hand-made route folders."""
 import gzip
 import json
@@ -24,7 +24,7 @@ torch.set_num_threads(2)
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """2 routes × 14 s (56 saved frames, 37 samples each) with BEV labels and the camera-shift copy, and the Rust
-    cache of it without and with the twins."""
+    sample set of it without and with the twins."""
     d = tmp_path_factory.mktemp("tfpp")
     data = d / "data"
     endfuser("sim", "collect", "--out", data, "--routes", 2, "--towns", 1, "--seconds", 14, "--jobs", 1)
@@ -61,7 +61,7 @@ def image_summary(d):
     return f"max {d.max().item():.0f}, mean {d.mean().item():.2e}, exact {100 * (d == 0).float().mean().item():.3f} %"
 
 
-def test_plain_frames_are_the_rust_cache_rows(dataset, capsys):
+def test_plain_frames_are_the_rust_sample_rows(dataset, capsys):
     rust = dataset["plain"]
     routes = D.find_routes([dataset["root"]], all=True)
     assert len(routes) == 2 and all(r.frames == 56 for r in routes)
@@ -102,7 +102,7 @@ def test_full_size_images_are_the_rust_decode(dataset, tmp_path, capsys):
     assert exact.max().item() == 0
 
 
-def test_camera_shift_twins_are_the_rust_cache_rows(dataset, capsys):
+def test_camera_shift_twins_are_the_rust_sample_rows(dataset, capsys):
     rust, plain = dataset["shifted"], dataset["plain"]
     n = plain["image"].shape[0]
     assert rust["image"].shape[0] == 2 * n
@@ -220,7 +220,7 @@ def test_sample_indices_and_labels_follow_the_rust_reader():
 
 def test_lidar_histogram_and_camera_mask_by_hand():
     # tfpp.md §3: (x=10, y=−5) at 1 m → row 108, col 168; below 0.2 m is ground; ±32 m, upper edge inclusive;
-    # counts clip at 5. A point at exactly 0.2 m counts: the cache's trip through the LiDAR frame, (z − 2.5) + 2.5 in
+    # counts clip at 5. A point at exactly 0.2 m counts: the sample set's trip through the LiDAR frame, (z − 2.5) + 2.5 in
     # float32, lands it one step above the split.
     pts = np.array([[10, -5, 1.0]] + [[0.1, -0.1, 1.0]] * 7 + [[3, 0, 0.2], [3, 1, 0.19], [40, 0, 1], [32, -32, 1], [0.1, 0.1, 1]], np.float32)
     h = D.lidar_histogram(pts)

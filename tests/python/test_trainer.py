@@ -1,4 +1,4 @@
-"""The PyTorch trainer (endfuser_torch.train) against the Rust trainer and against itself: the same loss on the
+"""The PyTorch trainer (endfuser_torch.train) against the Rust model and against itself: the same loss on the
 same batch and noise, 2-process DDP equal to 1 process with the same global batch, a resumed run equal to an
 uninterrupted one, and an export the Rust runtime reproduces."""
 import json
@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+import numpy as np
 import torch
 import yaml
 from safetensors.torch import load_file, save_file
@@ -26,8 +27,8 @@ torch.set_num_threads(2)
 
 
 @pytest.mark.parametrize("m,command", [(1, False), (3, False), (3, True)])
-def test_x0_loss_equals_the_rust_trainers(tmp_path, m, command):
-    """`endfuser features` evaluates the Rust trainer's loss (src/train/loss.rs `x0_loss`) on given labels, steps and
+def test_x0_loss_equals_the_rust_models(tmp_path, m, command):
+    """`endfuser features` evaluates the x0 loss of Eq. 3 (`EnDfuser::diffusion_loss`) on given labels, steps and
     noises; the PyTorch loss on the same weights and inputs must agree (also for a model that reads the command)."""
     cfg = preset("lite")
     cfg["denoiser"]["use_discrete_command"] = command
@@ -106,7 +107,7 @@ def test_two_process_ddp_equals_one_process_with_the_same_global_batch(tiny_data
 
 
 def test_the_loss_balance_by_hand():
-    """The same numbers as the Rust trainer's `train::balance` test."""
+    """Hand-computed: the EMA of both losses, their ratio, and no weight for a zero or broken auxiliary loss."""
     from endfuser_torch.train import LossBalance
 
     b = LossBalance(0.5)
@@ -192,3 +193,64 @@ def test_the_export_is_gated_by_the_rust_runtime(tmp_path):
     with pytest.raises(E.ParityError, match="cannot load"):
         E.export(net, wrong, tmp_path / "bad.safetensors")
     assert not (tmp_path / "bad.safetensors").exists() and not (tmp_path / "bad.yaml").exists()
+
+
+def test_turn_frames_and_the_oversampled_epoch_plan_by_hand():
+    """--oversample-turns: the turning frames by bearing (CARLA ego frame, y right), the plan holds every frame once
+    plus each turning frame `copies` more times, and without extras the plan is the plain permutation."""
+    from endfuser_torch import train as T
+
+    # Bearings: 0°, 45° right, 29.7° left (atan(0.57)), 30.3° left (atan(0.585)), 120° left (behind), 90° right.
+    tp = np.array([[20.0, 0.0], [10.0, 10.0], [10.0, -5.7], [10.0, -5.85], [-5.0, -8.66], [0.0, 3.0]])
+    assert T.turn_frames(tp, 30.0).tolist() == [1, 3, 4, 5]
+    assert T.turn_frames(tp, 50.0).tolist() == [4, 5]
+    plain = T.epoch_plan(0, 2, 6, False, 0.0, 3)
+    assert sorted(plain.flatten().tolist()) == list(range(6))
+    assert torch.equal(plain, T.epoch_plan(0, 2, 6, False, 0.0, 3, np.array([], np.int64))), "no extras: the plain plan"
+    extra = np.tile(T.turn_frames(tp, 30.0), 2)
+    plan = T.epoch_plan(0, 2, 6, False, 0.0, 2, extra)
+    assert plan.shape == (7, 2)
+    assert np.bincount(plan.flatten().numpy(), minlength=6).tolist() == [1, 3, 1, 3, 3, 3]
+    # With twins, an item is its frame or the frame's twin (index + 6), never anything else.
+    twin_plan = T.epoch_plan(0, 2, 6, True, 0.5, 2, extra).flatten().numpy()
+    assert np.bincount(twin_plan % 6, minlength=6).tolist() == [1, 3, 1, 3, 3, 3] and twin_plan.max() < 12 and (twin_plan >= 6).any()
+
+
+def test_init_fine_tunes_given_weights_with_their_sidecar(tiny_data, tmp_path):
+    """--init: the model starts from the given weights (its config from the .yaml beside them) and moves from there;
+    at learning rate 0 nothing moves; --init together with --init-backbone is refused."""
+    from endfuser_torch import train as T
+
+    shipped = ROOT / "weights" / "lite.safetensors"
+    start = load_file(shipped)
+    still = train(tiny_data, tmp_path / "still", "--init", shipped, "--max-steps", 1, "--lr", 0)
+    assert all(torch.equal(still["model"][k], v) for k, v in start.items()), "at lr 0 the loaded weights stay"
+    moved = train(tiny_data, tmp_path / "ft", "--init", shipped, "--max-steps", 3, "--lr-milestones", 0)
+    cfg = yaml.safe_load(shipped.with_suffix(".yaml").read_text())
+    assert yaml.safe_load((tmp_path / "ft" / "config.yaml").read_text()) == cfg
+    d = weights_distance(moved["model"], start)
+    fresh = weights_distance(start, T.init_model(cfg, 0).state_dict())
+    print(f"3 fine-tune steps at 3e-5 moved the weights {d:.3f}; an untrained model is {fresh:.1f} away")
+    assert 0 < d < 0.01 * fresh
+    r = subprocess.run([PY, "-m", "endfuser_torch.train", "--data", str(tiny_data), "--out", str(tmp_path / "bad"), "--init", str(shipped),
+                        "--init-backbone", str(shipped)], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode != 0 and "--init-backbone" in r.stderr
+
+
+def test_bev_semantic_setups_that_cannot_train_are_refused(tiny_data, tmp_path):
+    """A BEV loss on a model without the head, both BEV weightings at once, and BEV labels missing from the data
+    are errors that say so, not silent no-ops."""
+    def fails(out, *extra, data=tiny_data):
+        r = subprocess.run([PY, "-m", "endfuser_torch.train", "--data", str(data), "--all-routes", "--out", str(tmp_path / out), "--workers", "0",
+                            "--threads", "1", "--max-steps", "1", "--no-export", *map(str, extra)], cwd=ROOT, capture_output=True, text=True)
+        assert r.returncode != 0, r.stderr[-2000:]
+        return r.stderr
+    assert "no BEV semantic head" in fails("a", "--preset", "lite", "--bev-semantic-weight", 0.1)
+    assert "both given" in fails("b", "--preset", "lite_bev", "--bev-semantic-weight", 0.1, "--bev-semantic-balance", 0.5)
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_data, bare)
+    for d in bare.rglob("bev_semantics"):
+        shutil.rmtree(d)
+    assert "bev_semantics" in fails("c", "--preset", "lite_bev", "--bev-semantic-weight", 0.1, data=bare)

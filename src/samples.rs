@@ -1,6 +1,6 @@
-//! The training cache: raw TF++-layout samples run through the inference preprocessing
-//! ([`ImagePreprocessor`], [`LidarPreprocessor`]) so that training sees exactly what the node sees.
-use crate::dataset::reader::{load_route_with, RawSample, Route, Situation};
+//! TF++-layout samples run through the node's own preprocessing ([`ImagePreprocessor`], [`LidarPreprocessor`]):
+//! what the model sees of a collected frame, for checking another loader (endfuser_torch's) against it.
+use crate::dataset::reader::{load_route_with, RawSample, Route};
 use crate::dataset::{BEV_SIDE, PRED_LEN, SKIP_FIRST};
 use crate::preprocess::{CloudView, Encoding, ImagePreprocessor, ImageView, LidarConfig, LidarPreprocessor};
 use anyhow::{bail, Result};
@@ -9,7 +9,7 @@ use tch::{Kind, Tensor};
 /// Preprocessed samples, stored compactly: the model-size image as u8 (the bilinear-aa resize rounded, at most
 /// half a grey level from the float the node computes), the BEV as hit counts (the histogram is count / 5, so the
 /// u8 counts are exact).
-pub struct Cache {
+pub struct SampleSet {
     pub images: Tensor,
     pub bevs: Tensor,
     /// (N, 2) CARLA ego, m; (N, 1) m/s; (N, 8, 2) CARLA ego, m.
@@ -20,8 +20,6 @@ pub struct Cache {
     pub waypoints: Tensor,
     /// (N, 256, 256) u8 BEV semantic class ids, when every frame (and twin) has its label.
     pub bev_labels: Option<Tensor>,
-    /// Each frame's [`Situation`] (`frames` of them: a twin's is its frame's).
-    pub situations: Vec<Situation>,
     /// Frames; with camera-shift twins the tensors hold 2 × `frames` rows and row `i + frames` is frame `i`'s twin.
     pub frames: i64,
     pub has_shifted: bool,
@@ -71,7 +69,7 @@ impl Preprocessor {
 }
 
 /// `Tensor::stack(rows, 0)`, freeing each row once it is copied: the peak is the stacked tensor plus one row, not
-/// twice the cache (a 19k-frame cache with camera-shift twins is 12 GB; `stack` needed 24 and was OOM-killed).
+/// twice the set (a 19k-frame set with camera-shift twins is 12 GB; `stack` needed 24 and was OOM-killed).
 /// `rows` must be non-empty and of one shape, kind and device.
 pub fn stack_draining(rows: Vec<Tensor>) -> Tensor {
     let mut shape = vec![rows.len() as i64];
@@ -83,13 +81,13 @@ pub fn stack_draining(rows: Vec<Tensor>) -> Tensor {
     out
 }
 
-impl Cache {
+impl SampleSet {
     /// Load and preprocess every sample of `routes` on `jobs` threads, with a progress bar.
     pub fn build(routes: &[Route], image_hw: [i64; 2], jobs: usize, what: &str) -> Result<Self> {
         Self::build_with(routes, image_hw, jobs, what, false)
     }
 
-    /// [`Cache::build`], with the camera-shift twins appended after the plain frames when `shifted`.
+    /// [`SampleSet::build`], with the camera-shift twins appended after the plain frames when `shifted`.
     pub fn build_with(routes: &[Route], image_hw: [i64; 2], jobs: usize, what: &str, shifted: bool) -> Result<Self> {
         if routes.is_empty() {
             bail!("no usable routes for {what}");
@@ -111,8 +109,6 @@ impl Cache {
                             // Plain frames in `part`, twins in `twins`, so each route's twins line up after concatenation.
                             let (mut part, mut twins): (Part, Part) = Default::default();
                             for (s, twin) in load_route_with(&routes[i], shifted)? {
-                                // One situation per frame: a twin's is its frame's, so the twins keep none.
-                                part.situations.push(s.situation);
                                 for (s, p) in std::iter::once((s, &mut part)).chain(twin.map(|t| (t, &mut twins))) {
                                     let (img, bev) = pre.process(&s)?;
                                     p.images.push(img);
@@ -159,7 +155,6 @@ impl Cache {
             waypoints: Tensor::from_slice(&all.waypoints).view([n, PRED_LEN as i64, 2]),
             // All or nothing: a dataset with labels on only some frames cannot supervise every batch.
             bev_labels: all.bev_labels.iter().all(Option::is_some).then(|| stack_draining(all.bev_labels.into_iter().flatten().collect())),
-            situations: all.situations,
             frames,
             has_shifted: shifted,
         })
@@ -175,7 +170,7 @@ impl Cache {
     }
 }
 
-/// The samples of some routes, in the order they are loaded; a camera-shift twin keeps no situation of its own.
+/// The samples of some routes, in the order they are loaded.
 #[derive(Default)]
 struct Part {
     images: Vec<Tensor>,
@@ -185,7 +180,6 @@ struct Part {
     commands: Vec<i64>,
     waypoints: Vec<f32>,
     bev_labels: Vec<Option<Tensor>>,
-    situations: Vec<Situation>,
 }
 
 impl Part {
@@ -197,7 +191,6 @@ impl Part {
         self.commands.extend(other.commands);
         self.waypoints.extend(other.waypoints);
         self.bev_labels.extend(other.bev_labels);
-        self.situations.extend(other.situations);
     }
 }
 
