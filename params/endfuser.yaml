@@ -1,6 +1,7 @@
 # endfuser node parameters (ROS 2 format). Pass with:
 #   endfuser_node --ros-args --params-file params/endfuser.yaml [-p name:=value ...]
-# These are the defaults. Dynamic at run time: num_candidates, ddim_steps, eta, selection, and, only with
+# These are the defaults. Reload parameters (weights, device, seed, creep_*, ...) may change only while the node is
+# not active, for its next lifecycle configure. Dynamic at run time: num_candidates, ddim_steps, eta, selection, and, only with
 # lock_safety_parameters: false, the safety parameters safety_rule, safety_lambda, input_timeout_s, plan_timeout_s.
 # Every parameter has a type and a range (`describe_parameters` reports them); sets outside them are refused.
 /**:
@@ -24,6 +25,7 @@
     input_timeout_s: 0.5            # older inputs -> brake + ERROR
     plan_timeout_s: 0.3             # a plan on sensor data older than this -> brake + ERROR (tfpp on CPU: ~2.5)
     lock_safety_parameters: true    # the four safety parameters are read-only at run time
+    autostart: true                 # configure + activate at start-up; false: wait, unconfigured, for a lifecycle manager
     sync_slop_s: 0.03               # camera/LiDAR approximate-time window
     sync_queue_size: 10
     expected_rate_hz: 20.0

@@ -160,6 +160,39 @@ impl Pipeline {
         self.lidar_pre.set_sensor_to_base(lidar_to_base);
     }
 
+    /// One inference on empty inputs (a black image, no points, a target ahead, standing still), to load kernels
+    /// and check that the model gives finite candidates before it plans. It leaves the frame counter, the planner
+    /// and the creep as they were, so seeded runs draw the same noise with or without it.
+    pub fn warm_up(&mut self) -> Result<(), PipelineError> {
+        let dev = self.model.device;
+        let [h, w] = self.model.net.config().backbone.image_size;
+        let side = self.lidar_pre.config().bev.side() as i64;
+        let n = self.sampling.num_candidates;
+        let flat = tch::no_grad(|| -> Result<Vec<f32>, PipelineError> {
+            let image = Tensor::zeros([1, 3, h, w], (Kind::Float, dev));
+            let lidar = Tensor::zeros([1, 1, side, side], (Kind::Float, dev));
+            let tp = Tensor::from_slice(&[10.0f32, 0.0]).view([1, 2]).to_device(dev);
+            let speed = Tensor::zeros([1, 1], (Kind::Float, dev));
+            let command = crate::model::command_one_hot(&[RoadOption::LaneFollow.code()], dev);
+            let enc = self.model.net.encode(&image, &lidar, &tp, &speed, &command);
+            let mut noise = vec![];
+            seeded_normal(&mut noise, 0, (n * self.model.net.config().denoiser.n_waypoints * 2) as usize);
+            let noise = Tensor::from_slice(&noise).view([n, self.model.net.config().denoiser.n_waypoints, 2]).to_device(dev);
+            let c = self.model.net.sample(&enc.memory, n, &self.sampler, Some(&noise));
+            Ok(Vec::<f32>::try_from(c.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1))?)
+        })?;
+        self.sync();
+        if flat.iter().any(|v| !v.is_finite()) {
+            return Err(PipelineError::ModelOutput);
+        }
+        Ok(())
+    }
+
+    /// Forget the creep's standstill and back-off clocks: a node that was not planning for a while starts afresh.
+    pub fn reset_creep(&mut self) {
+        self.creep = crate::planning::Creep::new(self.creep.cfg);
+    }
+
     pub fn run(&mut self, frame: &SensorFrame) -> Result<FrameResult, PipelineError> {
         if !frame.speed.is_finite() {
             return Err(PipelineError::NonFinite("ego speed"));

@@ -260,11 +260,14 @@ def start_node_ready(peer, *ros_args, timeout=30.0, env=None):
 
 
 def stop_node(proc):
+    """SIGINT, then a kill after 5 s; the exit code (None if it had to be killed)."""
     proc.send_signal(signal.SIGINT)
     try:
-        proc.wait(5)
+        return proc.wait(5)
     except subprocess.TimeoutExpired:
         proc.kill()
+        proc.wait()
+        return None
 
 
 def ros2_param(verb, *args, node="/endfuser"):
@@ -479,3 +482,49 @@ def assert_only_brakes(cs, what):
     """The fail-safe invariant: every control in `cs` is a full brake."""
     bad = [(t, c) for t, c in cs if not is_brake(c)]
     assert not bad, f"{what}: {len(bad)} non-brake controls while the fault lasted, first {bad[0][1]}"
+
+
+CYCLONE_CLIENT = 0x0123_4567_89AB_CDEF
+
+
+def cyclone_srv_type(pkg, name, fields):
+    """`<pkg>::srv::dds_::<name>_` with rmw_cyclonedds's header members (client id, sequence number) in front of
+    `fields`; an empty request keeps ROS 2's one placeholder byte."""
+    ann = {"client_id": t.uint64, "seq": t.int64, **(fields or {"structure_needs_at_least_one_member": t.uint8})}
+    cls = types.new_class(name, (IdlStruct,), {"typename": f"{pkg}::srv::dds_::{name}_"}, lambda ns: ns.update({"__annotations__": ann}))
+    return dataclasses.dataclass(cls)
+
+
+class CycloneClient:
+    """A ROS 2 service client in rmw_cyclonedds's request/reply format, built on Cyclone DDS directly: the header
+    goes before the request and comes back before the reply, and no related sample identity travels with the sample.
+    `service` is the node's (e.g. get_parameters), `ty` its type name when it differs from the service's."""
+
+    def __init__(self, peer, service, req_fields, resp_fields, pkg="rcl_interfaces", ty=None, node="/endfuser"):
+        ty = ty or "".join(w.capitalize() for w in service.split("_"))
+        self.Req = cyclone_srv_type(pkg, f"{ty}_Request", req_fields)
+        self.Resp = cyclone_srv_type(pkg, f"{ty}_Response", resp_fields)
+        self.w = DataWriter(peer.dp, Topic(peer.dp, f"rq{node}/{service}Request", self.Req), reliable(10))
+        self.r = DataReader(peer.dp, Topic(peer.dp, f"rr{node}/{service}Reply", self.Resp), reliable(10))
+        self.seq = 0
+
+    def call(self, timeout=10.0, resend=True, **kw):
+        """Send the request (again each second until the server has matched, when `resend`; a request that changes
+        state must go once: wait for the match instead) and return the reply with its sequence number."""
+        self.seq += 1
+        deadline = time.monotonic() + timeout
+        if not resend:
+            while not self.w.get_matched_subscriptions() or not self.r.get_matched_publications():
+                assert time.monotonic() < deadline, "the service never matched"
+                time.sleep(0.05)
+            time.sleep(0.2)
+        sent = 0.0
+        while time.monotonic() < deadline:
+            if sent == 0.0 or (resend and time.monotonic() - sent > 1.0):
+                self.w.write(self.Req(client_id=CYCLONE_CLIENT, seq=self.seq, **kw))
+                sent = time.monotonic()
+            for s in valid(self.r.take(N=10)):
+                if s.client_id == CYCLONE_CLIENT and s.seq == self.seq:
+                    return s
+            time.sleep(0.02)
+        raise AssertionError(f"no reply to request {self.seq}")

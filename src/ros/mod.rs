@@ -2,6 +2,7 @@
 //! (sync, latest-wins slot, counters) and the node itself.
 pub mod args;
 pub mod fuzz;
+pub mod lifecycle;
 pub mod logging;
 pub mod tf;
 pub mod type_hash;

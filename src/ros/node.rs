@@ -8,6 +8,7 @@ use super::msgs::*;
 use super::param_server::ParamServer;
 use super::params::NodeParams;
 use super::safety::{Command, Gate, Planned};
+use super::lifecycle;
 use super::state::{lock, DiagContext, Shared};
 use crate::frames::{carla_xy_to_ros, yaw_carla_to_ros};
 use crate::model::{LoadOptions, WeightsSource};
@@ -121,6 +122,12 @@ struct ControlOut {
     cmd_vel: Publisher<Twist>,
     base: String,
     clock: Arc<NodeClock>,
+    /// The lifecycle's active state: only then do plans reach the control.
+    active: std::sync::atomic::AtomicBool,
+    /// Counts activations, so that the inference thread can start each one afresh.
+    activations: std::sync::atomic::AtomicU64,
+    /// After a deactivate or a shutdown: brake until then, then leave the control to whoever takes it.
+    brake_until: Mutex<Option<std::time::Instant>>,
 }
 
 impl ControlOut {
@@ -135,6 +142,15 @@ impl ControlOut {
     /// Decide under the gate's lock and publish: a just-offered plan's command (stamped with its sensor stamp, as
     /// the simulator bridge expects) or a brake (stamped now). Records the fault for diagnostics.
     fn apply(&self, g: &Gate, sh: &Shared, dy: &Dynamic, trigger: Trigger) {
+        if !self.is_active() {
+            // Not planning: the final brake for its window after a deactivate or shutdown, then silence, so that a
+            // fallback controller a manager switches to is not fought by a stream of brakes.
+            if lock(&self.brake_until).is_some_and(|t| std::time::Instant::now() < t) {
+                self.publish(&Command::BRAKE, self.clock.now());
+            }
+            lock(&sh.stats).fault = None;
+            return;
+        }
         let now = sh.now();
         let stale = sh.stale_inputs(dy.input_timeout_s);
         let verdict = g.decide(now, dy.plan_timeout_s, &stale, sh.activity(), sh.valid_since());
@@ -174,10 +190,26 @@ impl ControlOut {
         self.apply(&g, sh, dy, Trigger::Tick);
     }
 
-    fn shut_down(&self, sh: &Shared, dy: &Dynamic) {
+    fn is_active(&self) -> bool {
+        self.active.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Start passing plans to the control, from a fresh gate: no plan from before counts.
+    fn activate(&self) {
+        let mut g = lock(&self.gate);
+        *g = Gate::default();
+        *lock(&self.brake_until) = None;
+        self.activations.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        self.active.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    /// Stop passing plans: a brake at once and from every control tick for `brake_for`, then nothing.
+    fn deactivate(&self, brake_for: Duration) {
         let mut g = lock(&self.gate);
         g.shut_down();
-        self.apply(&g, sh, dy, Trigger::Tick);
+        self.active.store(false, std::sync::atomic::Ordering::SeqCst);
+        *lock(&self.brake_until) = Some(std::time::Instant::now() + brake_for);
+        self.publish(&Command::BRAKE, self.clock.now());
     }
 
     fn plan_age(&self, now: f64) -> Option<f64> {
@@ -416,6 +448,188 @@ fn serve_parameters(ctx: &Context, fq: &str, ps: &Arc<ParamServer>, sh: &Arc<Sha
     Ok(())
 }
 
+/// The lifecycle state as the diagnostics and the parameter server see it.
+#[derive(Default)]
+struct LifecycleStatus {
+    state: std::sync::atomic::AtomicU8,
+    failure: Mutex<Option<String>>,
+}
+
+/// The managed node: rcl_lifecycle's machine over the node's stages. Configure builds the model (or takes the one
+/// built at start-up), warms it up and starts the inference thread; activate lets plans reach the control;
+/// deactivate brakes for [`SHUTDOWN_GRACE`] and then leaves the control silent; cleanup ends the inference thread,
+/// which frees the model; shutdown, from any state, brakes first and then cleans up. One transition at a time.
+struct Managed {
+    machine: Mutex<lifecycle::Machine>,
+    busy: Mutex<()>,
+    status: Arc<LifecycleStatus>,
+    events: Publisher<lifecycle::TransitionEvent>,
+    clock: Arc<NodeClock>,
+    ps: Arc<ParamServer>,
+    shared: Arc<Shared>,
+    control: Arc<ControlOut>,
+    side: Arc<SideOutputs>,
+    dynamic: Arc<Mutex<Dynamic>>,
+    injected: Arc<Mutex<Injected>>,
+    /// The running inference thread's end signal, between a configure and a cleanup.
+    inference: Mutex<Option<std::sync::mpsc::Receiver<()>>>,
+    /// Whether `~/command` was subscribed at start-up (a model that reads it needs it).
+    command_subscribed: bool,
+    /// The model built before the ROS side under `autostart`, for the first configure.
+    prebuilt: Mutex<Option<Pipeline>>,
+}
+
+impl Managed {
+    fn state(&self) -> u8 {
+        lock(&self.machine).current()
+    }
+
+    fn publish_event(&self, t: &lifecycle::TransitionDescription) {
+        let e = lifecycle::TransitionEvent { timestamp: self.clock.nanos().max(0) as u64, transition: t.transition.clone(), start_state: t.start_state.clone(), goal_state: t.goal_state.clone() };
+        if let Err(e) = self.events.publish(e) {
+            log::debug!("transition_event publish: {e:?}");
+        }
+    }
+
+    /// Run one requested transition (by label when it has one, else by id) to its end; whether it succeeded.
+    fn change(&self, id: u8, label: &str) -> bool {
+        let _one = lock(&self.busy);
+        let begun = lock(&self.machine).begin(id, label);
+        let first = match begun {
+            Ok(t) => t,
+            Err(e) => {
+                log::warn!("lifecycle: {e}");
+                return false;
+            }
+        };
+        self.publish_event(&first);
+        self.status.state.store(first.goal_state.id, std::sync::atomic::Ordering::SeqCst);
+        log::info!("lifecycle: {} ({} → {})", first.transition.label, first.start_state.label, first.goal_state.label);
+        use lifecycle::transition as t;
+        let result = match first.transition.id {
+            t::CONFIGURE => self.on_configure(),
+            t::CLEANUP => self.on_cleanup(Duration::from_secs(10)),
+            t::ACTIVATE => {
+                self.control.activate();
+                Ok(())
+            }
+            t::DEACTIVATE => {
+                self.control.deactivate(SHUTDOWN_GRACE);
+                Ok(())
+            }
+            _ => self.on_shutdown(),
+        };
+        let outcome = match &result {
+            Ok(()) => lifecycle::Outcome::Success,
+            Err(_) => lifecycle::Outcome::Failure,
+        };
+        *lock(&self.status.failure) = result.as_ref().err().map(|why| format!("{}: {why}", first.transition.label));
+        if let Err(why) = &result {
+            log::error!("lifecycle: {} failed: {why}", first.transition.label);
+        }
+        let second = lock(&self.machine).finish(outcome);
+        self.status.state.store(second.goal_state.id, std::sync::atomic::Ordering::SeqCst);
+        self.ps.reload_allowed.store(second.goal_state.id != lifecycle::state::ACTIVE, std::sync::atomic::Ordering::SeqCst);
+        self.publish_event(&second);
+        log::info!("lifecycle: now {}", second.goal_state.label);
+        result.is_ok()
+    }
+
+    /// The model from the current parameters (or the start-up one), checked by one warm-up inference, then the
+    /// inference thread. A failure leaves nothing running.
+    fn on_configure(&self) -> std::result::Result<(), String> {
+        let params = self.ps.current();
+        let mut pipeline = match lock(&self.prebuilt).take() {
+            Some(p) => p,
+            None => build_pipeline(&params).map_err(|e| format!("{e:#}"))?,
+        };
+        let uses_command = pipeline.model.net.uses_command();
+        if uses_command && !self.command_subscribed {
+            return Err(format!("the model reads the driving command, but the node started with a model that does not and so has no `{}` subscription: restart it", params.topic_command));
+        }
+        pipeline.warm_up().map_err(|e| format!("warm-up inference: {e}"))?;
+        self.shared.set_requiring_command(uses_command);
+        self.shared.start_inference();
+        let loops = Loops { shared: self.shared.clone(), control: self.control.clone(), dynamic: self.dynamic.clone() };
+        let done = spawn_inference(pipeline, loops, self.side.clone(), self.injected.clone(), &params).map_err(|e| format!("inference thread: {e}"))?;
+        *lock(&self.inference) = Some(done);
+        Ok(())
+    }
+
+    /// End the inference thread (it frees the model), waiting up to `wait` for a frame in flight.
+    fn on_cleanup(&self, wait: Duration) -> std::result::Result<(), String> {
+        self.shared.shutdown();
+        match lock(&self.inference).take() {
+            Some(done) => done.recv_timeout(wait).map_err(|_| format!("the inference thread did not end within {:.1} s", wait.as_secs_f64())),
+            None => Ok(()),
+        }
+    }
+
+    /// Brake first, whatever the state, then clean up.
+    fn on_shutdown(&self) -> std::result::Result<(), String> {
+        self.control.deactivate(SHUTDOWN_GRACE);
+        self.on_cleanup(SHUTDOWN_GRACE)
+    }
+
+    /// SIGINT / SIGTERM: the shutdown transition from the current state (none once finalized).
+    fn shutdown_now(&self) -> bool {
+        let id = lock(&self.machine).shutdown_id();
+        match id {
+            Some(id) => self.change(id, ""),
+            None => {
+                self.control.deactivate(SHUTDOWN_GRACE);
+                true
+            }
+        }
+    }
+}
+
+/// lifecycle_msgs' five services, in each request's own format (ros::services). A change of state runs off the
+/// DDS tasks (a configure loads a model) and is answered when it has ended, as rclcpp answers.
+fn serve_lifecycle(ctx: &Context, fq: &str, m: &Arc<Managed>) -> Result<()> {
+    use lifecycle::*;
+    fn serve_one<Req, Resp>(ctx: &Context, fq: &str, name: &str, ty: &str, m: Arc<Managed>, f: fn(&Managed, Req) -> Resp) -> Result<()>
+    where
+        Req: serde::de::DeserializeOwned + Send + 'static,
+        Resp: serde::Serialize + Send + Sync + 'static,
+    {
+        let qos: ros2_client::dds::rustdds::QosPolicies = (&reliable(10)).into();
+        let super::services::RawServer { requests, replies } = super::services::RawServer::new(&ctx.domain_participant(), fq, name, "lifecycle_msgs", ty, &qos)?;
+        let replies = Arc::new(replies);
+        tokio::spawn(async move {
+            let mut st = std::pin::pin!(requests.async_sample_stream());
+            while let Some(r) = st.next().await {
+                let sample = match r {
+                    Ok(s) => s,
+                    Err(e) => {
+                        m.shared.undecodable("lifecycle_services", &format!("{e:?}"));
+                        continue;
+                    }
+                };
+                let info = sample.sample_info();
+                match super::services::decode_request::<Req>(sample.value(), info.related_sample_identity(), info.sample_identity()) {
+                    Ok((format, req)) => {
+                        let (m, replies) = (m.clone(), replies.clone());
+                        tokio::task::spawn_blocking(move || {
+                            if let Err(e) = super::services::reply(&replies, format, &f(&m, req)) {
+                                log::warn!("lifecycle service reply: {e}");
+                            }
+                        });
+                    }
+                    Err(e) => m.shared.undecodable("lifecycle_services", &e.to_string()),
+                }
+            }
+        });
+        Ok(())
+    }
+    serve_one::<ChangeStateRequest, ChangeStateResponse>(ctx, fq, "change_state", "ChangeState", m.clone(), |m, r| ChangeStateResponse { success: m.change(r.transition.id, &r.transition.label) })?;
+    serve_one::<EmptyRequest, GetStateResponse>(ctx, fq, "get_state", "GetState", m.clone(), |m, _| GetStateResponse { current_state: LcState::of(m.state()) })?;
+    serve_one::<EmptyRequest, GetAvailableStatesResponse>(ctx, fq, "get_available_states", "GetAvailableStates", m.clone(), |_, _| GetAvailableStatesResponse { available_states: available_states() })?;
+    serve_one::<EmptyRequest, GetAvailableTransitionsResponse>(ctx, fq, "get_available_transitions", "GetAvailableTransitions", m.clone(), |m, _| GetAvailableTransitionsResponse { available_transitions: lock(&m.machine).available() })?;
+    serve_one::<EmptyRequest, GetAvailableTransitionsResponse>(ctx, fq, "get_transition_graph", "GetAvailableTransitions", m.clone(), |_, _| GetAvailableTransitionsResponse { available_transitions: transition_graph() })?;
+    Ok(())
+}
+
 /// What the inference thread, the control loop and the diagnostics share.
 struct Loops {
     shared: Arc<Shared>,
@@ -448,7 +662,7 @@ fn spawn_inference(pipeline: Pipeline, l: Loops, side: Arc<SideOutputs>, injecte
 }
 
 /// Diagnostics at 1 Hz, named the diagnostic_updater way.
-fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loops, clock: Arc<NodeClock>, ps: Arc<ParamServer>, params: &NodeParams, fq: &str) {
+fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loops, clock: Arc<NodeClock>, ps: Arc<ParamServer>, lc: Arc<LifecycleStatus>, params: &NodeParams, fq: &str) {
     let hw = params.hardware_id.clone();
     let device = params.device.clone();
     let fq = fq.trim_start_matches('/').to_string();
@@ -458,6 +672,7 @@ fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loops, clock: A
         loop {
             tick.tick().await;
             let d = lock(&l.dynamic).clone();
+            let failure = lock(&lc.failure).clone();
             let ctx = DiagContext {
                 node: &fq,
                 hw: &hw,
@@ -469,6 +684,8 @@ fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loops, clock: A
                 plan_age_s: l.control.plan_age(l.shared.now()),
                 params_accepted: ps.accepted.load(std::sync::atomic::Ordering::Relaxed),
                 params_refused: ps.refused.load(std::sync::atomic::Ordering::Relaxed),
+                lifecycle: lifecycle::state_label(lc.state.load(std::sync::atomic::Ordering::SeqCst)),
+                lifecycle_failure: failure.as_deref(),
             };
             let status = l.shared.diagnostics(&ctx);
             let _ = diagnostics.publish(DiagnosticArray { header: Header { stamp: clock.now(), frame_id: String::new() }, status });
@@ -488,9 +705,12 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let fq = format!("{}/{}", namespace.trim_end_matches('/'), node_name);
     let params = NodeParams::load(&ros, &node_name, &fq)?;
 
-    // Model first: a bad weights file or config stops start-up with the file and tensor named.
-    let pipeline = build_pipeline(&params)?;
-    let pipeline_uses_command = pipeline.model.net.uses_command();
+    // Under autostart, the model first: a bad weights file or config stops start-up with the file and tensor named.
+    // Without it the node waits, unconfigured, and a manager's configure builds the model (or fails, and says why).
+    let pipeline = if params.autostart { Some(build_pipeline(&params)?) } else { None };
+    // A model that reads the driving command needs `~/command`; before a configure the model is not known, so the
+    // node then subscribes it in case.
+    let pipeline_uses_command = pipeline.as_ref().map_or(true, |p| p.model.net.uses_command());
     let dynamic = Dynamic::from_params(&params);
     if params.lock_safety_parameters {
         log::info!("safety parameters (safety_rule, safety_lambda, input_timeout_s, plan_timeout_s) are read-only at run time");
@@ -526,6 +746,9 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         cmd_vel: node.create_publisher(&topic(&node, "~/cmd_vel", "geometry_msgs", "Twist", &CONTROL_QOS)?, None)?,
         base: params.base_frame.clone(),
         clock: clock.clone(),
+        active: Default::default(),
+        activations: Default::default(),
+        brake_until: Mutex::new(None),
     });
     let side = Arc::new(SideOutputs {
         candidates: node.create_publisher(&topic(&node, "~/candidates", "endfuser_msgs", "TrajectoryCandidates", &out_qos)?, None)?,
@@ -536,6 +759,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         ready: std::sync::Condvar::new(),
     });
     let diagnostics: Publisher<DiagnosticArray> = node.create_publisher(&topic(&node, "/diagnostics", "diagnostic_msgs", "DiagnosticArray", &out_qos)?, None)?;
+    let transition_events = node.create_publisher(&topic(&node, "~/transition_event", "lifecycle_msgs", "TransitionEvent", &reliable(10))?, None)?;
     let cam_sub = node.create_subscription::<Image>(&topic(&node, &params.topic_camera, "sensor_msgs", "Image", &SENSOR_QOS)?, None)?;
     let lidar_sub = node.create_subscription::<PointCloud2>(&topic(&node, &params.topic_lidar, "sensor_msgs", "PointCloud2", &SENSOR_QOS)?, None)?;
     let tp_sub = node.create_subscription::<PointStamped>(&topic(&node, &params.topic_target_point, "geometry_msgs", "PointStamped", &reliable(5))?, None)?;
@@ -563,12 +787,32 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         let hint = if home.is_some() { " (did the shell expand `~`? quote the rule: -r '~/...:=...')" } else { "" };
         log::warn!("remap rule `{from}:={to}` matches no topic of this node{hint}; its topics: {}", names.borrow().join(", "));
     }
-    let shared = Arc::new(Shared::new(&params).requiring_command(pipeline_uses_command));
+    let shared = Arc::new(Shared::new(&params).requiring_command(pipeline.as_ref().is_some_and(|p| p.model.net.uses_command())));
     let injected = Arc::new(Mutex::new(Injected::default()));
     let param_server = parameter_server(&ctx, &mut node, &params, &fq, clock.clone(), dyn_shared.clone())?;
+    let status = Arc::new(LifecycleStatus::default());
+    status.state.store(lifecycle::state::UNCONFIGURED, std::sync::atomic::Ordering::SeqCst);
+    param_server.reload_allowed.store(true, std::sync::atomic::Ordering::SeqCst);
+    let managed = Arc::new(Managed {
+        machine: Mutex::new(lifecycle::Machine::default()),
+        busy: Mutex::new(()),
+        status: status.clone(),
+        events: transition_events,
+        clock: clock.clone(),
+        ps: param_server.clone(),
+        shared: shared.clone(),
+        control: control.clone(),
+        side: side.clone(),
+        dynamic: dyn_shared.clone(),
+        injected: injected.clone(),
+        inference: Mutex::new(None),
+        command_subscribed: command_sub.is_some(),
+        prebuilt: Mutex::new(pipeline),
+    });
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let inference_done = rt.block_on(async {
+    let finished = rt.block_on(async {
         serve_parameters(&ctx, &fq, &param_server, &shared)?;
+        serve_lifecycle(&ctx, &fq, &managed)?;
         tokio::spawn(node.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?.spin());
 
         macro_rules! subscribe {
@@ -621,7 +865,6 @@ pub fn run(argv: Vec<String>) -> Result<()> {
             let (side, sh) = (side.clone(), shared.clone());
             std::thread::Builder::new().name("side-outputs".into()).spawn(move || side.run(&sh))?;
         }
-        let done_rx = spawn_inference(pipeline, Loops { shared: shared.clone(), control: control.clone(), dynamic: dyn_shared.clone() }, side.clone(), injected.clone(), &params)?;
         // Control loop: brakes within one period of the plan or an input going stale.
         {
             let (sh, ctl, dy) = (shared.clone(), control.clone(), dyn_shared.clone());
@@ -636,25 +879,35 @@ pub fn run(argv: Vec<String>) -> Result<()> {
                 }
             });
         }
-        spawn_diagnostics(diagnostics, Loops { shared: shared.clone(), control: control.clone(), dynamic: dyn_shared.clone() }, clock.clone(), param_server.clone(), &params, &fq);
-        log::info!("endfuser node `{fq}` running");
+        spawn_diagnostics(diagnostics, Loops { shared: shared.clone(), control: control.clone(), dynamic: dyn_shared.clone() }, clock.clone(), param_server.clone(), status.clone(), &params, &fq);
+        if params.autostart {
+            // Today's start: configure (the model built above, warmed up) and activate, as transitions.
+            let m = managed.clone();
+            let ok = tokio::task::spawn_blocking(move || m.change(lifecycle::transition::CONFIGURE, "") && m.change(lifecycle::transition::ACTIVATE, "")).await?;
+            if !ok {
+                bail!("autostart: {}", lock(&status.failure).clone().unwrap_or_else(|| "configure or activate failed".into()));
+            }
+            log::info!("endfuser node `{fq}` running");
+        } else {
+            log::info!("endfuser node `{fq}` unconfigured: waiting for a lifecycle manager (autostart is false)");
+        }
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         tokio::select! {
             r = tokio::signal::ctrl_c() => r?,
             _ = term.recv() => {}
         }
-        // Final brake: the gate answers only brakes from here; the control loop keeps sending them for the grace
-        // period so that reliable subscribers have it acknowledged before the participant goes.
+        // Final brake: the shutdown transition from whatever state the node is in brakes, and the control loop
+        // keeps sending brakes for the grace period so that reliable subscribers have one acknowledged before the
+        // participant goes.
         log::info!("shutting down: braking");
-        let d = lock(&dyn_shared).clone();
-        control.shut_down(&shared, &d);
-        shared.shutdown();
+        let t0 = std::time::Instant::now();
+        let m = managed.clone();
+        let finished = tokio::task::spawn_blocking(move || m.shutdown_now()).await.unwrap_or(false);
         side.stop();
-        tokio::time::sleep(SHUTDOWN_GRACE).await;
-        Ok::<_, anyhow::Error>(done_rx)
+        tokio::time::sleep(SHUTDOWN_GRACE.saturating_sub(t0.elapsed())).await;
+        Ok::<_, anyhow::Error>(finished)
     })?;
     // Leave without running libtorch's static destructors under a frame still in flight.
-    let finished = inference_done.recv_timeout(Duration::from_millis(500)).is_ok();
     log::info!("endfuser node stopped");
     if !finished {
         // SAFETY: _exit ends the process at once; nothing after this point needs to run.
@@ -665,7 +918,16 @@ pub fn run(argv: Vec<String>) -> Result<()> {
 
 fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, side: &SideOutputs, dy: &Mutex<Dynamic>, inj: &Mutex<Injected>, base: String) {
     let mut applied: Option<Dynamic> = None;
+    let mut activation = 0;
     while let Some(pf) = sh.wait_frame() {
+        if !ctl.is_active() {
+            continue; // configured but inactive: inputs are kept fresh, nothing is planned
+        }
+        let a = ctl.activations.load(std::sync::atomic::Ordering::SeqCst);
+        if a != activation {
+            pipe.reset_creep();
+            activation = a;
+        }
         sh.set_busy(true);
         let (img, cloud) = (&pf.image, &pf.cloud);
         let d = lock(dy).clone();
@@ -731,7 +993,7 @@ fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, side: &Side
                 let (speed_var, brake) = (p.uncertainty.speed_var, p.safety_brake);
                 let header = Header { stamp, frame_id: base.clone() };
                 let out = FrameOut { result: r, header, lambda: pipe.planner.cfg.lambda, lateral_arc_length: pipe.planner.cfg.lateral_arc_length, ddim_steps: pipe.sampling().ddim_steps };
-                if side.offer(out) {
+                if ctl.is_active() && side.offer(out) {
                     lock(&sh.stats).output_drops += 1;
                 }
                 let total = (sh.now() - pf.ready_at) * 1e3;

@@ -15,6 +15,8 @@ type OnChange = Box<dyn Fn(&NodeParams, &[(String, ParameterValue)]) + Send + Sy
 pub struct ParamServer {
     current: Mutex<NodeParams>,
     lock_safety: bool,
+    /// Whether `reload` parameters may change now: the node is not active (the lifecycle sets it).
+    pub reload_allowed: std::sync::atomic::AtomicBool,
     on_change: OnChange,
     pub refused: AtomicU64,
     pub accepted: AtomicU64,
@@ -24,7 +26,7 @@ impl ParamServer {
     /// `on_change` runs after each accepted request with the new parameters and the changes.
     pub fn new(params: NodeParams, on_change: OnChange) -> Self {
         let lock_safety = params.lock_safety_parameters;
-        Self { current: Mutex::new(params), lock_safety, on_change, refused: AtomicU64::new(0), accepted: AtomicU64::new(0) }
+        Self { current: Mutex::new(params), lock_safety, reload_allowed: std::sync::atomic::AtomicBool::new(false), on_change, refused: AtomicU64::new(0), accepted: AtomicU64::new(0) }
     }
 
     pub fn current(&self) -> NodeParams {
@@ -34,7 +36,7 @@ impl ParamServer {
     /// Apply every change or none. On refusal the reason names the offending parameter.
     pub fn set_all(&self, changes: &[(String, ParameterValue)]) -> Result<(), (usize, String)> {
         let mut cur = self.current.lock().unwrap_or_else(|e| e.into_inner());
-        match cur.with_changes(changes, self.lock_safety) {
+        match cur.with_changes(changes, self.lock_safety, self.reload_allowed.load(Ordering::Relaxed)) {
             Ok(next) => {
                 *cur = next;
                 self.accepted.fetch_add(1, Ordering::Relaxed);
@@ -82,7 +84,7 @@ impl ParamServer {
     }
 
     pub fn get_parameter_types(&self, req: &GetParameterTypesRequest) -> GetParameterTypesResponse {
-        GetParameterTypesResponse { values: req.names.iter().map(|n| spec(n).map(|s| s.descriptor(self.lock_safety).r#type).unwrap_or(raw::ParameterType::NOT_SET)).collect() }
+        GetParameterTypesResponse { values: req.names.iter().map(|n| spec(n).map(|s| s.descriptor(self.lock_safety, self.reload_allowed.load(Ordering::Relaxed)).r#type).unwrap_or(raw::ParameterType::NOT_SET)).collect() }
     }
 
     /// rclcpp's rules: a name matches a prefix when it equals it or continues it after a `.`; `depth` 0 is
@@ -121,7 +123,7 @@ impl ParamServer {
             floating_point_range: vec![],
             integer_range: vec![],
         };
-        DescribeParametersResponse { values: req.names.iter().map(|n| spec(n).map(|s| s.descriptor(self.lock_safety)).unwrap_or_else(|| unknown(n))).collect() }
+        DescribeParametersResponse { values: req.names.iter().map(|n| spec(n).map(|s| s.descriptor(self.lock_safety, self.reload_allowed.load(Ordering::Relaxed))).unwrap_or_else(|| unknown(n))).collect() }
     }
 }
 
@@ -186,6 +188,24 @@ mod tests {
         let p = s.current();
         assert_eq!((p.num_candidates, p.selection.as_str()), (64, "medoid"));
         assert_eq!(*seen.lock().unwrap(), vec!["num_candidates", "selection"]);
+    }
+
+    #[test]
+    fn reload_parameters_change_only_while_the_node_is_not_active() {
+        let (s, seen) = server(true);
+        let weights = || vec![("weights".to_string(), ParameterValue::String("/tmp/other.safetensors".into()))];
+        let describe = |s: &ParamServer| s.describe_parameters(&DescribeParametersRequest { names: vec!["weights".into(), "sync_slop_s".into()] }).values;
+        // Active (the server starts so): refused, read-only, and it says what to do.
+        let e = s.set_all(&weights()).unwrap_err().1;
+        assert!(e.contains("while the node is active") && e.contains("configure"), "{e}");
+        assert!(describe(&s)[0].read_only && describe(&s)[0].additional_constraints.contains("reload"));
+        // Inactive or unconfigured: taken (for the next configure), and a start-up parameter is still refused.
+        s.reload_allowed.store(true, Ordering::Relaxed);
+        assert!(s.set_all(&weights()).is_ok());
+        assert_eq!(s.current().weights, "/tmp/other.safetensors");
+        assert!(!describe(&s)[0].read_only && describe(&s)[1].read_only);
+        assert!(s.set_all(&[("sync_slop_s".into(), ParameterValue::Double(0.05))]).unwrap_err().1.contains("read-only"));
+        assert_eq!(*seen.lock().unwrap(), vec!["weights"]);
     }
 
     #[test]

@@ -82,6 +82,8 @@ pub struct NodeParams {
     pub lidar_max_points: i64,
     #[serde(rename = "limits.route_max_points")]
     pub route_max_points: i64,
+    /// Configure and activate at start-up (rclcpp's lifecycle nodes wait, unconfigured, for a manager: `false`).
+    pub autostart: bool,
     /// TEST ONLY: listen on `~/test_only/inject_fault` (std_msgs/String) for injected stalls, errors and panics.
     #[serde(rename = "test_only.fault_injection")]
     pub test_fault_injection: bool,
@@ -145,6 +147,7 @@ impl Default for NodeParams {
             camera_max_pixels: 4_194_304,
             lidar_max_points: 500_000,
             route_max_points: 100_000,
+            autostart: true,
             test_fault_injection: false,
             topic_camera: "/carla/ego_vehicle/rgb_front/image".into(),
             topic_lidar: "/carla/ego_vehicle/lidar".into(),
@@ -249,12 +252,16 @@ impl NodeParams {
 
     /// The parameters with `changes` applied, each checked against its contract, then all together; the first
     /// refusal names the parameter. Nothing is changed on error.
-    pub fn with_changes(&self, changes: &[(String, ParameterValue)], lock_safety: bool) -> Result<Self, (usize, String)> {
+    /// `reload_allowed`: the node is not active, so a `reload` parameter may change (for the next configure).
+    pub fn with_changes(&self, changes: &[(String, ParameterValue)], lock_safety: bool, reload_allowed: bool) -> Result<Self, (usize, String)> {
         let mut flat = serde_yaml::Mapping::new();
         flatten("", &serde_yaml::to_value(self).expect("NodeParams serialises"), &mut flat);
         for (i, (name, value)) in changes.iter().enumerate() {
             let s = spec(name).ok_or_else(|| (i, format!("parameter `{name}` is not declared")))?;
-            if !s.dynamic {
+            if s.reload && !reload_allowed {
+                return Err((i, format!("parameter `{name}` is read-only while the node is active: it needs a reload (deactivate, set it, then cleanup and configure)")));
+            }
+            if !s.dynamic && !s.reload {
                 return Err((i, format!("parameter `{name}` is read-only (read at start-up only)")));
             }
             if s.safety && lock_safety {
@@ -284,24 +291,29 @@ pub enum Contract {
     Strings,
 }
 
-/// One parameter's contract: `dynamic` ones may change at run time, `safety` ones only while unlocked.
+/// One parameter's contract: `dynamic` ones may change at run time, `safety` ones only while unlocked, `reload`
+/// ones (what the model is built from) only while the node is not active, taken at the next lifecycle configure.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ParamSpec {
     pub name: &'static str,
     pub contract: Contract,
     pub dynamic: bool,
     pub safety: bool,
+    pub reload: bool,
     pub description: &'static str,
 }
 
 const fn p(name: &'static str, contract: Contract, description: &'static str) -> ParamSpec {
-    ParamSpec { name, contract, dynamic: false, safety: false, description }
+    ParamSpec { name, contract, dynamic: false, safety: false, reload: false, description }
 }
 const fn dynamic(name: &'static str, contract: Contract, description: &'static str) -> ParamSpec {
-    ParamSpec { name, contract, dynamic: true, safety: false, description }
+    ParamSpec { name, contract, dynamic: true, safety: false, reload: false, description }
 }
 const fn safety(name: &'static str, contract: Contract, description: &'static str) -> ParamSpec {
-    ParamSpec { name, contract, dynamic: true, safety: true, description }
+    ParamSpec { name, contract, dynamic: true, safety: true, reload: false, description }
+}
+const fn reload(name: &'static str, contract: Contract, description: &'static str) -> ParamSpec {
+    ParamSpec { name, contract, dynamic: false, safety: false, reload: true, description }
 }
 const ANY_STR: Contract = Contract::Str { choices: &[], may_be_empty: false };
 const TOPIC: Contract = ANY_STR;
@@ -309,15 +321,15 @@ const TOPIC: Contract = ANY_STR;
 /// The one table of parameter contracts: start-up validation, run-time sets and `describe_parameters` read it.
 /// The caps keep every allocation the parameters size (N candidates × S steps, image and cloud buffers) bounded.
 pub const SPECS: &[ParamSpec] = &[
-    p("weights", ANY_STR, "safetensors weights (with the YAML sidecar beside them)"),
-    p("init_random_preset", Contract::Str { choices: &[], may_be_empty: true }, "a model preset (lite, tfpp, ...): run it with UNTRAINED seeded weights instead of `weights` (tests, demos)"),
-    p("device", ANY_STR, "cpu | cuda | cuda:N"),
-    p("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads per inference thread; 0 = all cores, shared between the two under parallel_on_cpu on a CPU"),
-    p("parallel_on_cpu", Contract::Bool, "CPU: the backbone's two branches and two halves of the candidates side by side on two inference threads (lite; tfpp runs faster without)"),
+    reload("weights", ANY_STR, "safetensors weights (with the YAML sidecar beside them)"),
+    reload("init_random_preset", Contract::Str { choices: &[], may_be_empty: true }, "a model preset (lite, tfpp, ...): run it with UNTRAINED seeded weights instead of `weights` (tests, demos)"),
+    reload("device", ANY_STR, "cpu | cuda | cuda:N"),
+    reload("torch_threads", Contract::Int { min: 0, max: 256 }, "libtorch intra-op threads per inference thread; 0 = all cores, shared between the two under parallel_on_cpu on a CPU"),
+    reload("parallel_on_cpu", Contract::Bool, "CPU: the backbone's two branches and two halves of the candidates side by side on two inference threads (lite; tfpp runs faster without)"),
     dynamic("num_candidates", Contract::Int { min: 2, max: 1024 }, "trajectory candidates N (the variance needs 2)"),
     dynamic("ddim_steps", Contract::Int { min: 1, max: 100 }, "DDIM steps S"),
     dynamic("eta", Contract::Double { min: 0.0, max: 1.0 }, "DDIM eta (0 = deterministic)"),
-    p("seed", Contract::Int { min: 0, max: i32::MAX as i64 }, "noise seed; frame i uses seed + i"),
+    reload("seed", Contract::Int { min: 0, max: i32::MAX as i64 }, "noise seed; frame i uses seed + i"),
     safety("safety_rule", Contract::Bool, "brake when the speed variance exceeds safety_lambda"),
     safety("safety_lambda", Contract::Double { min: 0.0, max: 100.0 }, "brake threshold on the speed variance, (m/s)^2"),
     dynamic("selection", Contract::Str { choices: &["random", "medoid", "mean"], may_be_empty: false }, "which candidate is followed"),
@@ -337,15 +349,16 @@ pub const SPECS: &[ParamSpec] = &[
     p("lidar.frame_id", ANY_STR, "the LiDAR frame; TF's mount of it wins over lidar.extrinsics"),
     p("camera.frame_id", ANY_STR, "the camera frame"),
     p("lidar.merge_previous_sweep", Contract::Bool, "merge the previous half sweep, moved by odometry"),
-    p("creep_after_s", Contract::Double { min: 0.0, max: 3600.0 }, "TF++ creep after standing this long (s); 0 = off"),
-    p("creep_reset_m", Contract::Double { min: 0.0, max: 1000.0 }, "metres driven before the creep clock restarts"),
-    p("creep_pinned_s", Contract::Double { min: 0.0, max: 60.0 }, "held this long (s) with the throttle on -> back off; 0 = off"),
-    p("creep_back_off_s", Contract::Double { min: 0.0, max: 10.0 }, "back-off: reverse this long (s) unless points are behind; 0 = TF++"),
+    reload("creep_after_s", Contract::Double { min: 0.0, max: 3600.0 }, "TF++ creep after standing this long (s); 0 = off"),
+    reload("creep_reset_m", Contract::Double { min: 0.0, max: 1000.0 }, "metres driven before the creep clock restarts"),
+    reload("creep_pinned_s", Contract::Double { min: 0.0, max: 60.0 }, "held this long (s) with the throttle on -> back off; 0 = off"),
+    reload("creep_back_off_s", Contract::Double { min: 0.0, max: 10.0 }, "back-off: reverse this long (s) unless points are behind; 0 = TF++"),
     p("route.min_distance", Contract::Double { min: 0.0, max: 1000.0 }, "TF++ route planner min distance (m)"),
     p("route.max_distance", Contract::Double { min: 0.0, max: 10000.0 }, "TF++ route planner max distance (m)"),
     p("limits.camera_max_pixels", Contract::Int { min: 1, max: crate::preprocess::image::MAX_IMAGE_SIDE as i64 * crate::preprocess::image::MAX_IMAGE_SIDE as i64 }, "larger images are malformed"),
     p("limits.lidar_max_points", Contract::Int { min: 1, max: crate::preprocess::lidar::MAX_POINTS as i64 }, "larger clouds are malformed"),
     p("limits.route_max_points", Contract::Int { min: 1, max: 1_000_000 }, "longer routes are malformed"),
+    p("autostart", Contract::Bool, "configure and activate at start-up; false: wait, unconfigured, for a lifecycle manager"),
     p("test_only.fault_injection", Contract::Bool, "TEST ONLY: accept injected stalls, errors and panics on ~/test_only/inject_fault"),
     p("topics.camera", TOPIC, "sensor_msgs/Image"),
     p("topics.lidar", TOPIC, "sensor_msgs/PointCloud2"),
@@ -381,10 +394,11 @@ pub fn markdown_table() -> String {
             ParameterValue::StringArray(v) => format!("{v:?}").replace('"', ""),
             other => format!("{other:?}"),
         };
-        let when = match (s.dynamic, s.safety) {
-            (false, _) => "start-up",
-            (true, false) => "dynamic",
-            (true, true) => "safety (locked by default)",
+        let when = match (s.dynamic, s.safety, s.reload) {
+            (_, _, true) => "reload (not while active)",
+            (false, _, _) => "start-up",
+            (true, false, _) => "dynamic",
+            (true, true, _) => "safety (locked by default)",
         };
         out += &format!("| `{}` | {range} | {default} | {when} | {} |\n", s.name, s.description.replace('|', "\\|"));
     }
@@ -465,7 +479,8 @@ impl ParamSpec {
     }
 
     /// `ParameterDescriptor` with the type, the range, `read_only`, and the choices as additional constraints.
-    pub fn descriptor(&self, lock_safety: bool) -> ros2_client::parameters::raw::ParameterDescriptor {
+    /// `reload_allowed`: the node is not active, so a `reload` parameter is writable now.
+    pub fn descriptor(&self, lock_safety: bool, reload_allowed: bool) -> ros2_client::parameters::raw::ParameterDescriptor {
         use ros2_client::parameters::raw::{FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType as T};
         let (ty, ints, floats, extra) = match self.contract {
             Contract::Bool => (T::BOOL, vec![], vec![], String::new()),
@@ -476,12 +491,17 @@ impl ParamSpec {
             Contract::Doubles { len } => (T::DOUBLE_ARRAY, vec![], vec![], format!("{len} finite numbers")),
             Contract::Strings => (T::STRING_ARRAY, vec![], vec![], "non-empty names".into()),
         };
+        let extra = match (self.reload, extra.is_empty()) {
+            (false, _) => extra,
+            (true, true) => "needs a reload: writable only while not active, taken at the next configure".into(),
+            (true, false) => format!("{extra}; needs a reload: writable only while not active, taken at the next configure"),
+        };
         ParameterDescriptor {
             name: self.name.into(),
             r#type: ty,
             description: self.description.into(),
             additional_constraints: extra,
-            read_only: !self.dynamic || (self.safety && lock_safety),
+            read_only: !(self.dynamic || (self.reload && reload_allowed)) || (self.safety && lock_safety),
             dynamic_typing: false,
             floating_point_range: floats,
             integer_range: ints,

@@ -180,7 +180,7 @@ pub struct Shared {
     lidar_param: nalgebra::Isometry3<f64>,
     mounts: Mutex<Mounts>,
     /// The model reads the driving command: without one it must not drive.
-    needs_command: bool,
+    needs_command: std::sync::atomic::AtomicBool,
 }
 
 /// Where the sensors' mounts came from, for the diagnostics.
@@ -273,14 +273,23 @@ impl Shared {
                 nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(iso.translation.vector.cast::<f64>()), iso.rotation.cast::<f64>())
             },
             mounts: Mutex::default(),
-            needs_command: false,
+            needs_command: std::sync::atomic::AtomicBool::new(false),
         }
     }
 
     /// Make the driving command a required input (a model with `use_discrete_command`).
-    pub fn requiring_command(mut self, on: bool) -> Self {
-        self.needs_command = on;
+    pub fn requiring_command(self, on: bool) -> Self {
+        self.set_requiring_command(on);
         self
+    }
+
+    /// The same for a model loaded later (a lifecycle configure).
+    pub fn set_requiring_command(&self, on: bool) {
+        self.needs_command.store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    fn needs_command(&self) -> bool {
+        self.needs_command.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// `~/command`: a CARLA road-option code; any other value is malformed and changes nothing.
@@ -539,9 +548,16 @@ impl Shared {
         *lock(&self.activity)
     }
 
+    /// End the inference thread's wait: `wait_frame` answers `None` until [`Shared::start_inference`].
     pub fn shutdown(&self) {
         lock(&self.slot).1 = true;
         self.ready.notify_all();
+    }
+
+    /// Open the frame slot to a new inference thread (a lifecycle configure after a cleanup).
+    pub fn start_inference(&self) {
+        *lock(&self.slot) = (None, false);
+        *lock(&self.activity) = InferenceActivity::default();
     }
 
     pub fn on_target(&self, m: PointStamped) {
@@ -640,7 +656,7 @@ impl Shared {
             let w = route_target(&mut i.route, |w| *w, [p.x, p.y], self.route_min, self.route_max)?;
             Some(to_vehicle(w, p))
         });
-        let command = if self.needs_command { i.command.map(|c| c.0) } else { Some(RoadOption::LaneFollow) };
+        let command = if self.needs_command() { i.command.map(|c| c.0) } else { Some(RoadOption::LaneFollow) };
         (target, i.speed.map(|s| s.0), pose, command)
     }
 
@@ -669,7 +685,7 @@ impl Shared {
         if !tp_fresh && !route_ok {
             v.push("target_point");
         }
-        if self.needs_command && i.command.is_none() {
+        if self.needs_command() && i.command.is_none() {
             v.push("command");
         }
         v
@@ -725,7 +741,7 @@ impl Shared {
                 ("odometry_age_s".into(), age(i.pose.map(|p| p.1))),
                 ("pose_source".into(), i.pose_source.unwrap_or("none").to_string()),
                 ("route_points".into(), i.route.len().to_string()),
-                ("command".into(), match (self.needs_command, i.command) {
+                ("command".into(), match (self.needs_command(), i.command) {
                     (false, _) => "unused".into(),
                     (true, None) => "none".into(),
                     (true, Some((c, t))) => format!("{} ({:.3} s ago)", c.name(), now - t),
@@ -752,7 +768,13 @@ impl Shared {
             Stutter::Planner => format!(": the planner is slow (pipeline p95 {:.0} ms for a {:.0} ms period)", pipeline_p95.unwrap_or(0.0), 1e3 / expected_hz),
             _ => String::new(),
         };
-        let (lvl, msg) = if let Some(f) = &s.fault {
+        let (lvl, msg) = if c.lifecycle != "active" {
+            // Not planning on purpose (a lifecycle manager's choice), unless a transition failed.
+            match c.lifecycle_failure {
+                Some(why) => (DiagnosticStatus::ERROR, format!("{}: not planning; the last transition failed: {why}", c.lifecycle)),
+                None => (DiagnosticStatus::WARN, format!("{}: not planning (lifecycle)", c.lifecycle)),
+            }
+        } else if let Some(f) = &s.fault {
             (DiagnosticStatus::ERROR, format!("braking: {f}"))
         } else if s.last_error.is_some() {
             (DiagnosticStatus::ERROR, format!("model failure: {}", s.last_error.as_deref().unwrap_or("")))
@@ -769,6 +791,8 @@ impl Shared {
             message: msg,
             hardware_id: hw.into(),
             values: vec![
+                kv("lifecycle_state", c.lifecycle.into()),
+                kv("lifecycle_last_failure", c.lifecycle_failure.unwrap_or("").into()),
                 kv("device", device.into()),
                 kv("latency_ms", format!("{:.2}", s.last_latency_ms)),
                 kv("rate_hz", format!("{rate:.1}")),
@@ -863,6 +887,9 @@ pub struct DiagContext<'a> {
     pub plan_age_s: Option<f64>,
     pub params_accepted: u64,
     pub params_refused: u64,
+    /// The lifecycle state's label, and why the last transition failed (a configure on a bad weights file).
+    pub lifecycle: &'a str,
+    pub lifecycle_failure: Option<&'a str>,
 }
 
 /// Percentile of a window of values, as a string ("n/a" when empty).
@@ -1050,7 +1077,7 @@ mod tests {
         assert_eq!(sh.stats.lock().unwrap().malformed.get("command"), Some(&4));
         sh.on_command(Int8 { data: -1 });
         assert_eq!(sh.guidance().3, Some(RoadOption::Void));
-        let ctx = DiagContext { node: "n", hw: "cpu", device: "cpu", expected_hz: 20.0, input_timeout_s: 0.5, plan_timeout_s: 0.2, lambda: None, plan_age_s: None, params_accepted: 0, params_refused: 0 };
+        let ctx = DiagContext { node: "n", hw: "cpu", device: "cpu", expected_hz: 20.0, input_timeout_s: 0.5, plan_timeout_s: 0.2, lambda: None, plan_age_s: None, params_accepted: 0, params_refused: 0, lifecycle: "active", lifecycle_failure: None };
         let diag = format!("{:?}", sh.diagnostics(&ctx));
         assert!(diag.contains("void ("), "{diag}");
     }
