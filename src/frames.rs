@@ -90,6 +90,12 @@ pub fn ros_xyz_to_carla_f64(p: [f64; 3]) -> [f64; 3] {
     [p[0], -p[1], p[2]]
 }
 
+/// CARLA (x, y, z) → REP-103, in f64; `const`, for rig constants.
+#[inline]
+pub const fn carla_xyz_to_ros_f64(p: [f64; 3]) -> [f64; 3] {
+    [p[0], -p[1], p[2]]
+}
+
 /// Yaw / heading angles flip sign between the frames, REP-103 → CARLA.
 pub fn yaw_ros_to_carla(yaw: f64) -> f64 {
     -yaw

@@ -21,6 +21,7 @@ const TYPES: &[&str] = &[
     "endfuser_msgs/msg/TrajectoryCandidates",
     "geometry_msgs/msg/PointStamped",
     "geometry_msgs/msg/Twist",
+    "lifecycle_msgs/msg/TransitionEvent",
     "nav_msgs/msg/Odometry",
     "nav_msgs/msg/Path",
     "rcl_interfaces/msg/Log",

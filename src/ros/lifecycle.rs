@@ -5,6 +5,7 @@
 //! graph with rclpy's `LifecycleNode`'s), and the same two events per transition (primary → transition state, then
 //! transition state → primary).
 use serde::{Deserialize, Serialize};
+use std::sync::Mutex;
 
 /// lifecycle_msgs/msg/State ids.
 pub mod state {
@@ -234,6 +235,13 @@ impl Machine {
     pub fn shutdown_id(&self) -> Option<u8> {
         GRAPH.iter().find(|t| t.1 == "shutdown" && t.2 == self.current).map(|t| t.0)
     }
+}
+
+/// The lifecycle state as the diagnostics and the parameter server see it.
+#[derive(Default)]
+pub struct LifecycleStatus {
+    pub state: std::sync::atomic::AtomicU8,
+    pub failure: Mutex<Option<String>>,
 }
 
 #[cfg(test)]

@@ -1,6 +1,14 @@
-//! ROS 2 I/O: message structs matching `msg/` and the ROS interfaces, `--ros-args` and params files, node state
-//! (sync, latest-wins slot, counters) and the node itself.
+//! ROS 2 I/O: message structs matching `msg/` and the ROS interfaces, `--ros-args` and params files, and the node,
+//! one module per stage of a frame's path: `state` (input checks, pairing, the frame slot), `inference`, `control`,
+//! `outputs`, `diagnostics`, with `managed` (the lifecycle) and `node` (the wiring) above them.
 pub mod args;
+mod clock;
+mod control;
+mod diagnostics;
+mod inference;
+mod managed;
+mod outputs;
+mod qos;
 pub mod fuzz;
 pub mod lifecycle;
 pub mod logging;

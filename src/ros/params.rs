@@ -1,6 +1,7 @@
 //! Node parameters: defaults in code, then ROS 2 params files (`<node>:` or `/**:` → `ros__parameters:`), then
 //! `-p name:=value` overrides. Nested YAML maps become dotted names (`topics.camera`), as in ROS 2.
 use super::args::RosArgs;
+use crate::planning::Selection;
 use ros2_client::ParameterValue;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -538,6 +539,36 @@ fn from_ros_value(v: &ParameterValue) -> serde_yaml::Value {
         ParameterValue::IntegerArray(a) => Y::Sequence(a.iter().map(|x| Y::from(*x)).collect()),
         ParameterValue::DoubleArray(a) => Y::Sequence(a.iter().map(|x| Y::from(*x)).collect()),
         ParameterValue::StringArray(a) => Y::Sequence(a.iter().map(|x| Y::String(x.clone())).collect()),
+    }
+}
+
+/// Parameters that can change at run time; the inference thread applies them between frames, the control loop
+/// reads the timeouts every period.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dynamic {
+    pub safety_rule: bool,
+    pub safety_lambda: f64,
+    pub selection: Selection,
+    pub num_candidates: i64,
+    pub ddim_steps: i64,
+    pub eta: f64,
+    pub input_timeout_s: f64,
+    pub plan_timeout_s: f64,
+}
+
+impl Dynamic {
+    /// From parameters that passed their contracts (so `selection` parses).
+    pub fn from_params(p: &NodeParams) -> Self {
+        Self {
+            safety_rule: p.safety_rule,
+            safety_lambda: p.safety_lambda,
+            selection: p.selection.parse().unwrap_or(Selection::Random),
+            num_candidates: p.num_candidates,
+            ddim_steps: p.ddim_steps,
+            eta: p.eta,
+            input_timeout_s: p.input_timeout_s,
+            plan_timeout_s: p.plan_timeout_s,
+        }
     }
 }
 
