@@ -11,7 +11,7 @@
 //! `back_off_throttle` (carla_msgs' `reverse`), unless LiDAR points fill the mirrored box behind it. It steers away
 //! from the target point's side, so that the nose swings towards it, as a driver makes a three-point turn. Then the
 //! planner has room to steer round what it hit.
-use super::VehicleControl;
+use super::pid::VehicleControl;
 use serde::{Deserialize, Serialize};
 
 /// TF++'s standing-still speed (m/s): its stuck detector counts the ticks below it.
@@ -58,16 +58,6 @@ impl CreepConfig {
     pub fn tfpp(stuck_s: f64) -> Self {
         Self { pinned_s: 0.0, back_off_s: 0.0, ..Self::after(stuck_s) }
     }
-}
-
-/// TF++'s creep safety box in `base_link` (x ∈ (2.45, 4.95), |y| < 0.85, z ∈ (0.5, 1.5)): a point here cancels a creep.
-pub fn in_safety_box(x: f32, y: f32, z: f32) -> bool {
-    x > 2.45 && x < 4.95 && y.abs() < 0.85 && z > 0.5 && z < 1.5
-}
-
-/// The safety box mirrored behind the rear bumper: a point here stops a back-off.
-pub fn in_rear_box(x: f32, y: f32, z: f32) -> bool {
-    in_safety_box(-x, y, z)
 }
 
 /// What the creep rule did to this frame's control.
@@ -255,8 +245,6 @@ mod tests {
         let mut u = braking();
         assert!(!creeps(&mut c, 155.6, 0.0, AHEAD, &mut u), "points in the safety box stop it");
         assert_eq!(u, braking());
-        assert!(in_safety_box(3.0, 0.5, 1.0) && !in_safety_box(3.0, 1.0, 1.0) && !in_safety_box(6.0, 0.0, 1.0) && !in_safety_box(3.0, 0.0, 0.2));
-        assert!(in_rear_box(-3.0, 0.5, 1.0) && !in_rear_box(3.0, 0.5, 1.0) && !in_rear_box(-6.0, 0.0, 1.0));
         let mut off = Creep::new(CreepConfig { enabled: false, ..Default::default() });
         assert_eq!(off.apply(0.0, 0.0, CLEAR, &mut pushing()), Override::None);
         assert_eq!(off.apply(1000.0, 0.0, CLEAR, &mut pushing()), Override::None);

@@ -1,5 +1,5 @@
 //! TF++ WP's PID controller (`LidarCenterNet.control_pid`, `t_u.PIDController`), constants from `tfpp.md` §6.
-use super::{aim_index, AimRule, Trajectory};
+use super::trajectory::{aim_index, AimRule, Trajectory};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 

@@ -1,6 +1,6 @@
 //! Uncertainty measures over the candidate set: the paper's σ²_s and σ²_y, plus its stated future work
 //! (speed entropy, number of speed modes, and a lateral measure that does not depend on speed).
-use super::{sample_variance, PlanningConfig, Trajectory};
+use super::trajectory::{sample_variance, Trajectory};
 use serde::Serialize;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -22,13 +22,13 @@ pub struct Uncertainty {
 }
 
 impl Uncertainty {
-    pub fn compute(cands: &[Trajectory], speeds: &[f64], yaws: &[f64], cfg: &PlanningConfig) -> Self {
-        let bearings: Vec<f64> = cands.iter().filter_map(|t| bearing_at_arc_length(t, cfg.lateral_arc_length)).collect();
+    pub fn compute(cands: &[Trajectory], speeds: &[f64], yaws: &[f64], lateral_arc_length: f64, entropy_bin_width: f64) -> Self {
+        let bearings: Vec<f64> = cands.iter().filter_map(|t| bearing_at_arc_length(t, lateral_arc_length)).collect();
         Self {
             speed_var: sample_variance(speeds),
             yaw_var: sample_variance(yaws),
             speed_mean: speeds.iter().sum::<f64>() / speeds.len().max(1) as f64,
-            speed_entropy: histogram_entropy(speeds, cfg.entropy_bin_width),
+            speed_entropy: histogram_entropy(speeds, entropy_bin_width),
             speed_modes: kde_modes(speeds),
             lateral_var: sample_variance(&bearings),
             lateral_count: bearings.len(),

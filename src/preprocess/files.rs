@@ -1,7 +1,7 @@
 //! Point clouds from files, for `endfuser infer`: KITTI `.bin` (4 × float32 per point), `.npy` (N × ≥3, float32 or
 //! float64, C order) and `.pcd` (ascii or binary). Each comes back as packed little-endian xyz float32, which then
 //! goes through the same [`super::lidar`] decoder as a PointCloud2.
-use super::PreprocessError;
+use super::error::PreprocessError;
 use std::path::Path;
 
 fn err(path: &Path, msg: impl std::fmt::Display) -> PreprocessError {

@@ -1,5 +1,5 @@
 //! Camera image → RGB CHW, from any `sensor_msgs/Image`-like buffer (8-bit encodings, any row padding).
-use super::PreprocessError;
+use super::error::PreprocessError;
 use std::str::FromStr;
 use tch::{Kind, Tensor};
 

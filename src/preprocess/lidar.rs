@@ -3,7 +3,7 @@
 //! Steps: decode x/y/z from any PointCloud2-like layout → sensor frame to REP-103 `base_link` with the configured
 //! extrinsics → (optionally) merge the previous half sweep, moved into the current ego pose → convert to the CARLA
 //! ego frame (the one frame conversion) → 256 × 256 histogram of points above 0.2 m, clipped at 5, divided by 5.
-use super::PreprocessError;
+use super::error::PreprocessError;
 use crate::frames::{ros_to_carla_point, PointCarla};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -192,10 +192,10 @@ pub struct CloudStats {
     pub merged_previous: usize,
     /// Points counted in the histogram (inside the grid, above the split height).
     pub binned: usize,
-    /// Points of this sweep in TF++'s creep safety box ahead of the bumper ([`crate::planning::creep::in_safety_box`]).
+    /// Points of this sweep in TF++'s creep safety box ahead of the bumper ([`in_safety_box`]).
     pub safety_box: usize,
     /// Points of this sweep and the previous one in the box mirrored behind the rear bumper
-    /// ([`crate::planning::creep::in_rear_box`]): both halves, since either may be the one that looks back.
+    /// ([`in_rear_box`]): both halves, since either may be the one that looks back.
     pub rear_box: usize,
 }
 
@@ -283,8 +283,8 @@ impl LidarPreprocessor {
                 }
             };
             self.current.iter().for_each(&mut add);
-            stats.safety_box = self.current.iter().filter(|p| crate::planning::creep::in_safety_box(p.x, p.y, p.z)).count();
-            stats.rear_box = self.current.iter().chain(&self.previous).filter(|p| crate::planning::creep::in_rear_box(p.x, p.y, p.z)).count();
+            stats.safety_box = self.current.iter().filter(|p| in_safety_box(p.x, p.y, p.z)).count();
+            stats.rear_box = self.current.iter().chain(&self.previous).filter(|p| in_rear_box(p.x, p.y, p.z)).count();
             if merge {
                 if let (Some(prev_pose), Some(now)) = (self.previous_pose, pose) {
                     // p_now = T_now⁻¹ · T_prev · p_prev (exact rigid motion between the two ego poses).
@@ -322,9 +322,26 @@ pub fn pack_xyzi(points: &[[f32; 4]]) -> Vec<u8> {
     points.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect()
 }
 
+/// TF++'s creep safety box in `base_link` (x ∈ (2.45, 4.95), |y| < 0.85, z ∈ (0.5, 1.5)): a point here cancels TF++'s creep
+/// (the counts go to the planner in [`CloudStats`]).
+pub fn in_safety_box(x: f32, y: f32, z: f32) -> bool {
+    x > 2.45 && x < 4.95 && y.abs() < 0.85 && z > 0.5 && z < 1.5
+}
+
+/// The safety box mirrored behind the rear bumper: a point here stops a back-off.
+pub fn in_rear_box(x: f32, y: f32, z: f32) -> bool {
+    in_safety_box(-x, y, z)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_creep_boxes_by_hand() {
+        assert!(in_safety_box(3.0, 0.5, 1.0) && !in_safety_box(3.0, 1.0, 1.0) && !in_safety_box(6.0, 0.0, 1.0) && !in_safety_box(3.0, 0.0, 0.2));
+        assert!(in_rear_box(-3.0, 0.5, 1.0) && !in_rear_box(3.0, 0.5, 1.0) && !in_rear_box(-6.0, 0.0, 1.0));
+    }
 
     fn cloud_f32(points: &[[f32; 3]]) -> Vec<u8> {
         points.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect()
