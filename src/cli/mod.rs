@@ -45,6 +45,8 @@ enum Cmd {
         #[arg(default_value = "lite")]
         preset: String,
     },
+    /// The node's topics (name, type, QoS, direction) as JSON, from the table the node is wired from.
+    Topics,
     /// Write the generated static test scene (camera PNG + KITTI .bin point cloud).
     Scene {
         #[arg(long, default_value = "results/scene")]
@@ -68,6 +70,10 @@ pub fn run(cli: Cli) -> Result<()> {
         Cmd::Node { args } => endfuser::ros::node::run(args),
         Cmd::Samples(a) => samples::run(a),
         Cmd::Config { preset } => config::run(&preset),
+        Cmd::Topics => {
+            println!("{}", serde_json::to_string_pretty(endfuser::ros::topics::TOPICS)?);
+            Ok(())
+        }
     }
 }
 

@@ -13,6 +13,7 @@ pub mod fuzz;
 pub mod lifecycle;
 pub mod logging;
 pub mod tf;
+pub mod topics;
 pub mod type_hash;
 pub mod msgs;
 pub mod node;

@@ -13,6 +13,7 @@ use super::inference::*;
 use super::managed::*;
 use super::outputs::*;
 use super::qos::*;
+use super::topics;
 use super::args::{resolve_topic, unused_remaps, RosArgs};
 use super::logging::{self, LogLevels};
 use super::msgs::*;
@@ -24,8 +25,7 @@ use super::state::{lock, Shared};
 use anyhow::{bail, Context as _, Result};
 use futures::StreamExt;
 use ros2_client::dds::{Context, Node, Publisher};
-use ros2_client::qos::Durability;
-use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions, QosProfile};
+use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -154,24 +154,26 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let opts = NodeOptions::new().enable_rosout(false).start_parameter_services(false);
     let mut node = ctx.new_node(NodeName::new(&namespace, &node_name).map_err(|e| anyhow::anyhow!("node name: {e:?}"))?, opts).map_err(|e| anyhow::anyhow!("creating node: {e:?}"))?;
     if !ros.disable_rosout {
-        let t = node.create_topic(&Name::parse("/rosout").map_err(|e| anyhow::anyhow!("{e:?}"))?, MessageTypeName::new("rcl_interfaces", "Log"), &logging::ROSOUT_QOS)?;
+        let r = topics::spec("rosout");
+        let t = node.create_topic(&Name::parse(r.name).map_err(|e| anyhow::anyhow!("{e:?}"))?, MessageTypeName::new(r.package, r.type_name), &profile(r.qos))?;
         logging::attach_rosout(node.create_publisher(&t, None)?, logging::logger_name(&namespace, &node_name));
     }
     let names = std::cell::RefCell::new(Vec::<String>::new());
-    let topic = |node: &Node, name: &str, pkg: &str, ty: &str, qos: &QosProfile| -> Result<ros2_client::dds::rustdds::Topic> {
-        names.borrow_mut().push(name.to_string());
-        let full = resolve_topic(name, &namespace, &node_name, &ros.remaps);
+    // Every topic from the one table (ros::topics): its name (or the parameter's), type and QoS.
+    let topic = |node: &Node, key: &str| -> Result<ros2_client::dds::rustdds::Topic> {
+        let s = topics::spec(key);
+        let name = s.name_with(&params);
+        names.borrow_mut().push(name.clone());
+        let full = resolve_topic(&name, &namespace, &node_name, &ros.remaps);
         let n = Name::parse(&full).map_err(|e| anyhow::anyhow!("topic `{full}`: {e:?}"))?;
-        log::info!("{name} → {full} ({pkg}/{ty})");
-        Ok(node.create_topic(&n, MessageTypeName::new(pkg, ty), qos)?)
+        log::info!("{name} → {full} ({}/{})", s.package, s.type_name);
+        Ok(node.create_topic(&n, MessageTypeName::new(s.package, s.type_name), &profile(s.qos))?)
     };
-    let latched = reliable(1).durability(Durability::TransientLocal);
-    let out_qos = reliable(10);
     let clock = Arc::new(NodeClock { sim: params.use_sim_time, sim_ns: Default::default() });
     let control = Arc::new(ControlOut {
         gate: Mutex::new(Gate::default()),
-        vehicle_control: node.create_publisher(&topic(&node, &params.topic_control, "carla_msgs", "CarlaEgoVehicleControl", &CONTROL_QOS)?, None)?,
-        cmd_vel: node.create_publisher(&topic(&node, "~/cmd_vel", "geometry_msgs", "Twist", &CONTROL_QOS)?, None)?,
+        vehicle_control: node.create_publisher(&topic(&node, "control")?, None)?,
+        cmd_vel: node.create_publisher(&topic(&node, "cmd_vel")?, None)?,
         base: params.base_frame.clone(),
         clock: clock.clone(),
         active: Default::default(),
@@ -179,33 +181,33 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         brake_until: Mutex::new(None),
     });
     let side = Arc::new(SideOutputs {
-        candidates: node.create_publisher(&topic(&node, "~/candidates", "endfuser_msgs", "TrajectoryCandidates", &out_qos)?, None)?,
-        trajectory: node.create_publisher(&topic(&node, "~/trajectory", "nav_msgs", "Path", &out_qos)?, None)?,
-        speed_variance: node.create_publisher(&topic(&node, "~/speed_variance", "std_msgs", "Float32", &out_qos)?, None)?,
-        markers: node.create_publisher(&topic(&node, "~/markers", "visualization_msgs", "MarkerArray", &out_qos)?, None)?,
+        candidates: node.create_publisher(&topic(&node, "candidates")?, None)?,
+        trajectory: node.create_publisher(&topic(&node, "trajectory")?, None)?,
+        speed_variance: node.create_publisher(&topic(&node, "speed_variance")?, None)?,
+        markers: node.create_publisher(&topic(&node, "markers")?, None)?,
         slot: Mutex::new((None, false)),
         ready: std::sync::Condvar::new(),
     });
-    let diagnostics: Publisher<DiagnosticArray> = node.create_publisher(&topic(&node, "/diagnostics", "diagnostic_msgs", "DiagnosticArray", &out_qos)?, None)?;
-    let transition_events = node.create_publisher(&topic(&node, "~/transition_event", "lifecycle_msgs", "TransitionEvent", &reliable(10))?, None)?;
-    let cam_sub = node.create_subscription::<Image>(&topic(&node, &params.topic_camera, "sensor_msgs", "Image", &SENSOR_QOS)?, None)?;
-    let lidar_sub = node.create_subscription::<PointCloud2>(&topic(&node, &params.topic_lidar, "sensor_msgs", "PointCloud2", &SENSOR_QOS)?, None)?;
-    let tp_sub = node.create_subscription::<PointStamped>(&topic(&node, &params.topic_target_point, "geometry_msgs", "PointStamped", &reliable(5))?, None)?;
-    let route_sub = node.create_subscription::<Path>(&topic(&node, &params.topic_route, "nav_msgs", "Path", &latched)?, None)?;
-    let speed_sub = node.create_subscription::<Float32>(&topic(&node, &params.topic_speed, "std_msgs", "Float32", &SENSOR_QOS)?, None)?;
+    let diagnostics: Publisher<DiagnosticArray> = node.create_publisher(&topic(&node, "diagnostics")?, None)?;
+    let transition_events = node.create_publisher(&topic(&node, "transition_event")?, None)?;
+    let cam_sub = node.create_subscription::<Image>(&topic(&node, "camera")?, None)?;
+    let lidar_sub = node.create_subscription::<PointCloud2>(&topic(&node, "lidar")?, None)?;
+    let tp_sub = node.create_subscription::<PointStamped>(&topic(&node, "target_point")?, None)?;
+    let route_sub = node.create_subscription::<Path>(&topic(&node, "route")?, None)?;
+    let speed_sub = node.create_subscription::<Float32>(&topic(&node, "speed")?, None)?;
     // Latched like the route: a route follower publishes the command when it changes.
     let command_sub = if pipeline_uses_command {
-        Some(node.create_subscription::<Int8>(&topic(&node, &params.topic_command, "std_msgs", "Int8", &latched)?, None)?)
+        Some(node.create_subscription::<Int8>(&topic(&node, "command")?, None)?)
     } else {
         None
     };
-    let clock_sub = node.create_subscription::<Clock>(&topic(&node, "/clock", "rosgraph_msgs", "Clock", &SENSOR_QOS)?, None)?;
-    let odom_sub = node.create_subscription::<Odometry>(&topic(&node, &params.topic_odometry, "nav_msgs", "Odometry", &SENSOR_QOS)?, None)?;
+    let clock_sub = node.create_subscription::<Clock>(&topic(&node, "clock")?, None)?;
+    let odom_sub = node.create_subscription::<Odometry>(&topic(&node, "odometry")?, None)?;
     // tf2's QoS: /tf reliable keep-last 100; /tf_static reliable, transient local (latched mounts).
-    let tf_sub = node.create_subscription::<TFMessage>(&topic(&node, "/tf", "tf2_msgs", "TFMessage", &reliable(100))?, None)?;
-    let tf_static_sub = node.create_subscription::<TFMessage>(&topic(&node, "/tf_static", "tf2_msgs", "TFMessage", &reliable(100).durability(Durability::TransientLocal))?, None)?;
+    let tf_sub = node.create_subscription::<TFMessage>(&topic(&node, "tf")?, None)?;
+    let tf_static_sub = node.create_subscription::<TFMessage>(&topic(&node, "tf_static")?, None)?;
     let inject_sub = if params.test_fault_injection {
-        Some(node.create_subscription::<StringMsg>(&topic(&node, "~/test_only/inject_fault", "std_msgs", "String", &reliable(10))?, None)?)
+        Some(node.create_subscription::<StringMsg>(&topic(&node, "inject_fault")?, None)?)
     } else {
         None
     };

@@ -1,5 +1,6 @@
 //! The node's QoS profiles: sensor subscriptions, the control output, and reliable outputs and services.
-use ros2_client::qos::{History, Reliability, WhenFull};
+use super::topics::QosKind;
+use ros2_client::qos::{Durability, History, Reliability, WhenFull};
 use ros2_client::QosProfile;
 use std::time::Duration;
 
@@ -15,4 +16,17 @@ pub(super) const CONTROL_QOS: QosProfile = QosProfile::publisher_default()
 
 pub(super) fn reliable(depth: usize) -> QosProfile {
     QosProfile::publisher_default().reliability(Reliability::Reliable { when_full: WhenFull::Wait(Duration::from_millis(20)) }).history(History::KeepLast { depth })
+}
+
+/// The profile of a [`QosKind`] from the topic table.
+pub(super) fn profile(k: QosKind) -> QosProfile {
+    match k {
+        QosKind::Sensor => SENSOR_QOS,
+        QosKind::Control => CONTROL_QOS,
+        QosKind::Reliable(n) => reliable(n),
+        QosKind::Latched => reliable(1).durability(Durability::TransientLocal),
+        QosKind::LatchedDepth(n) => reliable(n).durability(Durability::TransientLocal),
+        QosKind::Rosout => super::logging::ROSOUT_QOS,
+        QosKind::ParameterEvents => reliable(1000),
+    }
 }

@@ -25,9 +25,10 @@ def main():
         rclpy.spin_once(node, timeout_sec=0.2)
     topics = dict(node.get_topic_names_and_types())
     qos = {}
-    for t in ("/carla/ego_vehicle/vehicle_control_cmd", "/endfuser/candidates", "/rosout"):
+    for t in topics:
         info = [i for i in node.get_publishers_info_by_topic(t) if i.node_name == "endfuser"]
-        qos[t] = [{"reliability": i.qos_profile.reliability.name, "durability": i.qos_profile.durability.name} for i in info]
+        if info:
+            qos[t] = [{"reliability": i.qos_profile.reliability.name, "durability": i.qos_profile.durability.name} for i in info]
     print(json.dumps({
         "nodes": node.get_node_names_and_namespaces(),
         "topics": {k: list(v) for k, v in topics.items()},

@@ -139,18 +139,16 @@ def test_graph_qos_rosout_and_diagnostics_as_rclpy_reports_them(tmp_path):
     # The node's own log filter (the other tests set RUST_LOG=warn), so that its INFO records reach /rosout.
     g = probe_against_node("rclpy_graph.py", "30", env={"RUST_LOG": None})
     assert ["endfuser", "/"] in g["nodes"], g["nodes"]
-    want = {
-        "/carla/ego_vehicle/vehicle_control_cmd": "carla_msgs/msg/CarlaEgoVehicleControl",
-        "/endfuser/candidates": "endfuser_msgs/msg/TrajectoryCandidates",
-        "/endfuser/cmd_vel": "geometry_msgs/msg/Twist",
-        "/endfuser/speed_variance": "std_msgs/msg/Float32",
-        "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-        "/rosout": "rcl_interfaces/msg/Log",
-        "/carla/ego_vehicle/rgb_front/image": "sensor_msgs/msg/Image",
-        "/carla/ego_vehicle/lidar": "sensor_msgs/msg/PointCloud2",
-    }
-    for topic, ty in want.items():
+    # The node's topic table (ros::topics, which the node is wired from), as `endfuser topics` prints it.
+    table = json.loads(subprocess.run([str(rp.ROOT / "target" / "release" / "endfuser"), "topics"], capture_output=True, text=True, check=True).stdout)
+    for s in table:
+        if s["conditional"]:
+            continue
+        topic = s["name"].replace("~/", "/endfuser/")
+        ty = f"{s['package']}/msg/{s['type_name']}"
         assert ty in g["topics"].get(topic, []), f"{topic}: {g['topics'].get(topic)}"
+        if s["direction"] == "out" and s["qos"] not in ("parameter_events", "rosout"):
+            assert g["qos"].get(topic) and all(q["reliability"] == "RELIABLE" for q in g["qos"][topic]), (topic, g["qos"].get(topic))
     # The control is reliable; /rosout has rcl's QoS, reliable and transient local.
     assert g["qos"]["/carla/ego_vehicle/vehicle_control_cmd"] and all(q["reliability"] == "RELIABLE" for q in g["qos"]["/carla/ego_vehicle/vehicle_control_cmd"]), g["qos"]
     assert {"reliability": "RELIABLE", "durability": "TRANSIENT_LOCAL"} in g["qos"]["/rosout"], g["qos"]
