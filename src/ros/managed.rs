@@ -11,7 +11,6 @@ use super::lifecycle;
 use super::state::{lock, Shared};
 use crate::pipeline::Pipeline;
 use anyhow::Result;
-use futures::StreamExt;
 use ros2_client::dds::{Context, Publisher};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -150,38 +149,15 @@ impl Managed {
 /// DDS tasks (a configure loads a model) and is answered when it has ended, as rclcpp answers.
 pub(super) fn serve_lifecycle(ctx: &Context, fq: &str, m: &Arc<Managed>) -> Result<()> {
     use lifecycle::*;
-    pub(super) fn serve_one<Req, Resp>(ctx: &Context, fq: &str, name: &str, ty: &str, m: Arc<Managed>, f: fn(&Managed, Req) -> Resp) -> Result<()>
+    fn serve_one<Req, Resp>(ctx: &Context, fq: &str, name: &str, ty: &str, m: Arc<Managed>, f: fn(&Managed, Req) -> Resp) -> Result<()>
     where
         Req: serde::de::DeserializeOwned + Send + 'static,
         Resp: serde::Serialize + Send + Sync + 'static,
     {
         let qos: ros2_client::dds::rustdds::QosPolicies = (&reliable(10)).into();
-        let super::services::RawServer { requests, replies } = super::services::RawServer::new(&ctx.domain_participant(), fq, name, "lifecycle_msgs", ty, &qos)?;
-        let replies = Arc::new(replies);
-        tokio::spawn(async move {
-            let mut st = std::pin::pin!(requests.async_sample_stream());
-            while let Some(r) = st.next().await {
-                let sample = match r {
-                    Ok(s) => s,
-                    Err(e) => {
-                        m.shared.undecodable("lifecycle_services", &format!("{e:?}"));
-                        continue;
-                    }
-                };
-                let info = sample.sample_info();
-                match super::services::decode_request::<Req>(sample.value(), info.related_sample_identity(), info.sample_identity()) {
-                    Ok((format, req)) => {
-                        let (m, replies) = (m.clone(), replies.clone());
-                        tokio::task::spawn_blocking(move || {
-                            if let Err(e) = super::services::reply(&replies, format, &f(&m, req)) {
-                                log::warn!("lifecycle service reply: {e}");
-                            }
-                        });
-                    }
-                    Err(e) => m.shared.undecodable("lifecycle_services", &e.to_string()),
-                }
-            }
-        });
+        let sh = m.shared.clone();
+        let undecodable = move |why: &str| sh.undecodable("lifecycle_services", why);
+        super::services::spawn_server(&ctx.domain_participant(), (fq, name, "lifecycle_msgs", ty), &qos, super::services::Handler::Blocking, undecodable, move |r| f(&m, r))?;
         Ok(())
     }
     serve_one::<ChangeStateRequest, ChangeStateResponse>(ctx, fq, "change_state", "ChangeState", m.clone(), |m, r| ChangeStateResponse { success: m.change(r.transition.id, &r.transition.label) })?;

@@ -57,28 +57,8 @@ where
     Resp: serde::Serialize + Send + Sync + 'static,
 {
     let qos: ros2_client::dds::rustdds::QosPolicies = (&reliable(10)).into();
-    let super::services::RawServer { requests, replies } = super::services::RawServer::new(&ctx.domain_participant(), fq, name, "rcl_interfaces", ty, &qos)?;
-    tokio::spawn(async move {
-        let mut st = std::pin::pin!(requests.async_sample_stream());
-        while let Some(r) = st.next().await {
-            let sample = match r {
-                Ok(s) => s,
-                Err(e) => {
-                    sh.undecodable("parameter_services", &format!("{e:?}"));
-                    continue;
-                }
-            };
-            let info = sample.sample_info();
-            match super::services::decode_request::<Req>(sample.value(), info.related_sample_identity(), info.sample_identity()) {
-                Ok((format, req)) => {
-                    if let Err(e) = super::services::reply(&replies, format, &f(&ps, req)) {
-                        log::warn!("parameter service reply: {e}");
-                    }
-                }
-                Err(e) => sh.undecodable("parameter_services", &e.to_string()),
-            }
-        }
-    });
+    let undecodable = move |why: &str| sh.undecodable("parameter_services", why);
+    super::services::spawn_server(&ctx.domain_participant(), (fq, name, "rcl_interfaces", ty), &qos, super::services::Handler::Inline, undecodable, move |r| f(&ps, r))?;
     Ok(())
 }
 

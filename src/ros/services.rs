@@ -165,6 +165,63 @@ pub fn reply<Resp: Serialize>(replies: &no_key::DataWriter<Raw, RawAdapter>, for
     replies.write_with_options(raw, opts).map(|_| ()).map_err(|e| ServiceError(format!("{e:?}")))
 }
 
+/// Where a service runs its handler: on the DDS task (a quick answer), or on a blocking thread (a lifecycle
+/// transition that loads a model), the reply going out when the handler returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Handler {
+    Inline,
+    Blocking,
+}
+
+/// Serve `pkg/srv/ty` at `<fq>/<name>` on `dp`'s tokio runtime: each request is decoded in its own format, answered
+/// by `answer` and replied to in that format; a request that cannot be decoded goes to `undecodable`.
+pub fn spawn_server<Req, Resp>(
+    dp: &DomainParticipant,
+    (fq, name, pkg, ty): (&str, &str, &str, &str),
+    qos: &rustdds::QosPolicies,
+    handler: Handler,
+    undecodable: impl Fn(&str) + Send + Sync + 'static,
+    answer: impl Fn(Req) -> Resp + Send + Sync + 'static,
+) -> Result<(), ServiceError>
+where
+    Req: DeserializeOwned + Send + 'static,
+    Resp: Serialize + Send + Sync + 'static,
+{
+    use futures::StreamExt;
+    let RawServer { requests, replies } = RawServer::new(dp, fq, name, pkg, ty, qos)?;
+    let (replies, answer) = (std::sync::Arc::new(replies), std::sync::Arc::new(answer));
+    let what = format!("{fq}/{name}");
+    tokio::spawn(async move {
+        let mut st = std::pin::pin!(requests.async_sample_stream());
+        while let Some(r) = st.next().await {
+            let sample = match r {
+                Ok(s) => s,
+                Err(e) => {
+                    undecodable(&format!("{e:?}"));
+                    continue;
+                }
+            };
+            let info = sample.sample_info();
+            match decode_request::<Req>(sample.value(), info.related_sample_identity(), info.sample_identity()) {
+                Ok((format, req)) => {
+                    let (replies, answer, what) = (replies.clone(), answer.clone(), what.clone());
+                    let run = move || {
+                        if let Err(e) = reply(&replies, format, &answer(req)) {
+                            log::warn!("{what} reply: {e}");
+                        }
+                    };
+                    match handler {
+                        Handler::Inline => run(),
+                        Handler::Blocking => drop(tokio::task::spawn_blocking(run)),
+                    }
+                }
+                Err(e) => undecodable(&e.to_string()),
+            }
+        }
+    });
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
