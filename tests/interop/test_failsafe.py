@@ -84,12 +84,15 @@ def test_inference_errors_and_panics_brake_and_recover(rig, fault, counter):
     brakes = [t for t, c in after_inj if is_brake(c) and key(c.header.stamp) not in stamp_index]
     assert brakes, f"no brake after injected {fault}s"
     # The n_bad frames taken after the fault arrives fail; until a later frame's plan drives, only brakes go out.
-    # The fault reaches the node asynchronously, so the failing frames start within a frame or two of i_inj.
-    first_ok = next((t for t, c in after_inj if t > brakes[0] and key(c.header.stamp) in stamp_index), None)
-    assert first_ok is not None, "control resumes after the faults"
-    first_ok_index = next(stamp_index[key(c.header.stamp)] for t, c in after_inj if t == first_ok)
+    # The fault reaches the node asynchronously, so the failing frames start within a frame or two of i_inj, and a
+    # frame sent before the injection may still be in flight and drive (a tick can brake for it first, on a loaded
+    # machine): the plans that count are those on frames sent after the injection.
+    late = [(t, c) for t, c in after_inj if t > brakes[0] and stamp_index.get(key(c.header.stamp), -1) >= i_inj]
+    assert late, "control resumes after the faults"
+    first_ok, first_ok_index = late[0][0], stamp_index[key(late[0][1].header.stamp)]
     assert first_ok_index >= i_inj + n_bad - 2, f"a plan from frame {first_ok_index - i_inj} after the injection drove; {n_bad} were to fail"
-    assert_only_brakes(controls(peer, brakes[0], first_ok - 1e-6), fault)
+    early = {k for k, i in stamp_index.items() if i < i_inj}
+    assert_only_brakes([(t, c) for t, c in controls(peer, brakes[0], first_ok - 1e-6) if key(c.header.stamp) not in early], fault)
     time.sleep(1.2)
     now = int(latest_diag(peer, ": inference")[1][counter])
     assert now - before == n_bad, f"{counter}: {now - before} of {n_bad}"
