@@ -33,6 +33,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parent.parent
 OUTPUTS = {  # what the node publishes, recorded
     "/endfuser/candidates": "endfuser_msgs/msg/TrajectoryCandidates",
+    "/endfuser/trajectory": "nav_msgs/msg/Path",
     "/carla/ego_vehicle/vehicle_control_cmd": "carla_msgs/msg/CarlaEgoVehicleControl",
     "/endfuser/speed_variance": "std_msgs/msg/Float32",
     "/endfuser/cmd_vel": "geometry_msgs/msg/Twist",
@@ -53,6 +54,17 @@ def typestore():
     for f in sorted((ROOT / "msg").glob("*/msg/*.msg")):
         ts.register(get_types_from_msg(f.read_text(), f"{f.parent.parent.name}/msg/{f.stem}"))
     return ts
+
+
+def recorded_qos(conn):
+    """The QoS the recording's publisher offered (as `ros2 bag play` replays it): a latched topic stays latched,
+    since a volatile publisher cannot match a transient-local subscriber such as the node's route. Else keep-last 10."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    offered = getattr(getattr(conn, "ext", None), "offered_qos_profiles", None) or []
+    if offered and getattr(offered[0].durability, "name", "") == "TRANSIENT_LOCAL":
+        return QoSProfile(depth=max(1, int(offered[0].depth)), durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+    return 10
 
 
 def pct(v, q):
@@ -81,7 +93,7 @@ def main():
     threading.Thread(target=executor.spin, daemon=True).start()
 
     with AnyReader([Path(a.bag)], default_typestore=ts) as reader:
-        pubs = {c.topic: node.create_publisher(msg_class(c.msgtype), remap.get(c.topic, c.topic), 10) for c in reader.connections}
+        pubs = {c.topic: node.create_publisher(msg_class(c.msgtype), remap.get(c.topic, c.topic), recorded_qos(c)) for c in reader.connections}
         cameras = {c.topic for c in reader.connections if c.msgtype == CAMERA}
         clock = node.create_publisher(msg_class("rosgraph_msgs/msg/Clock"), "/clock", 10) if a.clock else None
         time.sleep(1.0)  # discovery

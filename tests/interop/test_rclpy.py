@@ -158,6 +158,53 @@ def test_graph_qos_rosout_and_diagnostics_as_rclpy_reports_them(tmp_path):
 
 
 @pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
+def test_replay_of_the_projects_own_recording(tmp_path):
+    """A drive recorded by `endfuser sim collect --bag` (camera and LiDAR at TF++'s 4 Hz, speed and odometry at
+    20 Hz, the latched route, /clock), replayed at its recorded timing by launch_scripts/replay_bag.py: the outputs
+    decode with the rosidl-built packages (the harness's summary does that), the shapes are right, σ²_s is the sample
+    variance of the speeds, the control stays within its ranges, ≥ 95 % of the frames are planned, and the followed
+    trajectory is the candidate at `selected_index`."""
+    from rosbags.highlevel import AnyReader
+
+    data = tmp_path / "drive"
+    subprocess.run([str(rp.ROOT / "target" / "release" / "endfuser"), "sim", "collect", "--out", str(data), "--routes", "1", "--towns", "1",
+                    "--seconds", "12", "--seed", "0", "--jobs", "1", "--bag", "--no-shift-camera"], check=True, capture_output=True, timeout=300)
+    bag = next(data.rglob("metadata.yaml")).parent
+    peer, out = rp.Peer(tmp_path), tmp_path / "outputs"
+    node, log = rp.start_node_ready(peer, "-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1",
+                                    "-p", "expected_rate_hz:=4.0")
+    try:
+        r = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "launch_scripts" / "replay_bag.py"}" "{bag}" --record "{out}"'),
+                           capture_output=True, text=True, timeout=180)
+    finally:
+        rp.stop_node(node)
+        peer.running = False
+    assert r.returncode == 0, f"{r.stdout}\n{r.stderr}\nthe node's log:\n{''.join(log[-20:])}"
+    frames, plans = map(int, re.search(r"frames in (\d+), plans out (\d+)", r.stdout).groups())
+    assert frames >= 40 and plans >= 0.95 * frames, r.stdout
+    with AnyReader([out], default_typestore=peer.ts) as reader:
+        got = {t: [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic == t])]
+               for t in ("/endfuser/candidates", "/endfuser/trajectory", "/carla/ego_vehicle/vehicle_control_cmd")}
+    cands, paths, controls = got["/endfuser/candidates"], got["/endfuser/trajectory"], got["/carla/ego_vehicle/vehicle_control_cmd"]
+    assert len(cands) >= 0.95 * frames and controls
+    for c in controls:
+        assert 0.0 <= c.throttle <= 1.0 and 0.0 <= c.brake <= 1.0 and -1.0 <= c.steer <= 1.0, c
+    by_stamp = {(p.header.stamp.sec, p.header.stamp.nanosec): p for p in paths}
+    followed = 0
+    for c in cands:
+        assert (c.num_candidates, c.num_waypoints, len(c.waypoints), len(c.speeds)) == (128, 8, 128 * 8 * 2, 128)
+        assert math.isclose(c.speed_variance, statistics.variance(c.speeds), rel_tol=1e-5, abs_tol=1e-8)
+        p = by_stamp.get((c.header.stamp.sec, c.header.stamp.nanosec))
+        if p is None or c.selected_index < 0:
+            continue
+        wp = c.waypoints[16 * c.selected_index:16 * (c.selected_index + 1)]
+        assert [v for q in p.poses for v in (q.pose.position.x, q.pose.position.y)] == pytest.approx([float(v) for v in wp], abs=1e-5)
+        followed += 1
+    assert followed >= 0.9 * len(cands), f"{followed} of {len(cands)} candidate sets had their followed trajectory recorded"
+    print(r.stdout.strip().splitlines()[-5:])
+
+
+@pytest.mark.skipif(not rp.in_own_netns(), reason="DDS tests run only inside their own network namespace")
 def test_replay_bag_plays_a_bag_into_the_node_and_records_its_outputs(tmp_path):
     """launch_scripts/replay_bag.py, as the README shows it, on a 5 s MCAP of 10 Hz sensor streams."""
     from rosbags.highlevel import AnyReader
