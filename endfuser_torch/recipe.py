@@ -76,9 +76,11 @@ def stages(eval_seeds):
 
 
 def to_run(all_stages, work, until):
-    """The stages to run for `until` (default: all), in order: those not done that a not-done stage needs."""
+    """The stages to run for `until` (default: the recipe's ends, the stages nothing else needs), in order: each
+    target not done, and what it needs that is not done, transitively. A done stage brings back nothing it needed."""
     by = {s.name: s for s in all_stages}
-    want, stack = set(), [until] if until else [s.name for s in all_stages]
+    ends = [s.name for s in all_stages if not any(s.name in o.needs for o in all_stages)]
+    want, stack = set(), [until] if until else ends
     while stack:
         n = stack.pop()
         if n in want or by[n].done(work):
