@@ -41,6 +41,22 @@ def probe_against_node(script, *args, env=None):
     return json.loads(probe.stdout.strip().splitlines()[-1])
 
 
+def replay_into_node(peer, bag, out, expected_hz):
+    """Start the node (the shipped lite weights, one torch thread), play `bag` into it with launch_scripts/replay_bag.py
+    recording the outputs to `out`, stop the node; the harness's run and its frames in and plans out."""
+    node, log = rp.start_node_ready(peer, "-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1",
+                                    "-p", f"expected_rate_hz:={expected_hz}")
+    try:
+        r = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "launch_scripts" / "replay_bag.py"}" "{bag}" --record "{out}"'),
+                           capture_output=True, text=True, timeout=180)
+    finally:
+        rp.stop_node(node)
+        peer.running = False
+    assert r.returncode == 0, f"{r.stdout}\n{r.stderr}\nthe node's log:\n{''.join(log[-20:])}"
+    frames, plans = map(int, re.search(r"frames in (\d+), plans out (\d+)", r.stdout).groups())
+    return r, frames, plans
+
+
 def test_readme_shows_the_example_as_it_is():
     blocks = re.findall(r"```python\n(.*?)```", (rp.ROOT / "README.md").read_text(), re.S)
     assert EXAMPLE.read_text() in blocks, "the README's rclpy example differs from examples/rclpy_subscriber.py"
@@ -171,16 +187,7 @@ def test_replay_of_the_projects_own_recording(tmp_path):
                     "--seconds", "12", "--seed", "0", "--jobs", "1", "--bag", "--no-shift-camera"], check=True, capture_output=True, timeout=300)
     bag = next(data.rglob("metadata.yaml")).parent
     peer, out = rp.Peer(tmp_path), tmp_path / "outputs"
-    node, log = rp.start_node_ready(peer, "-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1",
-                                    "-p", "expected_rate_hz:=4.0")
-    try:
-        r = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "launch_scripts" / "replay_bag.py"}" "{bag}" --record "{out}"'),
-                           capture_output=True, text=True, timeout=180)
-    finally:
-        rp.stop_node(node)
-        peer.running = False
-    assert r.returncode == 0, f"{r.stdout}\n{r.stderr}\nthe node's log:\n{''.join(log[-20:])}"
-    frames, plans = map(int, re.search(r"frames in (\d+), plans out (\d+)", r.stdout).groups())
+    r, frames, plans = replay_into_node(peer, bag, out, 4.0)
     assert frames >= 40 and plans >= 0.95 * frames, r.stdout
     with AnyReader([out], default_typestore=peer.ts) as reader:
         got = {t: [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic == t])]
@@ -212,16 +219,7 @@ def test_replay_bag_plays_a_bag_into_the_node_and_records_its_outputs(tmp_path):
     peer = rp.Peer(tmp_path)
     bag, out = tmp_path / "sensors", tmp_path / "outputs"
     rp.make_bag(peer.ts, bag, 5.0, time.time_ns())
-    node, log = rp.start_node_ready(peer, "-p", f"weights:={rp.ROOT / 'weights' / 'lite.safetensors'}", "-p", "torch_threads:=1",
-                                    "-p", "expected_rate_hz:=10.0")
-    try:
-        r = subprocess.run(in_ros_env(f'exec python "{rp.ROOT / "launch_scripts" / "replay_bag.py"}" "{bag}" --record "{out}"'),
-                           capture_output=True, text=True, timeout=180)
-    finally:
-        rp.stop_node(node)
-        peer.running = False
-    assert r.returncode == 0, f"{r.stdout}\n{r.stderr}\nthe node's log:\n{''.join(log[-20:])}"
-    frames, plans = map(int, re.search(r"frames in (\d+), plans out (\d+)", r.stdout).groups())
+    r, frames, plans = replay_into_node(peer, bag, out, 10.0)
     assert frames == 50 and plans >= 0.95 * frames, r.stdout
     assert re.search(r"publish jitter p95 [\d.]+ ms, worst stall [\d.]+ ms", r.stdout), r.stdout
     with AnyReader([out], default_typestore=peer.ts) as reader:
