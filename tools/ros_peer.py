@@ -259,11 +259,11 @@ def start_node_ready(peer, *ros_args, timeout=30.0, env=None):
     return node, log
 
 
-def stop_node(proc):
-    """SIGINT, then a kill after 5 s; the exit code (None if it had to be killed)."""
-    proc.send_signal(signal.SIGINT)
+def stop_node(proc, sig=signal.SIGINT, timeout=5.0):
+    """`sig`, then a kill after `timeout` s; the exit code (None if it had to be killed)."""
+    proc.send_signal(sig)
     try:
-        return proc.wait(5)
+        return proc.wait(timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()

@@ -2,7 +2,6 @@
 ERROR line (dependencies' harmless errors are lowered by the node's log filter, `src/ros/logging.rs`). Its own
 module, so that no other test's participants share the domain."""
 import re
-import signal
 import time
 
 import pytest
@@ -24,8 +23,7 @@ def test_a_clean_run_logs_no_warning_or_error(tmp_path):
         with Stream(peer, hz=10.0) as s:
             time.sleep(4.0)
             assert planned(s, controls(peer, time.monotonic() - 1.5)), "driving on fresh inputs:\n" + "".join(log[-20:])
-            node.send_signal(signal.SIGINT)
-            rc = node.wait(10)
+            rc = rp.stop_node(node, timeout=10)
     finally:
         if node.poll() is None:
             node.kill()

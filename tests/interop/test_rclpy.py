@@ -128,8 +128,7 @@ def test_rclpy_sees_the_brake_when_the_lidar_stops_and_on_sigint(tmp_path):
             s.skip.add("lidar")
             time.sleep(2.0)
             t_sig = time.monotonic()
-            node.send_signal(signal.SIGINT)
-            rc = node.wait(10)
+            rc = rp.stop_node(node, timeout=10)
         time.sleep(1.0)
     finally:
         if node.poll() is None:

@@ -21,8 +21,7 @@ def test_sigterm_publishes_a_final_brake_and_exits_zero(tmp_path):
             time.sleep(2.5)
             assert planned(s, controls(peer, time.monotonic() - 1.0)), "driving before the signal:\n" + "".join(log[-20:])
             t_sig = time.monotonic()
-            node.send_signal(signal.SIGTERM)
-            rc = node.wait(10)
+            rc = rp.stop_node(node, signal.SIGTERM, timeout=10)
         time.sleep(0.5)
     finally:
         if node.poll() is None:
