@@ -57,7 +57,9 @@ def test_clock_faults_brake_and_the_clock_task_survives(tmp_path):
             assert gate, "brake when /clock stops"
             first = gate[0][0]
             assert first - t_stop <= INPUT_TIMEOUT + 0.05 + 0.3, f"first brake {first - t_stop:.3f} s after /clock stopped"
-            assert_only_brakes(controls(peer, first, t_stop + 1.5), "clock stopped")
+            # Until the timeout a plan may still drive (a tick can brake for a slow frame first, on a loaded
+            # machine); from one control period after it, only brakes.
+            assert_only_brakes(controls(peer, max(first, t_stop + INPUT_TIMEOUT + 0.1), t_stop + 1.5), "clock stopped")
             # The first diagnostics computed after the brake: the newest one may predate it.
             st, vals = rp.next_diag(peer, ": inputs", first + 0.05)
             assert st.level == 2 and "clock" in st.message, (st.level, st.message)
