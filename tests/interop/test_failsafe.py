@@ -56,9 +56,12 @@ def test_a_stalled_planner_brakes_within_the_deadline_and_recovers(rig):
     # The stall starts with the next frame (≤ 0.1 s at 10 Hz); its predecessor's plan expires PLAN_TIMEOUT after its
     # sensor data, and the control loop sees that within one period. 0.25 s of slack for scheduling on two cores.
     assert first - t_inj <= 0.1 + PLAN_TIMEOUT + CONTROL_PERIOD + 0.25, f"first brake {first - t_inj:.3f} s after the stall began"
-    during = controls(peer, first, t_inj + 2.0)
+    # From the latest moment the predecessor's plan can expire, only brakes (a tick may brake for a slow frame before
+    # the stall, and that frame's plan then still drive, on a loaded machine).
+    start = max(first, t_inj + 0.1 + PLAN_TIMEOUT + CONTROL_PERIOD)
+    during = controls(peer, start, t_inj + 2.0)
     assert_only_brakes(during, "stall")
-    assert len(during) >= 0.7 * (t_inj + 2.0 - first) / CONTROL_PERIOD, f"{len(during)} brakes: the control loop brakes every period"
+    assert len(during) >= 0.7 * (t_inj + 2.0 - start) / CONTROL_PERIOD, f"{len(during)} brakes: the control loop brakes every period"
     diags = inference_diag(peer, first + 0.5, t_inj + 2.0)
     assert diags and all(st.level == 2 for st, _ in diags), [st.message for st, _ in diags]
     assert any("plan stale" in st.message and "inference busy" in st.message for st, _ in diags), [st.message for st, _ in diags]
