@@ -45,7 +45,7 @@ pub(super) fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loop
                 plan_age_s: l.control.plan_age(l.shared.now()),
                 params_accepted: ps.accepted.load(std::sync::atomic::Ordering::Relaxed),
                 params_refused: ps.refused.load(std::sync::atomic::Ordering::Relaxed),
-                lifecycle: lifecycle::state_label(lc.state.load(std::sync::atomic::Ordering::SeqCst)),
+                lifecycle: lifecycle::state_label(lc.state()),
                 lifecycle_failure: failure.as_deref(),
             };
             let status = l.shared.diagnostics(&ctx);

@@ -240,8 +240,15 @@ impl Machine {
 /// The lifecycle state as the diagnostics and the parameter server see it.
 #[derive(Default)]
 pub struct LifecycleStatus {
-    pub state: std::sync::atomic::AtomicU8,
+    /// The machine itself: its state is what the diagnostics and services report.
+    pub machine: Mutex<Machine>,
     pub failure: Mutex<Option<String>>,
+}
+
+impl LifecycleStatus {
+    pub fn state(&self) -> u8 {
+        self.machine.lock().unwrap_or_else(|e| e.into_inner()).current()
+    }
 }
 
 #[cfg(test)]

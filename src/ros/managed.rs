@@ -21,7 +21,6 @@ use std::time::Duration;
 /// deactivate brakes for [`SHUTDOWN_GRACE`] and then leaves the control silent; cleanup ends the inference thread,
 /// which frees the model; shutdown, from any state, brakes first and then cleans up. One transition at a time.
 pub(super) struct Managed {
-    pub(super) machine: Mutex<lifecycle::Machine>,
     pub(super) busy: Mutex<()>,
     pub(super) status: Arc<LifecycleStatus>,
     pub(super) events: Publisher<lifecycle::TransitionEvent>,
@@ -42,7 +41,7 @@ pub(super) struct Managed {
 
 impl Managed {
     pub(super) fn state(&self) -> u8 {
-        lock(&self.machine).current()
+        lock(&self.status.machine).current()
     }
 
     pub(super) fn publish_event(&self, t: &lifecycle::TransitionDescription) {
@@ -55,7 +54,7 @@ impl Managed {
     /// Run one requested transition (by label when it has one, else by id) to its end; whether it succeeded.
     pub(super) fn change(&self, id: u8, label: &str) -> bool {
         let _one = lock(&self.busy);
-        let begun = lock(&self.machine).begin(id, label);
+        let begun = lock(&self.status.machine).begin(id, label);
         let first = match begun {
             Ok(t) => t,
             Err(e) => {
@@ -64,7 +63,6 @@ impl Managed {
             }
         };
         self.publish_event(&first);
-        self.status.state.store(first.goal_state.id, std::sync::atomic::Ordering::SeqCst);
         log::info!("lifecycle: {} ({} → {})", first.transition.label, first.start_state.label, first.goal_state.label);
         use lifecycle::transition as t;
         let result = match first.transition.id {
@@ -88,8 +86,7 @@ impl Managed {
         if let Err(why) = &result {
             log::error!("lifecycle: {} failed: {why}", first.transition.label);
         }
-        let second = lock(&self.machine).finish(outcome);
-        self.status.state.store(second.goal_state.id, std::sync::atomic::Ordering::SeqCst);
+        let second = lock(&self.status.machine).finish(outcome);
         self.ps.reload_allowed.store(second.goal_state.id != lifecycle::state::ACTIVE, std::sync::atomic::Ordering::SeqCst);
         self.publish_event(&second);
         log::info!("lifecycle: now {}", second.goal_state.label);
@@ -134,7 +131,7 @@ impl Managed {
 
     /// SIGINT / SIGTERM: the shutdown transition from the current state (none once finalized).
     pub(super) fn shutdown_now(&self) -> bool {
-        let id = lock(&self.machine).shutdown_id();
+        let id = lock(&self.status.machine).shutdown_id();
         match id {
             Some(id) => self.change(id, ""),
             None => {
@@ -163,7 +160,7 @@ pub(super) fn serve_lifecycle(ctx: &Context, fq: &str, m: &Arc<Managed>) -> Resu
     serve_one::<ChangeStateRequest, ChangeStateResponse>(ctx, fq, "change_state", "ChangeState", m.clone(), |m, r| ChangeStateResponse { success: m.change(r.transition.id, &r.transition.label) })?;
     serve_one::<EmptyRequest, GetStateResponse>(ctx, fq, "get_state", "GetState", m.clone(), |m, _| GetStateResponse { current_state: LcState::of(m.state()) })?;
     serve_one::<EmptyRequest, GetAvailableStatesResponse>(ctx, fq, "get_available_states", "GetAvailableStates", m.clone(), |_, _| GetAvailableStatesResponse { available_states: available_states() })?;
-    serve_one::<EmptyRequest, GetAvailableTransitionsResponse>(ctx, fq, "get_available_transitions", "GetAvailableTransitions", m.clone(), |m, _| GetAvailableTransitionsResponse { available_transitions: lock(&m.machine).available() })?;
+    serve_one::<EmptyRequest, GetAvailableTransitionsResponse>(ctx, fq, "get_available_transitions", "GetAvailableTransitions", m.clone(), |m, _| GetAvailableTransitionsResponse { available_transitions: lock(&m.status.machine).available() })?;
     serve_one::<EmptyRequest, GetAvailableTransitionsResponse>(ctx, fq, "get_transition_graph", "GetAvailableTransitions", m.clone(), |_, _| GetAvailableTransitionsResponse { available_transitions: transition_graph() })?;
     Ok(())
 }

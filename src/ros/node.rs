@@ -201,10 +201,8 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let injected = Arc::new(Mutex::new(Injected::default()));
     let param_server = parameter_server(&ctx, &mut node, &params, &fq, clock.clone(), dyn_shared.clone())?;
     let status = Arc::new(LifecycleStatus::default());
-    status.state.store(lifecycle::state::UNCONFIGURED, std::sync::atomic::Ordering::SeqCst);
     param_server.reload_allowed.store(true, std::sync::atomic::Ordering::SeqCst);
     let managed = Arc::new(Managed {
-        machine: Mutex::new(lifecycle::Machine::default()),
         busy: Mutex::new(()),
         status: status.clone(),
         events: transition_events,
