@@ -86,16 +86,25 @@ def test_inference_errors_and_panics_brake_and_recover(rig, fault, counter):
     stamp_index = {k: i for i, (_, k) in enumerate(s.sent)}
     brakes = [t for t, c in after_inj if is_brake(c) and key(c.header.stamp) not in stamp_index]
     assert brakes, f"no brake after injected {fault}s"
-    # The n_bad frames taken after the fault arrives fail; until a later frame's plan drives, only brakes go out.
-    # The fault reaches the node asynchronously, so the failing frames start within a frame or two of i_inj, and a
-    # frame sent before the injection may still be in flight and drive (a tick can brake for it first, on a loaded
-    # machine): the plans that count are those on frames sent after the injection.
-    late = [(t, c) for t, c in after_inj if t > brakes[0] and stamp_index.get(key(c.header.stamp), -1) >= i_inj]
-    assert late, "control resumes after the faults"
-    first_ok, first_ok_index = late[0][0], stamp_index[key(late[0][1].header.stamp)]
-    assert first_ok_index >= i_inj + n_bad - 2, f"a plan from frame {first_ok_index - i_inj} after the injection drove; {n_bad} were to fail"
-    early = {k for k, i in stamp_index.items() if i < i_inj}
-    assert_only_brakes([(t, c) for t, c in controls(peer, brakes[0], first_ok - 1e-6) if key(c.header.stamp) not in early], fault)
+    # The n_bad frames taken after the fault arrives fail, and none of them drives. The fault reaches the node
+    # asynchronously, so the failing run starts within a frame or two of i_inj, and frames taken before it drive
+    # (on a loaded machine a tick may brake for one of them first). So the frames that drove, by index, leave a gap of
+    # at least n_bad that starts by i_inj + 2; between the last plan before it and the first after, only brakes.
+    driven = sorted({stamp_index[key(c.header.stamp)] for _, c in after_inj if key(c.header.stamp) in stamp_index})
+    driven = [i for i in driven if i >= i_inj - 1]
+    assert driven, "no plan drove around the injection"
+    if driven[0] != i_inj - 1:
+        driven.insert(0, i_inj - 1)
+    gaps = [(b - a - 1, a, b) for a, b in zip(driven, driven[1:])]
+    assert gaps, "control resumes after the faults"
+    width, a, b = max(gaps)
+    assert width >= n_bad and a <= i_inj + 2, f"frames that drove (from the injection): {[i - i_inj for i in driven]}; {n_bad} were to fail"
+    ka, kb = {k for k, i in stamp_index.items() if i <= a}, {k for k, i in stamp_index.items() if i == b}
+    first_ok = min(t for t, c in after_inj if key(c.header.stamp) in kb)
+    last_before = max([t_inj] + [t for t, c in after_inj if key(c.header.stamp) in ka])
+    gap = [(t, c) for t, c in controls(peer, last_before + 1e-6, first_ok - 1e-6)]
+    assert [t for t, c in gap if is_brake(c)], f"no brake while the {fault}s lasted"
+    assert_only_brakes(gap, fault)
     time.sleep(1.2)
     now = int(latest_diag(peer, ": inference")[1][counter])
     assert now - before == n_bad, f"{counter}: {now - before} of {n_bad}"
@@ -194,9 +203,13 @@ def test_a_stalled_reliable_subscriber_does_not_delay_control(rig, tmp_path):
     print(f"control without / with a hung reliable subscriber: {len(base)}/{len(fb)} vs {len(stall)}/{len(fs)} frames; "
           f"latency p50 {np.median(lb):.1f} / {np.median(ls):.1f} ms, p95 {np.percentile(lb, 95):.1f} / {np.percentile(ls, 95):.1f} ms; "
           f"side-output publish p95 {side0:.1f} -> {side1:.1f} ms")
-    # A publisher blocked on the hung reader would cost controls; the latencies above are printed, not asserted
-    # (two busy cores scatter them by tens of ms between runs: a benchmark's number, not a test's).
-    assert len(stall) / len(fs) >= len(base) / len(fb) - 0.1, "control rate unchanged"
+    # A publisher blocked on the hung reader would hold up every later output: most frames would lose their control,
+    # and control would stop for as long as a write blocks. The rates and latencies above are printed, not compared
+    # closely (two busy cores scatter the planned share by ten points between runs: a benchmark's number, not a
+    # test's); what is asserted is that control never stops and keeps most of its rate.
+    assert len(stall) / len(fs) >= 0.5 * len(base) / len(fb), "control keeps its rate"
+    times = [t2] + [t for t, _ in controls(peer, t2, t3)] + [t3]
+    assert max(b - a for a, b in zip(times, times[1:])) < 0.5, "control never stops for half a second"
 
 
 def test_malformed_matrix_each_class_counted(rig, tmp_path):
