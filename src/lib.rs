@@ -6,6 +6,7 @@
 //! [`preprocess`] (sensor buffers → model inputs) → [`model`] (backbone once per frame, DDIM over N candidates) →
 //! [`planning`] (Algorithm 1, safety rule, PID), all on [`frames`], the one REP-103 ↔ CARLA conversion.
 //! `ros` never imports `sim`; `sim` uses `ros`'s message types and argument parsing for its ROS bridge.
+pub mod bag;
 pub mod dataset;
 pub mod frames;
 pub mod model;

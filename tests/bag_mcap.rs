@@ -1,6 +1,6 @@
 //! The simulator's rosbag2 export decoded by the Rust `mcap` crate: every message, by its schema, into the
 //! ros::msgs structs.
-use endfuser::sim::bag::from_cdr;
+use endfuser::bag::from_cdr;
 use endfuser::ros::msgs::{Clock, Float32, Image, Odometry, Path, PointCloud2};
 use endfuser::dataset::route_dir;
 use endfuser::sim::collect::{collect_route, CollectConfig};

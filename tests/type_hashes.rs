@@ -1,17 +1,16 @@
 //! REP-2011 type hashes: for every type the node (and `sim drive` / `sim collect --bag`) publishes, subscribes or
-//! records, `ros::type_hash::rihs01` on the type's ros2msg text must equal the hash rosidl itself wrote into
+//! records, `bag::type_hash::rihs01` on the type's ros2msg text must equal the hash rosidl itself wrote into
 //! `share/<pkg>/msg/<Type>.json`: endfuser_msgs and carla_msgs from the prefix launch_scripts/setup_ros.sh builds
 //! (ENDFUSER_ROS_MSGS_PREFIX, default target/ros_msgs), the standard ones from the ROS 2 Jazzy wheels in the venv
-//! (ENDFUSER_ROS_PREFIX, default .venv). The bags' own definitions (sim/bag/ros2msg_defs.rs) are checked too.
+//! (ENDFUSER_ROS_PREFIX, default .venv). The bags' own definitions (bag/ros2msg_defs.rs) are checked too.
 //! Without those prefixes the test fails: run launch_scripts/setup_ros.sh.
-use endfuser::ros::type_hash::rihs01;
+use endfuser::bag::type_hash::rihs01;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 // The bag writer's definitions, compiled here as the library compiles them (the module is private there).
 #[allow(dead_code)]
-#[path = "../src/sim/bag/ros2msg_defs.rs"]
-mod ros2msg_defs;
+use endfuser::bag::ros2msg_defs;
 
 /// Every type on the node's and the simulator bridge's topics and in the bags. The source scan below keeps this
 /// list complete.
@@ -254,7 +253,7 @@ fn types_in_sources() -> BTreeSet<String> {
                 continue;
             }
             // type_hash.rs names std_msgs/Header as the ros2msg shorthand `Header` stands for, not as a topic type.
-            if p.extension().is_none_or(|x| x != "rs") || p.ends_with("src/ros/type_hash.rs") {
+            if p.extension().is_none_or(|x| x != "rs") || p.ends_with("src/bag/type_hash.rs") {
                 continue;
             }
             let src = std::fs::read_to_string(&p).unwrap();

@@ -98,12 +98,8 @@ pub struct ChangeStateResponse {
     pub success: bool,
 }
 
-/// The request of GetState, GetAvailableStates and GetAvailableTransitions: an empty message, which ROS 2 IDL
-/// gives one placeholder byte.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct EmptyRequest {
-    pub structure_needs_at_least_one_member: u8,
-}
+/// The request of GetState, GetAvailableStates and GetAvailableTransitions: an empty message.
+pub use super::msgs::EmptyRequest;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GetStateResponse {
     pub current_state: LcState,

@@ -423,3 +423,16 @@ mod tests {
         check::<CarlaEgoVehicleControl>("carla_msgs/msg/CarlaEgoVehicleControl.msg");
     }
 }
+
+/// An empty request (GetState, GetAvailableStates, std_srvs/Trigger, ...): ROS 2 IDL gives it one placeholder byte.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EmptyRequest {
+    pub structure_needs_at_least_one_member: u8,
+}
+
+/// std_srvs/srv/Trigger's response.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TriggerResponse {
+    pub success: bool,
+    pub message: String,
+}

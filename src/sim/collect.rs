@@ -103,7 +103,7 @@ pub fn collect_route_driven(cfg: &CollectConfig, route_index: usize, driver: Opt
         std::fs::create_dir_all(dir.join("bev_semantics_augmented"))?;
     }
     let mut aug_rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.episode.route_seed ^ 0x5a17_cafe);
-    let mut bag = if cfg.bag { Some(super::bag::BagWriter::create(&dir.join("bag"))?) } else { None };
+    let mut bag = if cfg.bag { Some(crate::bag::BagWriter::create(&dir.join("bag"))?) } else { None };
     if let Some(b) = bag.as_mut() {
         let poses = ep.targets.iter().map(|p| M::PoseStamped { header: M::Header { stamp: M::Time::default(), frame_id: "map".into() }, pose: M::Pose { position: M::Point { x: p[0], y: p[1], z: 0.0 }, ..Default::default() } }).collect();
         b.write("/carla/ego_vehicle/waypoints", "nav_msgs/msg/Path", BAG_T0, &M::Path { header: M::Header { stamp: stamp(0.0), frame_id: "map".into() }, poses })?;

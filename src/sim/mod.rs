@@ -4,7 +4,6 @@
 //! waypoint oracle), scored like CARLA leaderboard 1.0; data collection in the TF++ layout and rosbags; the
 //! evaluation harness; and the world as a ROS 2 node.
 pub mod agents;
-pub mod bag;
 pub mod bev;
 pub mod collect;
 pub mod dynamics;
