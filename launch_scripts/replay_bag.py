@@ -11,6 +11,7 @@
   executor on another thread, so that recording does not hold up the pace. The publish jitter (how late each message
   went out against its schedule) is measured and printed.
 - `--record OUT_BAG` writes the outputs to a new rosbag2 (MCAP), stamped with their receive time.
+- The node's own outputs in a bag (the segments its recorder writes hold them) are not played back.
 - Prints: frames in, plans out, braking controls, σ²_s percentiles and camera → candidates latency.
 """
 import argparse
@@ -39,6 +40,7 @@ OUTPUTS = {  # what the node publishes, recorded
     "/endfuser/cmd_vel": "geometry_msgs/msg/Twist",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
+NOT_PLAYED = set(OUTPUTS) | {"/endfuser/markers", "/endfuser/transition_event", "/rosout", "/parameter_events"}
 CAMERA = "sensor_msgs/msg/Image"
 
 
@@ -93,13 +95,15 @@ def main():
     threading.Thread(target=executor.spin, daemon=True).start()
 
     with AnyReader([Path(a.bag)], default_typestore=ts) as reader:
-        pubs = {c.topic: node.create_publisher(msg_class(c.msgtype), remap.get(c.topic, c.topic), recorded_qos(c)) for c in reader.connections}
-        cameras = {c.topic for c in reader.connections if c.msgtype == CAMERA}
+        played = [c for c in reader.connections if c.topic not in NOT_PLAYED]
+        pubs = {c.topic: node.create_publisher(msg_class(c.msgtype), remap.get(c.topic, c.topic), recorded_qos(c)) for c in played}
+        cameras = {c.topic for c in played if c.msgtype == CAMERA}
         clock = node.create_publisher(msg_class("rosgraph_msgs/msg/Clock"), "/clock", 10) if a.clock else None
         time.sleep(1.0)  # discovery
         late_ms, sent_at, frames = [], {}, 0
         t0_bag, t0 = None, time.perf_counter()
-        for conn, stamp_ns, raw in tqdm(reader.messages(), total=reader.message_count, unit="msg", desc="replay"):
+        total = sum(c.msgcount for c in played)
+        for conn, stamp_ns, raw in tqdm(reader.messages(connections=played), total=total, unit="msg", desc="replay"):
             t0_bag = stamp_ns if t0_bag is None else t0_bag
             due = t0 + (stamp_ns - t0_bag) / 1e9 / a.rate
             while (wait := due - time.perf_counter()) > 0:

@@ -18,7 +18,7 @@ fi
 # Python deps of the tests (the independent implementations they compare against), the PyTorch trainer
 # (endfuser_torch/), the analysis tools in tools/ and
 # the Cyclone DDS peer (tools/ros_peer.py) that the demo, the benchmarks and the interop tests share.
-if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest, cyclonedds, rosbags, laspy, lazrs, jpeglib, matplotlib, tqdm, yaml" 2>/dev/null; then
+if ! .venv/bin/python -c "import numpy, safetensors, timm, scipy, pytest, cyclonedds, rosbags, mcap, laspy, lazrs, jpeglib, matplotlib, tqdm, yaml" 2>/dev/null; then
   echo "[setup] installing Python test deps"
   .venv/bin/pip install --quiet -r tests/python/requirements.txt
 fi

@@ -73,10 +73,10 @@ pub struct SamplingConfig {
     pub num_candidates: i64,
     pub ddim_steps: i64,
     pub eta: f64,
-    /// Seed for the initial noise; frame i uses seed + i. The noise is drawn on the host from this pipeline's own
-    /// ChaCha8 stream, not libtorch's process-wide generator, so that pipelines in parallel threads (`sim eval
-    /// --jobs 2`) cannot interleave each other's draws, and CPU and CUDA see the same noise. `None` draws from
-    /// libtorch's generator. (η > 0 adds fresh noise from libtorch's generator at every step.)
+    /// Seed for the initial noise; frame i uses seed + i (or the frame's stamp: [`Pipeline::seed_noise_by_stamp`]).
+    /// The noise is drawn on the host from this pipeline's own ChaCha8 stream, not libtorch's process-wide
+    /// generator, so that pipelines in parallel threads (`sim eval --jobs 2`) cannot interleave each other's draws,
+    /// and CPU and CUDA see the same noise. `None` draws from libtorch's generator. (η > 0 adds fresh noise from libtorch's generator at every step.)
     pub seed: Option<i64>,
 }
 
@@ -117,7 +117,16 @@ pub struct Pipeline {
     pub planner: Planner,
     creep: crate::planning::Creep,
     frame_index: i64,
+    /// Seed each frame's noise from its sensor stamp instead of its index ([`Pipeline::seed_noise_by_stamp`]).
+    noise_by_stamp: bool,
     noise: Vec<f32>,
+}
+
+/// SplitMix64's finaliser: a stamp and a seed mixed into a well-spread 64-bit seed.
+fn mix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
 }
 
 /// Fill `buf` with `n` standard normal draws from ChaCha8 seeded with `seed`.
@@ -133,7 +142,7 @@ impl Pipeline {
         check_candidates(sampling.num_candidates)?;
         let d = &model.net.config().diffusion;
         let sampler = DdimSampler::new(&model.net.schedule, sampling.ddim_steps, sampling.eta, d.clip_sample)?;
-        Ok(Self { model, sampler, sampling, image_pre: ImagePreprocessor::default(), lidar_pre: LidarPreprocessor::new(lidar), creep: crate::planning::Creep::new(planning.creep), planner: Planner::new(planning), frame_index: 0, noise: vec![] })
+        Ok(Self { model, sampler, sampling, image_pre: ImagePreprocessor::default(), lidar_pre: LidarPreprocessor::new(lidar), creep: crate::planning::Creep::new(planning.creep), planner: Planner::new(planning), frame_index: 0, noise_by_stamp: false, noise: vec![] })
     }
 
     pub fn sampling(&self) -> &SamplingConfig {
@@ -188,6 +197,13 @@ impl Pipeline {
         Ok(())
     }
 
+    /// With a seed, draw each stamped frame's noise from the seed and the frame's sensor stamp rather than from
+    /// seed + frame index: the same frame gets the same candidates whichever frames came before it or were skipped,
+    /// so a recorded segment replayed into the node reproduces them. The node does this; offline runs keep the index.
+    pub fn seed_noise_by_stamp(&mut self, on: bool) {
+        self.noise_by_stamp = on;
+    }
+
     /// Forget the creep's standstill and back-off clocks: a node that was not planning for a while starts afresh.
     pub fn reset_creep(&mut self) {
         self.creep = crate::planning::Creep::new(self.creep.cfg);
@@ -219,9 +235,14 @@ impl Pipeline {
             self.sync();
             let t2 = Instant::now();
             let n = self.sampling.num_candidates;
+            let (by_stamp, index) = (self.noise_by_stamp, self.frame_index);
             let noise = self.sampling.seed.map(|s| {
                 let shape = [n, self.model.net.config().denoiser.n_waypoints, 2];
-                seeded_normal(&mut self.noise, s.wrapping_add(self.frame_index) as u64, shape.iter().product::<i64>() as usize);
+                let seed = match frame.stamp_s {
+                    Some(t) if by_stamp => mix64(s as u64 ^ mix64((t * 1e9).round() as i64 as u64)),
+                    _ => s.wrapping_add(index) as u64,
+                };
+                seeded_normal(&mut self.noise, seed, shape.iter().product::<i64>() as usize);
                 Tensor::from_slice(&self.noise).view(shape)
             });
             let c = self.model.net.sample(&enc.memory, n, &self.sampler, noise.as_ref());

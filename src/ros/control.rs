@@ -3,7 +3,8 @@
 use super::clock::*;
 use super::params::Dynamic;
 use super::msgs::*;
-use super::safety::{Command, Gate, Planned};
+use super::recorder::{Cause, Taps};
+use super::safety::{Command, Fault, Gate, Planned};
 use super::state::{lock, Shared};
 use ros2_client::dds::Publisher;
 use std::sync::{Arc, Mutex};
@@ -25,15 +26,24 @@ pub(super) struct ControlOut {
     pub(super) activations: std::sync::atomic::AtomicU64,
     /// After a deactivate or a shutdown: brake until then, then leave the control to whoever takes it.
     pub(super) brake_until: Mutex<Option<std::time::Instant>>,
+    /// A plan has driven since the activation: from then on a fault's brake is a hard case for the recorder.
+    pub(super) drove: std::sync::atomic::AtomicBool,
+    pub(super) taps: Option<Arc<Taps>>,
 }
 
 impl ControlOut {
     pub(super) fn publish(&self, c: &Command, stamp: Time) {
         let header = Header { stamp, frame_id: self.base.clone() };
-        if let Err(e) = self.vehicle_control.publish(CarlaEgoVehicleControl { header, throttle: c.throttle, steer: c.steer, brake: c.brake, reverse: c.reverse, ..Default::default() }) {
+        let control = CarlaEgoVehicleControl { header, throttle: c.throttle, steer: c.steer, brake: c.brake, reverse: c.reverse, ..Default::default() };
+        let twist = Twist { linear: Vector3 { x: c.linear_x, ..Default::default() }, angular: Vector3 { z: c.angular_z, ..Default::default() } };
+        if let Some(t) = &self.taps {
+            t.out("control", &control);
+            t.out("cmd_vel", &twist);
+        }
+        if let Err(e) = self.vehicle_control.publish(control) {
             log::debug!("vehicle_control publish: {e:?}");
         }
-        let _ = self.cmd_vel.publish(Twist { linear: Vector3 { x: c.linear_x, ..Default::default() }, angular: Vector3 { z: c.angular_z, ..Default::default() } });
+        let _ = self.cmd_vel.publish(twist);
     }
 
     /// Decide under the gate's lock and publish: a just-offered plan's command (stamped with its sensor stamp, as
@@ -52,7 +62,10 @@ impl ControlOut {
         let stale = sh.stale_inputs(dy.input_timeout_s);
         let verdict = g.decide(now, dy.plan_timeout_s, &stale, sh.activity(), sh.valid_since());
         match (&verdict, trigger) {
-            (Ok(c), Trigger::Plan(stamp)) => self.publish(c, stamp),
+            (Ok(c), Trigger::Plan(stamp)) => {
+                self.publish(c, stamp);
+                self.drove.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
             (Ok(_), _) => {} // the control loop's check of a fresh plan: it went out when it was made
             (Err(_), _) => self.publish(&Command::BRAKE, self.clock.now()),
         }
@@ -60,6 +73,13 @@ impl ControlOut {
         match verdict {
             Ok(_) => s.fault = None,
             Err(f) => {
+                // The fail-safe's first brake after driving is a hard case (not the wait for a first plan, nor a
+                // shutdown).
+                if let (None, Some(t)) = (&s.fault, &self.taps) {
+                    if self.drove.load(std::sync::atomic::Ordering::Relaxed) && !matches!(f, Fault::NoPlanYet | Fault::ShuttingDown) {
+                        t.rec.trigger(t.now_ns(), Cause::Failsafe(f.kind()));
+                    }
+                }
                 if trigger == Trigger::Tick {
                     s.failsafe_ticks += 1;
                     *s.brakes_by_fault.entry(f.kind()).or_default() += 1;
@@ -96,6 +116,7 @@ impl ControlOut {
         let mut g = lock(&self.gate);
         *g = Gate::default();
         *lock(&self.brake_until) = None;
+        self.drove.store(false, std::sync::atomic::Ordering::Relaxed);
         self.activations.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         self.active.store(true, std::sync::atomic::Ordering::SeqCst);
     }

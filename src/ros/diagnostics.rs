@@ -1,4 +1,5 @@
 //! Diagnostics at 1 Hz, named the diagnostic_updater way.
+use super::recorder::Taps;
 use super::clock::*;
 use super::control::Loops;
 use super::lifecycle::LifecycleStatus;
@@ -23,7 +24,7 @@ fn xyz_rpy(iso: &nalgebra::Isometry3<f64>) -> String {
 }
 
 /// Diagnostics at 1 Hz, named the diagnostic_updater way.
-pub(super) fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loops, clock: Arc<NodeClock>, ps: Arc<ParamServer>, lc: Arc<LifecycleStatus>, params: &NodeParams, fq: &str) {
+pub(super) fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loops, clock: Arc<NodeClock>, ps: Arc<ParamServer>, lc: Arc<LifecycleStatus>, taps: Option<Arc<Taps>>, params: &NodeParams, fq: &str) {
     let hw = params.hardware_id.clone();
     let device = params.device.clone();
     let fq = fq.trim_start_matches('/').to_string();
@@ -48,8 +49,16 @@ pub(super) fn spawn_diagnostics(diagnostics: Publisher<DiagnosticArray>, l: Loop
                 lifecycle: lifecycle::state_label(lc.state()),
                 lifecycle_failure: failure.as_deref(),
             };
-            let status = l.shared.diagnostics(&ctx);
-            let _ = diagnostics.publish(DiagnosticArray { header: Header { stamp: clock.now(), frame_id: String::new() }, status });
+            let mut status = l.shared.diagnostics(&ctx);
+            if let Some(t) = &taps {
+                let (level, message, values) = super::recorder::status(&t.rec);
+                status.push(DiagnosticStatus { level, name: format!("{fq}: recorder"), message, hardware_id: hw.clone(), values: values.into_iter().map(|(key, value)| KeyValue { key, value }).collect() });
+            }
+            let array = DiagnosticArray { header: Header { stamp: clock.now(), frame_id: String::new() }, status };
+            if let Some(t) = &taps {
+                t.out("diagnostics", &array);
+            }
+            let _ = diagnostics.publish(array);
         }
     });
 }

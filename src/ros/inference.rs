@@ -57,7 +57,10 @@ pub(super) fn build_pipeline(params: &NodeParams) -> Result<Pipeline> {
     let dynamic = Dynamic::from_params(params);
     let sampling = SamplingConfig { num_candidates: dynamic.num_candidates, ddim_steps: dynamic.ddim_steps, eta: dynamic.eta, seed: Some(params.seed) };
     let planning = PlanningConfig { lambda: dynamic.safety_rule.then_some(dynamic.safety_lambda), selection: dynamic.selection, seed: params.seed as u64, creep: crate::planning::CreepConfig { reset_m: params.creep_reset_m, pinned_s: params.creep_pinned_s, back_off_s: params.creep_back_off_s, ..crate::planning::CreepConfig::after(params.creep_after_s) }, ..Default::default() };
-    Ok(Pipeline::new(model, sampling, lidar, planning)?)
+    let mut pipe = Pipeline::new(model, sampling, lidar, planning)?;
+    // A frame's noise follows its stamp, so that a recorded segment replayed into the node reproduces its candidates.
+    pipe.seed_noise_by_stamp(true);
+    Ok(pipe)
 }
 
 
@@ -160,6 +163,9 @@ pub(super) fn inference_loop(mut pipe: Pipeline, sh: &Shared, ctl: &ControlOut, 
                 ctl.on_plan(sh, &d, Planned { command, sensor_at: pf.ready_at }, stamp);
                 let ms = r.times.total_ms();
                 let (speed_var, brake) = (p.uncertainty.speed_var, p.safety_brake);
+                if let Some(t) = &ctl.taps {
+                    t.rec.plan(t.now_ns(), speed_var, brake);
+                }
                 let header = Header { stamp, frame_id: base.clone() };
                 let out = FrameOut { result: r, header, lambda: pipe.planner.cfg.lambda, lateral_arc_length: pipe.planner.cfg.lateral_arc_length, ddim_steps: pipe.sampling().ddim_steps };
                 if ctl.is_active() && side.offer(out) {

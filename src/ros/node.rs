@@ -18,6 +18,7 @@ use super::args::{resolve_topic, unused_remaps, RosArgs};
 use super::logging::{self, LogLevels};
 use super::msgs::*;
 use super::param_server::ParamServer;
+use super::recorder::Taps;
 use super::params::NodeParams;
 use super::safety::Gate;
 use super::lifecycle;
@@ -101,6 +102,47 @@ fn serve_parameters(ctx: &Context, fq: &str, ps: &Arc<ParamServer>, sh: &Arc<Sha
     Ok(())
 }
 
+/// The hard-case recorder on the node's resolved topic names, under `recorder.*`.
+fn start_recorder(params: &NodeParams, fq: &str, ros: &RosArgs, (namespace, node_name): (&str, &str), clock: Arc<NodeClock>, with_command: bool) -> Result<Arc<Taps>> {
+    use super::recorder::*;
+    let keys: Vec<&'static str> = RECORDED_INPUTS.iter().chain(RECORDED_OUTPUTS).copied().filter(|k| with_command || *k != "command").collect();
+    let channels: Vec<Channel> = keys
+        .iter()
+        .map(|k| {
+            let s = topics::spec(k);
+            Channel { topic: resolve_topic(&s.name_with(params), namespace, node_name, &ros.remaps), msgtype: format!("{}/msg/{}", s.package, s.type_name), qos: offered_qos(s.qos) }
+        })
+        .collect();
+    let cfg = RecorderConfig {
+        directory: params.recorder_directory.clone().into(),
+        pre_s: params.recorder_pre_s,
+        post_s: params.recorder_post_s,
+        max_buffer_bytes: params.recorder_max_buffer_mb as u64 * 1_000_000,
+        max_disk_bytes: params.recorder_max_disk_mb as u64 * 1_000_000,
+        sigma_threshold: params.recorder_sigma_threshold,
+        on_disk_full: DiskFull::parse(&params.recorder_on_disk_full).context("recorder.on_disk_full")?,
+        node: fq.to_string(),
+        parameters: params.as_strings(),
+    };
+    let c = clock.clone();
+    let rec = Recorder::start(cfg, channels, move || c.nanos()).with_context(|| format!("recorder.directory `{}`", params.recorder_directory))?;
+    log::info!("recorder: segments of {} s before to {} s after each hard case in {}", params.recorder_pre_s, params.recorder_post_s, params.recorder_directory);
+    let indexed: Vec<(&'static str, usize)> = keys.iter().enumerate().map(|(i, k)| (*k, i)).collect();
+    Ok(Arc::new(Taps::new(rec, clock, &indexed)))
+}
+
+/// `~/snapshot` (std_srvs/srv/Trigger): cut a segment now; the reply names it once written.
+fn serve_snapshot(ctx: &Context, fq: &str, taps: Arc<Taps>, sh: Arc<Shared>) -> Result<()> {
+    let qos: ros2_client::dds::rustdds::QosPolicies = (&reliable(10)).into();
+    let undecodable = move |why: &str| sh.undecodable("snapshot_service", why);
+    let wait = Duration::from_secs_f64(taps.rec.cfg.post_s + 10.0);
+    super::services::spawn_server(&ctx.domain_participant(), (fq, "snapshot", "std_srvs", "Trigger"), &qos, super::services::Handler::Blocking, undecodable, move |_: EmptyRequest| match taps.rec.snapshot(taps.now_ns(), wait) {
+        Ok(p) => TriggerResponse { success: true, message: p.display().to_string() },
+        Err(e) => TriggerResponse { success: false, message: e },
+    })?;
+    Ok(())
+}
+
 pub fn run(argv: Vec<String>) -> Result<()> {
     let ros = RosArgs::parse(argv).context("--ros-args")?;
     let node_name = ros.node_name.clone().unwrap_or_else(|| "endfuser".into());
@@ -139,17 +181,19 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         logging::attach_rosout(node.create_publisher(&t, None)?, logging::logger_name(&namespace, &node_name));
     }
     let names = std::cell::RefCell::new(Vec::<String>::new());
+    let resolved = |key: &str| resolve_topic(&topics::spec(key).name_with(&params), &namespace, &node_name, &ros.remaps);
     // Every topic from the one table (ros::topics): its name (or the parameter's), type and QoS.
     let topic = |node: &Node, key: &str| -> Result<ros2_client::dds::rustdds::Topic> {
         let s = topics::spec(key);
         let name = s.name_with(&params);
         names.borrow_mut().push(name.clone());
-        let full = resolve_topic(&name, &namespace, &node_name, &ros.remaps);
+        let full = resolved(key);
         let n = Name::parse(&full).map_err(|e| anyhow::anyhow!("topic `{full}`: {e:?}"))?;
         log::info!("{name} → {full} ({}/{})", s.package, s.type_name);
         Ok(node.create_topic(&n, MessageTypeName::new(s.package, s.type_name), &profile(s.qos))?)
     };
     let clock = Arc::new(NodeClock { sim: params.use_sim_time, sim_ns: Default::default() });
+    let taps = if params.recorder_enabled { Some(start_recorder(&params, &fq, &ros, (&namespace, &node_name), clock.clone(), pipeline_uses_command)?) } else { None };
     let control = Arc::new(ControlOut {
         gate: Mutex::new(Gate::default()),
         vehicle_control: node.create_publisher(&topic(&node, "control")?, None)?,
@@ -159,6 +203,8 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         active: Default::default(),
         activations: Default::default(),
         brake_until: Mutex::new(None),
+        drove: Default::default(),
+        taps: taps.clone(),
     });
     let side = Arc::new(SideOutputs {
         candidates: node.create_publisher(&topic(&node, "candidates")?, None)?,
@@ -167,25 +213,33 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         markers: node.create_publisher(&topic(&node, "markers")?, None)?,
         slot: Mutex::new((None, false)),
         ready: std::sync::Condvar::new(),
+        taps: taps.clone(),
     });
     let diagnostics: Publisher<DiagnosticArray> = node.create_publisher(&topic(&node, "diagnostics")?, None)?;
     let transition_events = node.create_publisher(&topic(&node, "transition_event")?, None)?;
-    let cam_sub = node.create_subscription::<Image>(&topic(&node, "camera")?, None)?;
-    let lidar_sub = node.create_subscription::<PointCloud2>(&topic(&node, "lidar")?, None)?;
-    let tp_sub = node.create_subscription::<PointStamped>(&topic(&node, "target_point")?, None)?;
-    let route_sub = node.create_subscription::<Path>(&topic(&node, "route")?, None)?;
-    let speed_sub = node.create_subscription::<Float32>(&topic(&node, "speed")?, None)?;
+    // The input topics, kept for the recorder's taps.
+    let mut inputs = std::collections::BTreeMap::new();
+    let mut input = |node: &Node, key: &'static str| -> Result<ros2_client::dds::rustdds::Topic> {
+        let t = topic(node, key)?;
+        inputs.insert(key, t.clone());
+        Ok(t)
+    };
+    let cam_sub = node.create_subscription::<Image>(&input(&node, "camera")?, None)?;
+    let lidar_sub = node.create_subscription::<PointCloud2>(&input(&node, "lidar")?, None)?;
+    let tp_sub = node.create_subscription::<PointStamped>(&input(&node, "target_point")?, None)?;
+    let route_sub = node.create_subscription::<Path>(&input(&node, "route")?, None)?;
+    let speed_sub = node.create_subscription::<Float32>(&input(&node, "speed")?, None)?;
     // Latched like the route: a route follower publishes the command when it changes.
     let command_sub = if pipeline_uses_command {
-        Some(node.create_subscription::<Int8>(&topic(&node, "command")?, None)?)
+        Some(node.create_subscription::<Int8>(&input(&node, "command")?, None)?)
     } else {
         None
     };
-    let clock_sub = node.create_subscription::<Clock>(&topic(&node, "clock")?, None)?;
-    let odom_sub = node.create_subscription::<Odometry>(&topic(&node, "odometry")?, None)?;
+    let clock_sub = node.create_subscription::<Clock>(&input(&node, "clock")?, None)?;
+    let odom_sub = node.create_subscription::<Odometry>(&input(&node, "odometry")?, None)?;
     // tf2's QoS: /tf reliable keep-last 100; /tf_static reliable, transient local (latched mounts).
-    let tf_sub = node.create_subscription::<TFMessage>(&topic(&node, "tf")?, None)?;
-    let tf_static_sub = node.create_subscription::<TFMessage>(&topic(&node, "tf_static")?, None)?;
+    let tf_sub = node.create_subscription::<TFMessage>(&input(&node, "tf")?, None)?;
+    let tf_static_sub = node.create_subscription::<TFMessage>(&input(&node, "tf_static")?, None)?;
     let inject_sub = if params.test_fault_injection {
         Some(node.create_subscription::<StringMsg>(&topic(&node, "inject_fault")?, None)?)
     } else {
@@ -221,6 +275,16 @@ pub fn run(argv: Vec<String>) -> Result<()> {
     let finished = rt.block_on(async {
         serve_parameters(&ctx, &fq, &param_server, &shared)?;
         serve_lifecycle(&ctx, &fq, &managed)?;
+        if let Some(t) = &taps {
+            serve_snapshot(&ctx, &fq, t.clone(), shared.clone())?;
+            let dp = ctx.domain_participant();
+            for (key, tp) in &inputs {
+                if let Some(ch) = t.rec.channel(&resolved(key)) {
+                    let qos: ros2_client::dds::rustdds::QosPolicies = (&profile(topics::spec(key).qos)).into();
+                    super::recorder::spawn_input_tap(&dp, tp, &qos, t.clone(), ch).map_err(|e| anyhow::anyhow!("recorder tap on {key}: {e:?}"))?;
+                }
+            }
+        }
         tokio::spawn(node.spinner().map_err(|e| anyhow::anyhow!("{e:?}"))?.spin());
 
         macro_rules! subscribe {
@@ -260,7 +324,15 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         }
         if let Some(sub) = inject_sub {
             let inj = injected.clone();
+            let rec = taps.as_ref().map(|t| t.rec.clone());
             subscribe!(sub, "test_only/inject_fault", |m, sh| match Injected::parse(&m.data) {
+                _ if m.data.starts_with("recorder_stall ") => match (&rec, m.data["recorder_stall ".len()..].trim().parse::<f64>()) {
+                    (Some(r), Ok(s)) if (0.0..=600.0).contains(&s) => {
+                        log::warn!("TEST ONLY: the recorder's writer will stall {s} s");
+                        r.stats.writer_stall_ms.store((s * 1e3) as u64, std::sync::atomic::Ordering::Relaxed);
+                    }
+                    _ => sh.malformed("test_only/inject_fault", "unknown_command", &m.data),
+                },
                 Some(f) => {
                     log::warn!("TEST ONLY: injecting {f:?}");
                     *lock(&inj) = f;
@@ -287,7 +359,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
                 }
             });
         }
-        spawn_diagnostics(diagnostics, Loops { shared: shared.clone(), control: control.clone(), dynamic: dyn_shared.clone() }, clock.clone(), param_server.clone(), status.clone(), &params, &fq);
+        spawn_diagnostics(diagnostics, Loops { shared: shared.clone(), control: control.clone(), dynamic: dyn_shared.clone() }, clock.clone(), param_server.clone(), status.clone(), taps.clone(), &params, &fq);
         if params.autostart {
             // Today's start: configure (the model built above, warmed up) and activate, as transitions.
             let m = managed.clone();

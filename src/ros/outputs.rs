@@ -25,6 +25,7 @@ pub(super) struct SideOutputs {
     pub(super) markers: Publisher<MarkerArray>,
     pub(super) slot: Mutex<(Option<FrameOut>, bool)>,
     pub(super) ready: std::sync::Condvar,
+    pub(super) taps: Option<std::sync::Arc<super::recorder::Taps>>,
 }
 
 impl SideOutputs {
@@ -77,7 +78,7 @@ impl SideOutputs {
             }
         }
         let u = &p.uncertainty;
-        let _ = self.candidates.publish(TrajectoryCandidates {
+        let candidates = TrajectoryCandidates {
             header: header.clone(),
             num_candidates: n as u32,
             num_waypoints: HORIZON as u32,
@@ -98,7 +99,13 @@ impl SideOutputs {
             desired_speed: p.desired_speed as f32,
             ddim_steps: f.ddim_steps as u32,
             inference_time_ms: r.times.total_ms() as f32,
-        });
+        };
+        let sigma = Float32 { data: u.speed_var as f32 };
+        if let Some(t) = &self.taps {
+            t.out("candidates", &candidates);
+            t.out("speed_variance", &sigma);
+        }
+        let _ = self.candidates.publish(candidates);
         let chosen_ros = p.chosen.map(carla_xy_to_ros);
         let poses = chosen_ros
             .iter()
@@ -110,7 +117,7 @@ impl SideOutputs {
             })
             .collect();
         let _ = self.trajectory.publish(Path { header: header.clone(), poses });
-        let _ = self.speed_variance.publish(Float32 { data: u.speed_var as f32 });
+        let _ = self.speed_variance.publish(sigma);
         let _ = self.markers.publish(candidate_markers(header, &r.candidates, &p.speeds, p.selected, &p.chosen));
     }
 }

@@ -85,6 +85,25 @@ pub struct NodeParams {
     pub route_max_points: i64,
     /// Configure and activate at start-up (rclcpp's lifecycle nodes wait, unconfigured, for a manager: `false`).
     pub autostart: bool,
+    /// The hard-case recorder (`ros::recorder`): rosbag2 segments around high σ²_s, safety-rule and fail-safe brakes,
+    /// and `~/snapshot` calls.
+    #[serde(rename = "recorder.enabled")]
+    pub recorder_enabled: bool,
+    #[serde(rename = "recorder.directory")]
+    pub recorder_directory: String,
+    #[serde(rename = "recorder.pre_seconds")]
+    pub recorder_pre_s: f64,
+    #[serde(rename = "recorder.post_seconds")]
+    pub recorder_post_s: f64,
+    #[serde(rename = "recorder.max_buffer_mb")]
+    pub recorder_max_buffer_mb: i64,
+    #[serde(rename = "recorder.max_disk_mb")]
+    pub recorder_max_disk_mb: i64,
+    #[serde(rename = "recorder.sigma_threshold")]
+    pub recorder_sigma_threshold: f64,
+    /// delete_oldest | stop
+    #[serde(rename = "recorder.on_disk_full")]
+    pub recorder_on_disk_full: String,
     /// TEST ONLY: listen on `~/test_only/inject_fault` (std_msgs/String) for injected stalls, errors and panics.
     #[serde(rename = "test_only.fault_injection")]
     pub test_fault_injection: bool,
@@ -149,6 +168,14 @@ impl Default for NodeParams {
             lidar_max_points: 500_000,
             route_max_points: 100_000,
             autostart: true,
+            recorder_enabled: false,
+            recorder_directory: "recordings".into(),
+            recorder_pre_s: 5.0,
+            recorder_post_s: 2.0,
+            recorder_max_buffer_mb: 512,
+            recorder_max_disk_mb: 4096,
+            recorder_sigma_threshold: 0.3,
+            recorder_on_disk_full: "delete_oldest".into(),
             test_fault_injection: false,
             topic_camera: "/carla/ego_vehicle/rgb_front/image".into(),
             topic_lidar: "/carla/ego_vehicle/lidar".into(),
@@ -251,6 +278,13 @@ impl NodeParams {
         flat.iter().map(|(k, v)| (k.as_str().unwrap_or_default().to_string(), to_ros_value(v))).collect()
     }
 
+    /// Every parameter's value as YAML text (a recorded segment's metadata).
+    pub fn as_strings(&self) -> BTreeMap<String, String> {
+        let mut flat = serde_yaml::Mapping::new();
+        flatten("", &serde_yaml::to_value(self).expect("NodeParams serialises"), &mut flat);
+        flat.iter().map(|(k, v)| (k.as_str().unwrap_or_default().to_string(), serde_yaml::to_string(v).unwrap_or_default().trim_end().to_string())).collect()
+    }
+
     /// The parameters with `changes` applied, each checked against its contract, then all together; the first
     /// refusal names the parameter. Nothing is changed on error.
     /// `reload_allowed`: the node is not active, so a `reload` parameter may change (for the next configure).
@@ -330,7 +364,7 @@ pub const SPECS: &[ParamSpec] = &[
     dynamic("num_candidates", Contract::Int { min: 2, max: 1024 }, "trajectory candidates N (the variance needs 2)"),
     dynamic("ddim_steps", Contract::Int { min: 1, max: 100 }, "DDIM steps S"),
     dynamic("eta", Contract::Double { min: 0.0, max: 1.0 }, "DDIM eta (0 = deterministic)"),
-    reload("seed", Contract::Int { min: 0, max: i32::MAX as i64 }, "noise seed; frame i uses seed + i"),
+    reload("seed", Contract::Int { min: 0, max: i32::MAX as i64 }, "noise seed, mixed with each frame's sensor stamp (a replay draws the same noise)"),
     safety("safety_rule", Contract::Bool, "brake when the speed variance exceeds safety_lambda"),
     safety("safety_lambda", Contract::Double { min: 0.0, max: 100.0 }, "brake threshold on the speed variance, (m/s)^2"),
     dynamic("selection", Contract::Str { choices: &["random", "medoid", "mean"], may_be_empty: false }, "which candidate is followed"),
@@ -360,6 +394,14 @@ pub const SPECS: &[ParamSpec] = &[
     p("limits.lidar_max_points", Contract::Int { min: 1, max: crate::preprocess::lidar::MAX_POINTS as i64 }, "larger clouds are malformed"),
     p("limits.route_max_points", Contract::Int { min: 1, max: 1_000_000 }, "longer routes are malformed"),
     p("autostart", Contract::Bool, "configure and activate at start-up; false: wait, unconfigured, for a lifecycle manager"),
+    p("recorder.enabled", Contract::Bool, "record hard cases: rosbag2 segments around high speed variance, safety and fail-safe brakes, ~/snapshot"),
+    p("recorder.directory", ANY_STR, "where segments are written"),
+    p("recorder.pre_seconds", Contract::Double { min: 0.0, max: 120.0 }, "seconds kept before the first trigger"),
+    p("recorder.post_seconds", Contract::Double { min: 0.0, max: 120.0 }, "seconds kept after the last trigger; triggers within merge"),
+    p("recorder.max_buffer_mb", Contract::Int { min: 8, max: 65536 }, "ring buffer bound (MB, oldest dropped first); a segment is cut at this size"),
+    p("recorder.max_disk_mb", Contract::Int { min: 8, max: 100_000_000 }, "disk bound over all segments (MB)"),
+    p("recorder.sigma_threshold", Contract::Double { min: 0.0, max: 1000.0 }, "speed variance that triggers a segment, (m/s)^2"),
+    p("recorder.on_disk_full", Contract::Str { choices: &["delete_oldest", "stop"], may_be_empty: false }, "at the disk bound: delete the oldest segments, or stop recording (ERROR)"),
     p("test_only.fault_injection", Contract::Bool, "TEST ONLY: accept injected stalls, errors and panics on ~/test_only/inject_fault"),
     p("topics.camera", TOPIC, "sensor_msgs/Image"),
     p("topics.lidar", TOPIC, "sensor_msgs/PointCloud2"),

@@ -7,6 +7,7 @@
 //! disk holds up only the writer. A segment is written as `<name>.partial` and renamed when complete; a partial one
 //! left by a killed node is removed at the next start.
 use crate::bag::{BagError, BagWriter, OfferedQos};
+use ros2_client::dds::rustdds::{self, no_key, RepresentationIdentifier};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
@@ -121,6 +122,8 @@ pub struct RecorderStats {
     pub open_segment: AtomicBool,
     pub last_segment: Mutex<String>,
     pub last_error: Mutex<String>,
+    /// TEST ONLY (`test_only.fault_injection`): the writer sleeps this long (ms) halfway through its next segment.
+    pub writer_stall_ms: AtomicU64,
 }
 
 /// The node's handle: cheap, non-blocking calls from any thread.
@@ -143,7 +146,7 @@ impl Recorder {
         stats.disk_bytes.store(segments(&cfg.directory).iter().map(|s| s.1).sum(), Relaxed);
         let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
         let (wtx, wrx) = std::sync::mpsc::sync_channel::<Segment>(2);
-        let ring = Ring { cfg: cfg.clone(), stats: stats.clone(), entries: VecDeque::new(), bytes: 0, open: None, writer: wtx };
+        let ring = Ring { cfg: cfg.clone(), stats: stats.clone(), entries: VecDeque::new(), bytes: 0, open: None, pending: None, cut_end: i64::MIN, writer: wtx };
         std::thread::Builder::new().name("recorder".into()).spawn(move || ring.run(rx, now_ns)).map_err(|source| BagError::Io { path: "recorder thread".into(), source })?;
         let writer = Writer { cfg: cfg.clone(), stats: stats.clone(), channels: channels.clone() };
         std::thread::Builder::new().name("recorder-writer".into()).spawn(move || writer.run(wrx)).map_err(|source| BagError::Io { path: "recorder writer thread".into(), source })?;
@@ -237,6 +240,9 @@ struct Segment {
     entries: Vec<Entry>,
     bytes: u64,
     replies: Vec<Sender<Result<PathBuf, String>>>,
+    /// A `~/snapshot` ends the segment at its time plus `post_s`, so that its reply comes then; later triggers
+    /// open the next segment.
+    sealed: bool,
 }
 
 /// The recorder thread's state: the ring of the last `pre_s`, bounded by bytes, and the open segment.
@@ -246,6 +252,10 @@ struct Ring {
     entries: VecDeque<Entry>,
     bytes: u64,
     open: Option<Segment>,
+    /// A trigger that came while a sealed segment was still open: it opens the next one when that closes.
+    pending: Option<(i64, Cause, Option<f64>)>,
+    /// The end of the last segment cut at the buffer bound: the next one goes on from there, not from pre_s back.
+    cut_end: i64,
     writer: SyncSender<Segment>,
 }
 
@@ -260,8 +270,11 @@ impl Ring {
                     return;
                 }
             }
+            // A segment stays open while a new trigger's window (pre_s before it) could still overlap its end
+            // (post_s after its last trigger); a sealed one ends at its snapshot's post_s.
             let now = now_ns();
-            if self.open.as_ref().is_some_and(|s| now > s.last_trigger_ns + secs_ns(self.cfg.post_s)) {
+            let (pre, post) = (secs_ns(self.cfg.pre_s), secs_ns(self.cfg.post_s));
+            if self.open.as_ref().is_some_and(|s| now > s.last_trigger_ns + post + if s.sealed { 0 } else { pre }) {
                 self.close();
             }
             self.trim(now);
@@ -281,6 +294,7 @@ impl Ring {
                 // A segment is bounded by the buffer too: one that fills it is written and the next trigger opens
                 // another.
                 if self.open.as_ref().is_some_and(|s| s.bytes > self.cfg.max_buffer_bytes) {
+                    self.cut_end = self.entries.back().map_or(i64::MIN, |e| e.t_ns);
                     self.close();
                 }
             }
@@ -297,9 +311,16 @@ impl Ring {
             }
             Msg::Trigger { t_ns, cause } => self.trigger(t_ns, cause, None),
             Msg::Snapshot { t_ns, reply } => {
+                if self.open.as_ref().is_some_and(|s| s.sealed) {
+                    self.close();
+                }
                 self.trigger(t_ns, Cause::Service, None);
-                if let Some(s) = &mut self.open {
-                    s.replies.push(reply);
+                match &mut self.open {
+                    Some(s) => {
+                        s.replies.push(reply);
+                        s.sealed = true;
+                    }
+                    None => drop(reply.send(Err("recording stopped".into()))),
                 }
             }
         }
@@ -310,11 +331,21 @@ impl Ring {
         if self.stats.stopped.load(Relaxed) {
             return;
         }
+        if let Some(s) = self.open.as_mut().filter(|s| s.sealed) {
+            s.causes.insert(cause.clone());
+            if let Some(v) = sigma {
+                s.peak_sigma = s.peak_sigma.max(v);
+            }
+            if t_ns > s.last_trigger_ns {
+                self.pending.get_or_insert((t_ns, cause, sigma));
+            }
+            return;
+        }
         let s = self.open.get_or_insert_with(|| {
             let from = t_ns - secs_ns(self.cfg.pre_s);
-            let entries: Vec<Entry> = self.entries.iter().filter(|e| e.t_ns >= from).cloned().collect();
+            let entries: Vec<Entry> = self.entries.iter().filter(|e| e.t_ns >= from && e.t_ns > self.cut_end).cloned().collect();
             let bytes = entries.iter().map(|e| e.cdr.len() as u64).sum();
-            Segment { first_trigger_ns: t_ns, last_trigger_ns: t_ns, wall_start: std::time::SystemTime::now(), causes: BTreeSet::new(), peak_sigma: f64::NAN, entries, bytes, replies: vec![] }
+            Segment { first_trigger_ns: t_ns, last_trigger_ns: t_ns, wall_start: std::time::SystemTime::now(), causes: BTreeSet::new(), peak_sigma: f64::NAN, entries, bytes, replies: vec![], sealed: false }
         });
         s.last_trigger_ns = s.last_trigger_ns.max(t_ns);
         s.causes.insert(cause);
@@ -326,6 +357,7 @@ impl Ring {
 
     fn close(&mut self) {
         let Some(mut s) = self.open.take() else { return };
+        // A segment holds what came until it closed; its window ends post_s after its last trigger.
         self.stats.open_segment.store(false, Relaxed);
         let end = s.last_trigger_ns + secs_ns(self.cfg.post_s);
         s.entries.retain(|e| e.t_ns <= end);
@@ -338,12 +370,15 @@ impl Ring {
                 }
             }
         }
+        if let Some((t, cause, sigma)) = self.pending.take() {
+            self.trigger(t, cause, sigma);
+        }
     }
 
-    /// Drop what no segment can need any more (older than `pre_s`, with a second's slack for a trigger that comes
-    /// late) and what the byte bound has no room for.
+    /// Drop what no segment can need any more (older than `pre_s`, and `post_s` for a trigger waiting on a sealed
+    /// segment, with a second's slack for a trigger that comes late) and what the byte bound has no room for.
     fn trim(&mut self, now: i64) {
-        let keep_from = now - secs_ns(self.cfg.pre_s + 1.0);
+        let keep_from = now - secs_ns(self.cfg.pre_s + self.cfg.post_s + 1.0);
         while let Some(e) = self.entries.front() {
             if e.t_ns >= keep_from && self.bytes <= self.cfg.max_buffer_bytes {
                 break;
@@ -427,7 +462,14 @@ impl Writer {
         for (c, _) in self.channels.iter().zip(&used).filter(|(_, u)| **u) {
             w.add_topic(&c.topic, &c.msgtype, c.qos)?;
         }
-        for e in &s.entries {
+        for (i, e) in s.entries.iter().enumerate() {
+            if i == s.entries.len() / 2 {
+                let ms = self.stats.writer_stall_ms.swap(0, Relaxed);
+                if ms > 0 {
+                    log::warn!("TEST ONLY: the recorder's writer stalls {ms} ms");
+                    std::thread::sleep(Duration::from_millis(ms));
+                }
+            }
             w.write_cdr(&self.channels[e.channel].topic, e.t_ns.max(0) as u64, &e.cdr)?;
         }
         let ns = |t: i64| t.to_string();
@@ -524,6 +566,107 @@ fn utc_name(t: std::time::SystemTime) -> String {
     format!("{year:04}{month:02}{day:02}T{:02}{:02}{:02}.{ms:03}Z", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
+/// The topics the recorder keeps: every input as it came, and the outputs a hard case is judged by.
+pub const RECORDED_INPUTS: &[&str] = &["camera", "lidar", "target_point", "route", "speed", "odometry", "command", "clock", "tf", "tf_static"];
+pub const RECORDED_OUTPUTS: &[&str] = &["candidates", "control", "cmd_vel", "speed_variance", "diagnostics"];
+
+/// The QoS a recorded topic is offered with on playback: what the node's own endpoint on it asks for.
+pub fn offered_qos(k: super::topics::QosKind) -> OfferedQos {
+    use super::topics::QosKind::*;
+    match k {
+        Sensor => OfferedQos { reliable: false, transient_local: false, depth: 5 },
+        Control => OfferedQos { reliable: true, transient_local: false, depth: 1 },
+        Reliable(n) => OfferedQos { reliable: true, transient_local: false, depth: n },
+        Latched => OfferedQos::LATCHED,
+        LatchedDepth(n) => OfferedQos { reliable: true, transient_local: true, depth: n },
+        Rosout => OfferedQos { reliable: true, transient_local: true, depth: 1000 },
+        ParameterEvents => OfferedQos { reliable: true, transient_local: false, depth: 1000 },
+    }
+}
+
+/// The node's side of the recorder: its outputs go in, serialized as they are published, stamped by its clock.
+pub(super) struct Taps {
+    pub(super) rec: Arc<Recorder>,
+    pub(super) clock: Arc<super::clock::NodeClock>,
+    outputs: BTreeMap<&'static str, usize>,
+}
+
+impl Taps {
+    /// `channels`: (topic key, channel) for every recorded topic; the output keys among them take published messages.
+    pub(super) fn new(rec: Arc<Recorder>, clock: Arc<super::clock::NodeClock>, keys: &[(&'static str, usize)]) -> Self {
+        let outputs = keys.iter().filter(|(k, _)| RECORDED_OUTPUTS.contains(k)).copied().collect();
+        Self { rec, clock, outputs }
+    }
+
+    /// Record an output message of topic `key`.
+    pub(super) fn out<T: serde::Serialize>(&self, key: &str, msg: &T) {
+        if let (Some(&ch), Ok(cdr)) = (self.outputs.get(key), crate::bag::to_cdr(msg)) {
+            self.rec.record(ch, self.clock.nanos(), cdr);
+        }
+    }
+
+    pub(super) fn now_ns(&self) -> i64 {
+        self.clock.nanos()
+    }
+}
+
+/// A sample's serialized payload with its CDR encapsulation header put back: the bytes as sent, for the ring.
+pub struct Wire(pub Vec<u8>);
+
+pub struct WireAdapter;
+
+const WIRE_ENCODINGS: [RepresentationIdentifier; 2] = [RepresentationIdentifier::CDR_LE, RepresentationIdentifier::CDR_BE];
+
+impl no_key::DeserializerAdapter<Wire> for WireAdapter {
+    type Error = std::convert::Infallible;
+    type Decoded = Wire;
+
+    fn supported_encodings() -> &'static [RepresentationIdentifier] {
+        &WIRE_ENCODINGS
+    }
+
+    fn transform_decoded(decoded: Wire) -> Wire {
+        decoded
+    }
+}
+
+#[derive(Clone)]
+pub struct WireDecoder;
+
+impl<'de> no_key::Decode<'de, Wire> for WireDecoder {
+    type Error = std::convert::Infallible;
+
+    fn decode_bytes(self, input: &'de [u8], encoding: RepresentationIdentifier) -> Result<Wire, Self::Error> {
+        let mut v = Vec::with_capacity(input.len() + 4);
+        v.extend_from_slice(&encoding.to_bytes());
+        v.extend_from_slice(&[0, 0]);
+        v.extend_from_slice(input);
+        Ok(Wire(v))
+    }
+}
+
+impl no_key::DefaultDecoder<Wire> for WireAdapter {
+    type Decoder = WireDecoder;
+    const DECODER: WireDecoder = WireDecoder;
+}
+
+/// A second reader on an input topic, with the node's QoS, that hands each sample's bytes to the recorder at its
+/// receive time. It runs on the DDS runtime beside the node's own subscription and never touches its state.
+pub(super) fn spawn_input_tap(dp: &rustdds::DomainParticipant, topic: &rustdds::Topic, qos: &rustdds::QosPolicies, taps: Arc<Taps>, channel: usize) -> Result<(), rustdds::dds::CreateError> {
+    use futures::StreamExt;
+    let reader = dp.create_subscriber(qos)?.create_datareader_no_key::<Wire, WireAdapter>(topic, Some(qos.clone()))?;
+    tokio::spawn(async move {
+        let mut st = std::pin::pin!(reader.async_sample_stream());
+        while let Some(r) = st.next().await {
+            if let Ok(sample) = r {
+                let Wire(bytes) = sample.into_value();
+                taps.rec.record(channel, taps.now_ns(), bytes);
+            }
+        }
+    });
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -617,6 +760,75 @@ mod tests {
         let (second, _) = read(&segs[1].0);
         assert_eq!((second.first().unwrap().0, second.last().unwrap().0), (3_000_000_000, 4_500_000_000));
         assert!(std::fs::read_to_string(segs[1].0.join("metadata.yaml")).unwrap().contains("message_count: 16"));
+    }
+
+    #[test]
+    fn a_snapshot_ends_its_segment_post_seconds_after_the_call_whatever_triggers_follow() {
+        let dir = tempfile::tempdir().unwrap();
+        let (t, now) = clock();
+        let r = Recorder::start(cfg(dir.path()), speed_channel(), now).unwrap();
+        // σ²_s over the threshold on every frame from 0 to 6 s; a snapshot at 2 s.
+        let (tx, rx) = std::sync::mpsc::channel();
+        for i in 0..=60 {
+            let ns = i * 100_000_000;
+            t.store(ns, Relaxed);
+            r.record(0, ns, float(i as f32));
+            r.plan(ns, 0.9, false);
+            if i == 20 {
+                let (r2, tx) = (r.clone(), tx.clone());
+                std::thread::spawn(move || tx.send(r2.snapshot(ns, Duration::from_secs(10))).unwrap());
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let snap = rx.recv_timeout(Duration::from_secs(10)).unwrap().unwrap();
+        let (msgs, meta) = read(&snap);
+        // From the first trigger (0 s; nothing before it) to 0.5 s after the snapshot.
+        assert_eq!((msgs.first().unwrap().0, msgs.last().unwrap().0), (0, 2_500_000_000));
+        assert_eq!(meta["endfuser_recorder"]["causes"], "sigma,service");
+        t.store(20_000_000_000, Relaxed);
+        // The triggers after it went on in a segment of their own, from pre_s before the first of them.
+        wait_for(|| segments(dir.path()).len() == 2);
+        let (next, _) = read(&segments(dir.path())[1].0);
+        assert!(next.first().unwrap().0 <= 1_600_000_000 && next.last().unwrap().0 == 6_000_000_000, "{:?}", (next.first(), next.last()));
+    }
+
+    #[test]
+    fn a_segment_cut_at_the_buffer_bound_is_continued_not_repeated() {
+        let dir = tempfile::tempdir().unwrap();
+        let (t, now) = clock();
+        // 10 kB messages every 100 ms, a 100 kB buffer: a segment is cut about every second of triggers.
+        let r = Recorder::start(RecorderConfig { max_buffer_bytes: 100_000, ..cfg(dir.path()) }, speed_channel(), now).unwrap();
+        let big = |i: i64| vec![0u8, 1, 0, 0].into_iter().chain(std::iter::repeat(i as u8).take(10_000)).collect::<Vec<u8>>();
+        for i in 0..=40 {
+            let ns = i * 100_000_000;
+            t.store(ns, Relaxed);
+            r.record(0, ns, big(i));
+            if i >= 10 {
+                r.plan(ns, 0.9, false);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        t.store(20_000_000_000, Relaxed);
+        wait_for(|| !r.stats.open_segment.load(Relaxed) && r.stats.segments_written.load(Relaxed) >= 3);
+        std::thread::sleep(Duration::from_millis(300));
+        let mut times = vec![];
+        for (p, _) in segments(dir.path()) {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            let bytes = std::fs::read(p.join(format!("{name}.mcap"))).unwrap();
+            times.extend(mcap::MessageStream::new(&bytes).unwrap().map(|m| m.unwrap().log_time));
+        }
+        // Each message once, from the oldest the buffer still held at the first trigger (1 s; nine messages of 10 kB
+        // fit in 100 kB, so 0.2 s rather than pre_s before) to the last.
+        let want: Vec<u64> = (2..=40).map(|i| i * 100_000_000).collect();
+        assert_eq!(times, want);
+    }
+
+    fn wait_for(f: impl Fn() -> bool) {
+        let t0 = std::time::Instant::now();
+        while !f() {
+            assert!(t0.elapsed() < Duration::from_secs(10), "timed out");
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
     #[test]
