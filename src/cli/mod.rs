@@ -5,6 +5,7 @@ mod config;
 mod eval;
 mod features;
 mod infer;
+mod recordings;
 mod samples;
 mod scene;
 mod sim;
@@ -38,6 +39,8 @@ enum Cmd {
         #[command(subcommand)]
         cmd: sim::SimCmd,
     },
+    /// The node recorder's segments: list them (cause, duration, peak σ²_s), or export one to the TF++ layout.
+    Recordings(recordings::RecordingsArgs),
     /// Dump route folders' training samples after the node's preprocessing, to safetensors.
     Samples(samples::SamplesArgs),
     /// Print a preset's model config as YAML (the format of the weights sidecar).
@@ -69,6 +72,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Cmd::Sim { cmd } => sim::run(cmd),
         Cmd::Node { args } => endfuser::ros::node::run(args),
         Cmd::Samples(a) => samples::run(a),
+        Cmd::Recordings(a) => recordings::run(a),
         Cmd::Config { preset } => config::run(&preset),
         Cmd::Topics => {
             println!("{}", serde_json::to_string_pretty(endfuser::ros::topics::TOPICS)?);

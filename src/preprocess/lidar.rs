@@ -263,6 +263,12 @@ impl LidarPreprocessor {
         Ok(stats)
     }
 
+    /// A cloud's finite points in `base_link` (REP-103), as the BEV histogram sees them.
+    pub fn base_points(&mut self, cloud: &CloudView) -> Result<&[Point3<f32>], PreprocessError> {
+        self.decode(cloud)?;
+        Ok(&self.current)
+    }
+
     /// The BEV histogram (side × side, row-major) for one sweep. `pose` is the ego pose in the odometry frame;
     /// it is only needed when merging the previous sweep.
     pub fn process(&mut self, cloud: &CloudView, pose: Option<Pose2>) -> Result<(&[f32], CloudStats), PreprocessError> {

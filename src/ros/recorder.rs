@@ -472,12 +472,15 @@ impl Writer {
             }
             w.write_cdr(&self.channels[e.channel].topic, e.t_ns.max(0) as u64, &e.cdr)?;
         }
+        // The peak over the segment's own σ²_s messages, from before the first trigger on, and any trigger's.
+        let sigma: Vec<usize> = self.channels.iter().enumerate().filter(|(_, c)| c.topic.ends_with("/speed_variance") && c.msgtype == "std_msgs/msg/Float32").map(|(i, _)| i).collect();
+        let peak = s.entries.iter().filter(|e| sigma.contains(&e.channel)).filter_map(|e| crate::bag::from_cdr::<crate::ros::msgs::Float32>(&e.cdr).ok()).fold(s.peak_sigma, |m, v| m.max(v.data as f64));
         let ns = |t: i64| t.to_string();
         w.metadata(
             "endfuser_recorder",
             BTreeMap::from([
                 ("causes".into(), causes.join(",")),
-                ("peak_speed_variance".into(), if s.peak_sigma.is_nan() { String::new() } else { format!("{:.6}", s.peak_sigma) }),
+                ("peak_speed_variance".into(), if peak.is_nan() { String::new() } else { format!("{peak:.6}") }),
                 ("first_trigger_ns".into(), ns(s.first_trigger_ns)),
                 ("last_trigger_ns".into(), ns(s.last_trigger_ns)),
                 ("pre_seconds".into(), self.cfg.pre_s.to_string()),

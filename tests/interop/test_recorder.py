@@ -62,7 +62,7 @@ def test_a_snapshot_holds_the_inputs_and_outputs_around_it_and_replays_to_the_sa
     peer, rec = rp.Peer(tmp_path), tmp_path / "rec"
     node, log = start(peer, rec, "-p", "recorder.sigma_threshold:=1000.0", weights=LITE)
     try:
-        with Stream(peer):
+        with Stream(peer) as st:
             time.sleep(PRE + 2.0)
             t_call = time.time_ns()
             ok, path = snapshot_rclpy()
@@ -104,6 +104,28 @@ def test_a_snapshot_holds_the_inputs_and_outputs_around_it_and_replays_to_the_sa
         n = sum(1 for c, _, raw in r.messages() if r.deserialize(raw, c.msgtype) is not None)
         recorded = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=[c for c in r.connections if c.topic == "/endfuser/candidates"])]
     assert n == len(msgs)
+
+    # `endfuser recordings` lists it, and exports its frames to the TF++ layout: the camera as JPEG, the sweep in the
+    # CARLA ego frame (lidar.extrinsics: 2.5 m up, so the stream's z = -2.5 m points are at 0; y flips), the speed
+    # and target point in TF++'s convention.
+    listing = subprocess.run([str(rp.ENDFUSER), "recordings", str(rec)], capture_output=True, text=True, timeout=60, check=True).stdout
+    assert seg.name in listing and "service" in listing, listing
+    route = tmp_path / "exported"
+    subprocess.run([str(rp.ENDFUSER), "recordings", str(rec), "--export", seg.name, "--out", str(route)], capture_output=True, text=True, timeout=120, check=True)
+    import gzip
+    import laspy
+    from PIL import Image as PILImage
+    frames = sorted((route / "rgb").glob("*.jpg"))
+    assert len(frames) >= len(cams) - 2, (len(frames), len(cams))
+    assert PILImage.open(frames[0]).size == (1024, 256)
+    las = laspy.read(sorted((route / "lidar").glob("*.laz"))[0])
+    xyz = np.stack([las.x, las.y, las.z], 1)
+    sent = np.frombuffer(st.pts, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+    assert len(xyz) == len(sent)
+    np.testing.assert_allclose(xyz, sent * [1.0, -1.0, 1.0] + [0.0, 0.0, 2.5], atol=2e-3)
+    meas = json.loads(gzip.open(sorted((route / "measurements").glob("*.json.gz"))[0]).read())
+    assert meas["speed"] == 4.0 and meas["target_point"] == [25.0, -2.0], meas
+    assert len(meas["endfuser"]["selected_waypoints"]) == 8
 
     # Replayed into a fresh node (same weights, same seed) by the project's replay harness: the same frames give the
     # same candidates.
