@@ -48,6 +48,15 @@
       camera_max_pixels: 4194304
       lidar_max_points: 500000
       route_max_points: 100000
+    recorder:                       # hard cases to rosbag2 segments (README: Recorder)
+      enabled: false
+      directory: recordings
+      pre_seconds: 5.0
+      post_seconds: 2.0
+      max_buffer_mb: 512
+      max_disk_mb: 4096
+      sigma_threshold: 0.3          # speed variance that triggers a segment, (m/s)^2
+      on_disk_full: delete_oldest   # or stop
     test_only:
       fault_injection: false        # TEST ONLY: ~/test_only/inject_fault (stall/error/panic); never in a vehicle
     topics:
