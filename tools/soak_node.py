@@ -28,6 +28,7 @@ ap = argparse.ArgumentParser()
 ap.add_argument("--minutes", type=float, default=30.0)
 ap.add_argument("--warmup", type=float, default=60.0, help="seconds excluded from the RSS baseline and the rates")
 ap.add_argument("--json", default=str(rp.ROOT / "results" / "soak_30min.json"))
+ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE", help="another node parameter (repeatable), e.g. recorder.enabled:=true")
 ap.add_argument("--png", default=str(rp.ROOT / "results" / "soak_30min.png"))
 a = ap.parse_args()
 assert rp.in_own_netns(), "run me inside my own network namespace (see the docstring)"
@@ -62,7 +63,7 @@ peer_alive = [True]
 threading.Thread(target=poll, daemon=True).start()
 peer.add_fault_writer()
 node, log = rp.start_node("--params-file", str(rp.ROOT / "params" / "endfuser.yaml"), "-p", "test_only.fault_injection:=true",
-                          "-p", f"plan_timeout_s:={PLAN_TIMEOUT}")
+                          "-p", f"plan_timeout_s:={PLAN_TIMEOUT}", *[x for p in a.param for x in ("-p", p)])
 rp.wait_for(lambda: got["diagnostics"] or node.poll() is not None, 60, "the node's first diagnostics")
 assert node.poll() is None, "".join(log)
 cpu = cpu_label()
@@ -129,6 +130,7 @@ alive = node.poll() is None
 cpu1 = resource.getrusage(resource.RUSAGE_SELF)
 harness_cpu = (cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime) / (time.monotonic() - t0)
 diag = {kv.key: kv.value for st in got["diagnostics"][-1].status for kv in st.values} if got["diagnostics"] else {}
+recorder = {kv.key: kv.value for st in got["diagnostics"][-1].status if st.name.endswith(": recorder") for kv in st.values} if got["diagnostics"] else {}
 rp.stop_node(node)
 peer_alive[0] = False
 
@@ -195,6 +197,7 @@ out = {
     "harness_send_gap_s": {"p50": float(np.median(gaps)), "p99": float(np.percentile(gaps, 99)), "max": float(gaps.max())},
     "brake_times_outside_fault_windows_s": [float(b - t0) for b in outside],
     "brake_goal_s": {"planner_stall": PLAN_TIMEOUT + PERIOD, "lidar_dropout": INPUT_TIMEOUT + PERIOD},
+    "params": a.param, "recorder": recorder,
     "node_counters": {k: v for k, v in diag.items() if k.startswith(("malformed_", "brake_ticks_", "frames_", "parameter_sets", "inference_panics", "output_drops"))},
     "rss_mib": r.tolist(), "events": [(k, t - t0, d if not isinstance(d, dict) else {kk: (vv - t0 if kk == "last_lidar_sent" else vv) for kk, vv in d.items()}) for k, t, d in events],
 }
@@ -214,6 +217,9 @@ print(f"| fail-safe brakes outside fault windows, inputs flowing | {len(spurious
 print(f"| harness CPU use (the peer shares the two cores) | {harness_cpu:.2f} cores | |")
 print(f"| harness send interval p50 / p99 / max | {1e3 * np.median(gaps):.0f} / {1e3 * np.percentile(gaps, 99):.0f} / {1e3 * gaps.max():.0f} ms | 50 ms |")
 print(f"| faults | {out['faults']} | |")
+if recorder:
+    print(f"| recorder: segments written / dropped, MB written, messages dropped | {recorder['segments_written']} / {recorder['dropped_segments']}, "
+          f"{recorder['bytes_written_mb']} MB, {recorder['dropped_messages']} | |")
 Path(a.json).parent.mkdir(parents=True, exist_ok=True)
 Path(a.json).write_text(json.dumps(out, indent=1))
 try:

@@ -384,6 +384,13 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         let m = managed.clone();
         let finished = tokio::task::spawn_blocking(move || m.shutdown_now()).await.unwrap_or(false);
         side.stop();
+        if let Some(t) = taps.clone() {
+            // The segment of a fault that ends in a shutdown is worth keeping: written, cut short, within 2 s.
+            let written = tokio::task::spawn_blocking(move || t.rec.flush(Duration::from_secs(2))).await.unwrap_or(false);
+            if !written {
+                log::warn!("recorder: the open segment was not written before shutdown");
+            }
+        }
         tokio::time::sleep(SHUTDOWN_GRACE.saturating_sub(t0.elapsed())).await;
         Ok::<_, anyhow::Error>(finished)
     })?;

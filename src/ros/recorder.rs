@@ -101,6 +101,8 @@ enum Msg {
     Trigger { t_ns: i64, cause: Cause },
     /// `~/snapshot`: the reply gets the path of the segment once written, or why none was.
     Snapshot { t_ns: i64, reply: Sender<Result<PathBuf, String>> },
+    /// Shutdown: close the open segment now; the reply goes once it is handed to the writer.
+    Flush(Sender<()>),
 }
 
 /// Counters for the recorder's diagnostics status.
@@ -122,6 +124,8 @@ pub struct RecorderStats {
     pub open_segment: AtomicBool,
     pub last_segment: Mutex<String>,
     pub last_error: Mutex<String>,
+    /// Segments handed to the writer and not yet written.
+    pub pending: AtomicU64,
     /// TEST ONLY (`test_only.fault_injection`): the writer sleeps this long (ms) halfway through its next segment.
     pub writer_stall_ms: AtomicU64,
 }
@@ -186,6 +190,34 @@ impl Recorder {
 
     pub fn trigger(&self, t_ns: i64, cause: Cause) {
         self.send(Msg::Trigger { t_ns, cause });
+    }
+
+    /// At shutdown: write the open segment, cut short, and wait up to `timeout` for the writer to finish. Returns
+    /// whether everything handed over was written in time.
+    pub fn flush(&self, timeout: Duration) -> bool {
+        let deadline = std::time::Instant::now() + timeout;
+        let (reply, rx) = std::sync::mpsc::channel();
+        let mut m = Msg::Flush(reply);
+        loop {
+            match self.tx.try_send(m) {
+                Ok(()) => break,
+                Err(TrySendError::Full(back)) if std::time::Instant::now() < deadline => {
+                    m = back;
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                Err(_) => return false,
+            }
+        }
+        if rx.recv_timeout(deadline.saturating_duration_since(std::time::Instant::now())).is_err() {
+            return false;
+        }
+        while self.stats.pending.load(Relaxed) > 0 {
+            if std::time::Instant::now() >= deadline {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        true
     }
 
     /// Cut a segment now and wait (up to `timeout`) for its path.
@@ -310,6 +342,10 @@ impl Ring {
                 }
             }
             Msg::Trigger { t_ns, cause } => self.trigger(t_ns, cause, None),
+            Msg::Flush(reply) => {
+                self.close();
+                let _ = reply.send(());
+            }
             Msg::Snapshot { t_ns, reply } => {
                 if self.open.as_ref().is_some_and(|s| s.sealed) {
                     self.close();
@@ -361,9 +397,11 @@ impl Ring {
         self.stats.open_segment.store(false, Relaxed);
         let end = s.last_trigger_ns + secs_ns(self.cfg.post_s);
         s.entries.retain(|e| e.t_ns <= end);
+        self.stats.pending.fetch_add(1, Relaxed);
         match self.writer.try_send(s) {
             Ok(()) => {}
             Err(TrySendError::Full(s) | TrySendError::Disconnected(s)) => {
+                self.stats.pending.fetch_sub(1, Relaxed);
                 self.stats.dropped_segments.fetch_add(1, Relaxed);
                 for r in s.replies {
                     let _ = r.send(Err("the writer is still busy with earlier segments".into()));
@@ -422,6 +460,7 @@ impl Writer {
                     }
                 }
             }
+            self.stats.pending.fetch_sub(1, Relaxed);
             for reply in replies {
                 let _ = reply.send(r.clone());
             }
@@ -824,6 +863,23 @@ mod tests {
         // fit in 100 kB, so 0.2 s rather than pre_s before) to the last.
         let want: Vec<u64> = (2..=40).map(|i| i * 100_000_000).collect();
         assert_eq!(times, want);
+    }
+
+    #[test]
+    fn a_flush_writes_the_open_segment_at_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let (t, now) = clock();
+        let r = Recorder::start(cfg(dir.path()), speed_channel(), now).unwrap();
+        for i in 0..10 {
+            t.store(i * 100_000_000, Relaxed);
+            r.record(0, i * 100_000_000, float(i as f32));
+        }
+        r.trigger(900_000_000, Cause::Failsafe("inputs_stale"));
+        assert!(r.flush(Duration::from_secs(5)));
+        let segs = segments(dir.path());
+        assert_eq!(segs.len(), 1);
+        assert!(segs[0].0.to_string_lossy().ends_with("_failsafe_inputs_stale"));
+        assert_eq!(read(&segs[0].0).0.len(), 10);
     }
 
     fn wait_for(f: impl Fn() -> bool) {

@@ -87,18 +87,15 @@ def test_inference_errors_and_panics_brake_and_recover(rig, fault, counter):
     brakes = [t for t, c in after_inj if is_brake(c) and key(c.header.stamp) not in stamp_index]
     assert brakes, f"no brake after injected {fault}s"
     # The n_bad frames taken after the fault arrives fail, and none of them drives. The fault reaches the node
-    # asynchronously, so the failing run starts within a frame or two of i_inj, and frames taken before it drive
-    # (on a loaded machine a tick may brake for one of them first). So the frames that drove, by index, leave a gap of
-    # at least n_bad that starts by i_inj + 2; between the last plan before it and the first after, only brakes.
-    driven = sorted({stamp_index[key(c.header.stamp)] for _, c in after_inj if key(c.header.stamp) in stamp_index})
-    driven = [i for i in driven if i >= i_inj - 1]
-    assert driven, "no plan drove around the injection"
-    if driven[0] != i_inj - 1:
-        driven.insert(0, i_inj - 1)
-    gaps = [(b - a - 1, a, b) for a, b in zip(driven, driven[1:])]
-    assert gaps, "control resumes after the faults"
+    # asynchronously: the failing run starts within a few frames of i_inj (a frame sent just before the injection may
+    # be taken after it), and frames taken before it drive (on a loaded machine a tick may brake for one of them
+    # first). So the frames that drove, by index, leave a gap of at least n_bad that starts near i_inj; between the
+    # last plan before it and the first after, only brakes.
+    driven = sorted({stamp_index[key(c.header.stamp)] for _, c in controls(peer) if key(c.header.stamp) in stamp_index})
+    gaps = [(b - a - 1, a, b) for a, b in zip(driven, driven[1:]) if i_inj - 4 <= a <= i_inj + 2]
+    assert gaps, f"control resumes after the faults; frames that drove (from the injection): {[i - i_inj for i in driven]}"
     width, a, b = max(gaps)
-    assert width >= n_bad and a <= i_inj + 2, f"frames that drove (from the injection): {[i - i_inj for i in driven]}; {n_bad} were to fail"
+    assert width >= n_bad, f"frames that drove (from the injection): {[i - i_inj for i in driven]}; {n_bad} were to fail"
     ka, kb = {k for k, i in stamp_index.items() if i <= a}, {k for k, i in stamp_index.items() if i == b}
     first_ok = min(t for t, c in after_inj if key(c.header.stamp) in kb)
     last_before = max([t_inj] + [t for t, c in after_inj if key(c.header.stamp) in ka])

@@ -80,7 +80,7 @@ def test_a_snapshot_holds_the_inputs_and_outputs_around_it_and_replays_to_the_sa
     # Named by time and causes (a fail-safe brake for a momentarily stale plan on two busy cores may join in).
     assert seg.parent == rec and "service" in seg.name.split("_", 1)[1].split("+") and (seg / "metadata.yaml").exists(), path
     assert second.success and Path(second.message) != seg and Path(second.message).exists(), second
-    assert diag[1]["segments_written"] in ("1", "2"), diag
+    assert int(diag[1]["segments_written"]) >= 2, diag
     msgs, meta, schemas = read_segment(seg)
     topics = {tp for tp, _ in msgs}
     assert INPUTS | OUTPUTS <= topics, f"missing: {(INPUTS | OUTPUTS) - topics}"
