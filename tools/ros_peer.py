@@ -250,12 +250,20 @@ def start_node_ready(peer, *ros_args, timeout=30.0, env=None):
     """`start_node`, then wait until `peer` has the node's first /diagnostics; fails (with the node's log) if the
     node exits or stays silent for `timeout` s."""
     node, log = start_node(*ros_args, env=env)
-    deadline = time.monotonic() + timeout
-    while not peer.take("diagnostics") and time.monotonic() < deadline:
+    try:
+        deadline = time.monotonic() + timeout
+        while not peer.take("diagnostics") and time.monotonic() < deadline:
+            assert node.poll() is None, "node exited:\n" + "".join(log)
+            time.sleep(0.1)
+        assert peer.take("diagnostics"), f"no diagnostics from the node within {timeout:.0f} s:\n" + "".join(log)
         assert node.poll() is None, "node exited:\n" + "".join(log)
-        time.sleep(0.1)
-    assert peer.take("diagnostics"), f"no diagnostics from the node within {timeout:.0f} s:\n" + "".join(log)
-    assert node.poll() is None, "node exited:\n" + "".join(log)
+    except BaseException:
+        # A node that never became ready is the caller's to stop only once returned: stop it here, or it stays on
+        # the domain and answers the next test's peers.
+        if node.poll() is None:
+            node.kill()
+            node.wait()
+        raise
     return node, log
 
 

@@ -125,7 +125,7 @@ pub struct RecorderStats {
     pub last_segment: Mutex<String>,
     pub last_error: Mutex<String>,
     /// Segments handed to the writer and not yet written.
-    pub pending: AtomicU64,
+    pub writes_pending: AtomicU64,
     /// TEST ONLY (`test_only.fault_injection`): the writer sleeps this long (ms) halfway through its next segment.
     pub writer_stall_ms: AtomicU64,
 }
@@ -160,10 +160,6 @@ impl Recorder {
     /// The channel index of `topic`, for [`Recorder::record`].
     pub fn channel(&self, topic: &str) -> Option<usize> {
         self.channels.iter().position(|c| c.topic == topic)
-    }
-
-    pub fn channels(&self) -> &[Channel] {
-        &self.channels
     }
 
     fn send(&self, m: Msg) {
@@ -211,7 +207,7 @@ impl Recorder {
         if rx.recv_timeout(deadline.saturating_duration_since(std::time::Instant::now())).is_err() {
             return false;
         }
-        while self.stats.pending.load(Relaxed) > 0 {
+        while self.stats.writes_pending.load(Relaxed) > 0 {
             if std::time::Instant::now() >= deadline {
                 return false;
             }
@@ -397,11 +393,11 @@ impl Ring {
         self.stats.open_segment.store(false, Relaxed);
         let end = s.last_trigger_ns + secs_ns(self.cfg.post_s);
         s.entries.retain(|e| e.t_ns <= end);
-        self.stats.pending.fetch_add(1, Relaxed);
+        self.stats.writes_pending.fetch_add(1, Relaxed);
         match self.writer.try_send(s) {
             Ok(()) => {}
             Err(TrySendError::Full(s) | TrySendError::Disconnected(s)) => {
-                self.stats.pending.fetch_sub(1, Relaxed);
+                self.stats.writes_pending.fetch_sub(1, Relaxed);
                 self.stats.dropped_segments.fetch_add(1, Relaxed);
                 for r in s.replies {
                     let _ = r.send(Err("the writer is still busy with earlier segments".into()));
@@ -460,7 +456,7 @@ impl Writer {
                     }
                 }
             }
-            self.stats.pending.fetch_sub(1, Relaxed);
+            self.stats.writes_pending.fetch_sub(1, Relaxed);
             for reply in replies {
                 let _ = reply.send(r.clone());
             }
