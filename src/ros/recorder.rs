@@ -7,7 +7,7 @@
 //! disk holds up only the writer. A segment is written as `<name>.partial` and renamed when complete; a partial one
 //! left by a killed node is removed at the next start.
 use crate::bag::{BagError, BagWriter, OfferedQos};
-use ros2_client::dds::rustdds::{self, no_key, RepresentationIdentifier};
+use ros2_client::dds::rustdds::{self, RepresentationIdentifier};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
@@ -651,48 +651,21 @@ impl Taps {
 /// A sample's serialized payload with its CDR encapsulation header put back: the bytes as sent, for the ring.
 pub struct Wire(pub Vec<u8>);
 
-pub struct WireAdapter;
-
-const WIRE_ENCODINGS: [RepresentationIdentifier; 2] = [RepresentationIdentifier::CDR_LE, RepresentationIdentifier::CDR_BE];
-
-impl no_key::DeserializerAdapter<Wire> for WireAdapter {
-    type Error = std::convert::Infallible;
-    type Decoded = Wire;
-
-    fn supported_encodings() -> &'static [RepresentationIdentifier] {
-        &WIRE_ENCODINGS
-    }
-
-    fn transform_decoded(decoded: Wire) -> Wire {
-        decoded
-    }
-}
-
-#[derive(Clone)]
-pub struct WireDecoder;
-
-impl<'de> no_key::Decode<'de, Wire> for WireDecoder {
-    type Error = std::convert::Infallible;
-
-    fn decode_bytes(self, input: &'de [u8], encoding: RepresentationIdentifier) -> Result<Wire, Self::Error> {
+impl super::services::FromPayload for Wire {
+    fn from_payload(input: &[u8], encoding: RepresentationIdentifier) -> Self {
         let mut v = Vec::with_capacity(input.len() + 4);
         v.extend_from_slice(&encoding.to_bytes());
         v.extend_from_slice(&[0, 0]);
         v.extend_from_slice(input);
-        Ok(Wire(v))
+        Wire(v)
     }
-}
-
-impl no_key::DefaultDecoder<Wire> for WireAdapter {
-    type Decoder = WireDecoder;
-    const DECODER: WireDecoder = WireDecoder;
 }
 
 /// A second reader on an input topic, with the node's QoS, that hands each sample's bytes to the recorder at its
 /// receive time. It runs on the DDS runtime beside the node's own subscription and never touches its state.
 pub(super) fn spawn_input_tap(dp: &rustdds::DomainParticipant, topic: &rustdds::Topic, qos: &rustdds::QosPolicies, taps: Arc<Taps>, channel: usize) -> Result<(), rustdds::dds::CreateError> {
     use futures::StreamExt;
-    let reader = dp.create_subscriber(qos)?.create_datareader_no_key::<Wire, WireAdapter>(topic, Some(qos.clone()))?;
+    let reader = dp.create_subscriber(qos)?.create_datareader_no_key::<Wire, super::services::BytesAdapter<Wire>>(topic, Some(qos.clone()))?;
     tokio::spawn(async move {
         let mut st = std::pin::pin!(reader.async_sample_stream());
         while let Some(r) = st.next().await {

@@ -17,37 +17,57 @@ pub struct Raw {
     pub encoding: RepresentationIdentifier,
 }
 
-pub struct RawAdapter;
+/// A sample kept as bytes rather than decoded: how a type takes a sample's payload and representation.
+pub trait FromPayload: Sized + 'static {
+    fn from_payload(input: &[u8], encoding: RepresentationIdentifier) -> Self;
+}
+
+impl FromPayload for Raw {
+    fn from_payload(input: &[u8], encoding: RepresentationIdentifier) -> Self {
+        Raw { bytes: input.to_vec(), encoding }
+    }
+}
+
+/// The rustdds adapter of a [`FromPayload`] type: every CDR sample is taken as it is.
+pub struct BytesAdapter<D>(std::marker::PhantomData<fn() -> D>);
+
+/// The services' adapter: requests and replies as [`Raw`] bytes.
+pub type RawAdapter = BytesAdapter<Raw>;
 
 const ENCODINGS: [RepresentationIdentifier; 2] = [RepresentationIdentifier::CDR_LE, RepresentationIdentifier::CDR_BE];
 
-impl no_key::DeserializerAdapter<Raw> for RawAdapter {
+impl<D: FromPayload> no_key::DeserializerAdapter<D> for BytesAdapter<D> {
     type Error = std::convert::Infallible;
-    type Decoded = Raw;
+    type Decoded = D;
 
     fn supported_encodings() -> &'static [RepresentationIdentifier] {
         &ENCODINGS
     }
 
-    fn transform_decoded(decoded: Raw) -> Raw {
+    fn transform_decoded(decoded: D) -> D {
         decoded
     }
 }
 
-#[derive(Clone)]
-pub struct RawDecoder;
+pub struct BytesDecoder<D>(std::marker::PhantomData<fn() -> D>);
 
-impl<'de> no_key::Decode<'de, Raw> for RawDecoder {
-    type Error = std::convert::Infallible;
-
-    fn decode_bytes(self, input: &'de [u8], encoding: RepresentationIdentifier) -> Result<Raw, Self::Error> {
-        Ok(Raw { bytes: input.to_vec(), encoding })
+impl<D> Clone for BytesDecoder<D> {
+    fn clone(&self) -> Self {
+        BytesDecoder(std::marker::PhantomData)
     }
 }
 
-impl no_key::DefaultDecoder<Raw> for RawAdapter {
-    type Decoder = RawDecoder;
-    const DECODER: RawDecoder = RawDecoder;
+impl<'de, D: FromPayload> no_key::Decode<'de, D> for BytesDecoder<D> {
+    type Error = std::convert::Infallible;
+
+    fn decode_bytes(self, input: &'de [u8], encoding: RepresentationIdentifier) -> Result<D, Self::Error> {
+        Ok(D::from_payload(input, encoding))
+    }
+}
+
+impl<D: FromPayload> no_key::DefaultDecoder<D> for BytesAdapter<D> {
+    type Decoder = BytesDecoder<D>;
+    const DECODER: BytesDecoder<D> = BytesDecoder(std::marker::PhantomData);
 }
 
 impl no_key::SerializerAdapter<Raw> for RawAdapter {
