@@ -36,14 +36,16 @@ impl ControlOut {
         let header = Header { stamp, frame_id: self.base.clone() };
         let control = CarlaEgoVehicleControl { header, throttle: c.throttle, steer: c.steer, brake: c.brake, reverse: c.reverse, ..Default::default() };
         let twist = Twist { linear: Vector3 { x: c.linear_x, ..Default::default() }, angular: Vector3 { z: c.angular_z, ..Default::default() } };
-        if let Some(t) = &self.taps {
-            t.out("control", &control);
-            t.out("cmd_vel", &twist);
-        }
+        // The recorder's copies are serialized after the control is out.
+        let recorded = self.taps.as_ref().map(|t| (t, control.clone(), twist.clone()));
         if let Err(e) = self.vehicle_control.publish(control) {
             log::debug!("vehicle_control publish: {e:?}");
         }
         let _ = self.cmd_vel.publish(twist);
+        if let Some((t, control, twist)) = recorded {
+            t.out("control", &control);
+            t.out("cmd_vel", &twist);
+        }
     }
 
     /// Decide under the gate's lock and publish: a just-offered plan's command (stamped with its sensor stamp, as

@@ -103,14 +103,14 @@ fn serve_parameters(ctx: &Context, fq: &str, ps: &Arc<ParamServer>, sh: &Arc<Sha
 }
 
 /// The hard-case recorder on the node's resolved topic names, under `recorder.*`.
-fn start_recorder(params: &NodeParams, fq: &str, ros: &RosArgs, (namespace, node_name): (&str, &str), clock: Arc<NodeClock>, with_command: bool) -> Result<Arc<Taps>> {
+fn start_recorder(params: &NodeParams, fq: &str, resolved: &dyn Fn(&str) -> String, clock: Arc<NodeClock>, with_command: bool) -> Result<Arc<Taps>> {
     use super::recorder::*;
     let keys: Vec<&'static str> = RECORDED_INPUTS.iter().chain(RECORDED_OUTPUTS).copied().filter(|k| with_command || *k != "command").collect();
     let channels: Vec<Channel> = keys
         .iter()
         .map(|k| {
             let s = topics::spec(k);
-            Channel { topic: resolve_topic(&s.name_with(params), namespace, node_name, &ros.remaps), msgtype: format!("{}/msg/{}", s.package, s.type_name), qos: offered_qos(s.qos) }
+            Channel { topic: resolved(k), msgtype: format!("{}/msg/{}", s.package, s.type_name), qos: offered_qos(s.qos) }
         })
         .collect();
     let cfg = RecorderConfig {
@@ -193,7 +193,7 @@ pub fn run(argv: Vec<String>) -> Result<()> {
         Ok(node.create_topic(&n, MessageTypeName::new(s.package, s.type_name), &profile(s.qos))?)
     };
     let clock = Arc::new(NodeClock { sim: params.use_sim_time, sim_ns: Default::default() });
-    let taps = if params.recorder_enabled { Some(start_recorder(&params, &fq, &ros, (&namespace, &node_name), clock.clone(), pipeline_uses_command)?) } else { None };
+    let taps = if params.recorder_enabled { Some(start_recorder(&params, &fq, &resolved, clock.clone(), pipeline_uses_command)?) } else { None };
     let control = Arc::new(ControlOut {
         gate: Mutex::new(Gate::default()),
         vehicle_control: node.create_publisher(&topic(&node, "control")?, None)?,
